@@ -1,0 +1,43 @@
+"""The package's user-facing error types and the one-line error contract of its command-line tools."""
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Callable
+
+
+class LogFormatError(ValueError):
+    """A log file is missing or does not have the expected layout.
+
+    The message has the form ``"<file>: field '<name>': expected <what>, got <what>"``.
+    """
+
+    def __init__(self, path: str | Path, field: str | None, message: str):
+        self.path = Path(path)
+        self.field = field
+        where = f"{self.path}: field '{field}': " if field else f"{self.path}: "
+        super().__init__(where + message)
+
+
+class ParameterError(ValueError):
+    """A calibration or filter parameter is missing or invalid; the message names it and what was expected."""
+
+
+#: Errors a command-line tool reports as one line (no traceback) with exit status 2.
+USER_ERRORS = (LogFormatError, ParameterError)
+
+
+def one_line_errors(main: Callable[..., int | None]) -> Callable[..., int]:
+    """Decorate a CLI ``main``: user errors print ``<prog>: error: <message>`` and exit 2."""
+
+    @functools.wraps(main)
+    def wrapper(*args, **kwargs) -> int:
+        try:
+            return main(*args, **kwargs) or 0
+        except USER_ERRORS as exc:
+            prog = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else main.__module__
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
+
+    return wrapper

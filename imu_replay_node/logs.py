@@ -1,0 +1,174 @@
+"""Typed, validated loading of the rig's ``imuRaw*.mat`` and ``viconRot*.mat`` logs.
+
+Layout (see ``shared/data/README.md``)::
+
+    imuRaw{N}.mat    vals: uint16 (6, T) raw ADC counts, rows [Ax, Ay, Az, Wz, Wx, Wy]
+                     ts:   float64 (1, T) unix seconds, strictly increasing
+    viconRot{N}.mat  rots: float64 (3, 3, N) body-to-world rotation matrices (world z up)
+                     ts:   float64 (1, N) unix seconds, strictly increasing
+
+Every problem is reported as one :class:`LogFormatError` whose message names the file, the field
+and what was expected. Vicon frames whose rotation is NaN (dropouts) are kept and flagged in
+:attr:`ViconLog.valid`, never raised on.
+"""
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import io
+
+from imu_replay_node.errors import LogFormatError
+
+#: Row order of ``vals`` in the raw IMU log.
+IMU_ROWS = ("Ax", "Ay", "Az", "Wz", "Wx", "Wy")
+
+
+@dataclass(frozen=True)
+class ImuLog:
+    """Raw IMU log.
+
+    Attributes:
+        path: file the log was read from.
+        counts: (T, 6) float64 raw ADC counts, columns [Ax, Ay, Az, Wz, Wx, Wy].
+        t: (T,) float64 sample times, unix seconds, strictly increasing.
+    """
+
+    path: Path
+    counts: np.ndarray
+    t: np.ndarray
+
+    def __len__(self) -> int:
+        return self.t.shape[0]
+
+
+@dataclass(frozen=True)
+class ViconLog:
+    """Vicon ground truth.
+
+    Attributes:
+        path: file the log was read from.
+        rotations: (N, 3, 3) body-to-world rotation matrices (ENU-like world, z up); NaN frames kept.
+        t: (N,) float64 frame times, unix seconds, strictly increasing.
+        valid: (N,) bool, False where the frame is a dropout (non-finite rotation).
+    """
+
+    path: Path
+    rotations: np.ndarray
+    t: np.ndarray
+    valid: np.ndarray
+
+    def __len__(self) -> int:
+        return self.t.shape[0]
+
+
+def _load_mat(path: Path) -> dict:
+    if not path.is_file():
+        raise LogFormatError(path, None, "file not found")
+    try:
+        return io.loadmat(str(path))
+    except (ValueError, OSError, TypeError, IndexError, KeyError, EOFError,
+            NotImplementedError, zipfile.BadZipFile) as exc:
+        raise LogFormatError(path, None, f"not a readable MATLAB .mat file ({exc})") from None
+    except Exception as exc:  # scipy raises assorted types on corrupt files
+        raise LogFormatError(path, None, f"not a readable MATLAB .mat file ({type(exc).__name__}: {exc})") from None
+
+
+def _field(path: Path, data: dict, name: str) -> np.ndarray:
+    if name not in data:
+        keys = sorted(k for k in data if not k.startswith("__"))
+        raise LogFormatError(path, name, f"missing (file has keys {keys})")
+    value = data[name]
+    if not isinstance(value, np.ndarray) or value.dtype == object:
+        raise LogFormatError(path, name, f"expected a numeric array, got {type(value).__name__}")
+    return value
+
+
+def _timestamps(path: Path, raw: np.ndarray, name: str = "ts") -> np.ndarray:
+    if raw.ndim != 2 or raw.shape[0] != 1:
+        raise LogFormatError(path, name, f"expected shape (1, N), got {raw.shape}")
+    if not np.issubdtype(raw.dtype, np.floating):
+        raise LogFormatError(path, name, f"expected float64 unix seconds, got dtype {raw.dtype}")
+    t = raw[0].astype(np.float64)
+    if t.size == 0:
+        raise LogFormatError(path, name, "expected at least one sample, got an empty array")
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise LogFormatError(path, name, f"expected finite times, got {t[bad[0]]} at index {bad[0]}")
+    back = np.flatnonzero(np.diff(t) <= 0.0)
+    if back.size:
+        i = back[0]
+        raise LogFormatError(path, name, f"expected strictly increasing times, got {t[i]!r} then {t[i + 1]!r} "
+                                         f"at index {i + 1}")
+    return t
+
+
+def load_imu_log(path: str | Path) -> ImuLog:
+    """Read and validate an ``imuRaw*.mat`` file; raises :class:`LogFormatError`."""
+    path = Path(path)
+    data = _load_mat(path)
+    vals = _field(path, data, "vals")
+    if vals.ndim != 2 or vals.shape[0] != 6:
+        raise LogFormatError(path, "vals", f"expected shape (6, T) rows {list(IMU_ROWS)}, got {vals.shape}")
+    if not (np.issubdtype(vals.dtype, np.integer) or np.issubdtype(vals.dtype, np.floating)):
+        raise LogFormatError(path, "vals", f"expected integer ADC counts (uint16), got dtype {vals.dtype}")
+    t = _timestamps(path, _field(path, data, "ts"))
+    if vals.shape[1] != t.size:
+        raise LogFormatError(path, "vals", f"expected {t.size} columns to match 'ts', got {vals.shape[1]}")
+    counts = vals.T.astype(np.float64)
+    if not np.all(np.isfinite(counts)):
+        raise LogFormatError(path, "vals", "expected finite counts, got NaN or Inf")
+    if counts.min() < 0 or counts.max() > 65535:
+        raise LogFormatError(path, "vals", f"expected counts in [0, 65535], got [{counts.min()}, {counts.max()}]")
+    counts.setflags(write=False)
+    t.setflags(write=False)
+    return ImuLog(path=path, counts=counts, t=t)
+
+
+def load_vicon_log(path: str | Path) -> ViconLog:
+    """Read and validate a ``viconRot*.mat`` file; NaN frames are flagged, not rejected."""
+    path = Path(path)
+    data = _load_mat(path)
+    rots = _field(path, data, "rots")
+    if rots.ndim != 3 or rots.shape[:2] != (3, 3):
+        raise LogFormatError(path, "rots", f"expected shape (3, 3, N), got {rots.shape}")
+    if not np.issubdtype(rots.dtype, np.floating):
+        raise LogFormatError(path, "rots", f"expected float64 rotation matrices, got dtype {rots.dtype}")
+    t = _timestamps(path, _field(path, data, "ts"))
+    if rots.shape[2] != t.size:
+        raise LogFormatError(path, "rots", f"expected {t.size} frames to match 'ts', got {rots.shape[2]}")
+    rotations = np.ascontiguousarray(np.moveaxis(rots, 2, 0), dtype=np.float64)
+    valid = np.all(np.isfinite(rotations), axis=(1, 2))
+    # A finite frame must be a rotation; anything else is a corrupt file, not a dropout.
+    if valid.any():
+        r = rotations[valid]
+        ortho = np.abs(np.einsum("nji,njk->nik", r, r) - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(r)
+        bad = np.flatnonzero((ortho > 1e-3) | (np.abs(det - 1.0) > 1e-3))
+        if bad.size:
+            k = np.flatnonzero(valid)[bad[0]]
+            raise LogFormatError(path, "rots", f"expected rotation matrices (R^T R = I, det 1), frame {k} is not")
+    if not valid.any():
+        raise LogFormatError(path, "rots", "expected at least one finite rotation, all frames are NaN")
+    for a in (rotations, t, valid):
+        a.setflags(write=False)
+    return ViconLog(path=path, rotations=rotations, t=t, valid=valid)
+
+
+def imu_path(data_dir: str | Path, dataset: int | str) -> Path:
+    """``<data_dir>/imu/imuRaw<dataset>.mat``."""
+    return Path(data_dir) / "imu" / f"imuRaw{dataset}.mat"
+
+
+def vicon_path(data_dir: str | Path, dataset: int | str) -> Path:
+    """``<data_dir>/vicon/viconRot<dataset>.mat``."""
+    return Path(data_dir) / "vicon" / f"viconRot{dataset}.mat"
+
+
+def load_dataset(data_dir: str | Path, dataset: int | str) -> tuple[ImuLog, ViconLog | None]:
+    """IMU log of a dataset and its Vicon log, or ``None`` where no Vicon file exists."""
+    imu = load_imu_log(imu_path(data_dir, dataset))
+    vp = vicon_path(data_dir, dataset)
+    return imu, (load_vicon_log(vp) if vp.exists() else None)

@@ -1,0 +1,364 @@
+r"""Problem 1: estimating the unknown scalar parameter ``a`` with an EKF, and the exact posterior.
+
+System (all noises independent across time and of each other)::
+
+    x_{k+1} = a x_k + eps_k,          eps_k ~ N(0, q),  q = 1
+    y_k     = sqrt(x_k^2 + 1) + nu_k,  nu_k  ~ N(0, r),  r = 1/2   (variances)
+    x_0 ~ N(1, 2),   observations D = {y_1, ..., y_N}   (there is no y_0)
+
+Simulation (:func:`simulate`), exactly::
+
+    rng = numpy.random.default_rng(seed)
+    x_0 = 1 + sqrt(2) * rng.standard_normal()        # 1st draw
+    w   = rng.standard_normal((N, 2))                # then 2N draws, row by row
+    x_k = a x_{k-1} + sqrt(q) * w[k-1, 0]            # eps_{k-1}, k = 1..N
+    y_k = sqrt(x_k^2 + 1) + sqrt(r) * w[k-1, 1]      # nu_k
+    (std = sqrt(variance); the stream is eps_0, nu_1, eps_1, nu_2, ... so the first k
+    observations do not depend on N)
+
+EKF on the augmented state ``z = (x, a)`` (:func:`run_ekf`); ``a`` is a constant, optionally
+given an artificial random walk of variance ``q_a`` per step::
+
+    f(z) = (a x, a)                      F = df/dz = [[a, x],
+                                                      [0, 1]]
+    h(z) = sqrt(x^2 + 1)                 H = dh/dz = [x / sqrt(x^2 + 1), 0]
+    Q = diag(q, q_a),  R = r
+
+    prior    z_0|0 = (1, a_0),  P_0|0 = diag(2, s_0^2)
+    predict  z_k|k-1 = f(z_k-1|k-1),  P_k|k-1 = F P_k-1|k-1 F^T + Q     (F at z_k-1|k-1)
+    update   S = H P H^T + R,  K = P H^T / S                            (H at z_k|k-1)
+             z_k|k = z_k|k-1 + K (y_k - h(z_k|k-1))
+             P_k|k = (I - K H) P_k|k-1 (I - K H)^T + K R K^T           (Joseph form)
+    mu_k = z_k|k[1],  sigma_k^2 = P_k|k[1, 1]
+
+Two facts follow directly from these equations (both are checked in the tests):
+
+* ``a_0 = 0`` is a fixed point: x_1|0 = a_0 x_0|0 = 0, so H = 0, K = 0 and nothing is ever
+  learned (mu_k = 0, sigma_k^2 = s_0^2 + k q_a).  The default prior mean is therefore 0.5.
+* The EKF is equivariant under a_0 -> -a_0: every mu_k changes sign exactly (x_k|k picks up
+  a factor (-1)^k).  Its sign is inherited from the prior, not learned from the data.
+
+Exact posterior (:func:`exact_posterior`).  The map (x_k, eps_k, a) -> ((-1)^k x_k,
+(-1)^(k+1) eps_k, -a) leaves x_0, the noise law and every y_k = sqrt(x_k^2 + 1) + nu_k
+unchanged, so p(y_1:k | a) = p(y_1:k | -a) exactly: the data carry no information about the
+sign of ``a``.  Equivalently, u_k = |x_k| is itself a Markov chain whose law depends on |a|
+only::
+
+    p(u' | u, a) = phi(u' - |a| u) + phi(u' + |a| u),   u, u' >= 0,  phi = N(0, q) pdf
+
+and y_k depends on u_k only.  :func:`grid_log_likelihood` runs a point-mass (grid) filter
+over x (or over u = |x|) for every ``a`` on a grid and accumulates the evidence
+log p(y_1:k | a) = sum_j log p(y_j | y_1:j-1, a); the posterior is
+p(a | y_1:k) ∝ N(a; a_0, s_0^2) p(y_1:k | a), normalised with the trapezoidal rule.
+
+Pure numpy/scipy; no ROS imports.  Run ``python -m ukf_orientation_node.ekf_parameter -h``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from scipy.special import logsumexp
+
+__all__ = [
+    "Model", "EKFSettings", "Simulation", "EKFResult", "Posterior", "MonteCarloResult",
+    "simulate", "f", "jacobian_f", "h", "jacobian_h", "run_ekf", "grid_log_likelihood",
+    "exact_posterior", "monte_carlo", "plot", "main",
+]
+
+
+# --------------------------------------------------------------------------- model & settings
+
+@dataclass(frozen=True)
+class Model:
+    """The known part of the system: noise variances and the law of x_0."""
+
+    q: float = 1.0        # Var(eps_k)
+    r: float = 0.5        # Var(nu_k)
+    x0_mean: float = 1.0  # E[x_0]
+    x0_var: float = 2.0   # Var(x_0)
+
+
+@dataclass(frozen=True)
+class EKFSettings:
+    """Documented choices of the estimator: the prior a ~ N(a0, var_a0) and the random walk on a.
+
+    ``a0 = 0`` is an EKF fixed point (see module docstring), hence the default 0.5.  ``q_a = 0``
+    means ``a`` is treated as exactly constant (it is).  The exact posterior uses the same prior.
+    """
+
+    a0: float = 0.5
+    var_a0: float = 1.0
+    q_a: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.var_a0 > 0.0 and np.isfinite(self.var_a0)):
+            raise ValueError("var_a0 must be positive and finite")
+        if not (self.q_a >= 0.0 and np.isfinite(self.q_a)):
+            raise ValueError("q_a must be >= 0")
+        if not np.isfinite(self.a0):
+            raise ValueError("a0 must be finite")
+
+
+MODEL = Model()
+
+
+# --------------------------------------------------------------------------- simulation
+
+@dataclass(frozen=True)
+class Simulation:
+    """One simulated data set: ``x[k]`` for k = 0..N and ``y[k-1]`` = y_k for k = 1..N."""
+
+    a: float
+    seed: int
+    x: np.ndarray
+    y: np.ndarray
+
+
+def simulate(a: float = -1.0, steps: int = 100, seed: int = 0, model: Model = MODEL) -> Simulation:
+    """Simulate x_0..x_N and y_1..y_N with ``default_rng(seed)`` (draw order in module docstring)."""
+    if steps < 1:
+        raise ValueError("steps must be >= 1")
+    rng = np.random.default_rng(seed)
+    x = np.empty(steps + 1)
+    x[0] = model.x0_mean + np.sqrt(model.x0_var) * rng.standard_normal()
+    w = rng.standard_normal((steps, 2))
+    for k in range(1, steps + 1):
+        x[k] = a * x[k - 1] + np.sqrt(model.q) * w[k - 1, 0]
+    y = np.sqrt(x[1:] ** 2 + 1.0) + np.sqrt(model.r) * w[:, 1]
+    return Simulation(a=float(a), seed=int(seed), x=x, y=y)
+
+
+# --------------------------------------------------------------------------- EKF
+
+def f(z: np.ndarray) -> np.ndarray:
+    """Process model f(x, a) = (a x, a); ``z`` has shape (..., 2)."""
+    z = np.asarray(z, dtype=float)
+    return np.stack([z[..., 1] * z[..., 0], z[..., 1]], axis=-1)
+
+
+def jacobian_f(z: np.ndarray) -> np.ndarray:
+    """F = df/dz = [[a, x], [0, 1]], shape (..., 2, 2)."""
+    z = np.asarray(z, dtype=float)
+    F = np.zeros(z.shape[:-1] + (2, 2))
+    F[..., 0, 0] = z[..., 1]
+    F[..., 0, 1] = z[..., 0]
+    F[..., 1, 1] = 1.0
+    return F
+
+
+def h(z: np.ndarray) -> np.ndarray:
+    """Measurement model h(x, a) = sqrt(x^2 + 1), shape (...,)."""
+    z = np.asarray(z, dtype=float)
+    return np.sqrt(z[..., 0] ** 2 + 1.0)
+
+
+def jacobian_h(z: np.ndarray) -> np.ndarray:
+    """H = dh/dz = [x / sqrt(x^2 + 1), 0], shape (..., 1, 2)."""
+    z = np.asarray(z, dtype=float)
+    H = np.zeros(z.shape[:-1] + (1, 2))
+    H[..., 0, 0] = z[..., 0] / np.sqrt(z[..., 0] ** 2 + 1.0)
+    return H
+
+
+@dataclass(frozen=True)
+class EKFResult:
+    """Filtered means ``z`` (..., N, 2) and covariances ``P`` (..., N, 2, 2) for k = 1..N."""
+
+    z: np.ndarray
+    P: np.ndarray
+
+    @property
+    def mu(self) -> np.ndarray:
+        """mu_k = E[a | y_1:k] as estimated by the EKF, shape (..., N)."""
+        return self.z[..., 1]
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """sigma_k = sqrt(Var(a | y_1:k)) as estimated by the EKF, shape (..., N)."""
+        return np.sqrt(self.P[..., 1, 1])
+
+
+def run_ekf(y: np.ndarray, settings: EKFSettings = EKFSettings(), model: Model = MODEL) -> EKFResult:
+    """EKF over z = (x, a) for observations ``y`` of shape (..., N) (leading axes = independent runs)."""
+    y = np.asarray(y, dtype=float)
+    batch, n = y.shape[:-1], y.shape[-1]
+    z = np.broadcast_to(np.array([model.x0_mean, settings.a0]), batch + (2,)).copy()
+    P = np.broadcast_to(np.diag([model.x0_var, settings.var_a0]), batch + (2, 2)).copy()
+    Q = np.diag([model.q, settings.q_a])
+    eye = np.eye(2)
+    zs = np.empty(batch + (n, 2))
+    Ps = np.empty(batch + (n, 2, 2))
+    for k in range(n):
+        # predict: z = f(z), P = F P F^T + Q  (F evaluated at the previous posterior mean)
+        F = jacobian_f(z)
+        z = f(z)
+        P = F @ P @ np.swapaxes(F, -1, -2) + Q
+        # update with y_k: S = H P H^T + R, K = P H^T / S
+        H = jacobian_h(z)                                     # (..., 1, 2)
+        Ht = np.swapaxes(H, -1, -2)                           # (..., 2, 1)
+        S = (H @ P @ Ht)[..., 0, 0] + model.r                 # (...,)
+        K = (P @ Ht)[..., 0] / S[..., None]                   # (..., 2)
+        z = z + K * (y[..., k] - h(z))[..., None]
+        IKH = eye - K[..., :, None] * H                       # (..., 2, 2)
+        P = IKH @ P @ np.swapaxes(IKH, -1, -2) + model.r * K[..., :, None] * K[..., None, :]
+        zs[..., k, :] = z
+        Ps[..., k, :, :] = P
+    return EKFResult(z=zs, P=Ps)
+
+
+# --------------------------------------------------------------------------- exact posterior
+
+def _log_normal_pdf(x: np.ndarray, mean: np.ndarray | float, var: float) -> np.ndarray:
+    return -0.5 * (x - mean) ** 2 / var - 0.5 * np.log(2.0 * np.pi * var)
+
+
+def _x_half_width(y: np.ndarray, model: Model) -> float:
+    """Grid half-width: beyond max(y) + 8 the likelihood is < exp(-64 / (2 r)) of its peak."""
+    return float(max(np.max(y) + 8.0, abs(model.x0_mean) + 10.0 * np.sqrt(model.x0_var)))
+
+
+def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.2,
+                        folded: bool = True, model: Model = MODEL) -> np.ndarray:
+    """Cumulative evidence log p(y_1:k | a) for every k and every value in ``a_values``.
+
+    Point-mass filter on the midpoint grid x_i = (i + 1/2) dx (masses p_i), for each a:
+    ``pred_i = sum_j phi(x_i - a x_j) p_j dx``, ``c_k = sum_i N(y_k; sqrt(x_i^2 + 1), r) pred_i``,
+    ``p = lik * pred / c_k`` and log p(y_1:k | a) = sum_{j<=k} log c_j.
+
+    ``folded=True`` filters u = |x| >= 0 with the kernel phi(u - |a| v) + phi(u + |a| v) (it
+    uses only |a|); ``folded=False`` filters signed x on a grid symmetric about 0 (slower; used to
+    verify the sign symmetry).  ``y`` has shape (..., N); the result has shape (..., N, len(a)).
+    Mass leaving the grid (|x| > max(y) + 8) is dropped; it has negligible likelihood.
+    """
+    y = np.asarray(y, dtype=float)
+    batch, n = y.shape[:-1], y.shape[-1]
+    yb = y.reshape(-1, n)                                            # (M, N)
+    a_values = np.atleast_1d(np.asarray(a_values, dtype=float))
+    half = _x_half_width(y, model)
+    u = (np.arange(int(np.ceil(half / dx))) + 0.5) * dx              # u >= 0 midpoints
+    x = u if folded else np.concatenate([-u[::-1], u])
+    # log-likelihood of every y_k at every grid point, shifted per (k, run) to avoid underflow
+    loglik = _log_normal_pdf(yb.T[:, None, :], np.sqrt(x ** 2 + 1.0)[None, :, None], model.r)
+    shift = loglik.max(axis=1)                                       # (N, M)
+    lik = np.exp(loglik - shift[:, None, :])                         # (N, len(x), M)
+    p0 = np.exp(_log_normal_pdf(x, model.x0_mean, model.x0_var))
+    if folded:
+        p0 = p0 + np.exp(_log_normal_pdf(-x, model.x0_mean, model.x0_var))
+    p0 = p0 / p0.sum()
+    out = np.empty((len(a_values), n, yb.shape[0]))
+    c_norm = dx / np.sqrt(2.0 * np.pi * model.q)
+    for ia, a in enumerate(a_values):
+        d = x[:, None] - (abs(a) if folded else a) * x[None, :]
+        T = np.exp(-0.5 * d * d / model.q)
+        if folded:
+            s = x[:, None] + abs(a) * x[None, :]
+            T += np.exp(-0.5 * s * s / model.q)
+        T *= c_norm
+        p = np.repeat(p0[:, None], yb.shape[0], axis=1)              # (len(x), M)
+        total = np.zeros(yb.shape[0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for k in range(n):
+                w = lik[k] * (T @ p)
+                c = w.sum(axis=0)
+                total = total + np.log(c) + shift[k]
+                p = np.where(c > 0.0, w / np.where(c > 0.0, c, 1.0), 0.0)
+                out[ia, k] = total
+    return out.transpose(2, 1, 0).reshape(batch + (n, len(a_values)))
+
+
+@dataclass(frozen=True)
+class Posterior:
+    """Exact posterior of ``a`` on a grid: ``density[..., k-1, i]`` = p(a_i | y_1:k), k = 1..N.
+
+    ``weights`` are trapezoid weights, so ``(density * weights).sum(-1) == 1``.
+    """
+
+    a: np.ndarray
+    weights: np.ndarray
+    density: np.ndarray
+    mean: np.ndarray = field(init=False)
+    std: np.ndarray = field(init=False)
+    prob_negative: np.ndarray = field(init=False)
+    abs_mean: np.ndarray = field(init=False)
+    abs_std: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        w = self.density * self.weights
+        mean = w @ self.a
+        var = np.maximum(w @ self.a ** 2 - mean ** 2, 0.0)
+        abs_mean = w @ np.abs(self.a)
+        abs_var = np.maximum(w @ self.a ** 2 - abs_mean ** 2, 0.0)
+        neg = np.where(self.a < 0.0, 1.0, np.where(self.a == 0.0, 0.5, 0.0))
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "std", np.sqrt(var))
+        object.__setattr__(self, "prob_negative", w @ neg)
+        object.__setattr__(self, "abs_mean", abs_mean)
+        object.__setattr__(self, "abs_std", np.sqrt(abs_var))
+
+
+def _trapezoid_weights(a: np.ndarray) -> np.ndarray:
+    d = np.diff(a)
+    w = np.zeros_like(a)
+    w[:-1] += 0.5 * d
+    w[1:] += 0.5 * d
+    return w
+
+
+def _abs_a_grid(y: np.ndarray, settings: EKFSettings, model: Model, da_coarse: float,
+                da_fine: float, dx: float, a_max: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """|a| grid: uniform ``da_coarse`` on [0, a_max], refined to ``da_fine`` where any posterior
+    p(a | y_1:k) with a coarse std below 0.25 is within 40 nats of its peak.  Returns the grid
+    and log p(y_1:k | |a|) on it, shape (..., N, n)."""
+    if a_max is None:
+        a_max = abs(settings.a0) + 5.0 * np.sqrt(settings.var_a0)
+    coarse = np.arange(int(np.ceil(a_max / da_coarse)) + 1) * da_coarse
+    ll_c = grid_log_likelihood(y, coarse, dx=dx, folded=True, model=model)
+    full = np.concatenate([-coarse[:0:-1], coarse])
+    lp = _log_normal_pdf(full, settings.a0, settings.var_a0) + np.concatenate(
+        [ll_c[..., :0:-1], ll_c], axis=-1)
+    lp = lp.reshape(-1, full.size)
+    post = np.exp(lp - lp.max(axis=-1, keepdims=True))
+    post /= (post * _trapezoid_weights(full)).sum(-1, keepdims=True)
+    m = post * _trapezoid_weights(full) @ np.abs(full)
+    s = np.sqrt(np.maximum(post * _trapezoid_weights(full) @ full ** 2 - m ** 2, 0.0))
+    near = (lp >= lp.max(axis=-1, keepdims=True) - 40.0) & (s < 0.25)[:, None]
+    near_abs = np.zeros(coarse.size, dtype=bool)
+    idx = np.nonzero(near.any(axis=0))[0]
+    near_abs[np.abs(idx - (coarse.size - 1))] = True
+    # pad by two coarse cells and fill every marked cell with fine points
+    padded = np.convolve(near_abs, np.ones(5), mode="same") > 0
+    cells = coarse[:-1][padded[:-1] | padded[1:]]
+    n_sub = max(int(round(da_coarse / da_fine)), 1)
+    if cells.size == 0 or n_sub == 1:
+        return coarse, ll_c
+    fine = (cells[:, None] + (da_coarse / n_sub) * np.arange(1, n_sub)[None, :]).ravel()
+    ll_f = grid_log_likelihood(y, fine, dx=dx, folded=True, model=model)
+    grid = np.concatenate([coarse, fine])
+    order = np.argsort(grid)
+    return grid[order], np.concatenate([ll_c, ll_f], axis=-1)[..., order]
+
+
+def exact_posterior(y: np.ndarray, settings: EKFSettings = EKFSettings(), model: Model = MODEL, *,
+                    da_coarse: float = 0.05, da_fine: float = 0.005, dx: float = 0.2,
+                    a_max: float | None = None) -> Posterior:
+    """p(a | y_1:k) ∝ N(a; a0, var_a0) p(y_1:k | |a|) on a grid symmetric about 0, for k = 1..N.
+
+    The evidence comes from the folded grid filter (:func:`grid_log_likelihood`) on |a| and is
+    mirrored to a < 0 (exact, see module docstring).  Grid: spacing ``da_coarse`` on
+    [-a_max, a_max] (default a_max = |a0| + 5 sqrt(var_a0)), refined to ``da_fine`` around
+    sharp posteriors.  ``y`` may be batched, shape (..., N).
+    """
+    abs_a, ll = _abs_a_grid(np.asarray(y, dtype=float), settings, model, da_coarse, da_fine, dx, a_max)
+    a = np.concatenate([-abs_a[:0:-1], abs_a])
+    lp = _log_normal_pdf(a, settings.a0, settings.var_a0) + np.concatenate(
+        [ll[..., :0:-1], ll], axis=-1)
+    weights = _trapezoid_weights(a)
+    lp = lp - logsumexp(lp + np.log(weights), axis=-1, keepdims=True)
+    return Posterior(a=a, weights=weights, density=np.exp(lp))

@@ -1,0 +1,582 @@
+"""Kraft's quaternion Unscented Kalman Filter for orientation (the seed's Appendix A).
+
+State and frames (Hamilton quaternions, layout ``(w, x, y, z)``):
+
+* mean ``x = (q, omega)`` in R^7: ``q`` the body-to-world rotation (world z up, REP 103),
+  ``omega`` the body angular velocity in rad/s;
+* covariance ``P`` (6 x 6) over the error ``(delta, d_omega)`` where the orientation error
+  ``delta`` is a rotation vector in the **body** frame: ``q_true = q * exp(delta)``.
+
+One step of the filter, given ``dt`` and a measurement ``z = (a, g)`` (accelerometer specific force
+in m/s^2, gyroscope in rad/s, both body frame)::
+
+    predict  S = P + R dt                                  (process noise before the sigma points)
+             L = chol(S);  W = sqrt(n) [L, -L]             (2n = 12 deviation columns, n = 6)
+             X_i = (q * exp(W_i[:3]),  omega + W_i[3:])    (sigma points on the manifold)
+             Y_i = (X_i.q * exp(X_i.omega dt), X_i.omega)  (process model, deterministic)
+             q- = quaternion mean of Y_i.q by gradient descent (EK sec. 3.4):
+                    e_i = log(qbar^-1 * Y_i.q),  qbar <- qbar * exp(mean e_i)  until |mean e| < tol
+             P- = (1/2n) sum_i [e_i; Y_i.omega - omega-] [..]^T
+    update   X_i from (q-, omega-, P-) as above
+             Z_i = (R(X_i.q)^T [0, 0, gravity],  X_i.omega)     (accelerometer = gravity in body)
+             Szz = cov(Z) + Q,  Sxz = (1/2n) sum_i W_i (Z_i - zbar)^T,  K = Sxz Szz^-1
+             d = K (z - zbar);  q+ = q- * exp(d[:3]);  omega+ = omega- + d[3:]
+             P+ = P- - K Szz K^T   (symmetrised, kept positive definite)
+
+Beyond the Appendix, and each switchable by :class:`FilterConfig`: the accelerometer update is
+gated against dynamic acceleration (``| |a| - gravity |`` and the innovation's Mahalanobis
+distance); a frozen gyroscope (identical readings for several samples while moving) is treated as
+missing; a gyro bias is estimated from the initial static stretch.
+
+The hot path is compiled with numba (``NUMBA_DISABLE_JIT=1`` runs the very same code as plain
+numpy, for debugging): the ROS node and the batch mode both call :meth:`QuaternionUKF.step`, so
+their outputs agree sample for sample.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Iterable
+
+import numpy as np
+
+from imu_replay_node.errors import ParameterError
+from ukf_orientation_node._jit import njit
+
+N_STATE = 6
+N_SIGMA = 2 * N_STATE
+SIGMA_SCALE = math.sqrt(N_STATE)
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+def _diag3x2(rot: float, rate: float) -> tuple[float, ...]:
+    return (rot,) * 3 + (rate,) * 3
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Tuning and switches of :class:`QuaternionUKF`. Every field is a ROS parameter of
+    ``ukf_orientation_node`` (``config/ukf.yaml``); diagonals are ordered (rot x, y, z, omega x, y, z)
+    or (accel x, y, z, gyro x, y, z), body frame.
+
+    Attributes:
+        initial_covariance: diagonal of P_0: rad^2 (orientation) and (rad/s)^2 (omega).
+        process_noise: diagonal of the continuous-time process noise R: rad^2/s and (rad/s)^2/s;
+            multiplied by each step's dt.
+        measurement_noise: diagonal of Q: (m/s^2)^2 (accelerometer) and (rad/s)^2 (gyroscope).
+        gravity: magnitude of gravity, m/s^2; the accelerometer model is R^T [0, 0, gravity].
+        mean_tolerance: gradient-descent stop, rad (norm of the mean error vector).
+        mean_max_iterations: gradient-descent iteration cap.
+        accel_norm_gate: skip the accelerometer update when | |a| - gravity | exceeds this, m/s^2
+            (``inf`` disables).
+        accel_mahalanobis_gate: skip it when the accelerometer innovation's squared Mahalanobis
+            distance exceeds this (chi-square, 3 dof; ``inf`` disables).
+        frozen_gyro_samples: this many consecutive bit-identical gyro readings mark the gyro as
+            frozen and it is then treated as missing (0 disables).
+        startup_bias_seconds: length of the initial stretch over which, while the board is static,
+            the gyro bias is averaged and the start attitude refined (0 disables), s.
+        static_gyro_threshold: a sample is static when |gyro| is below this, rad/s ...
+        static_accel_threshold: ... and | |a| - gravity | below this, m/s^2.
+        max_dt: a time step longer than this is clamped to it (gaps in the input), s.
+    """
+
+    initial_covariance: tuple[float, ...] = _diag3x2(0.05, 0.1)
+    process_noise: tuple[float, ...] = _diag3x2(1e-4, 10.0)
+    measurement_noise: tuple[float, ...] = _diag3x2(0.5, 0.01)
+    gravity: float = 9.81
+    mean_tolerance: float = 1e-6
+    mean_max_iterations: int = 20
+    accel_norm_gate: float = math.inf
+    accel_mahalanobis_gate: float = math.inf
+    frozen_gyro_samples: int = 0
+    startup_bias_seconds: float = 0.0
+    static_gyro_threshold: float = 0.1
+    static_accel_threshold: float = 0.5
+    max_dt: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("initial_covariance", "process_noise", "measurement_noise"):
+            value = getattr(self, name)
+            try:
+                arr = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                raise ParameterError(f"parameter '{name}': expected 6 positive numbers, got {value!r}") from None
+            if arr.shape != (6,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+                raise ParameterError(f"parameter '{name}': expected 6 positive finite numbers "
+                                     f"(a positive definite diagonal), got {value!r}")
+            object.__setattr__(self, name, tuple(float(x) for x in arr))
+        checks = {
+            "gravity": (self.gravity, 0.0, math.inf, False),
+            "mean_tolerance": (self.mean_tolerance, 0.0, 1.0, False),
+            "accel_norm_gate": (self.accel_norm_gate, 0.0, math.inf, True),
+            "accel_mahalanobis_gate": (self.accel_mahalanobis_gate, 0.0, math.inf, True),
+            "startup_bias_seconds": (self.startup_bias_seconds, -1e-300, 600.0, False),
+            "static_gyro_threshold": (self.static_gyro_threshold, 0.0, math.inf, False),
+            "static_accel_threshold": (self.static_accel_threshold, 0.0, math.inf, False),
+            "max_dt": (self.max_dt, 0.0, 10.0, False),
+        }
+        for name, (value, low, high, inf_ok) in checks.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) \
+                    or not (low < value <= high or (inf_ok and value == math.inf)):
+                raise ParameterError(f"parameter '{name}': expected a number in ({low:g}, {high:g}]"
+                                     f"{' or inf' if inf_ok else ''}, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        for name, low, high in (("mean_max_iterations", 1, 1000), ("frozen_gyro_samples", 0, 100000)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+                raise ParameterError(f"parameter '{name}': expected an integer in [{low}, {high}], got {value!r}")
+            object.__setattr__(self, name, int(value))
+
+    @classmethod
+    def from_parameters(cls, params: dict, source: str = "") -> "FilterConfig":
+        """Build from a mapping of parameter names (unknown names are ignored)."""
+        names = {f.name for f in fields(cls)}
+        kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in params.items() if k in names}
+        try:
+            return cls(**kwargs)
+        except ParameterError as exc:
+            raise ParameterError(f"{source}: {exc}" if source else str(exc)) from None
+
+    def as_parameters(self) -> dict:
+        """Plain ``{name: value}`` mapping (lists for diagonals), the inverse of :meth:`from_parameters`."""
+        return {f.name: (list(getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
+                         else getattr(self, f.name)) for f in fields(self)}
+
+    def replace(self, **changes) -> "FilterConfig":
+        """A copy with some fields changed (validated)."""
+        return FilterConfig(**{**{f.name: getattr(self, f.name) for f in fields(self)}, **changes})
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled kernels: arrays of sigma points are (12, 4) quaternions and (12, 3) vectors.
+# Written with whole-column array expressions so that the same code runs under plain numpy.
+# ---------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _qmul(a, b):
+    """Row-wise Hamilton product of (n, 4) arrays (either may have one row)."""
+    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    n = max(a.shape[0], b.shape[0])
+    out = np.empty((n, 4))
+    out[:, 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[:, 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[:, 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[:, 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
+
+
+@njit(cache=True)
+def _qexp(v):
+    """Rotation vectors (n, 3), rad -> unit quaternions (n, 4)."""
+    angle = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2 + v[:, 2] ** 2)
+    half = 0.5 * angle
+    k = np.where(angle < 1e-8, 0.5 - angle * angle / 48.0, np.sin(half) / np.maximum(angle, 1e-300))
+    out = np.empty((v.shape[0], 4))
+    out[:, 0] = np.cos(half)
+    out[:, 1] = v[:, 0] * k
+    out[:, 2] = v[:, 1] * k
+    out[:, 3] = v[:, 2] * k
+    return out
+
+
+@njit(cache=True)
+def _qlog(q):
+    """Unit quaternions (n, 4) -> shortest rotation vectors (n, 3) (q and -q give the same)."""
+    sign = np.where(q[:, 0] < 0.0, -1.0, 1.0)
+    w = np.minimum(np.abs(q[:, 0]), 1.0)
+    s = np.sqrt(q[:, 1] ** 2 + q[:, 2] ** 2 + q[:, 3] ** 2)
+    angle = 2.0 * np.arctan2(s, w)
+    k = sign * np.where(s < 1e-12, 2.0, angle / np.maximum(s, 1e-300))
+    out = np.empty((q.shape[0], 3))
+    out[:, 0] = q[:, 1] * k
+    out[:, 1] = q[:, 2] * k
+    out[:, 2] = q[:, 3] * k
+    return out
+
+
+@njit(cache=True)
+def _qconj(q):
+    out = -q
+    out[:, 0] = q[:, 0]
+    return out
+
+
+@njit(cache=True)
+def _gravity_in_body(q, gravity):
+    """R(q)^T [0, 0, gravity] for quaternions (n, 4): the accelerometer model (specific force)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty((q.shape[0], 3))
+    out[:, 0] = 2.0 * (x * z - w * y) * gravity
+    out[:, 1] = 2.0 * (y * z + w * x) * gravity
+    out[:, 2] = (1.0 - 2.0 * (x * x + y * y)) * gravity
+    return out
+
+
+@njit(cache=True)
+def _cholesky(a):
+    """Lower Cholesky factor of a symmetric matrix; returns (L, ok) with ok False if not PD."""
+    n = a.shape[0]
+    low = np.zeros((n, n))
+    for j in range(n):
+        s = a[j, j] - np.dot(low[j, :j], low[j, :j])
+        if not s > 0.0:
+            return low, False
+        d = math.sqrt(s)
+        low[j, j] = d
+        for i in range(j + 1, n):
+            low[i, j] = (a[i, j] - np.dot(low[i, :j], low[j, :j])) / d
+    return low, True
+
+
+@njit(cache=True)
+def _make_pd(a):
+    """Symmetrise ``a`` and return (a, L): a jitter is added until the Cholesky factor exists."""
+    a = 0.5 * (a + a.T)
+    low, ok = _cholesky(a)
+    jitter = 1e-12 * max(np.trace(a) / a.shape[0], 1e-12)
+    while not ok:
+        a = a + jitter * np.eye(a.shape[0])
+        jitter *= 10.0
+        low, ok = _cholesky(a)
+    return a, low
+
+
+@njit(cache=True)
+def _chol_solve(low, b):
+    """Solve (L L^T) x = b for x, b of shape (n, m)."""
+    n = low.shape[0]
+    m = b.shape[1]
+    y = np.empty((n, m))
+    for i in range(n):
+        for c in range(m):
+            acc = b[i, c]
+            for k in range(i):
+                acc -= low[i, k] * y[k, c]
+            y[i, c] = acc / low[i, i]
+    x = np.empty((n, m))
+    for i in range(n - 1, -1, -1):
+        for c in range(m):
+            acc = y[i, c]
+            for k in range(i + 1, n):
+                acc -= low[k, i] * x[k, c]
+            x[i, c] = acc / low[i, i]
+    return x
+
+
+@njit(cache=True)
+def _sigma_points(q, omega, low):
+    """Sigma points of N((q, omega), L L^T): (12, 4) quaternions, (12, 3) rates, (12, 6) deviations."""
+    dev = np.empty((N_SIGMA, N_STATE))
+    dev[:N_STATE] = SIGMA_SCALE * low.T
+    dev[N_STATE:] = -SIGMA_SCALE * low.T
+    xq = _qmul(q.reshape(1, 4), _qexp(dev[:, :3]))
+    xw = omega.reshape(1, 3) + dev[:, 3:]
+    return xq, xw, dev
+
+
+@njit(cache=True)
+def _quaternion_mean(quats, q_init, tol, max_iter):
+    """Gradient-descent mean of unit quaternions (EK sec. 3.4) with body-frame errors.
+
+    Returns (mean, errors (n, 3) relative to the mean, iterations used).
+    """
+    qbar = q_init.reshape(1, 4).copy()
+    errors = np.empty((quats.shape[0], 3))
+    it = 0
+    while it < max_iter:
+        it += 1
+        errors = _qlog(_qmul(_qconj(qbar), quats))
+        mean_err = np.empty((1, 3))
+        mean_err[0, 0] = errors[:, 0].mean()
+        mean_err[0, 1] = errors[:, 1].mean()
+        mean_err[0, 2] = errors[:, 2].mean()
+        qbar = _qmul(qbar, _qexp(mean_err))
+        errors = errors - mean_err
+        if math.sqrt(mean_err[0, 0] ** 2 + mean_err[0, 1] ** 2 + mean_err[0, 2] ** 2) < tol:
+            break
+    return qbar[0] / np.sqrt(np.sum(qbar[0] ** 2)), errors, it
+
+
+@njit(cache=True)
+def _predict(q, omega, cov, process_diag, dt, tol, max_iter):
+    """Time update: returns (q-, omega-, P-, gradient-descent iterations)."""
+    s = cov.copy()
+    for i in range(N_STATE):
+        s[i, i] += process_diag[i] * dt
+    s, low = _make_pd(s)
+    xq, xw, _ = _sigma_points(q, omega, low)
+    yq = _qmul(xq, _qexp(xw * dt))
+    q_init = _qmul(q.reshape(1, 4), _qexp(omega.reshape(1, 3) * dt))[0]
+    q_pred, errors, iters = _quaternion_mean(yq, q_init, tol, max_iter)
+    omega_pred = np.empty(3)
+    for k in range(3):
+        omega_pred[k] = xw[:, k].mean()
+    dev = np.empty((N_SIGMA, N_STATE))
+    dev[:, :3] = errors
+    dev[:, 3:] = xw - omega_pred.reshape(1, 3)
+    cov_pred = dev.T @ dev / N_SIGMA
+    return q_pred, omega_pred, 0.5 * (cov_pred + cov_pred.T), iters
+
+
+@njit(cache=True)
+def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanobis_gate):
+    """Measurement update with the rows of z that are in use.
+
+    Returns (q+, omega+, P+, accel_used, accel_d2): accel_d2 is the squared Mahalanobis distance
+    of the accelerometer innovation (NaN when the accelerometer was not offered).
+    """
+    cov, low = _make_pd(cov)
+    xq, xw, dev = _sigma_points(q, omega, low)
+    zs = np.empty((N_SIGMA, 6))
+    zs[:, :3] = _gravity_in_body(xq, gravity)
+    zs[:, 3:] = xw
+    zbar = np.empty(6)
+    for k in range(6):
+        zbar[k] = zs[:, k].mean()
+    zc = zs - zbar.reshape(1, 6)
+    accel_d2 = np.nan
+    if use_accel:
+        za = np.ascontiguousarray(zc[:, :3])
+        saa = za.T @ za / N_SIGMA
+        for k in range(3):
+            saa[k, k] += meas_diag[k]
+        saa, lowa = _make_pd(saa)
+        nu_a = (z[:3] - zbar[:3]).reshape(3, 1)
+        accel_d2 = (nu_a.T @ _chol_solve(lowa, nu_a))[0, 0]
+        if accel_d2 > mahalanobis_gate:
+            use_accel = False
+    m = (3 if use_accel else 0) + (3 if use_gyro else 0)
+    if m == 0:
+        return q, omega, cov, use_accel, accel_d2
+    rows = np.empty(m, dtype=np.int64)
+    j = 0
+    for k in range(6):
+        if (k < 3 and use_accel) or (k >= 3 and use_gyro):
+            rows[j] = k
+            j += 1
+    zc_used = np.empty((N_SIGMA, m))
+    nu = np.empty((m, 1))
+    for j in range(m):
+        zc_used[:, j] = zc[:, rows[j]]
+        nu[j, 0] = z[rows[j]] - zbar[rows[j]]
+    szz = zc_used.T @ zc_used / N_SIGMA
+    for j in range(m):
+        szz[j, j] += meas_diag[rows[j]]
+    sxz = dev.T @ zc_used / N_SIGMA
+    szz, lowz = _make_pd(szz)
+    gain = _chol_solve(lowz, np.ascontiguousarray(sxz.T)).T         # K = Sxz Szz^-1 (Szz symmetric)
+    d = (gain @ nu)[:, 0]
+    q_new = _qmul(q.reshape(1, 4), _qexp(d[:3].copy().reshape(1, 3)))[0]
+    q_new = q_new / np.sqrt(np.sum(q_new ** 2))
+    omega_new = omega + d[3:]
+    cov_new = cov - gain @ szz @ gain.T
+    cov_new, _ = _make_pd(cov_new)
+    return q_new, omega_new, cov_new, use_accel, accel_d2
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-sample filter object (what the node calls) and whole-log runner (what the batch calls)
+# ---------------------------------------------------------------------------------------------
+def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
+    """Body-to-world quaternion (w, x, y, z) whose gravity matches the specific force ``accel``
+    (body frame, m/s^2; +z up when level): roll and pitch from gravity, the given yaw (rad)."""
+    from ukf_orientation_node.quaternion import from_euler_zyx
+    ax, ay, az = (float(v) for v in accel)
+    roll = math.atan2(ay, az)
+    pitch = math.atan2(-ax, math.hypot(ay, az))
+    return from_euler_zyx(np.array([roll, pitch, yaw]))
+
+
+@dataclass
+class FilterStatus:
+    """What happened in the last :meth:`QuaternionUKF.step` and counters since the last reset."""
+
+    accel_used: bool = False
+    gyro_used: bool = False
+    accel_mahalanobis2: float = math.nan
+    mean_iterations: int = 0
+    samples: int = 0
+    accel_rejected: int = 0
+    gyro_frozen_samples: int = 0
+    frozen_episodes: int = 0
+    clamped_steps: int = 0
+    startup_done: bool = False
+
+
+class QuaternionUKF:
+    """Quaternion UKF over (q, omega), one sample at a time.
+
+    >>> ukf = QuaternionUKF(FilterConfig())
+    >>> ukf.step(t, gyro_rad_s, accel_m_s2)   # first call initialises from the accelerometer
+    >>> ukf.q, ukf.omega, ukf.covariance     # (w, x, y, z) body-to-world, rad/s body, 6x6 body-frame
+    """
+
+    def __init__(self, config: FilterConfig | None = None):
+        self.config = config or FilterConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state; the next :meth:`step` initialises from its accelerometer reading."""
+        self.q = np.array([1.0, 0.0, 0.0, 0.0])
+        self.omega = np.zeros(3)
+        self.covariance = np.diag(np.asarray(self.config.initial_covariance, dtype=float))
+        self.t: float | None = None
+        self.gyro_bias = np.zeros(3)
+        self.status = FilterStatus()
+        self._prev_gyro = np.full(3, np.nan)
+        self._identical_run = 0
+        self._t0 = math.nan
+        self._static_sum_gyro = np.zeros(3)
+        self._static_sum_accel = np.zeros(3)
+        self._static_n = 0
+
+    @property
+    def initialized(self) -> bool:
+        return self.t is not None
+
+    def set_config(self, config: FilterConfig) -> None:
+        """Use new tuning from the next sample on (the state is kept)."""
+        self.config = config
+
+    def _initialize(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+        cfg = self.config
+        self.q = attitude_from_accel(accel)
+        self.omega = np.zeros(3)
+        self.covariance = np.diag(np.asarray(cfg.initial_covariance, dtype=float))
+        self.t = t
+        self._t0 = t
+        self.status.startup_done = cfg.startup_bias_seconds <= 0.0
+
+    def _startup(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """Average gyro and accelerometer over the initial static stretch; at its end take the
+        average gyro as bias and re-level the attitude from the average accelerometer."""
+        cfg = self.config
+        static = (float(np.linalg.norm(gyro)) < cfg.static_gyro_threshold
+                  and abs(float(np.linalg.norm(accel)) - cfg.gravity) < cfg.static_accel_threshold)
+        if static:
+            self._static_sum_gyro += gyro
+            self._static_sum_accel += accel
+            self._static_n += 1
+        if not static or t - self._t0 >= cfg.startup_bias_seconds:
+            self.status.startup_done = True
+            if self._static_n >= 10:
+                self.gyro_bias = self._static_sum_gyro / self._static_n
+                yaw = float(np.arctan2(2 * (self.q[0] * self.q[3] + self.q[1] * self.q[2]),
+                                       1 - 2 * (self.q[2] ** 2 + self.q[3] ** 2)))
+                self.q = attitude_from_accel(self._static_sum_accel / self._static_n, yaw)
+                self.omega = self.omega - self.gyro_bias
+
+    def step(self, t: float, gyro: Iterable[float], accel: Iterable[float]) -> FilterStatus:
+        """Process one IMU sample.
+
+        Args:
+            t: sample time, s (any epoch; only differences are used).
+            gyro: body angular velocity, rad/s (x, y, z).
+            accel: body specific force, m/s^2 (x, y, z; +gravity on z when level).
+
+        The caller guarantees finite inputs and increasing ``t`` (the node and the batch check).
+        """
+        cfg = self.config
+        gyro = np.asarray(gyro, dtype=float)
+        accel = np.asarray(accel, dtype=float)
+        st = self.status
+        if not self.initialized:
+            self._initialize(float(t), gyro, accel)
+        dt = float(t) - self.t
+        if dt > cfg.max_dt:
+            dt = cfg.max_dt
+            st.clamped_steps += 1
+        self.t = float(t)
+
+        # Frozen gyroscope: bit-identical readings for several samples.
+        if np.array_equal(gyro, self._prev_gyro):
+            self._identical_run += 1
+        else:
+            self._identical_run = 0
+        self._prev_gyro = gyro.copy()
+        frozen = cfg.frozen_gyro_samples > 0 and self._identical_run >= cfg.frozen_gyro_samples - 1
+        if frozen:
+            st.gyro_frozen_samples += 1
+            if self._identical_run == cfg.frozen_gyro_samples - 1:
+                st.frozen_episodes += 1
+
+        if not st.startup_done:
+            self._startup(float(t), gyro, accel)
+        gyro_corrected = gyro - self.gyro_bias
+        use_accel = abs(float(np.linalg.norm(accel)) - cfg.gravity) <= cfg.accel_norm_gate
+        z = np.concatenate((accel, gyro_corrected))
+
+        if dt > 0.0:
+            self.q, self.omega, self.covariance, st.mean_iterations = _predict(
+                self.q, self.omega, self.covariance, np.asarray(cfg.process_noise), dt,
+                cfg.mean_tolerance, cfg.mean_max_iterations)
+        self.q, self.omega, self.covariance, st.accel_used, st.accel_mahalanobis2 = _update(
+            self.q, self.omega, self.covariance, z, np.asarray(cfg.measurement_noise),
+            use_accel, not frozen, cfg.gravity, cfg.accel_mahalanobis_gate)
+        st.gyro_used = not frozen
+        if not st.accel_used:
+            st.accel_rejected += 1
+        st.samples += 1
+        return st
+
+    @property
+    def orientation_covariance(self) -> np.ndarray:
+        """3x3 orientation covariance about the body axes, rad^2."""
+        return self.covariance[:3, :3]
+
+    def orientation_covariance_world(self) -> np.ndarray:
+        """3x3 orientation covariance about the fixed world axes, rad^2 (R P_body R^T)."""
+        from ukf_orientation_node.quaternion import to_matrix
+        r = to_matrix(self.q)
+        return r @ self.covariance[:3, :3] @ r.T
+
+
+@dataclass(frozen=True)
+class FilterOutput:
+    """Result of :func:`run_filter` over a whole log (T samples).
+
+    Attributes:
+        t: (T,) sample times, s.
+        q: (T, 4) body-to-world quaternions (w, x, y, z).
+        omega: (T, 3) body angular velocity estimates, rad/s.
+        covariance: (T, 6, 6) body-frame error covariances.
+        accel_used, gyro_used: (T,) bool, which measurements each step used.
+        status: the filter's counters at the end.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    omega: np.ndarray
+    covariance: np.ndarray
+    accel_used: np.ndarray
+    gyro_used: np.ndarray
+    status: FilterStatus = field(default_factory=FilterStatus)
+
+
+def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+               config: FilterConfig | None = None) -> FilterOutput:
+    """Run :class:`QuaternionUKF` over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s,
+    ``accel`` (T, 3) m/s^2, body frame; the same per-sample code the ROS node runs."""
+    t = np.asarray(t, dtype=float)
+    gyro = np.ascontiguousarray(gyro, dtype=float)
+    accel = np.ascontiguousarray(accel, dtype=float)
+    n = t.shape[0]
+    if gyro.shape != (n, 3) or accel.shape != (n, 3):
+        raise ValueError(f"expected gyro and accel of shape ({n}, 3), got {gyro.shape} and {accel.shape}")
+    ukf = QuaternionUKF(config)
+    q = np.empty((n, 4))
+    omega = np.empty((n, 3))
+    cov = np.empty((n, 6, 6))
+    accel_used = np.empty(n, dtype=bool)
+    gyro_used = np.empty(n, dtype=bool)
+    for k in range(n):
+        st = ukf.step(t[k], gyro[k], accel[k])
+        q[k] = ukf.q
+        omega[k] = ukf.omega
+        cov[k] = ukf.covariance
+        accel_used[k] = st.accel_used
+        gyro_used[k] = st.gyro_used
+    return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used,
+                        gyro_used=gyro_used, status=ukf.status)
