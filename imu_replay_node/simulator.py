@@ -12,13 +12,13 @@ The trajectory is ``q(t) = q_big(t) * q_wobble(t)``:
 * ``q_big = qz(yaw) qy(pitch) qx(roll)`` from smooth random Euler angles with large manoeuvres
   (full yaw turns, pitch excursions to 65-85 deg, roll excursions), body rate analytic;
 * ``q_wobble = exp(r(t))`` with a band-limited rotation vector ``r`` (sums of random sinusoids,
-  a few to ~15 deg, 0.2-1.5 Hz): the hand's small shaking, bounded so it never drifts away.
+  ~9 deg rms per axis, 0.2-1.5 Hz): the hand's small shaking, bounded so it never drifts away.
 
 Both parts are closed-form in time, and so is the body angular velocity (Euler-rate kinematics
 for ``q_big``, the right Jacobian of ``exp`` for ``q_wobble``): ``q_true`` and ``omega_true`` are
 exactly consistent at any sample time, without an integration error or a loop over time.
 
-Both start after a static stretch at a small random tilt. The hand also accelerates a little
+All motion starts (1 s ramp) after a static stretch at a small random tilt. The hand also accelerates a little
 (band-limited world-frame acceleration, zero when static). The accelerometer measures the body
 specific force ``f = R^T (a_lin + [0, 0, g])``, the gyroscope the body angular velocity; both go
 through :class:`ImuCalibration` (the *true* constants :data:`TRUE_CALIBRATION`, deliberately not the
@@ -66,6 +66,10 @@ GRAVITY = G_PER_UNIT
 UNIX_START = 1.3e9
 #: Ramp from the static stretch to full motion, s.
 MOTION_RAMP = 1.0
+#: Pitch/roll excursions: ramp out/back each take this fraction of the excursion; the motion
+#: level drops to HOLD_CALM in between.
+HOLD_RAMP_FRACTION = 0.3
+HOLD_CALM = 0.05
 #: Default length of a frozen-gyro episode, s.
 FROZEN_SECONDS = 1.5
 #: Vicon nominal frame period, s, and orientation noise, rad rms per axis.
@@ -168,7 +172,21 @@ class _Trajectory:
     manoeuvres: list[tuple[str, float, float, float]]
 
     def envelope(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return _smooth_step(t, self.motion_start, MOTION_RAMP)
+        """Motion level 0..1 and its derivative: 0 before the motion starts, and calmed to
+        ``HOLD_CALM`` while a pitch or roll excursion holds its attitude (quasi-static samples at
+        large tilts, as a person holding the board still gives, which calibration needs)."""
+        e, de = _smooth_step(t, self.motion_start, MOTION_RAMP)
+        calm, dcalm = np.ones_like(t), np.zeros_like(t)
+        for kind, t0, t1, _ in self.manoeuvres:
+            if kind == "yaw_turn":
+                continue
+            ramp = HOLD_RAMP_FRACTION * (t1 - t0)
+            quiet = 0.5 * ramp
+            down, ddown = _smooth_step(t, t0 + ramp, quiet)
+            up, dup = _smooth_step(t, t1 - ramp - quiet, quiet)
+            calm -= (1.0 - HOLD_CALM) * (down - up)
+            dcalm -= (1.0 - HOLD_CALM) * (ddown - dup)
+        return e * calm, de * calm + e * dcalm
 
     def euler(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ZYX Euler angles (roll, pitch, yaw) of ``q_big`` and their rates, (N, 3) each."""
@@ -182,7 +200,7 @@ class _Trajectory:
             if kind == "yaw_turn":
                 v, dv = _smooth_step(t, t0, t1 - t0)
             else:  # go out, hold a little, come back
-                ramp = 0.4 * (t1 - t0)
+                ramp = HOLD_RAMP_FRACTION * (t1 - t0)
                 up, dup = _smooth_step(t, t0, ramp)
                 down, ddown = _smooth_step(t, t1 - ramp, ramp)
                 v, dv = up - down, dup - ddown
@@ -237,11 +255,11 @@ def _plan_manoeuvres(rng: np.random.Generator, t0: float, t1: float) -> list[tup
             length = rng.uniform(2.2, 4.0)
             amp = rng.choice([-1.0, 1.0]) * 2.0 * np.pi
         elif kind == "pitch":
-            length = rng.uniform(2.0, 3.5)
+            length = rng.uniform(3.0, 4.5)
             amp = pitch_sign * np.deg2rad(rng.uniform(65.0, 85.0))
             pitch_sign = -pitch_sign
         else:
-            length = rng.uniform(2.0, 3.5)
+            length = rng.uniform(3.0, 4.5)
             amp = rng.choice([-1.0, 1.0]) * np.deg2rad(rng.uniform(40.0, 70.0))
         if t + length > t1:
             break

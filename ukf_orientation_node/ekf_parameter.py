@@ -311,51 +311,60 @@ def _trapezoid_weights(a: np.ndarray) -> np.ndarray:
     return w
 
 
-def _abs_a_grid(y: np.ndarray, settings: EKFSettings, model: Model, da_coarse: float,
-                da_fine: float, dx: float, a_max: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """|a| grid: uniform ``da_coarse`` on [0, a_max], refined to ``da_fine`` where any posterior
-    p(a | y_1:k) with a coarse std below 0.25 is within 40 nats of its peak.  Returns the grid
-    and log p(y_1:k | |a|) on it, shape (..., N, n)."""
+def _abs_a_grid(y: np.ndarray, settings: EKFSettings, model: Model, da_coarse: float, dt: float,
+                h_max: float, dx: float, a_max: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """|a| grid for :func:`exact_posterior` and log p(y_1:k | |a|) on it, shape (..., N, n).
+
+    A coarse pass (spacing ``da_coarse``) locates the final posterior of |a|: centre c (median
+    over runs of E[|a| | y_1:N]) and width w (smallest std, clipped to [0.005, 0.2]).  The final
+    grid is a_j = tau^-1(j) for the smooth odd map
+    tau(a) = a / h_max + (asinh((a - c) / w) + asinh((a + c) / w)) / dt,
+    i.e. spacing ~ dt w at a = +-c, ~ dt |a -+ c| nearby and at most h_max.  A smooth change of
+    variables keeps the trapezoidal rule spectrally accurate, so a few hundred points resolve
+    the prior and a posterior with std ~ 0.01 alike.
+    """
     if a_max is None:
         a_max = abs(settings.a0) + 5.0 * np.sqrt(settings.var_a0)
-    coarse = np.arange(int(np.ceil(a_max / da_coarse)) + 1) * da_coarse
-    ll_c = grid_log_likelihood(y, coarse, dx=dx, folded=True, model=model)
+    coarse = np.linspace(0.0, a_max, int(np.ceil(a_max / da_coarse)) + 1)
+    ll_c = grid_log_likelihood(y, coarse, dx=dx, folded=True, model=model)[..., -1, :]
     full = np.concatenate([-coarse[:0:-1], coarse])
     lp = _log_normal_pdf(full, settings.a0, settings.var_a0) + np.concatenate(
-        [ll_c[..., :0:-1], ll_c], axis=-1)
-    lp = lp.reshape(-1, full.size)
-    post = np.exp(lp - lp.max(axis=-1, keepdims=True))
-    post /= (post * _trapezoid_weights(full)).sum(-1, keepdims=True)
-    m = post * _trapezoid_weights(full) @ np.abs(full)
-    s = np.sqrt(np.maximum(post * _trapezoid_weights(full) @ full ** 2 - m ** 2, 0.0))
-    near = (lp >= lp.max(axis=-1, keepdims=True) - 40.0) & (s < 0.25)[:, None]
-    near_abs = np.zeros(coarse.size, dtype=bool)
-    idx = np.nonzero(near.any(axis=0))[0]
-    near_abs[np.abs(idx - (coarse.size - 1))] = True
-    # pad by two coarse cells and fill every marked cell with fine points
-    padded = np.convolve(near_abs, np.ones(5), mode="same") > 0
-    cells = coarse[:-1][padded[:-1] | padded[1:]]
-    n_sub = max(int(round(da_coarse / da_fine)), 1)
-    if cells.size == 0 or n_sub == 1:
-        return coarse, ll_c
-    fine = (cells[:, None] + (da_coarse / n_sub) * np.arange(1, n_sub)[None, :]).ravel()
-    ll_f = grid_log_likelihood(y, fine, dx=dx, folded=True, model=model)
-    grid = np.concatenate([coarse, fine])
-    order = np.argsort(grid)
-    return grid[order], np.concatenate([ll_c, ll_f], axis=-1)[..., order]
+        [ll_c[..., :0:-1], ll_c], axis=-1).reshape(-1, full.size)
+    w = np.exp(lp - lp.max(axis=-1, keepdims=True)) * _trapezoid_weights(full)
+    w /= w.sum(axis=-1, keepdims=True)
+    m = w @ np.abs(full)
+    s = np.sqrt(np.maximum(w @ full ** 2 - m ** 2, 0.0))
+    c = float(np.median(m))
+    width = float(np.clip(np.min(s), 0.005, 0.2))
+
+    def tau(v: np.ndarray) -> np.ndarray:  # smooth, odd, increasing: grid index as a function of a
+        return v / h_max + (np.arcsinh((v - c) / width) + np.arcsinh((v + c) / width)) / dt
+
+    def dtau(v: np.ndarray) -> np.ndarray:
+        return 1.0 / h_max + (1.0 / np.hypot(width, v - c) + 1.0 / np.hypot(width, v + c)) / dt
+
+    target = np.linspace(0.0, tau(a_max), int(np.ceil(tau(a_max))) + 1)
+    dense = np.linspace(0.0, a_max, 20_001)
+    grid = np.interp(target, tau(dense), dense)
+    for _ in range(4):  # Newton polish: the grid must be the exact image of a uniform one
+        grid = np.clip(grid - (tau(grid) - target) / dtau(grid), 0.0, a_max)
+    grid[0], grid[-1] = 0.0, a_max
+    return grid, grid_log_likelihood(y, grid, dx=dx, folded=True, model=model)
 
 
 def exact_posterior(y: np.ndarray, settings: EKFSettings = EKFSettings(), model: Model = MODEL, *,
-                    da_coarse: float = 0.05, da_fine: float = 0.005, dx: float = 0.2,
-                    a_max: float | None = None) -> Posterior:
+                    da_coarse: float = 0.1, dt: float = 0.15, h_max: float = 0.1,
+                    dx: float = 0.25, a_max: float | None = None) -> Posterior:
     """p(a | y_1:k) ∝ N(a; a0, var_a0) p(y_1:k | |a|) on a grid symmetric about 0, for k = 1..N.
 
     The evidence comes from the folded grid filter (:func:`grid_log_likelihood`) on |a| and is
-    mirrored to a < 0 (exact, see module docstring).  Grid: spacing ``da_coarse`` on
-    [-a_max, a_max] (default a_max = |a0| + 5 sqrt(var_a0)), refined to ``da_fine`` around
-    sharp posteriors.  ``y`` may be batched, shape (..., N).
+    mirrored to a < 0 (exact, see module docstring).  Grid on [-a_max, a_max] (default
+    a_max = |a0| + 5 sqrt(var_a0)), denser around the final posterior of |a| (see
+    :func:`_abs_a_grid`); ``dx`` is the x-grid step.  ``y`` may be batched, shape (..., N),
+    and then shares one grid.
     """
-    abs_a, ll = _abs_a_grid(np.asarray(y, dtype=float), settings, model, da_coarse, da_fine, dx, a_max)
+    abs_a, ll = _abs_a_grid(np.asarray(y, dtype=float), settings, model, da_coarse, dt, h_max, dx,
+                             a_max)
     a = np.concatenate([-abs_a[:0:-1], abs_a])
     lp = _log_normal_pdf(a, settings.a0, settings.var_a0) + np.concatenate(
         [ll[..., :0:-1], ll], axis=-1)

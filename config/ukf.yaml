@@ -1,0 +1,24 @@
+# Parameters of node ukf_orientation_node, also read by the batch mode (ukf_batch, estimate_rot).
+# Diagonals: orientation x y z (body frame) then angular velocity x y z; or accel x y z then gyro x y z.
+ukf_orientation_node:
+  ros__parameters:
+    # initial covariance P0: rad^2, (rad/s)^2
+    initial_covariance: [0.05, 0.05, 0.05, 0.1, 0.1, 0.1]
+    # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
+    process_noise: [1.0e-05, 1.0e-05, 1.0e-05, 10.0, 10.0, 10.0]
+    # measurement noise Q: accelerometer (m/s^2)^2, gyroscope (rad/s)^2
+    measurement_noise: [5.0, 5.0, 5.0, 0.01, 0.01, 0.01]
+    gravity: 9.81
+    mean_tolerance: 1.0e-06
+    mean_max_iterations: 20
+    accel_norm_gate: .inf
+    accel_mahalanobis_gate: .inf
+    frozen_gyro_samples: 0
+    startup_bias_seconds: 0.0
+    static_gyro_threshold: 0.1
+    static_accel_threshold: 0.5
+    max_dt: 0.1
+    # node only
+    world_frame: world
+    qos_depth: 100
+    qos_reliability: reliable

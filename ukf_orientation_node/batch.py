@@ -1,0 +1,123 @@
+"""Offline batch and grading mode: ``estimate_rot`` and the ``ukf_batch`` console script.
+
+``estimate_rot(data_num, data_dir)`` is the seed's autograder contract: it reads only
+``<data_dir>/imu/imuRaw<data_num>.mat`` (no Vicon needed), applies the shipped calibration
+(``config/calibration.yaml``) and tuning (``config/ukf.yaml``), runs the same
+:class:`~ukf_orientation_node.ukf.QuaternionUKF` as the ROS node and returns roll, pitch, yaw.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from imu_replay_node.calibration import ImuCalibration
+from imu_replay_node.errors import one_line_errors
+from imu_replay_node.logs import ImuLog, ViconLog, imu_path, load_imu_log, load_vicon_log, vicon_path
+from ukf_orientation_node import quaternion as quat
+from ukf_orientation_node.config import load_calibration, load_filter_config
+from ukf_orientation_node.evaluation import Accuracy, accuracy, markdown_table
+from ukf_orientation_node.ukf import FilterConfig, FilterOutput, run_filter
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """One log through the filter: the input log, the calibrated signals and the estimate."""
+
+    imu: ImuLog
+    accel: np.ndarray    # (T, 3) m/s^2 body
+    gyro: np.ndarray     # (T, 3) rad/s body
+    output: FilterOutput
+
+    @property
+    def rpy(self) -> np.ndarray:
+        """(T, 3) roll, pitch, yaw, rad (ZYX)."""
+        return quat.to_euler_zyx(self.output.q)
+
+
+def run_log(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig) -> BatchResult:
+    """Calibrate a raw log and filter it sample by sample."""
+    accel = calibration.accel(imu.counts)
+    gyro = calibration.gyro(imu.counts)
+    return BatchResult(imu=imu, accel=accel, gyro=gyro, output=run_filter(imu.t, gyro, accel, config))
+
+
+def estimate_rot(data_num: int | str, data_dir: str | Path = ".") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Roll, pitch, yaw (rad, ZYX: R = Rz(yaw) Ry(pitch) Rx(roll)), each a (T,) array, one per IMU sample
+    of ``<data_dir>/imu/imuRaw<data_num>.mat``, with the shipped calibration and parameters."""
+    result = run_log(load_imu_log(imu_path(data_dir, data_num)), load_calibration(), load_filter_config())
+    rpy = result.rpy
+    return rpy[:, 0].copy(), rpy[:, 1].copy(), rpy[:, 2].copy()
+
+
+CSV_COLUMNS = (["t", "qw", "qx", "qy", "qz", "wx", "wy", "wz"]
+               + [f"P{i}{i}" for i in range(6)] + ["roll", "pitch", "yaw", "accel_used", "gyro_used"])
+
+
+def write_csv(path: Path, result: BatchResult) -> None:
+    """Per sample: t (s), quaternion (w, x, y, z), omega (rad/s), covariance diagonal, roll/pitch/yaw (rad)."""
+    out = result.output
+    diag = np.diagonal(out.covariance, axis1=1, axis2=2)
+    table = np.column_stack([out.t, out.q, out.omega, diag, result.rpy])
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CSV_COLUMNS)
+        for row, a_used, g_used in zip(table, out.accel_used, out.gyro_used):
+            w.writerow([repr(float(x)) for x in row] + [int(a_used), int(g_used)])
+
+
+def evaluate(result: BatchResult, vicon: ViconLog) -> tuple[Accuracy, Accuracy]:
+    """(yaw aligned, raw) accuracy of a batch result against Vicon."""
+    return (accuracy(result.output.q, result.output.t, vicon, yaw_aligned=True),
+            accuracy(result.output.q, result.output.t, vicon, yaw_aligned=False))
+
+
+@one_line_errors
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ukf_batch", description="Run the quaternion UKF over logged IMU data "
+                                     "and grade it against Vicon where available.")
+    parser.add_argument("--data-dir", type=Path, required=True, help="folder with imu/ (and optionally vicon/)")
+    parser.add_argument("--dataset", action="append", required=True, help="dataset number (repeatable)")
+    parser.add_argument("--calibration", type=Path, help="calibration parameters file (default: shipped)")
+    parser.add_argument("--params", type=Path, help="filter parameters file (default: shipped config/ukf.yaml)")
+    parser.add_argument("--out", type=Path, default=Path("out/batch"), help="output folder (default: out/batch)")
+    parser.add_argument("--plots", action="store_true", help="write the analysis plots (PNG)")
+    args = parser.parse_args(argv)
+
+    calibration = load_calibration(args.calibration)
+    config = load_filter_config(args.params)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows: list[tuple[str, Accuracy]] = []
+    for n in args.dataset:
+        result = run_log(load_imu_log(imu_path(args.data_dir, n)), calibration, config)
+        csv_path = args.out / f"estimate{n}.csv"
+        write_csv(csv_path, result)
+        print(f"dataset {n}: {len(result.imu)} samples -> {csv_path}")
+        vp = vicon_path(args.data_dir, n)
+        vicon = load_vicon_log(vp) if vp.exists() else None
+        if vicon is not None:
+            aligned, raw = evaluate(result, vicon)
+            rows += [(f"dataset {n}", aligned), (f"dataset {n}", raw)]
+        if args.plots:
+            from ukf_orientation_node.plots import plot_result
+            for png in plot_result(result, vicon, args.out, name=f"dataset{n}"):
+                print(f"  plot {png}")
+    if rows:
+        table = markdown_table(rows)
+        aligned_rows = [acc for _, acc in rows if acc.yaw_aligned]
+        mean = float(np.mean([a.rotation_rmse for a in aligned_rows]))
+        text = ("Errors against Vicon (samples matched by time, Vicon slerped at IMU stamps). 'yaw aligned' "
+                "removes the initial yaw offset (mean over the first second) by a fixed rotation about world z.\n\n"
+                + table + f"\n\nmean rotation-angle RMSE (yaw aligned): {mean:.2f} deg\n")
+        (args.out / "evaluation.md").write_text(text)
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Accuracy of an orientation estimate against Vicon ground truth.
+
+Samples are matched by time: Vicon is slerped at each estimate's stamp (no extrapolation, no
+interpolation across dropouts or gaps over 50 ms, glitch frames removed as in calibration).
+Errors:
+
+* rotation angle of ``R_vicon^T R_est`` (deg): the frame-independent error, well defined at
+  pitch +-90 deg;
+* per-axis ZYX Euler errors (roll, pitch, yaw; wrapped to +-180 deg).
+
+Yaw is unobservable from gravity, so the estimate starts at yaw 0 while Vicon starts anywhere:
+``yaw_aligned=True`` removes the initial yaw offset (the mean yaw difference over the first
+matched second) by a fixed world-z rotation of the whole estimate; ``False`` compares raw.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from imu_replay_node.calibrate import MAX_VICON_GAP, vicon_motion
+from imu_replay_node.logs import ViconLog
+from ukf_orientation_node import quaternion as quat
+
+ALIGN_SECONDS = 1.0
+
+
+@dataclass(frozen=True)
+class Accuracy:
+    """RMS errors in degrees over ``samples`` matched samples."""
+
+    rotation_rmse: float
+    roll_rmse: float
+    pitch_rmse: float
+    yaw_rmse: float
+    samples: int
+    yaw_aligned: bool
+    yaw_offset_deg: float
+
+    def row(self) -> list[str]:
+        return [f"{self.rotation_rmse:.2f}", f"{self.roll_rmse:.2f}", f"{self.pitch_rmse:.2f}",
+                f"{self.yaw_rmse:.2f}", str(self.samples)]
+
+
+def _wrap(x: np.ndarray) -> np.ndarray:
+    return (x + np.pi) % (2 * np.pi) - np.pi
+
+
+def match_vicon(vicon: ViconLog, t: np.ndarray, clock_offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Vicon quaternions (w, x, y, z) at times ``t`` (IMU clock): (q (T, 4), ok (T,))."""
+    motion = vicon_motion(vicon)
+    return quat.interpolate(motion.t, motion.q, np.asarray(t) + clock_offset, motion.valid, MAX_VICON_GAP)
+
+
+def rotation_errors(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """Rotation angle of R_true^T R_est per sample, rad."""
+    return quat.angle(quat.multiply(quat.conjugate(q_true), q_est))
+
+
+def align_yaw(q_est: np.ndarray, q_true: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
+    """Rotate the estimate about world z so its yaw matches over the first ``ALIGN_SECONDS``."""
+    first = t <= t[0] + ALIGN_SECONDS
+    d = _wrap(quat.to_euler_zyx(q_true[first])[:, 2] - quat.to_euler_zyx(q_est[first])[:, 2])
+    offset = float(np.arctan2(np.sin(d).mean(), np.cos(d).mean()))
+    qz = np.array([np.cos(offset / 2), 0.0, 0.0, np.sin(offset / 2)])
+    return quat.multiply(qz, q_est), offset
+
+
+def accuracy(q_est: np.ndarray, t: np.ndarray, vicon: ViconLog, yaw_aligned: bool = True,
+             clock_offset: float = 0.0) -> Accuracy:
+    """RMS rotation-angle and Euler errors (deg) of ``q_est`` (T, 4) at ``t`` (T,) against ``vicon``."""
+    q_true, ok = match_vicon(vicon, t, clock_offset)
+    if ok.sum() == 0:
+        raise ValueError(f"{vicon.path}: no Vicon frame overlaps the estimate's time span")
+    q_est, t, q_true = q_est[ok], np.asarray(t)[ok], q_true[ok]
+    offset = 0.0
+    if yaw_aligned:
+        q_est, offset = align_yaw(q_est, q_true, t)
+    rot = rotation_errors(q_est, q_true)
+    e = _wrap(quat.to_euler_zyx(q_est) - quat.to_euler_zyx(q_true))
+    rms = lambda x: float(np.degrees(np.sqrt(np.mean(x ** 2))))  # noqa: E731
+    return Accuracy(rotation_rmse=rms(rot), roll_rmse=rms(e[:, 0]), pitch_rmse=rms(e[:, 1]), yaw_rmse=rms(e[:, 2]),
+                    samples=int(ok.sum()), yaw_aligned=yaw_aligned, yaw_offset_deg=float(np.degrees(offset)))
+
+
+def markdown_table(rows: list[tuple[str, Accuracy]]) -> str:
+    """Markdown table of named accuracies."""
+    head = "| log | yaw aligned | rotation angle RMSE [deg] | roll [deg] | pitch [deg] | yaw [deg] | samples |"
+    lines = [head, "|---|---|---|---|---|---|---|"]
+    for name, acc in rows:
+        lines.append("| " + " | ".join([name, "yes" if acc.yaw_aligned else "no"] + acc.row()) + " |")
+    return "\n".join(lines)
