@@ -20,5 +20,5 @@ ukf_orientation_node:
     max_dt: 0.1
     # node only
     world_frame: world
-    qos_depth: 100
+    qos_depth: 1000
     qos_reliability: reliable

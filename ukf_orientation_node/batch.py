@@ -18,6 +18,7 @@ import numpy as np
 
 from imu_replay_node.calibration import ImuCalibration
 from imu_replay_node.errors import one_line_errors
+from imu_replay_node.stamps import quantize_to_stamps
 from imu_replay_node.logs import ImuLog, ViconLog, imu_path, load_imu_log, load_vicon_log, vicon_path
 from ukf_orientation_node import quaternion as quat
 from ukf_orientation_node.config import load_calibration, load_filter_config
@@ -44,7 +45,9 @@ def run_log(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig) -> B
     """Calibrate a raw log and filter it sample by sample."""
     accel = calibration.accel(imu.counts)
     gyro = calibration.gyro(imu.counts)
-    return BatchResult(imu=imu, accel=accel, gyro=gyro, output=run_filter(imu.t, gyro, accel, config))
+    # the times the node reads from replayed message stamps (ns resolution), for identical output
+    t = quantize_to_stamps(imu.t)
+    return BatchResult(imu=imu, accel=accel, gyro=gyro, output=run_filter(t, gyro, accel, config))
 
 
 def estimate_rot(data_num: int | str, data_dir: str | Path = ".") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -87,6 +90,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--params", type=Path, help="filter parameters file (default: shipped config/ukf.yaml)")
     parser.add_argument("--out", type=Path, default=Path("out/batch"), help="output folder (default: out/batch)")
     parser.add_argument("--plots", action="store_true", help="write the analysis plots (PNG)")
+    parser.add_argument("--bag", type=Path, help="also write the nodes' topics to this rosbag2 bag (mcap); "
+                        "with several datasets, one bag per dataset under PATH/datasetN")
     args = parser.parse_args(argv)
 
     calibration = load_calibration(args.calibration)
@@ -103,6 +108,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if vicon is not None:
             aligned, raw = evaluate(result, vicon)
             rows += [(f"dataset {n}", aligned), (f"dataset {n}", raw)]
+        if args.bag:
+            from ukf_orientation_node.bags import write_batch_bag
+            bag = args.bag if len(args.dataset) == 1 else args.bag / f"dataset{n}"
+            counts = write_batch_bag(bag, result, vicon=vicon)
+            print(f"  bag {bag}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         if args.plots:
             from ukf_orientation_node.plots import plot_result
             for png in plot_result(result, vicon, args.out, name=f"dataset{n}"):

@@ -19,10 +19,11 @@ Simulation (:func:`simulate`), exactly::
 EKF on the augmented state ``z = (x, a)`` (:func:`run_ekf`); ``a`` is a constant, optionally
 given an artificial random walk of variance ``q_a`` per step::
 
-    f(z) = (a x, a)                      F = df/dz = [[a, x],
-                                                      [0, 1]]
-    h(z) = sqrt(x^2 + 1)                 H = dh/dz = [x / sqrt(x^2 + 1), 0]
-    Q = diag(q, q_a),  R = r
+    f(z) = (a x, a)                      F = df/dz = [[d(ax)/dx, d(ax)/da],  = [[a, x],
+                                                      [da/dx,    da/da   ]]    [0, 1]]
+    h(z) = sqrt(x^2 + 1)                 H = dh/dz = [(1/2)(x^2 + 1)^(-1/2) 2x, 0]
+                                                   = [x / sqrt(x^2 + 1), 0]
+    Q = diag(q, q_a),  R = r    (eps_k enters x only; a is independent of x_0 a priori)
 
     prior    z_0|0 = (1, a_0),  P_0|0 = diag(2, s_0^2)
     predict  z_k|k-1 = f(z_k-1|k-1),  P_k|k-1 = F P_k-1|k-1 F^T + Q     (F at z_k-1|k-1)
@@ -49,7 +50,8 @@ only::
 and y_k depends on u_k only.  :func:`grid_log_likelihood` runs a point-mass (grid) filter
 over x (or over u = |x|) for every ``a`` on a grid and accumulates the evidence
 log p(y_1:k | a) = sum_j log p(y_j | y_1:j-1, a); the posterior is
-p(a | y_1:k) ∝ N(a; a_0, s_0^2) p(y_1:k | a), normalised with the trapezoidal rule.
+p(a | y_1:k) = N(a; a_0, s_0^2) p(y_1:k | a) / Z_k, with Z_k from a quadrature rule on a
+grid that is dense where the posterior is sharp (trapezoid in a smooth mapped variable).
 
 Pure numpy/scipy; no ROS imports.  Run ``python -m ukf_orientation_node.ekf_parameter -h``.
 """
@@ -224,7 +226,10 @@ def _x_half_width(y: np.ndarray, model: Model) -> float:
     return float(max(np.max(y) + 8.0, abs(model.x0_mean) + 10.0 * np.sqrt(model.x0_var)))
 
 
-def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.2,
+MAX_X_POINTS = 4000
+
+
+def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.25,
                         folded: bool = True, model: Model = MODEL) -> np.ndarray:
     """Cumulative evidence log p(y_1:k | a) for every k and every value in ``a_values``.
 
@@ -241,7 +246,12 @@ def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.2,
     batch, n = y.shape[:-1], y.shape[-1]
     yb = y.reshape(-1, n)                                            # (M, N)
     a_values = np.atleast_1d(np.asarray(a_values, dtype=float))
+    if not np.all(np.isfinite(y)):
+        raise ValueError("observations must be finite")
     half = _x_half_width(y, model)
+    if half / dx > MAX_X_POINTS:
+        raise ValueError(f"max(y) = {np.max(y):.3g} needs more than {MAX_X_POINTS} x-grid points; "
+                         "the grid filter is meant for |a| <~ 1.1")
     u = (np.arange(int(np.ceil(half / dx))) + 0.5) * dx              # u >= 0 midpoints
     x = u if folded else np.concatenate([-u[::-1], u])
     # log-likelihood of every y_k at every grid point, shifted per (k, run) to avoid underflow
@@ -262,13 +272,15 @@ def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.2,
             T += np.exp(-0.5 * s * s / model.q)
         T *= c_norm
         p = np.repeat(p0[:, None], yb.shape[0], axis=1)              # (len(x), M)
+        w = np.empty_like(p)
         total = np.zeros(yb.shape[0])
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore"):
             for k in range(n):
-                w = lik[k] * (T @ p)
-                c = w.sum(axis=0)
-                total = total + np.log(c) + shift[k]
-                p = np.where(c > 0.0, w / np.where(c > 0.0, c, 1.0), 0.0)
+                np.matmul(T, p, out=w)                               # predict
+                w *= lik[k]                                          # update (unnormalised)
+                c = w.sum(axis=0)                                    # p(y_k | y_1:k-1, a)
+                total += np.log(c) + shift[k]
+                np.divide(w, np.maximum(c, 1e-300), out=p)           # c = 0: all mass lost
                 out[ia, k] = total
     return out.transpose(2, 1, 0).reshape(batch + (n, len(a_values)))
 
@@ -277,7 +289,7 @@ def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.2,
 class Posterior:
     """Exact posterior of ``a`` on a grid: ``density[..., k-1, i]`` = p(a_i | y_1:k), k = 1..N.
 
-    ``weights`` are trapezoid weights, so ``(density * weights).sum(-1) == 1``.
+    ``weights`` are quadrature weights, so ``(density * weights).sum(-1) == 1``.
     """
 
     a: np.ndarray
@@ -312,16 +324,20 @@ def _trapezoid_weights(a: np.ndarray) -> np.ndarray:
 
 
 def _abs_a_grid(y: np.ndarray, settings: EKFSettings, model: Model, da_coarse: float, dt: float,
-                h_max: float, dx: float, a_max: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """|a| grid for :func:`exact_posterior` and log p(y_1:k | |a|) on it, shape (..., N, n).
+                h_max: float, dx: float, a_max: float | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """|a| grid for :func:`exact_posterior`, its quadrature weights, and log p(y_1:k | |a|) on
+    it, shape (..., N, n).
 
     A coarse pass (spacing ``da_coarse``) locates the final posterior of |a|: centre c (median
     over runs of E[|a| | y_1:N]) and width w (smallest std, clipped to [0.005, 0.2]).  The final
     grid is a_j = tau^-1(j) for the smooth odd map
     tau(a) = a / h_max + (asinh((a - c) / w) + asinh((a + c) / w)) / dt,
-    i.e. spacing ~ dt w at a = +-c, ~ dt |a -+ c| nearby and at most h_max.  A smooth change of
-    variables keeps the trapezoidal rule spectrally accurate, so a few hundred points resolve
-    the prior and a posterior with std ~ 0.01 alike.
+    i.e. spacing ~ dt w at a = +-c, ~ dt |a -+ c| nearby and at most h_max.  The weights are
+    the trapezoidal rule in the uniform variable tau (w_j = 1 / tau'(a_j)), which stays
+    spectrally accurate for smooth integrands (the plain trapezoid on the non-uniform a_j would
+    be only second order), so a few hundred points resolve the prior and a posterior with
+    std ~ 0.01 alike.
     """
     if a_max is None:
         a_max = abs(settings.a0) + 5.0 * np.sqrt(settings.var_a0)
@@ -349,13 +365,15 @@ def _abs_a_grid(y: np.ndarray, settings: EKFSettings, model: Model, da_coarse: f
     for _ in range(4):  # Newton polish: the grid must be the exact image of a uniform one
         grid = np.clip(grid - (tau(grid) - target) / dtau(grid), 0.0, a_max)
     grid[0], grid[-1] = 0.0, a_max
-    return grid, grid_log_likelihood(y, grid, dx=dx, folded=True, model=model)
+    weights = (target[1] - target[0]) / dtau(grid)  # da = (da/dtau) dtau, exact for the map
+    weights[-1] *= 0.5
+    return grid, weights, grid_log_likelihood(y, grid, dx=dx, folded=True, model=model)
 
 
 def exact_posterior(y: np.ndarray, settings: EKFSettings = EKFSettings(), model: Model = MODEL, *,
-                    da_coarse: float = 0.1, dt: float = 0.15, h_max: float = 0.1,
+                    da_coarse: float = 0.2, dt: float = 0.15, h_max: float = 0.1,
                     dx: float = 0.25, a_max: float | None = None) -> Posterior:
-    """p(a | y_1:k) ∝ N(a; a0, var_a0) p(y_1:k | |a|) on a grid symmetric about 0, for k = 1..N.
+    """p(a | y_1:k) = N(a; a0, var_a0) p(y_1:k | |a|) / Z_k on a grid symmetric about 0, k = 1..N.
 
     The evidence comes from the folded grid filter (:func:`grid_log_likelihood`) on |a| and is
     mirrored to a < 0 (exact, see module docstring).  Grid on [-a_max, a_max] (default
@@ -363,11 +381,270 @@ def exact_posterior(y: np.ndarray, settings: EKFSettings = EKFSettings(), model:
     :func:`_abs_a_grid`); ``dx`` is the x-grid step.  ``y`` may be batched, shape (..., N),
     and then shares one grid.
     """
-    abs_a, ll = _abs_a_grid(np.asarray(y, dtype=float), settings, model, da_coarse, dt, h_max, dx,
-                             a_max)
+    abs_a, abs_w, ll = _abs_a_grid(np.asarray(y, dtype=float), settings, model, da_coarse, dt,
+                                   h_max, dx, a_max)
     a = np.concatenate([-abs_a[:0:-1], abs_a])
+    weights = np.concatenate([abs_w[:0:-1], abs_w])
     lp = _log_normal_pdf(a, settings.a0, settings.var_a0) + np.concatenate(
         [ll[..., :0:-1], ll], axis=-1)
-    weights = _trapezoid_weights(a)
     lp = lp - logsumexp(lp + np.log(weights), axis=-1, keepdims=True)
     return Posterior(a=a, weights=weights, density=np.exp(lp))
+
+
+# --------------------------------------------------------------------------- Monte Carlo
+
+DEFAULT_CHECKPOINTS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+
+
+@dataclass(frozen=True)
+class MonteCarloResult:
+    """Per-run EKF and exact-posterior summaries, arrays of shape (runs, N); run i uses seed0 + i."""
+
+    a_true: float
+    seed0: int
+    settings: EKFSettings
+    mu: np.ndarray
+    sigma: np.ndarray
+    post_mean: np.ndarray | None
+    post_std: np.ndarray | None
+    post_p_negative: np.ndarray | None
+    post_abs_mean: np.ndarray | None
+    post_abs_std: np.ndarray | None
+
+    def table(self, checkpoints: Sequence[int] | None = None) -> list[dict[str, float]]:
+        """Summary rows at the given k (default: 1, 2, 5, 10, ... up to N, plus N).
+
+        ``*_err`` are medians over runs of |estimate - a|, ``*_abs_err`` of |estimate - |a||,
+        ``*_cover`` the fraction of runs with |estimate - a| < 2 std (``*_abs_cover``: for |a|,
+        using |mu_k| for the EKF and E[|a| | y] +- 2 std(|a|) for the exact posterior).
+        """
+        n = self.mu.shape[1]
+        if checkpoints is None:
+            checkpoints = [k for k in DEFAULT_CHECKPOINTS if k < n] + [n]
+        a, abs_a = self.a_true, abs(self.a_true)
+        rows = []
+        for k in checkpoints:
+            i = k - 1
+            mu, sg = self.mu[:, i], self.sigma[:, i]
+            row = {
+                "k": k,
+                "ekf_err": float(np.median(np.abs(mu - a))),
+                "ekf_sigma": float(np.median(sg)),
+                "ekf_cover": float(np.mean(np.abs(mu - a) < 2.0 * sg)),
+                "ekf_sign_ok": float(np.mean(np.sign(mu) == np.sign(a))),
+                "ekf_abs_err": float(np.median(np.abs(np.abs(mu) - abs_a))),
+                "ekf_abs_cover": float(np.mean(np.abs(np.abs(mu) - abs_a) < 2.0 * sg)),
+            }
+            if self.post_mean is not None:
+                pm, ps = self.post_mean[:, i], self.post_std[:, i]
+                am, asd = self.post_abs_mean[:, i], self.post_abs_std[:, i]
+                row.update({
+                    "exact_err": float(np.median(np.abs(pm - a))),
+                    "exact_std": float(np.median(ps)),
+                    "exact_cover": float(np.mean(np.abs(pm - a) < 2.0 * ps)),
+                    "exact_p_neg": float(np.median(self.post_p_negative[:, i])),
+                    "exact_abs_err": float(np.median(np.abs(am - abs_a))),
+                    "exact_abs_std": float(np.median(asd)),
+                    "exact_abs_cover": float(np.mean(np.abs(am - abs_a) < 2.0 * asd)),
+                })
+            rows.append(row)
+        return rows
+
+
+def monte_carlo(runs: int, steps: int = 100, settings: EKFSettings = EKFSettings(),
+                model: Model = MODEL, *, a_true: float = -1.0, seed0: int = 0,
+                exact: bool = True, batch: int = 100) -> MonteCarloResult:
+    """Simulate ``runs`` data sets (seeds seed0, seed0 + 1, ...) and run the EKF on all at once
+    (vectorised over runs); with ``exact`` also the exact posterior, ``batch`` runs per grid."""
+    if runs < 1 or steps < 1:
+        raise ValueError("runs and steps must be >= 1")
+    y = np.stack([simulate(a_true, steps, seed0 + i, model).y for i in range(runs)])
+    ekf = run_ekf(y, settings, model)
+    post = {}
+    if exact:
+        parts = [exact_posterior(y[i:i + batch], settings, model) for i in range(0, runs, batch)]
+        for name in ("mean", "std", "prob_negative", "abs_mean", "abs_std"):
+            post[name] = np.concatenate([getattr(p, name) for p in parts], axis=0)
+    return MonteCarloResult(
+        a_true=float(a_true), seed0=int(seed0), settings=settings, mu=ekf.mu, sigma=ekf.sigma,
+        post_mean=post.get("mean"), post_std=post.get("std"),
+        post_p_negative=post.get("prob_negative"), post_abs_mean=post.get("abs_mean"),
+        post_abs_std=post.get("abs_std"))
+
+
+def format_table(rows: list[dict[str, float]]) -> str:
+    """Fixed-width text rendering of :meth:`MonteCarloResult.table`."""
+    if not rows:
+        return ""
+    keys = list(rows[0])
+    width = {key: max(len(key), 6) for key in keys}
+    lines = ["  ".join(key.rjust(width[key]) for key in keys)]
+    for row in rows:
+        lines.append("  ".join((f"{row[key]:d}" if key == "k" else f"{row[key]:.3f}").rjust(width[key])
+                               for key in keys))
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- output
+
+def plot(sim: Simulation, ekf: EKFResult, post: Posterior | None, path: Path | str,
+         settings: EKFSettings = EKFSettings()) -> None:
+    """Left: true a and mu_k +- sigma_k against k.  Right: the exact posterior p(a | y_1:k)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = np.arange(1, sim.y.size + 1)
+    ncols = 1 if post is None else 2
+    fig, axes = plt.subplots(1, ncols, figsize=(6.0 * ncols, 4.2), squeeze=False,
+                             sharey=True, constrained_layout=True)
+    ax = axes[0, 0]
+    ax.axhline(sim.a, color="tab:red", ls="--", lw=1.5, label=f"true a = {sim.a:g}")
+    ax.axhline(-sim.a, color="tab:red", ls=":", lw=1.0, label=f"-a = {-sim.a:g} (same data law)")
+    ax.fill_between(k, ekf.mu - ekf.sigma, ekf.mu + ekf.sigma, color="tab:blue", alpha=0.25,
+                    label=r"$\mu_k \pm \sigma_k$")
+    ax.plot(k, ekf.mu, color="tab:blue", lw=1.5, label=r"EKF $\mu_k$")
+    ax.set_xlabel("k")
+    ax.set_ylabel("a")
+    ax.set_title(f"EKF, seed {sim.seed}: prior a ~ N({settings.a0:g}, {settings.var_a0:g}), "
+                 f"q_a = {settings.q_a:g}", fontsize=10)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    if post is not None:
+        ax = axes[0, 1]
+        dens = post.density / post.density.max(axis=-1, keepdims=True)
+        ax.pcolormesh(k, post.a, dens.T, shading="nearest", cmap="Greys", vmin=0.0, vmax=1.0)
+        ax.axhline(sim.a, color="tab:red", ls="--", lw=1.5, label=f"true a = {sim.a:g}")
+        ax.plot(k, post.mean, color="tab:orange", lw=1.5, label="posterior mean")
+        ax.plot(k, post.mean + post.std, color="tab:orange", lw=1.0, ls="--",
+                label="mean +- std")
+        ax.plot(k, post.mean - post.std, color="tab:orange", lw=1.0, ls="--")
+        ax.set_xlabel("k")
+        ax.set_title("exact posterior p(a | y_1:k), each column scaled to max 1", fontsize=10)
+        ax.legend(loc="lower right", fontsize=8)
+        ax.set_ylim(-2.5, 2.5)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_ekf_csv(path: Path | str, sim: Simulation, ekf: EKFResult) -> None:
+    """``k,x_true,y,mu,sigma`` for k = 1..N."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["k", "x_true", "y", "mu", "sigma"])
+        for i in range(sim.y.size):
+            w.writerow([i + 1, repr(float(sim.x[i + 1])), repr(float(sim.y[i])),
+                        repr(float(ekf.mu[i])), repr(float(ekf.sigma[i]))])
+
+
+def write_posterior_csv(path: Path | str, post: Posterior) -> None:
+    """``k,mean,std,p_negative,abs_mean,abs_std`` of the exact posterior for k = 1..N."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["k", "mean", "std", "p_negative", "abs_mean", "abs_std"])
+        for i in range(post.mean.size):
+            w.writerow([i + 1] + [repr(float(v[i])) for v in (post.mean, post.std,
+                                                              post.prob_negative,
+                                                              post.abs_mean, post.abs_std)])
+
+
+def write_table_csv(path: Path | str, rows: list[dict[str, float]]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+
+
+# --------------------------------------------------------------------------- CLI
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {value}")
+        return value
+    return parse
+
+
+def _float(lo: float | None = None, strict: bool = False):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not np.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+        if lo is not None and (value <= lo if strict else value < lo):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {lo}, got {value}")
+        return value
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="ekf_parameter_estimation",
+        description="Problem 1: EKF estimate of a in x_{k+1} = a x_k + eps, "
+                    "y = sqrt(x^2 + 1) + nu, and the exact posterior p(a | y_1:k).")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="simulation seed (default 0)")
+    p.add_argument("--steps", type=_int_at_least(1), default=100,
+                   help="number of observations N (default 100)")
+    p.add_argument("--out", type=Path, default=Path("out/ekf_parameter"),
+                   help="output directory (created if needed)")
+    p.add_argument("--a-true", type=_float(), default=-1.0, help="true a (default -1)")
+    p.add_argument("--a0", type=_float(), default=EKFSettings.a0,
+                   help="prior mean of a (default 0.5; 0 is an EKF fixed point)")
+    p.add_argument("--var-a0", type=_float(0.0, strict=True), default=EKFSettings.var_a0,
+                   help="prior variance of a (default 1)")
+    p.add_argument("--q-a", type=_float(0.0), default=EKFSettings.q_a,
+                   help="artificial random-walk variance on a per step (default 0)")
+    p.add_argument("--monte-carlo", type=_int_at_least(0), default=0, metavar="M",
+                   help="also run M seeds (seed, seed+1, ...), print a table and write "
+                        "monte_carlo.csv")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point ``ekf_parameter_estimation``; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    settings = EKFSettings(a0=args.a0, var_a0=args.var_a0, q_a=args.q_a)
+    try:
+        sim = simulate(args.a_true, args.steps, args.seed)
+        ekf = run_ekf(sim.y, settings)
+        post = exact_posterior(sim.y, settings)
+        mc = None
+        if args.monte_carlo:
+            t0 = time.perf_counter()
+            mc = monte_carlo(args.monte_carlo, args.steps, settings, a_true=args.a_true,
+                             seed0=args.seed)
+            mc_time = time.perf_counter() - t0
+    except (ValueError, MemoryError) as exc:
+        print(f"ekf_parameter_estimation: error: {exc}", file=sys.stderr)
+        return 2
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    write_ekf_csv(out / "ekf.csv", sim, ekf)
+    write_posterior_csv(out / "exact_posterior.csv", post)
+    plot(sim, ekf, post, out / "ekf.png", settings)
+    n = args.steps
+    print(f"seed {args.seed}, N = {n}, true a = {args.a_true:g}, prior a ~ N({settings.a0:g}, "
+          f"{settings.var_a0:g}), q_a = {settings.q_a:g}")
+    print(f"EKF:   mu_N = {ekf.mu[-1]:+.4f}, sigma_N = {ekf.sigma[-1]:.4f}")
+    print(f"exact: E[a|y] = {post.mean[-1]:+.4f}, std = {post.std[-1]:.4f}, "
+          f"P(a<0|y) = {post.prob_negative[-1]:.4f}, E[|a| | y] = {post.abs_mean[-1]:.4f} "
+          f"+- {post.abs_std[-1]:.4f}")
+    if mc is not None:
+        rows = mc.table()
+        write_table_csv(out / "monte_carlo.csv", rows)
+        print(f"Monte Carlo: {args.monte_carlo} runs (seeds {args.seed}.."
+              f"{args.seed + args.monte_carlo - 1}), {mc_time:.1f} s")
+        print(format_table(rows))
+    print(f"wrote {out / 'ekf.csv'}, {out / 'exact_posterior.csv'}, {out / 'ekf.png'}"
+          + (f", {out / 'monte_carlo.csv'}" if mc is not None else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

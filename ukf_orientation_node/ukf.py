@@ -580,3 +580,12 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
         gyro_used[k] = st.gyro_used
     return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used,
                         gyro_used=gyro_used, status=ukf.status)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel variant before real data arrives, so that
+    a node's first messages do not wait for the compiler."""
+    ukf = QuaternionUKF(FilterConfig(frozen_gyro_samples=2, accel_norm_gate=1.0, accel_mahalanobis_gate=5.0))
+    level = np.array([0.0, 0.0, 9.81])
+    for k, accel in enumerate((level, level, level * 2.0, level)):
+        ukf.step(0.01 * k, np.zeros(3), accel)

@@ -1,0 +1,211 @@
+"""``imu_replay_node``: replays an ``imuRaw*.mat`` log (and its Vicon file) as ROS 2 topics.
+
+Publishes
+
+* ``imu/data_raw`` (sensor_msgs/Imu): calibrated with the ``accel_*``/``gyro_*`` parameters
+  (``config/calibration.yaml``); specific force in m/s^2 (+g on z when level), body rate in rad/s,
+  ``orientation_covariance[0] = -1`` (no orientation), diagonal covariances from
+  ``accel_variance``/``gyro_variance``, frame ``frame_id``;
+* ``vicon/orientation`` (geometry_msgs/QuaternionStamped, frame ``world_frame``): Vicon's
+  body-to-world rotation at Vicon's own stamps, where the Vicon file exists (dropout frames are
+  skipped);
+* ``/clock`` (rosgraph_msgs/Clock) with the log time, when ``publish_clock`` is true.
+
+Stamps are the log's unix times, or shifted so the first sample is "now" (``stamp_now``).
+``rate`` is the playback speed (1.0 real time, 0 as fast as possible). Before the first message
+it waits up to ``wait_timeout`` s for ``wait_for_subscribers`` subscribers on ``imu/data_raw``.
+At the end of the log (unless ``loop``) it logs a summary and the process exits 0.
+"""
+from __future__ import annotations
+
+import heapq
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from geometry_msgs.msg import QuaternionStamped
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Imu
+
+from imu_replay_node.calibration import PARAMETER_NAMES, ImuCalibration
+from imu_replay_node.errors import USER_ERRORS, ParameterError
+from imu_replay_node.logs import imu_path, load_imu_log, load_vicon_log, vicon_path
+from ukf_orientation_node.config import load_calibration
+from ukf_orientation_node.messages import raw_imu_message, set_quaternion, stamp
+from ukf_orientation_node.quaternion import from_matrix
+
+#: Messages published per timer tick at most when replaying as fast as possible.
+BURST = 200
+
+
+class ImuReplayNode(Node):
+    """Log replay (see module docstring); ``parameter_overrides`` as for any rclpy Node.
+
+    Raises the package's user errors (LogFormatError, ParameterError) from the constructor when
+    the log or the parameters are unusable.
+    """
+
+    def __init__(self, **kwargs):
+        super().__init__("imu_replay_node", **kwargs)
+        shipped = load_calibration().as_parameters()
+        ro = dict(read_only=True)
+        self.declare_parameter("data_dir", "", ParameterDescriptor(description="folder with imu/ and vicon/", **ro))
+        self.declare_parameter("dataset", "", ParameterDescriptor(
+            description="dataset number N of imu/imuRawN.mat (string or integer)", dynamic_typing=True, **ro))
+        self.declare_parameter("imu_file", "", ParameterDescriptor(description="IMU log (overrides data_dir)", **ro))
+        self.declare_parameter("vicon_file", "", ParameterDescriptor(description="optional Vicon log", **ro))
+        for name in PARAMETER_NAMES:
+            self.declare_parameter(name, shipped[name], ParameterDescriptor(
+                description=f"calibration: {name} (body x y z)", **ro))
+        self.declare_parameter("accel_variance", [0.01, 0.01, 0.01], ParameterDescriptor(
+            description="published linear_acceleration_covariance diagonal, (m/s^2)^2", **ro))
+        self.declare_parameter("gyro_variance", [1e-4, 1e-4, 1e-4], ParameterDescriptor(
+            description="published angular_velocity_covariance diagonal, (rad/s)^2", **ro))
+        self.declare_parameter("frame_id", "imu_link", ParameterDescriptor(description="IMU frame", **ro))
+        self.declare_parameter("world_frame", "world", ParameterDescriptor(description="Vicon frame", **ro))
+        self.declare_parameter("rate", 1.0, ParameterDescriptor(description="speed factor, 0 = fast as possible", **ro))
+        self.declare_parameter("loop", False, ParameterDescriptor(description="start over at the end", **ro))
+        self.declare_parameter("stamp_now", False, ParameterDescriptor(
+            description="shift stamps so that the first sample is stamped now", **ro))
+        self.declare_parameter("publish_clock", False, ParameterDescriptor(description="publish /clock", **ro))
+        self.declare_parameter("wait_for_subscribers", 0, ParameterDescriptor(
+            description="subscribers on imu/data_raw to wait for before the first message", **ro))
+        self.declare_parameter("wait_timeout", 10.0, ParameterDescriptor(description="s", **ro))
+        self.declare_parameter("qos_depth", 1000, ParameterDescriptor(description="publisher history depth", **ro))
+
+        p = {name: self.get_parameter(name).value for name in self._parameters}
+        if float(p["rate"]) < 0:
+            raise ParameterError(f"parameter 'rate': expected >= 0, got {p['rate']}")
+        self.calibration = ImuCalibration.from_parameters({n: p[n] for n in PARAMETER_NAMES},
+                                                          source="imu_replay_node parameters")
+        if p["imu_file"]:
+            imu_file = Path(p["imu_file"])
+            vicon_file = Path(p["vicon_file"]) if p["vicon_file"] else None
+        elif p["data_dir"] and str(p["dataset"]) != "":
+            imu_file = imu_path(p["data_dir"], p["dataset"])
+            vp = vicon_path(p["data_dir"], p["dataset"])
+            vicon_file = vp if vp.exists() else None
+        else:
+            raise ParameterError("parameters: expected 'imu_file', or 'data_dir' and 'dataset'")
+        self.imu_log = load_imu_log(imu_file)
+        self.vicon_log = load_vicon_log(vicon_file) if vicon_file else None
+        self.accel = self.calibration.accel(self.imu_log.counts)
+        self.gyro = self.calibration.gyro(self.imu_log.counts)
+        self.accel_variance = np.asarray(p["accel_variance"], float)
+        self.gyro_variance = np.asarray(p["gyro_variance"], float)
+        self.frame_id, self.world_frame = p["frame_id"], p["world_frame"]
+        self.rate, self.loop = float(p["rate"]), bool(p["loop"])
+        self.stamp_now, self.publish_clock = bool(p["stamp_now"]), bool(p["publish_clock"])
+        self.wait_for, self.wait_timeout = int(p["wait_for_subscribers"]), float(p["wait_timeout"])
+
+        qos = QoSProfile(depth=int(p["qos_depth"]), reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_imu = self.create_publisher(Imu, "imu/data_raw", qos)
+        self.pub_vicon = self.create_publisher(QuaternionStamped, "vicon/orientation", qos)
+        self.pub_clock = self.create_publisher(Clock, "/clock", 10) if self.publish_clock else None
+        if self.vicon_log is not None:
+            ok = self.vicon_log.valid
+            self.vicon_t = self.vicon_log.t[ok]
+            self.vicon_q = from_matrix(self.vicon_log.rotations[ok])
+        else:
+            self.vicon_t = np.zeros(0)
+            self.vicon_q = np.zeros((0, 4))
+        self.published = {"imu/data_raw": 0, "vicon/orientation": 0}
+        self.loops = 0
+        self.done = False
+        self._created = time.monotonic()
+        self._start_wall: float | None = None
+        self._events = self._schedule()
+        self.timer = self.create_timer(0.001, self._tick)
+        self.get_logger().info(f"replaying {imu_file} ({len(self.imu_log)} IMU samples"
+                               + (f", {len(self.vicon_t)} Vicon frames" if self.vicon_log else ", no Vicon")
+                               + f") at rate {self.rate:g}")
+
+    def _schedule(self):
+        """Merged, time-ordered (t, kind, index) events of one pass over the log."""
+        imu = ((float(t), 0, i) for i, t in enumerate(self.imu_log.t))
+        vic = ((float(t), 1, i) for i, t in enumerate(self.vicon_t))
+        return iter(heapq.merge(imu, vic))
+
+    def _t0(self) -> float:
+        return float(self.imu_log.t[0] if not len(self.vicon_t) else min(self.imu_log.t[0], self.vicon_t[0]))
+
+    def _tick(self) -> None:
+        if self.done:
+            return
+        if self._start_wall is None:
+            waited = time.monotonic() - self._created
+            if self.pub_imu.get_subscription_count() < self.wait_for and waited < self.wait_timeout:
+                return
+            if self.pub_imu.get_subscription_count() < self.wait_for:
+                self.get_logger().warning(f"starting after {waited:.1f} s with "
+                                          f"{self.pub_imu.get_subscription_count()} of {self.wait_for} subscribers")
+            self._start_wall = time.monotonic()
+            self._shift = (time.time() - self._t0()) if self.stamp_now else 0.0
+            self._pending = next(self._events, None)
+        sent = 0
+        while self._pending is not None and sent < BURST:
+            t, kind, i = self._pending
+            if self.rate > 0 and (t - self._t0()) / self.rate > time.monotonic() - self._start_wall:
+                return
+            self._publish(t + self._shift, kind, i)
+            sent += 1
+            self._pending = next(self._events, None)
+        if self._pending is None:
+            if self.loop:
+                self.loops += 1
+                self._events = self._schedule()
+                self._start_wall = time.monotonic()
+                self._pending = next(self._events, None)
+            else:
+                self.done = True
+                self.get_logger().info(f"log finished: published {self.published}")
+
+    def _publish(self, t: float, kind: int, i: int) -> None:
+        if self.pub_clock is not None:
+            self.pub_clock.publish(Clock(clock=stamp(t)))
+        if kind == 0:
+            self.pub_imu.publish(raw_imu_message(t, self.frame_id, self.accel[i], self.gyro[i],
+                                                 self.accel_variance, self.gyro_variance))
+            self.published["imu/data_raw"] += 1
+        else:
+            msg = QuaternionStamped()
+            msg.header.stamp = stamp(t)
+            msg.header.frame_id = self.world_frame
+            set_quaternion(msg.quaternion, self.vicon_q[i])
+            self.pub_vicon.publish(msg)
+            self.published["vicon/orientation"] += 1
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``imu_replay_node`` (``ros2 run ukf_orientation imu_replay_node``)."""
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    code = 0
+    try:
+        node = ImuReplayNode()
+        while rclpy.ok() and not node.done:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        # let reliable transport deliver the tail before the publishers disappear
+        deadline = time.monotonic() + 1.0
+        while rclpy.ok() and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (*USER_ERRORS, rclpy.exceptions.InvalidParameterValueException) as exc:
+        print(f"imu_replay_node: error: {exc}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

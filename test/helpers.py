@@ -1,0 +1,100 @@
+"""Shared helpers of the ukf_orientation tests (not a conftest: plain functions, imported explicitly).
+
+``pytest`` puts this folder on ``sys.path`` (rootdir-relative "prepend" import mode), so test
+modules use ``from helpers import ...``.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy import io
+from scipy.spatial.transform import Rotation
+
+#: The project root (``/work/main``).
+REPO = Path(__file__).resolve().parents[1]
+#: Real rig logs, datasets 1-3 (``../shared/data/hw2_p2`` relative to the project root).
+REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared/data/hw2_p2"
+REAL_DATASETS = (1, 2, 3)
+#: Demo data shipped with the package (simulated log 0).
+DEMO_DATA = REPO / "data"
+
+
+def real_data_available() -> bool:
+    return all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file()
+               and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file() for n in REAL_DATASETS)
+
+
+# -- quaternion layout conversions (ours: w, x, y, z; scipy: x, y, z, w) ----------------------------------
+def to_scipy(q: np.ndarray) -> Rotation:
+    q = np.asarray(q, dtype=float)
+    return Rotation.from_quat(q.reshape(-1, 4)[:, [1, 2, 3, 0]])
+
+
+def from_scipy(r: Rotation) -> np.ndarray:
+    return np.asarray(r.as_quat())[..., [3, 0, 1, 2]]
+
+
+def random_quaternions(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Uniform random unit quaternions of shape ``shape + (4,)``, both signs of w."""
+    q = rng.normal(size=shape + (4,))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def assert_same_rotation(q1: np.ndarray, q2: np.ndarray, atol: float = 1e-12) -> None:
+    """``q1 == +-q2`` sample by sample."""
+    q1, q2 = np.broadcast_arrays(np.asarray(q1, float), np.asarray(q2, float))
+    dot = np.abs(np.sum(q1 * q2, axis=-1))
+    np.testing.assert_allclose(dot, 1.0, rtol=0, atol=atol)
+
+
+# -- raw log files ----------------------------------------------------------------------------------------
+def write_imu_mat(path: Path, **fields) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    io.savemat(str(path), fields)
+    return path
+
+
+def good_imu_fields(n: int = 20, t0: float = 1.3e9) -> dict:
+    rng = np.random.default_rng(0)
+    vals = rng.integers(360, 520, size=(6, n)).astype(np.uint16)
+    ts = (t0 + np.cumsum(np.full(n, 0.01)))[None, :]
+    return {"vals": vals, "ts": ts}
+
+
+def good_vicon_fields(n: int = 20, t0: float = 1.3e9) -> dict:
+    rots = np.moveaxis(Rotation.random(n, random_state=1).as_matrix(), 0, 2).copy()
+    ts = (t0 + np.cumsum(np.full(n, 0.01)))[None, :]
+    return {"rots": rots, "ts": ts}
+
+
+# -- simulated logs in SI units ---------------------------------------------------------------------------
+def si_signals(log, calibration=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(t, gyro rad/s, accel m/s^2)`` of a :class:`SimulatedLog` through its (or a given) calibration."""
+    cal = log.calibration if calibration is None else calibration
+    counts = np.asarray(log.counts, dtype=float)
+    return np.asarray(log.t_imu, dtype=float), cal.gyro(counts), cal.accel(counts)
+
+
+# -- command-line tools -----------------------------------------------------------------------------------
+def run_module(module: str, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    """``python -m module args...`` from the project root, text output captured."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=str(REPO), env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def assert_one_line_error(stderr: str, *must_contain: str) -> str:
+    """stderr is exactly one non-empty line, no traceback, mentioning every string given."""
+    assert "Traceback" not in stderr, stderr
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, stderr
+    line = lines[0]
+    assert "error:" in line, line
+    for s in must_contain:
+        assert s in line, (s, line)
+    return line

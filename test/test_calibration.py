@@ -1,0 +1,326 @@
+"""Sensor model (ImuCalibration), its parameter files, and the Vicon auto-calibration (calibrate_imu)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from helpers import REAL_DATA, REAL_DATASETS, real_data_available
+from imu_replay_node import simulator as sim
+from imu_replay_node.calibrate import accel_tilt_errors, calibrate, main as calibrate_main
+from imu_replay_node.calibration import (ACCEL_COLUMNS, GYRO_COLUMNS, PARAMETER_NAMES, ImuCalibration,
+                                         read_node_parameters)
+from imu_replay_node.errors import ParameterError
+from imu_replay_node.logs import load_dataset
+from ukf_orientation_node import quaternion as quat
+from ukf_orientation_node.config import default_calibration_file, load_calibration
+from ukf_orientation_node.evaluation import match_vicon
+
+needs_real_data = pytest.mark.skipif(not real_data_available(), reason=f"real logs not found in {REAL_DATA}")
+
+TRUE = sim.TRUE_CALIBRATION
+G = 9.81
+
+
+def _params(cal: ImuCalibration = TRUE) -> dict:
+    return cal.as_parameters()
+
+
+# -- parameter files --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("cal", [TRUE, ImuCalibration(),
+                                 ImuCalibration(accel_bias=[511.739126982843, 500.5454917017551, 1e-7],
+                                                accel_sensitivity=[-332.725, -1e3, 1 / 3],
+                                                gyro_bias=[0.0, 1023.0, 369.74796039801447],
+                                                gyro_sensitivity=[-196.75, 2.5e-9, 175.96160076226835])])
+def test_yaml_round_trip_is_exact(tmp_path, cal):
+    p = tmp_path / "cal.yaml"
+    cal.to_yaml(p, comment="first line\n\nthird line")
+    text = p.read_text()
+    assert text.startswith("# first line\n#\n# third line\n")
+    doc = yaml.safe_load(text)
+    assert list(doc) == ["imu_replay_node"] and set(doc["imu_replay_node"]["ros__parameters"]) == set(PARAMETER_NAMES)
+    back = ImuCalibration.from_yaml(p)
+    for name in PARAMETER_NAMES:
+        np.testing.assert_array_equal(getattr(back, name), getattr(cal, name))
+        assert getattr(back, name).dtype == np.float64
+
+
+def test_yaml_accepts_wildcard_node_section(tmp_path):
+    p = tmp_path / "cal.yaml"
+    p.write_text(yaml.safe_dump({"/**": {"ros__parameters": _params()}}))
+    np.testing.assert_array_equal(ImuCalibration.from_yaml(p).gyro_sensitivity, TRUE.gyro_sensitivity)
+
+
+def test_shipped_calibration_file_is_valid():
+    cal = load_calibration()
+    assert default_calibration_file().is_file()
+    # plausible for the rig (README hints): biases ~500 / ~370 counts, |accel sens| 300-350 mV/g,
+    # x and y flipped
+    assert np.all(np.abs(cal.accel_bias - 500) < 30) and np.all(np.abs(cal.gyro_bias - 370) < 30)
+    assert np.all((300 < np.abs(cal.accel_sensitivity)) & (np.abs(cal.accel_sensitivity) < 350))
+    np.testing.assert_array_equal(np.sign(cal.accel_sensitivity), [-1, -1, 1])
+    assert np.all(cal.gyro_sensitivity > 0)
+
+
+@pytest.mark.parametrize("name, value, fragment", [
+    ("accel_bias", [1.0, 2.0], "expected 3 numbers"),
+    ("accel_bias", [1.0, 2.0, 3.0, 4.0], "expected 3 numbers"),
+    ("accel_sensitivity", 330.0, "expected 3 numbers"),
+    ("gyro_bias", [[370.0, 370.0, 370.0]], "expected 3 numbers"),
+    ("gyro_bias", ["a", "b", "c"], "expected 3 numbers"),
+    ("gyro_bias", "370 370 370", "expected 3 numbers"),
+    ("gyro_bias", None, "expected 3 numbers"),
+    ("gyro_bias", {"x": 1}, "expected 3 numbers"),
+    ("accel_bias", [500.0, None, 500.0], "expected finite numbers"),
+    ("accel_bias", [500.0, float("nan"), 500.0], "expected finite numbers"),
+    ("gyro_sensitivity", [190.0, float("inf"), 190.0], "expected finite numbers"),
+    ("gyro_sensitivity", [190.0, 0.0, 190.0], "expected non-zero"),
+    ("accel_sensitivity", [0.0, -330.0, 330.0], "expected non-zero"),
+    ("accel_sensitivity", [-330.0, -330.0, 1e-12], "expected non-zero"),
+])
+def test_bad_parameter_raises_naming_it(name, value, fragment):
+    params = _params()
+    params[name] = value
+    with pytest.raises(ParameterError) as info:
+        ImuCalibration.from_parameters(params, source="my.yaml")
+    msg = str(info.value)
+    assert msg.startswith("my.yaml: ") and f"parameter '{name}'" in msg and fragment in msg, msg
+    # direct construction validates the same way
+    with pytest.raises(ParameterError, match=f"'{name}'"):
+        ImuCalibration(**{**_params(), name: value})
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="BUG calibration.py _vector3: booleans pass as numbers (np.asarray([True, False, True], "
+                   "float) == [1, 0, 1]), so a YAML typo 'gyro_bias: [true, false, true]' is accepted silently, "
+                   "unlike FilterConfig, which rejects bools")
+def test_boolean_parameter_is_rejected():
+    params = _params()
+    params["gyro_bias"] = [True, False, True]
+    try:
+        ImuCalibration.from_parameters(params)
+    except ParameterError as exc:
+        assert "'gyro_bias'" in str(exc)
+    else:
+        raise AssertionError("gyro_bias [True, False, True] was accepted")
+
+
+@pytest.mark.parametrize("missing", [["gyro_bias"], ["accel_bias", "gyro_sensitivity"]])
+def test_missing_parameter_is_named(tmp_path, missing):
+    params = {k: v for k, v in _params().items() if k not in missing}
+    p = tmp_path / "cal.yaml"
+    p.write_text(yaml.safe_dump({"imu_replay_node": {"ros__parameters": params}}))
+    with pytest.raises(ParameterError) as info:
+        ImuCalibration.from_yaml(p)
+    msg = str(info.value)
+    assert str(p) in msg and "missing calibration parameter" in msg
+    for m in missing:
+        assert repr(m) in msg
+    for present in set(PARAMETER_NAMES) - set(missing):
+        assert repr(present) not in msg.split(";")[0]
+
+
+def test_bad_parameter_file(tmp_path):
+    with pytest.raises(ParameterError, match="file not found"):
+        ImuCalibration.from_yaml(tmp_path / "none.yaml")
+    p = tmp_path / "bad.yaml"
+    p.write_text("imu_replay_node: [unclosed\n")
+    with pytest.raises(ParameterError, match="not a readable YAML"):
+        ImuCalibration.from_yaml(p)
+    p.write_text("other_node:\n  ros__parameters: {a: 1}\n")
+    with pytest.raises(ParameterError, match="no 'imu_replay_node: ros__parameters:' section"):
+        ImuCalibration.from_yaml(p)
+    p.write_text("- just a list\n")
+    with pytest.raises(ParameterError, match="expected a mapping"):
+        read_node_parameters(p, "imu_replay_node")
+
+
+def test_parameters_are_read_only():
+    with pytest.raises(ValueError):
+        TRUE.accel_bias[0] = 0.0
+
+
+# -- the sensor model ----------------------------------------------------------------------------------------
+def _seed_formula(raw, bias, sens):
+    return (raw - bias) * 3300.0 / (1023.0 * sens)
+
+
+def test_accel_matches_the_seed_formula():
+    rng = np.random.default_rng(1)
+    counts = rng.integers(0, 1024, (50, 6)).astype(float)
+    a = TRUE.accel(counts)
+    assert a.shape == (50, 3)
+    for axis in range(3):  # raw columns Ax, Ay, Az are body x, y, z
+        np.testing.assert_allclose(a[:, axis], 9.81 * _seed_formula(counts[:, axis], TRUE.accel_bias[axis],
+                                                                     TRUE.accel_sensitivity[axis]), rtol=1e-13)
+
+
+def test_gyro_matches_the_seed_formula_and_row_order():
+    rng = np.random.default_rng(2)
+    counts = rng.integers(0, 1024, (50, 6)).astype(float)
+    w = TRUE.gyro(counts)
+    assert w.shape == (50, 3)
+    # raw rows are [Ax Ay Az Wz Wx Wy]: body x <- column 4, y <- 5, z <- 3
+    for axis, col in enumerate((4, 5, 3)):
+        np.testing.assert_allclose(w[:, axis], _seed_formula(counts[:, col], TRUE.gyro_bias[axis],
+                                                             TRUE.gyro_sensitivity[axis]), rtol=1e-13)
+    assert tuple(GYRO_COLUMNS) == (4, 5, 3) and tuple(ACCEL_COLUMNS) == (0, 1, 2)
+
+
+def test_a_single_gyro_column_moves_a_single_body_axis():
+    base = np.r_[TRUE.accel_bias, TRUE.gyro_bias[2], TRUE.gyro_bias[0], TRUE.gyro_bias[1]]
+    np.testing.assert_allclose(TRUE.gyro(base), 0.0, atol=1e-12)
+    np.testing.assert_allclose(TRUE.accel(base), 0.0, atol=1e-12)
+    for col, axis in ((3, 2), (4, 0), (5, 1)):  # Wz, Wx, Wy
+        c = base.copy()
+        c[col] += 50.0
+        w = TRUE.gyro(c)
+        assert w[axis] > 0 and np.count_nonzero(np.abs(w) > 1e-12) == 1, (col, w)
+
+
+def test_flipped_accelerometer_axes():
+    # level and still: +g on z; a positive x or y count change reads as negative specific force
+    counts = np.r_[TRUE.accel_counts([0.0, 0.0, G]), TRUE.gyro_bias[[2, 0, 1]]]
+    np.testing.assert_allclose(TRUE.accel(counts), [0.0, 0.0, G], atol=1e-12)
+    for axis in (0, 1):
+        c = counts.copy()
+        c[axis] += 10.0
+        assert TRUE.accel(c)[axis] < 0
+    c = counts.copy()
+    c[2] += 10.0
+    assert TRUE.accel(c)[2] > G
+
+
+def test_counts_functions_invert_the_conversion():
+    rng = np.random.default_rng(3)
+    f = rng.normal(0.0, 10.0, (40, 3))
+    w = rng.normal(0.0, 3.0, (40, 3))
+    counts = np.empty((40, 6))
+    counts[:, ACCEL_COLUMNS] = TRUE.accel_counts(f)
+    counts[:, GYRO_COLUMNS] = TRUE.gyro_counts(w)
+    np.testing.assert_allclose(TRUE.accel(counts), f, atol=1e-12)
+    np.testing.assert_allclose(TRUE.gyro(counts), w, atol=1e-12)
+    raw = rng.integers(0, 1024, (40, 6)).astype(float)
+    np.testing.assert_allclose(TRUE.accel_counts(TRUE.accel(raw)), raw[:, ACCEL_COLUMNS], atol=1e-9)
+    np.testing.assert_allclose(TRUE.gyro_counts(TRUE.gyro(raw)), raw[:, GYRO_COLUMNS], atol=1e-9)
+
+
+# -- auto-calibration against Vicon on simulated logs ---------------------------------------------------------
+# Measured (seeds 0-7, one 40 s log, frozen_gyro_episodes=0, offset 25 ms): |accel bias error| <= 0.30 counts,
+# |accel sensitivity error| <= 0.47 %, |gyro bias error| <= 0.03 counts, |gyro sensitivity error| <= 0.20 %,
+# |clock offset error| <= 0.67 ms. For the two logs below (seeds 11, 12, offsets +31 / -18 ms) pooled:
+# accel bias <= 0.11 counts, accel sensitivity <= 0.07 %, gyro bias <= 0.013 counts, gyro sensitivity
+# <= 0.05 %, clock offsets +30.89 / -18.01 ms. Tolerances below leave a margin of >= 3x.
+ACCEL_BIAS_TOL = 1.0      # counts
+ACCEL_SENS_TOL = 0.015    # relative
+GYRO_BIAS_TOL = 0.3       # counts
+GYRO_SENS_TOL = 0.01      # relative
+OFFSET_TOL = 0.003        # s
+SIM_OFFSETS = {1: (11, 0.031), 2: (12, -0.018)}
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("simcal")
+    for n, (seed, offset) in SIM_OFFSETS.items():
+        sim.write_mat(sim.simulate(seed=seed, duration=40.0, frozen_gyro_episodes=0, vicon_clock_offset=offset), d, n)
+    return d
+
+
+@pytest.fixture(scope="module")
+def sim_result(sim_dir):
+    return calibrate(sim_dir, [1, 2])
+
+
+def test_calibration_recovers_the_simulators_constants(sim_result):
+    cal = sim_result.calibration
+    assert np.all(np.abs(cal.accel_bias - TRUE.accel_bias) < ACCEL_BIAS_TOL), cal.accel_bias
+    assert np.all(np.abs(cal.accel_sensitivity / TRUE.accel_sensitivity - 1) < ACCEL_SENS_TOL), cal.accel_sensitivity
+    assert np.all(np.abs(cal.gyro_bias - TRUE.gyro_bias) < GYRO_BIAS_TOL), cal.gyro_bias
+    assert np.all(np.abs(cal.gyro_sensitivity / TRUE.gyro_sensitivity - 1) < GYRO_SENS_TOL), cal.gyro_sensitivity
+    # the flip signs are found, not assumed
+    np.testing.assert_array_equal(np.sign(cal.accel_sensitivity), np.sign(TRUE.accel_sensitivity))
+    # residuals are the sensor noise (1 count accel ~0.1 m/s^2; 0.7 count gyro plus Vicon differentiation)
+    for fit in sim_result.accel:
+        assert 0.05 < fit.residual < 0.2 and fit.samples > 300
+    for fit in sim_result.gyro:
+        assert fit.residual < 0.06 and fit.samples > 7000
+
+
+def test_clock_offset_is_recovered_per_log(sim_result):
+    assert [log.name for log in sim_result.logs] == ["dataset 1", "dataset 2"]
+    for log, (_, offset) in zip(sim_result.logs, SIM_OFFSETS.values()):
+        assert abs(log.clock_offset - offset) < OFFSET_TOL, (log.name, log.clock_offset, offset)
+        assert log.dropout_frames > 0 and log.glitch_frames > 0  # the simulator's quirks were seen
+    report = sim_result.report()
+    assert "+30.9 ms" in report and "-18.0 ms" in report
+
+
+def test_calibrated_accelerometer_agrees_with_vicon_tilt(sim_result):
+    for log in sim_result.logs:
+        err = accel_tilt_errors(sim_result.calibration, log)
+        assert np.degrees(np.sqrt(np.mean(err["tilt"] ** 2))) < 1.5
+        assert np.degrees(np.abs(np.mean(err["roll"]))) < 0.3 and np.degrees(np.abs(np.mean(err["pitch"]))) < 0.3
+
+
+def test_calibrate_cli_writes_a_loadable_yaml(sim_dir, tmp_path, capsys):
+    out = tmp_path / "sub" / "calibration.yaml"
+    assert calibrate_main(["--data-dir", str(sim_dir), "--dataset", "1", "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
+    assert "clock offset" in stdout and f"wrote {out}" in stdout
+    cal = ImuCalibration.from_yaml(out)
+    assert np.all(np.abs(cal.accel_bias - TRUE.accel_bias) < ACCEL_BIAS_TOL)
+    assert np.all(np.abs(cal.gyro_sensitivity / TRUE.gyro_sensitivity - 1) < GYRO_SENS_TOL)
+    assert out.read_text().startswith("# Fitted by: calibrate_imu")
+
+
+# -- the shipped calibration on the real logs -----------------------------------------------------------------
+REST_SECONDS = 1.5  # every real log starts with the board lying still
+
+
+@pytest.fixture(scope="module")
+def real_rest():
+    cal = load_calibration()
+    rows = []
+    for n in REAL_DATASETS:
+        imu, vicon = load_dataset(REAL_DATA, n)
+        rest = imu.t < imu.t[0] + REST_SECONDS
+        rows.append((n, imu, vicon, rest, cal.accel(imu.counts[rest])))
+    return cal, rows
+
+
+@needs_real_data
+def test_gravity_magnitude_at_rest_on_real_logs(real_rest):
+    # Measured with config/calibration.yaml: mean |a| over the first 1.5 s = 9.769, 9.768, 9.857 m/s^2
+    # (logs 1, 2, 3; per-sample sd ~0.03), 9.798 averaged over the three logs.
+    cal, rows = real_rest
+    means = []
+    for n, _, _, rest, a in rows:
+        assert rest.sum() > 100
+        norm = np.linalg.norm(a, axis=1)
+        means.append(norm.mean())
+        # one ADC count of the z accelerometer is 3300/(1023*332 mV/g)*9.81 = 0.096 m/s^2: each log's rest
+        # mean is within one count of g
+        count_z = 3300.0 / (1023.0 * abs(cal.accel_sensitivity[2])) * G
+        assert 0.09 < count_z < 0.1
+        assert abs(norm.mean() - G) < count_z, (n, norm.mean())
+        assert norm.std() < 0.1
+    assert abs(np.mean(means) - G) < 0.05, means
+
+
+@needs_real_data
+def test_accelerometer_roll_pitch_match_vicon_at_rest_on_real_logs(real_rest):
+    # Measured: mean(accel - Vicon) roll -0.06/+0.00/-0.02 deg, pitch +0.15/+0.02/+0.09 deg; per-sample
+    # max 0.19/0.05/0.45 deg (roll) and 0.52/0.23/0.69 deg (pitch). At rest the clock offset (measured
+    # +26/+28/-0.3 ms) changes these by < 0.03 deg, so the Vicon stamps are used as they are.
+    _, rows = real_rest
+    for n, imu, vicon, rest, a in rows:
+        q, ok = match_vicon(vicon, imu.t[rest])
+        assert ok.sum() > 80, n  # Vicon starts up to 0.5 s after the IMU
+        rpy = quat.to_euler_zyx(q[ok])
+        a = a[ok]
+        roll = np.arctan2(a[:, 1], a[:, 2])
+        pitch = np.arctan2(-a[:, 0], np.hypot(a[:, 1], a[:, 2]))
+        d_roll, d_pitch = np.degrees(roll - rpy[:, 0]), np.degrees(pitch - rpy[:, 1])
+        assert abs(d_roll.mean()) < 1.0 and abs(d_pitch.mean()) < 1.0, (n, d_roll.mean(), d_pitch.mean())
+        assert np.abs(d_roll).max() < 1.5 and np.abs(d_pitch).max() < 1.5, n

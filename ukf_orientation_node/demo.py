@@ -1,0 +1,132 @@
+"""The main job (``make demo``): calibrate, replay -> filter -> bag, grade from the bag.
+
+1. ``calibrate_imu`` on the log's Vicon -> ``<out>/calibration.yaml``;
+2. starts ``orientation_recorder``, ``ukf_orientation_node`` (``config/ukf.yaml``) and, once both
+   are connected, ``imu_replay_node`` with that calibration, as separate processes over DDS
+   (localhost only, this run's ``ROS_DOMAIN_ID``);
+3. when the replay ends the recorder closes the bag; prints the bag summary and the accuracy of
+   ``/orientation`` against ``/vicon/orientation`` read back from the bag.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import sysconfig
+import time
+from pathlib import Path
+from shutil import which
+from typing import Sequence
+
+from imu_replay_node.calibrate import calibrate
+from imu_replay_node.errors import one_line_errors
+from ukf_orientation_node.bags import bag_info, evaluate_bag
+from ukf_orientation_node.config import default_params_file
+from ukf_orientation_node.evaluation import markdown_table
+
+RECORDED_TOPICS = ["/imu/data_raw", "/orientation", "/imu/data", "/pose", "/vicon/orientation"]
+
+
+def executable(name: str) -> list[str]:
+    """Console script of this environment (venv bin/ or colcon's lib/ukf_orientation/), else ``python -m``."""
+    modules = {"imu_replay_node": "imu_replay_node.replay_node", "ukf_orientation_node": "ukf_orientation_node.node",
+               "orientation_recorder": "ukf_orientation_node.recorder"}
+    found = which(name, path=os.pathsep.join([sysconfig.get_path("scripts"), os.environ.get("PATH", "")]))
+    return [found] if found else [sys.executable, "-m", modules[name]]
+
+
+def wait_for_graph(timeout: float) -> bool:
+    """Wait until the recorder subscribes to every output of the filter (the replay node itself
+    waits for its two subscribers on /imu/data_raw, the filter and the recorder)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = Node("demo_graph_probe", context=ctx)
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            subs = {t: node.count_subscribers(t) for t in RECORDED_TOPICS}
+            if all(subs[t] >= 1 for t in ("/orientation", "/imu/data", "/pose")):
+                return True
+            time.sleep(0.1)
+        return False
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@one_line_errors
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ukf_demo", description=__doc__.split("\n")[0])
+    parser.add_argument("--data-dir", type=Path, default=Path("data"))
+    parser.add_argument("--dataset", default="0")
+    parser.add_argument("--out", type=Path, default=Path("out/demo"))
+    parser.add_argument("--rate", type=float, default=10.0, help="replay speed factor (default 10x real time)")
+    parser.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 60))
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    print(f"1/3 calibrating from {args.data_dir} dataset {args.dataset} (Vicon)")
+    result = calibrate(args.data_dir, [args.dataset])
+    cal_file = args.out / "calibration.yaml"
+    result.calibration.to_yaml(cal_file, comment=f"calibrate_imu --data-dir {args.data_dir} --dataset {args.dataset}")
+    print(result.report())
+
+    bag = args.out / time.strftime("bag-%Y%m%d-%H%M%S")
+    print(f"\n2/3 replay -> ukf_orientation_node -> orientation_recorder ({bag}), "
+          f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}, rate {args.rate:g}x")
+    log_dir = args.out / "logs"
+    log_dir.mkdir(exist_ok=True)
+    procs: list[subprocess.Popen] = []
+
+    def start(name: str, *ros_args: str) -> subprocess.Popen:
+        f = (log_dir / f"{name}.log").open("w")
+        p = subprocess.Popen(executable(name) + ["--ros-args", *ros_args], stdout=f, stderr=subprocess.STDOUT)
+        procs.append(p)
+        return p
+
+    try:
+        recorder = start("orientation_recorder", "-p", f"output:={bag}", "-p", "stop_after_idle:=2.0")
+        filt = start("ukf_orientation_node", "--params-file", str(default_params_file()))
+        if not wait_for_graph(timeout=60.0):
+            raise RuntimeError("recorder and filter did not connect within 60 s; see " + str(log_dir))
+        replay = start("imu_replay_node", "--params-file", str(cal_file), "-p", f"data_dir:={args.data_dir}",
+                       "-p", f"dataset:={args.dataset}", "-p", f"rate:={args.rate}", "-p", "wait_for_subscribers:=2")
+        if replay.wait(args.timeout) != 0:
+            raise RuntimeError(f"imu_replay_node exited with {replay.returncode}; see {log_dir}")
+        recorder.wait(args.timeout)
+        if recorder.returncode != 0:
+            raise RuntimeError(f"orientation_recorder exited with {recorder.returncode}; see {log_dir}")
+        _stop(filt)
+    finally:
+        for p in procs:
+            _stop(p)
+    replay_log = (log_dir / "imu_replay_node.log").read_text()
+    print("   " + next((line for line in replay_log.splitlines() if "log finished" in line), "replay finished"))
+
+    print("\n3/3 " + bag_info(bag).replace("\n", "\n    "))
+    aligned, raw = evaluate_bag(bag)
+    print("\naccuracy of /orientation against /vicon/orientation, read back from the bag:")
+    print(markdown_table([(f"demo dataset {args.dataset}", aligned), (f"demo dataset {args.dataset}", raw)]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

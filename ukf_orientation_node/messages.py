@@ -1,0 +1,86 @@
+"""ROS message construction shared by the nodes and the batch-to-bag writer (no rclpy context needed).
+
+Layouts: ROS quaternions are ``(x, y, z, w)``; the package's arrays are ``(w, x, y, z)``.
+Covariances are row-major; orientation covariances are about the fixed world axes (REP 145:
+``sensor_msgs/Imu.orientation_covariance`` is given in the frame of the orientation's parent).
+"""
+from __future__ import annotations
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
+from sensor_msgs.msg import Imu
+
+from imu_replay_node.stamps import stamp_from_seconds
+from ukf_orientation_node.quaternion import to_matrix
+
+
+def stamp(t: float) -> Time:
+    """ROS stamp of float seconds ``t``."""
+    sec, nanosec = stamp_from_seconds(t)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def set_quaternion(msg_q, q_wxyz: np.ndarray) -> None:
+    msg_q.w, msg_q.x, msg_q.y, msg_q.z = (float(v) for v in q_wxyz)
+
+
+def raw_imu_message(t: float, frame_id: str, accel: np.ndarray, gyro: np.ndarray,
+                    accel_variance: np.ndarray, gyro_variance: np.ndarray) -> Imu:
+    """Calibrated IMU sample: specific force (m/s^2) and body rate (rad/s), no orientation
+    (``orientation_covariance[0] = -1``), diagonal covariances from the given variances."""
+    msg = Imu()
+    msg.header.stamp = stamp(t)
+    msg.header.frame_id = frame_id
+    msg.orientation_covariance[0] = -1.0
+    msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (float(v) for v in accel)
+    msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (float(v) for v in gyro)
+    msg.linear_acceleration_covariance = np.diag(np.asarray(accel_variance, float)).ravel().tolist()
+    msg.angular_velocity_covariance = np.diag(np.asarray(gyro_variance, float)).ravel().tolist()
+    return msg
+
+
+def world_orientation_covariance(q_wxyz: np.ndarray, cov_body: np.ndarray) -> np.ndarray:
+    """Body-frame orientation-error covariance (3x3, rad^2) re-expressed about the world axes."""
+    r = to_matrix(q_wxyz)
+    return r @ cov_body @ r.T
+
+
+def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: np.ndarray,
+                    imu_in: Imu | None, world_frame: str, position_variance: float
+                    ) -> tuple[QuaternionStamped, Imu, PoseWithCovarianceStamped]:
+    """The filter node's three outputs for one estimate.
+
+    Args:
+        header: the input's ``std_msgs/Header`` (its stamp is reused; its frame_id names the body frame).
+        q_wxyz: body-to-world orientation; omega: body rate (rad/s); covariance: 6x6 filter covariance.
+        imu_in: the input message (its linear acceleration and covariance are passed through), or None.
+        world_frame: frame_id of ``orientation`` and ``pose``.
+        position_variance: variance (m^2) published for the (unknown, zero) position in ``pose``.
+    """
+    cov_world = world_orientation_covariance(q_wxyz, covariance[:3, :3])
+    orientation = QuaternionStamped()
+    orientation.header.stamp = header.stamp
+    orientation.header.frame_id = world_frame
+    set_quaternion(orientation.quaternion, q_wxyz)
+
+    imu = Imu()
+    imu.header.stamp = header.stamp
+    imu.header.frame_id = header.frame_id
+    set_quaternion(imu.orientation, q_wxyz)
+    imu.orientation_covariance = cov_world.ravel().tolist()
+    imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (float(v) for v in omega)
+    imu.angular_velocity_covariance = np.asarray(covariance[3:, 3:]).ravel().tolist()
+    if imu_in is not None:
+        imu.linear_acceleration = imu_in.linear_acceleration
+        imu.linear_acceleration_covariance = imu_in.linear_acceleration_covariance
+
+    pose = PoseWithCovarianceStamped()
+    pose.header.stamp = header.stamp
+    pose.header.frame_id = world_frame
+    set_quaternion(pose.pose.pose.orientation, q_wxyz)
+    cov6 = np.zeros((6, 6))
+    cov6[:3, :3] = np.eye(3) * position_variance
+    cov6[3:, 3:] = cov_world
+    pose.pose.covariance = cov6.ravel().tolist()
+    return orientation, imu, pose

@@ -1,0 +1,210 @@
+"""``ukf_orientation_node``: the quaternion UKF as a ROS 2 node.
+
+Subscribes ``imu/data_raw`` (sensor_msgs/Imu: specific force in m/s^2, body rate in rad/s, body
+frame ``header.frame_id``) and, per message, runs :meth:`QuaternionUKF.step` (the same code as
+the batch mode) with the time of ``header.stamp``. Publishes, with the input's stamp:
+
+* ``orientation`` (geometry_msgs/QuaternionStamped, frame ``world_frame``): body-to-world;
+* ``imu/data`` (sensor_msgs/Imu): the input plus orientation, ``orientation_covariance`` (about the
+  world axes), the filter's angular velocity and its covariance;
+* ``pose`` (geometry_msgs/PoseWithCovarianceStamped): zero position with variance
+  ``position_variance`` (unknown position), orientation and its covariance.
+
+Service ``~/reset`` (std_srvs/Trigger) re-initialises the filter from the next message.
+
+Input handling: a message with a non-finite field is dropped and counted; a stamp equal to the
+previous one is dropped; an older stamp (a looped replay, a restarted source) resets the filter
+when ``reset_on_time_jump`` is true and is dropped otherwise.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import fields
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
+from sensor_msgs.msg import Imu
+from std_srvs.srv import Trigger
+
+from imu_replay_node.errors import USER_ERRORS, ParameterError
+from imu_replay_node.stamps import seconds_from_stamp
+from ukf_orientation_node.config import load_filter_config
+from ukf_orientation_node.messages import filter_messages
+from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, warm_up
+
+_DESCRIPTIONS = {
+    "initial_covariance": "diagonal of the initial covariance: rad^2 (rot x y z), (rad/s)^2 (omega x y z)",
+    "process_noise": "diagonal of the continuous-time process noise R (times dt): rad^2/s, (rad/s)^2/s",
+    "measurement_noise": "diagonal of the measurement noise Q: (m/s^2)^2 accel x y z, (rad/s)^2 gyro x y z",
+    "gravity": "gravity magnitude of the accelerometer model, m/s^2",
+    "mean_tolerance": "gradient-descent quaternion mean: stop when the mean error is below this, rad",
+    "mean_max_iterations": "gradient-descent quaternion mean: iteration cap",
+    "accel_norm_gate": "skip the accelerometer update when ||a| - gravity| exceeds this, m/s^2 (.inf: off)",
+    "accel_mahalanobis_gate": "skip it when the innovation's squared Mahalanobis distance exceeds this (.inf: off)",
+    "frozen_gyro_samples": "consecutive identical gyro readings that mark it frozen and unused (0: off)",
+    "startup_bias_seconds": "initial stretch over which a static board's gyro bias is averaged, s (0: off)",
+    "static_gyro_threshold": "static if |gyro| below this, rad/s (start-up bias)",
+    "static_accel_threshold": "static if ||a| - gravity| below this, m/s^2 (start-up bias)",
+    "max_dt": "longer time steps are clamped to this, s",
+}
+_RANGES = {
+    "gravity": (0.1, 100.0), "mean_tolerance": (1e-15, 1.0), "max_dt": (1e-6, 10.0),
+    "startup_bias_seconds": (0.0, 600.0), "static_gyro_threshold": (0.0, 100.0),
+    "static_accel_threshold": (0.0, 100.0),
+}
+_INT_RANGES = {"mean_max_iterations": (1, 1000), "frozen_gyro_samples": (0, 100000)}
+#: Parameters fixed at start-up (frames, QoS); everything in FilterConfig may change at runtime.
+STRUCTURAL = ("world_frame", "qos_depth", "qos_reliability", "position_variance")
+
+
+class UkfOrientationNode(Node):
+    """The filter node (see module docstring); ``parameter_overrides`` as for any rclpy Node."""
+
+    def __init__(self, **kwargs):
+        super().__init__("ukf_orientation_node", **kwargs)
+        defaults = load_filter_config()
+        # Registered before the declarations so that overrides from files and -p are validated too.
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._config = defaults
+        for f in fields(FilterConfig):
+            value = getattr(defaults, f.name)
+            value = list(value) if isinstance(value, tuple) else value
+            desc = ParameterDescriptor(description=_DESCRIPTIONS.get(f.name, f.name))
+            if f.name in _RANGES:
+                lo, hi = _RANGES[f.name]
+                desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
+            if f.name in _INT_RANGES:
+                lo, hi = _INT_RANGES[f.name]
+                desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
+            self.declare_parameter(f.name, value, desc)
+        ro = dict(read_only=True)
+        self.declare_parameter("world_frame", "world", ParameterDescriptor(
+            description="frame_id of orientation and pose (the fixed ENU world)", **ro))
+        self.declare_parameter("qos_depth", 1000, ParameterDescriptor(
+            description="history depth of the subscription and publishers", **ro,
+            integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
+        self.declare_parameter("qos_reliability", "reliable", ParameterDescriptor(
+            description="'reliable' or 'best_effort'", **ro))
+        self.declare_parameter("position_variance", 1.0e6, ParameterDescriptor(
+            description="variance of the (unknown, zero) position in pose, m^2", **ro,
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e12)]))
+        self.declare_parameter("reset_on_time_jump", True, ParameterDescriptor(
+            description="reset the filter when a stamp goes backwards (looped replay)"))
+
+        self._config = FilterConfig.from_parameters(
+            {f.name: self.get_parameter(f.name).value for f in fields(FilterConfig)})
+        self.ukf = QuaternionUKF(self._config)
+        warm_up()   # compile before subscribing, so that no early message waits for numba
+        self.world_frame = self.get_parameter("world_frame").value
+        self.position_variance = float(self.get_parameter("position_variance").value)
+        qos = QoSProfile(depth=int(self.get_parameter("qos_depth").value))
+        qos.reliability = (ReliabilityPolicy.BEST_EFFORT if self.get_parameter("qos_reliability").value
+                           == "best_effort" else ReliabilityPolicy.RELIABLE)
+        self.pub_orientation = self.create_publisher(QuaternionStamped, "orientation", qos)
+        self.pub_imu = self.create_publisher(Imu, "imu/data", qos)
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "pose", qos)
+        self.sub = self.create_subscription(Imu, "imu/data_raw", self._on_imu, qos)
+        self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
+        self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_duplicate_stamp": 0,
+                         "dropped_old_stamp": 0, "resets": 0, "time_jump_resets": 0}
+        self._last_t: float | None = None
+
+    # -- parameters -------------------------------------------------------------------------------
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        names = {f.name for f in fields(FilterConfig)}
+        changes = {}
+        for p in params:
+            if p.name == "qos_reliability" and p.value not in ("reliable", "best_effort"):
+                return SetParametersResult(successful=False,
+                                           reason=f"qos_reliability: expected 'reliable' or 'best_effort', "
+                                                  f"got {p.value!r}")
+            if p.name in names:
+                value = p.value
+                changes[p.name] = tuple(value) if isinstance(value, (list, tuple, np.ndarray)) else value
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            new = self._config.replace(**changes)
+        except ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self._config = new
+        if hasattr(self, "ukf"):
+            self.ukf.set_config(new)   # applies from the next sample
+        return SetParametersResult(successful=True)
+
+    # -- service ------------------------------------------------------------------------------------
+    def _on_reset(self, request, response):
+        self.reset_filter()
+        response.success = True
+        response.message = "filter reset; it initialises from the next IMU message"
+        return response
+
+    def reset_filter(self) -> None:
+        self.ukf.reset()
+        self._last_t = None
+        self.counters["resets"] += 1
+
+    # -- data -----------------------------------------------------------------------------------------
+    def _on_imu(self, msg: Imu) -> None:
+        self.counters["received"] += 1
+        a = msg.linear_acceleration
+        w = msg.angular_velocity
+        accel = (a.x, a.y, a.z)
+        gyro = (w.x, w.y, w.z)
+        if not all(math.isfinite(v) for v in accel + gyro):
+            self.counters["dropped_nonfinite"] += 1
+            return
+        t = seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec)
+        if self._last_t is not None:
+            if t == self._last_t:
+                self.counters["dropped_duplicate_stamp"] += 1
+                return
+            if t < self._last_t:
+                if not self.get_parameter("reset_on_time_jump").value:
+                    self.counters["dropped_old_stamp"] += 1
+                    return
+                self.get_logger().warning(f"stamp went back by {self._last_t - t:.3f} s: filter reset")
+                self.reset_filter()
+                self.counters["time_jump_resets"] += 1
+        self._last_t = t
+        self.ukf.step(t, gyro, accel)
+        orientation, imu, pose = filter_messages(msg.header, self.ukf.q, self.ukf.omega, self.ukf.covariance,
+                                                 msg, self.world_frame, self.position_variance)
+        self.pub_orientation.publish(orientation)
+        self.pub_imu.publish(imu)
+        self.pub_pose.publish(pose)
+        self.counters["published"] += 1
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``ukf_orientation_node`` (``ros2 run ukf_orientation ukf_orientation_node``)."""
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    code = 0
+    try:
+        node = UkfOrientationNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except USER_ERRORS as exc:
+        print(f"ukf_orientation_node: error: {exc}", file=sys.stderr)
+        code = 2
+    except rclpy.exceptions.InvalidParameterValueException as exc:
+        print(f"ukf_orientation_node: error: {exc}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            print(f"ukf_orientation_node: shutting down: {node.counters}", file=sys.stderr, flush=True)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
