@@ -227,7 +227,9 @@ def test_monte_carlo_matches_single_runs_and_table_is_sane():
     # the information about |a| grows with k: the median std of |a| shrinks
     assert rows[-1]["exact_abs_std"] < 0.5 * rows[0]["exact_abs_std"]
     assert rows[-1]["ekf_sigma"] < 0.25 * rows[0]["ekf_sigma"]
-    assert "ekf_err" in ep.format_table(rows).splitlines()[0]
+    text = ep.format_table(rows).splitlines()
+    assert text[0] == "EKF:" and "sign_ok" in text[1] and "exact posterior:" in text
+    assert len(text) == 2 * (2 + len(rows))
 
 
 # --------------------------------------------------------------------------- CLI

@@ -416,7 +416,9 @@ class MonteCarloResult:
 
         ``*_err`` are medians over runs of |estimate - a|, ``*_abs_err`` of |estimate - |a||,
         ``*_cover`` the fraction of runs with |estimate - a| < 2 std (``*_abs_cover``: for |a|,
-        using |mu_k| for the EKF and E[|a| | y] +- 2 std(|a|) for the exact posterior).
+        using |mu_k| for the EKF and E[|a| | y] +- 2 std(|a|) for the exact posterior);
+        ``ekf_sign_ok`` / ``ekf_stuck`` are the fractions with sign(mu_k) = sign(a) and with
+        |mu_k| < |a| / 2; ``exact_p_neg`` is the median of P(a < 0 | y_1:k).
         """
         n = self.mu.shape[1]
         if checkpoints is None:
@@ -432,6 +434,7 @@ class MonteCarloResult:
                 "ekf_sigma": float(np.median(sg)),
                 "ekf_cover": float(np.mean(np.abs(mu - a) < 2.0 * sg)),
                 "ekf_sign_ok": float(np.mean(np.sign(mu) == np.sign(a))),
+                "ekf_stuck": float(np.mean(np.abs(mu) < 0.5 * abs_a)),
                 "ekf_abs_err": float(np.median(np.abs(np.abs(mu) - abs_a))),
                 "ekf_abs_cover": float(np.mean(np.abs(np.abs(mu) - abs_a) < 2.0 * sg)),
             }
@@ -453,16 +456,19 @@ class MonteCarloResult:
 
 def monte_carlo(runs: int, steps: int = 100, settings: EKFSettings = EKFSettings(),
                 model: Model = MODEL, *, a_true: float = -1.0, seed0: int = 0,
-                exact: bool = True, batch: int = 100) -> MonteCarloResult:
+                exact: bool = True, batch: int = 100, dx: float = 0.4) -> MonteCarloResult:
     """Simulate ``runs`` data sets (seeds seed0, seed0 + 1, ...) and run the EKF on all at once
-    (vectorised over runs); with ``exact`` also the exact posterior, ``batch`` runs per grid."""
+    (vectorised over runs); with ``exact`` also the exact posterior, ``batch`` runs sharing one
+    grid.  The x-grid step ``dx = 0.4`` (vs 0.25 for single runs) changes posterior moments by
+    < 1e-6 and makes the grid filter ~2.5x cheaper."""
     if runs < 1 or steps < 1:
         raise ValueError("runs and steps must be >= 1")
     y = np.stack([simulate(a_true, steps, seed0 + i, model).y for i in range(runs)])
     ekf = run_ekf(y, settings, model)
     post = {}
     if exact:
-        parts = [exact_posterior(y[i:i + batch], settings, model) for i in range(0, runs, batch)]
+        parts = [exact_posterior(y[i:i + batch], settings, model, dx=dx)
+                 for i in range(0, runs, batch)]
         for name in ("mean", "std", "prob_negative", "abs_mean", "abs_std"):
             post[name] = np.concatenate([getattr(p, name) for p in parts], axis=0)
     return MonteCarloResult(
@@ -473,16 +479,22 @@ def monte_carlo(runs: int, steps: int = 100, settings: EKFSettings = EKFSettings
 
 
 def format_table(rows: list[dict[str, float]]) -> str:
-    """Fixed-width text rendering of :meth:`MonteCarloResult.table`."""
+    """Text rendering of :meth:`MonteCarloResult.table`: one block per prefix (ekf, exact)."""
     if not rows:
         return ""
-    keys = list(rows[0])
-    width = {key: max(len(key), 6) for key in keys}
-    lines = ["  ".join(key.rjust(width[key]) for key in keys)]
-    for row in rows:
-        lines.append("  ".join((f"{row[key]:d}" if key == "k" else f"{row[key]:.3f}").rjust(width[key])
-                               for key in keys))
-    return "\n".join(lines)
+    blocks = []
+    for prefix, title in (("ekf_", "EKF"), ("exact_", "exact posterior")):
+        keys = [key for key in rows[0] if key.startswith(prefix)]
+        if not keys:
+            continue
+        names = ["k"] + [key[len(prefix):] for key in keys]
+        width = [max(len(name), 6) for name in names]
+        lines = [title + ":", "  ".join(n.rjust(w) for n, w in zip(names, width))]
+        for row in rows:
+            cells = [f"{row['k']:d}"] + [f"{row[key]:.3f}" for key in keys]
+            lines.append("  ".join(c.rjust(w) for c, w in zip(cells, width)))
+        blocks.append("\n".join(lines))
+    return "\n".join(blocks)
 
 
 # --------------------------------------------------------------------------- output

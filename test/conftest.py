@@ -1,0 +1,77 @@
+"""Shared pytest set-up: ROS traffic on localhost only, one ROS domain per run and xdist worker,
+ROS logs in a temp dir, and fixtures for in-process node tests (a fresh context per test)."""
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+REAL_DATA = REPO.parent / "shared" / "data" / "hw2_p2"
+DEMO_DATA = REPO / "data"
+
+# Before any rclpy.init: localhost discovery, a domain per run/worker, logs out of ~/.ros.
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+_worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
+if "UKF_TEST_DOMAIN_BASE" not in os.environ:
+    os.environ["UKF_TEST_DOMAIN_BASE"] = str(1 + (os.getppid() % 40) * 2)
+os.environ["ROS_DOMAIN_ID"] = str(int(os.environ["UKF_TEST_DOMAIN_BASE"]) + _worker)
+os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="ukf_ros_log_"))
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
+    """Spin ``executor`` until ``predicate()`` or ``timeout`` seconds; never hangs."""
+    deadline = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.02)
+    return bool(predicate())
+
+
+@pytest.fixture
+def ros_context():
+    """A fresh rclpy context on this run's domain, shut down after the test."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
+               signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        yield ctx
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def executor_with(ros_context):
+    """``executor_with(*nodes)`` -> SingleThreadedExecutor holding the nodes; all torn down after."""
+    from rclpy.executors import SingleThreadedExecutor
+    created = []
+
+    def make(*nodes):
+        ex = SingleThreadedExecutor(context=ros_context)
+        for n in nodes:
+            ex.add_node(n)
+        created.append((ex, nodes))
+        return ex
+    yield make
+    for ex, nodes in created:
+        ex.shutdown()
+        for n in nodes:
+            n.destroy_node()
+
+
+def console_script(name: str) -> list[str]:
+    """Command of a console script: the venv's bin/, colcon's lib/<pkg>/, else ``python -m``."""
+    import shutil
+    import sysconfig
+    modules = {"imu_replay_node": "imu_replay_node.replay_node", "ukf_orientation_node": "ukf_orientation_node.node",
+               "orientation_recorder": "ukf_orientation_node.recorder", "ukf_batch": "ukf_orientation_node.batch",
+               "calibrate_imu": "imu_replay_node.calibrate", "ukf_bag": "ukf_orientation_node.bags"}
+    exe = shutil.which(name, path=os.pathsep.join([sysconfig.get_path("scripts"), os.environ.get("PATH", "")]))
+    return [exe] if exe else [sys.executable, "-m", modules[name]]

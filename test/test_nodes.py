@@ -1,0 +1,202 @@
+"""In-process node tests (no launch): replay -> filter -> probe in one executor, fresh context per test."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from conftest import DEMO_DATA, spin_until
+
+rclpy = pytest.importorskip("rclpy")
+from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped  # noqa: E402
+from rclpy.exceptions import InvalidParameterValueException  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import QoSProfile  # noqa: E402
+from sensor_msgs.msg import Imu  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from imu_replay_node.logs import load_dataset  # noqa: E402
+from imu_replay_node.replay_node import ImuReplayNode  # noqa: E402
+from ukf_orientation_node import quaternion as quat  # noqa: E402
+from ukf_orientation_node.batch import run_log  # noqa: E402
+from ukf_orientation_node.config import load_calibration, load_filter_config  # noqa: E402
+from ukf_orientation_node.messages import raw_imu_message  # noqa: E402
+from ukf_orientation_node.node import UkfOrientationNode  # noqa: E402
+
+DEEP = QoSProfile(depth=10000)
+
+
+def _replay(ctx, **overrides):
+    params = {"data_dir": str(DEMO_DATA), "dataset": "0", "rate": 0.0, "qos_depth": 10000,
+              "wait_for_subscribers": 1, **overrides}
+    return ImuReplayNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
+def _filter(ctx, **overrides):
+    params = {"qos_depth": 10000, **overrides}
+    return UkfOrientationNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
+class Probe(Node):
+    def __init__(self, ctx):
+        super().__init__("probe", context=ctx)
+        self.got = {"orientation": [], "imu/data": [], "pose": [], "imu/data_raw": [], "vicon/orientation": []}
+        for topic, cls in (("orientation", QuaternionStamped), ("imu/data", Imu), ("pose", PoseWithCovarianceStamped),
+                           ("imu/data_raw", Imu), ("vicon/orientation", QuaternionStamped)):
+            self.create_subscription(cls, topic, self.got[topic].append, DEEP)
+        self.raw_pub = self.create_publisher(Imu, "imu/data_raw", DEEP)
+
+
+def _q(msg_q) -> np.ndarray:
+    return np.array([msg_q.w, msg_q.x, msg_q.y, msg_q.z])
+
+
+def _t(header) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+@pytest.mark.timeout(120)
+def test_replay_through_filter_equals_batch_sample_for_sample(ros_context, executor_with):
+    replay, ukf, probe = _replay(ros_context), _filter(ros_context), Probe(ros_context)
+    ex = executor_with(replay, ukf, probe)
+    n = len(replay.imu_log)
+    assert spin_until(ex, lambda: replay.done and len(probe.got["orientation"]) == n, timeout=90)
+    imu, vicon = load_dataset(DEMO_DATA, 0)
+    batch = run_log(imu, load_calibration(), load_filter_config())
+    q_node = np.array([_q(m.quaternion) for m in probe.got["orientation"]])
+    assert np.abs(q_node - batch.output.q).max() < 1e-9
+    # stamps are the log's times, in order
+    t_node = np.array([_t(m.header) for m in probe.got["orientation"]])
+    assert np.allclose(t_node, imu.t, atol=1e-6, rtol=0) and np.all(np.diff(t_node) > 0)
+    # Vicon ground truth at Vicon's own stamps, dropouts skipped
+    assert len(probe.got["vicon/orientation"]) == int(vicon.valid.sum()) == replay.published["vicon/orientation"]
+    t_vic = np.array([_t(m.header) for m in probe.got["vicon/orientation"]])
+    assert np.allclose(t_vic, vicon.t[vicon.valid], atol=1e-6, rtol=0)
+    assert replay.published["imu/data_raw"] == n and ukf.counters["published"] == n
+
+
+@pytest.mark.timeout(60)
+def test_message_contents_frames_and_conventions(ros_context, executor_with):
+    replay, ukf, probe = _replay(ros_context, frame_id="imu_test"), _filter(ros_context, position_variance=42.0), \
+        Probe(ros_context)
+    ex = executor_with(replay, ukf, probe)
+    n = len(replay.imu_log)
+    assert spin_until(ex, lambda: replay.done and min(len(probe.got[k]) for k in ("pose", "imu/data")) == n,
+                      timeout=60)
+    raw = probe.got["imu/data_raw"][0]
+    assert raw.header.frame_id == "imu_test" and raw.orientation_covariance[0] == -1.0
+    # specific force: about +g on z while the board starts level and static
+    assert 9.3 < raw.linear_acceleration.z < 10.3 and abs(raw.linear_acceleration.x) < 1.0
+    assert list(raw.angular_velocity_covariance) == pytest.approx(list(np.diag([1e-4] * 3).ravel()))
+    out_imu, pose, ori = probe.got["imu/data"][10], probe.got["pose"][10], probe.got["orientation"][10]
+    assert ori.header.frame_id == "world" and pose.header.frame_id == "world"
+    assert out_imu.header.frame_id == "imu_test"
+    assert _t(out_imu.header) == _t(ori.header) == _t(pose.header)
+    q = _q(out_imu.orientation)
+    assert abs(np.linalg.norm(q) - 1.0) < 1e-12 and np.allclose(q, _q(ori.quaternion))
+    cov_world = np.array(out_imu.orientation_covariance).reshape(3, 3)
+    assert np.allclose(cov_world, cov_world.T) and np.all(np.linalg.eigvalsh(cov_world) > 0)
+    cov6 = np.array(pose.pose.covariance).reshape(6, 6)
+    assert np.allclose(cov6[:3, :3], 42.0 * np.eye(3)) and np.allclose(cov6[3:, 3:], cov_world)
+    assert np.allclose(cov6[:3, 3:], 0.0)
+    assert pose.pose.pose.position.x == pose.pose.pose.position.y == pose.pose.pose.position.z == 0.0
+    # covariance about world axes = R P_body R^T of the filter's (body-frame) covariance
+    last = probe.got["imu/data"][-1]
+    expected = quat.to_matrix(ukf.ukf.q) @ ukf.ukf.covariance[:3, :3] @ quat.to_matrix(ukf.ukf.q).T
+    assert _t(last.header) == ukf.ukf.t
+    assert np.allclose(np.array(last.orientation_covariance).reshape(3, 3), expected, rtol=1e-12, atol=1e-15)
+    omega = np.array([last.angular_velocity.x, last.angular_velocity.y, last.angular_velocity.z])
+    assert np.all(np.isfinite(omega))
+    assert np.all(np.array(last.angular_velocity_covariance).reshape(3, 3).diagonal() > 0)
+
+
+def _feed(probe, ex, samples, wait_for: int):
+    for t, gyro, accel in samples:
+        probe.raw_pub.publish(raw_imu_message(t, "imu_link", np.asarray(accel, float), np.asarray(gyro, float),
+                                              np.ones(3), np.ones(3)))
+    return spin_until(ex, lambda: len(probe.got["orientation"]) >= wait_for, timeout=20)
+
+
+def _level(n: int, t0: float = 100.0, dt: float = 0.01):
+    return [(t0 + k * dt, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)) for k in range(n)]
+
+
+@pytest.mark.timeout(60)
+def test_bad_messages_are_dropped_counted_and_publishing_goes_on(ros_context, executor_with):
+    ukf, probe = _filter(ros_context), Probe(ros_context)
+    ex = executor_with(ukf, probe)
+    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=10)
+    good = _level(5)
+    bad = [(100.05, (math.nan, 0.0, 0.0), (0.0, 0.0, 9.81)), (100.06, (0.0, 0.0, 0.0), (0.0, math.inf, 9.81)),
+           (100.04, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81))]          # the last repeats the previous stamp
+    assert _feed(probe, ex, good + bad + _level(5, t0=100.07), wait_for=10)
+    assert spin_until(ex, lambda: ukf.counters["received"] == 13, timeout=10)
+    assert ukf.counters["dropped_nonfinite"] == 2 and ukf.counters["dropped_duplicate_stamp"] == 1
+    assert ukf.counters["published"] == 10 and len(probe.got["orientation"]) == 10
+    assert np.all(np.isfinite(ukf.ukf.q)) and np.all(np.linalg.eigvalsh(ukf.ukf.covariance) > 0)
+
+
+@pytest.mark.timeout(60)
+def test_backwards_stamp_resets_the_filter(ros_context, executor_with):
+    ukf, probe = _filter(ros_context), Probe(ros_context)
+    ex = executor_with(ukf, probe)
+    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=10)
+    assert _feed(probe, ex, _level(10, t0=200.0) + _level(3, t0=100.0), wait_for=13)
+    assert ukf.counters["time_jump_resets"] == 1 and ukf.counters["resets"] == 1
+    assert ukf.ukf.t == pytest.approx(100.02)
+    assert ukf.set_parameters([Parameter("reset_on_time_jump", value=False)])[0].successful
+    assert _feed(probe, ex, _level(2, t0=50.0), wait_for=13)
+    assert spin_until(ex, lambda: ukf.counters["received"] == 15, timeout=10)
+    assert ukf.counters["dropped_old_stamp"] == 2 and ukf.counters["time_jump_resets"] == 1
+
+
+@pytest.mark.timeout(60)
+def test_parameters_validated_runtime_changes_and_read_only(ros_context, executor_with):
+    ukf = _filter(ros_context)
+    old = ukf.get_parameter("measurement_noise").value
+    bad = ukf.set_parameters([Parameter("measurement_noise", value=[1.0, 1.0, -1.0, 0.1, 0.1, 0.1])])[0]
+    assert not bad.successful and "measurement_noise" in bad.reason
+    assert list(ukf.get_parameter("measurement_noise").value) == list(old)
+    short = ukf.set_parameters([Parameter("process_noise", value=[1.0, 2.0])])[0]
+    assert not short.successful and "process_noise" in short.reason
+    wrong_type = ukf.set_parameters([Parameter("gravity", value="strong")])[0]
+    assert not wrong_type.successful
+    out_of_range = ukf.set_parameters([Parameter("mean_max_iterations", value=0)])[0]
+    assert not out_of_range.successful
+    new = [2.0, 2.0, 2.0, 0.02, 0.02, 0.02]
+    assert ukf.set_parameters([Parameter("measurement_noise", value=new)])[0].successful
+    assert ukf.ukf.config.measurement_noise == tuple(new)      # applies from the next sample
+    ro = ukf.set_parameters([Parameter("world_frame", value="map")])[0]
+    assert not ro.successful and ukf.get_parameter("world_frame").value == "world"
+    with pytest.raises(InvalidParameterValueException):
+        _filter(ros_context, initial_covariance=[0.1, 0.1, 0.0, 0.1, 0.1, 0.1])
+
+
+@pytest.mark.timeout(60)
+def test_reset_service(ros_context, executor_with):
+    ukf, probe = _filter(ros_context), Probe(ros_context)
+    client = probe.create_client(Trigger, "/ukf_orientation_node/reset")
+    ex = executor_with(ukf, probe)
+    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=10)
+    tilted = [(10.0 + 0.01 * k, (0.5, 0.0, 0.0), (0.0, 4.0, 9.0)) for k in range(20)]
+    assert _feed(probe, ex, tilted, wait_for=20)
+    assert ukf.ukf.initialized
+    assert client.wait_for_service(timeout_sec=10)
+    future = client.call_async(Trigger.Request())
+    assert spin_until(ex, future.done, timeout=10)
+    assert future.result().success and ukf.counters["resets"] == 1 and not ukf.ukf.initialized
+    assert _feed(probe, ex, _level(1, t0=11.0), wait_for=21)
+    # re-initialised from the (level) accelerometer of the next message
+    assert quat.angle(ukf.ukf.q) < 1e-6
+
+
+@pytest.mark.timeout(60)
+def test_replay_rejects_bad_inputs(ros_context, tmp_path):
+    from imu_replay_node.errors import LogFormatError, ParameterError
+    with pytest.raises(LogFormatError, match="imuRaw7.mat"):
+        _replay(ros_context, dataset="7")
+    with pytest.raises(ParameterError, match="imu_file"):
+        ImuReplayNode(context=ros_context)
+    with pytest.raises(ParameterError, match="gyro_sensitivity"):
+        _replay(ros_context, gyro_sensitivity=[1.0, 0.0, 1.0])

@@ -1,0 +1,157 @@
+"""Console scripts as separate processes over DDS (localhost, this run's domain), and the colcon layout."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import DEMO_DATA, REPO, console_script, spin_until
+
+rclpy = pytest.importorskip("rclpy")
+from geometry_msgs.msg import QuaternionStamped  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
+from rclpy.qos import QoSProfile  # noqa: E402
+from sensor_msgs.msg import Imu  # noqa: E402
+
+from ukf_orientation_node.messages import raw_imu_message  # noqa: E402
+
+CONFIG = REPO / "config"
+
+
+def _start(cmd: list[str], **kw) -> subprocess.Popen:
+    return subprocess.Popen(cmd, env=os.environ.copy(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, **kw)
+
+
+def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout=15.0) -> str:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+@pytest.mark.timeout(90)
+def test_filter_node_process_params_file_and_cli_override(ros_context, executor_with):
+    proc = _start(console_script("ukf_orientation_node") + [
+        "--ros-args", "--params-file", str(CONFIG / "ukf.yaml"), "-p", "world_frame:=odom_test",
+        "-p", "measurement_noise:=[3.0, 3.0, 3.0, 0.02, 0.02, 0.02]"])
+    try:
+        probe = Node("probe", context=ros_context)
+        got = []
+        probe.create_subscription(QuaternionStamped, "orientation", got.append, QoSProfile(depth=1000))
+        pub = probe.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=1000))
+        ex = executor_with(probe)
+        assert spin_until(ex, lambda: pub.get_subscription_count() >= 1 and probe.count_publishers("orientation"),
+                          timeout=30), "filter node did not come up"
+        for k in range(20):
+            pub.publish(raw_imu_message(5.0 + 0.01 * k, "imu_link", np.array([0, 0, 9.81]), np.zeros(3),
+                                        np.ones(3), np.ones(3)))
+        assert spin_until(ex, lambda: len(got) == 20, timeout=20)
+        assert got[0].header.frame_id == "odom_test"
+        assert got[-1].header.stamp.sec == 5 and got[-1].header.stamp.nanosec == 190_000_000
+        client = AsyncParameterClient(probe, "ukf_orientation_node")
+        assert client.wait_for_services(timeout_sec=10)
+        fut = client.get_parameters(["measurement_noise", "gravity"])
+        assert spin_until(ex, fut.done, timeout=10)
+        noise, gravity = fut.result().values
+        assert list(noise.double_array_value) == [3.0, 3.0, 3.0, 0.02, 0.02, 0.02]
+        assert gravity.double_value == 9.81     # from the params file
+    finally:
+        out = _stop(proc)
+    assert proc.returncode == 0, out
+    assert "'published': 20" in out
+
+
+@pytest.mark.timeout(90)
+def test_replay_process_publishes_the_whole_log_and_exits_0(ros_context, executor_with):
+    proc = _start(console_script("imu_replay_node") + [
+        "--ros-args", "--params-file", str(CONFIG / "calibration.yaml"), "-p", f"data_dir:={DEMO_DATA}",
+        "-p", "dataset:=0", "-p", "rate:=0.0", "-p", "wait_for_subscribers:=1", "-p", "qos_depth:=10000"])
+    try:
+        probe = Node("probe", context=ros_context)
+        got = []
+        probe.create_subscription(Imu, "imu/data_raw", got.append, QoSProfile(depth=10000))
+        ex = executor_with(probe)
+        assert spin_until(ex, lambda: proc.poll() is not None and len(got) >= 4023, timeout=60)
+        out = proc.communicate(timeout=10)[0]
+    finally:
+        _stop(proc)
+    assert proc.returncode == 0, out
+    assert len(got) == 4023 and "log finished" in out and "'imu/data_raw': 4023" in out
+    t = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in got])
+    assert np.all(np.diff(t) > 0)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("script,args,needle", [
+    ("imu_replay_node", ["-p", "imu_file:=/nonexistent/imuRaw9.mat"], "imuRaw9.mat: file not found"),
+    ("imu_replay_node", ["-p", "data_dir:=data", "-p", "dataset:=0", "-p", "rate:=-1.0"], "rate"),
+    ("ukf_orientation_node", ["-p", "initial_covariance:=[0.0, 1.0, 1.0, 1.0, 1.0, 1.0]"], "initial_covariance"),
+    ("orientation_recorder", ["-p", "storage:=zip", "-p", "output:=/tmp/ukf_never_created"], "storage"),
+])
+def test_nodes_exit_2_with_one_clear_line_on_bad_start(script, args, needle):
+    proc = subprocess.run(console_script(script) + ["--ros-args", *args], env=os.environ.copy(), cwd=REPO,
+                          capture_output=True, text=True, timeout=45)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and needle in errors[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.timeout(240)
+def test_colcon_build_gives_ros2_run_layout_and_executables_start(tmp_path):
+    colcon = Path(sys.executable).with_name("colcon")
+    if not colcon.exists():
+        pytest.skip("colcon not installed in this environment")
+    build = subprocess.run([str(colcon), "--log-base", str(tmp_path / "log"), "build", "--base-paths", str(REPO),
+                            "--build-base", str(tmp_path / "build"), "--install-base", str(tmp_path / "install")],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=180)
+    assert build.returncode == 0, build.stdout + build.stderr
+    prefix = tmp_path / "install" / "ukf_orientation"
+    lib = prefix / "lib" / "ukf_orientation"
+    for exe in ("imu_replay_node", "ukf_orientation_node", "orientation_recorder", "ukf_batch", "calibrate_imu"):
+        assert (lib / exe).is_file() and os.access(lib / exe, os.X_OK), exe
+    share = prefix / "share" / "ukf_orientation"
+    assert (share / "package.xml").is_file() and (share / "config" / "ukf.yaml").is_file()
+    assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "ukf_orientation").is_file()
+    # what `source install/setup.bash` provides: the installed modules first, the ament prefix
+    site = next(prefix.glob("lib/python3*/site-packages"))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]),
+               AMENT_PREFIX_PATH=os.pathsep.join([str(prefix), os.environ.get("AMENT_PREFIX_PATH", sys.prefix)]))
+    # ukf_batch from the install space answers (reads the installed share/config) ...
+    run = subprocess.run([str(lib / "ukf_batch"), "--data-dir", str(DEMO_DATA), "--dataset", "0", "--out",
+                          str(tmp_path / "out")], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "rotation angle RMSE" in run.stdout
+    # ... and the node starts, answers and shuts down cleanly on SIGINT
+    node = subprocess.Popen([str(lib / "ukf_orientation_node")], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    time.sleep(0.5)
+    try:
+        deadline = time.monotonic() + 30
+        found = False
+        probe_code = ("import rclpy,sys,time; from rclpy.node import Node; rclpy.init(); n=Node('p'); t=time.time()\n"
+                      "while time.time()-t<20:\n"
+                      "    rclpy.spin_once(n, timeout_sec=0.1)\n"
+                      "    if ('ukf_orientation_node','/') in n.get_node_names_and_namespaces(): sys.exit(0)\n"
+                      "sys.exit(1)")
+        while not found and time.monotonic() < deadline:
+            found = subprocess.run([sys.executable, "-c", probe_code], env=os.environ.copy(),
+                                   timeout=30).returncode == 0
+        assert found, "colcon-installed ukf_orientation_node not visible on the graph"
+    finally:
+        out = _stop(node)
+    assert node.returncode == 0, out
+    installed = subprocess.run([sys.executable, "-c", "import ukf_orientation_node; print(ukf_orientation_node.__file__)"],
+                               env=env, cwd=tmp_path, capture_output=True, text=True, timeout=30)
+    assert str(site) in installed.stdout

@@ -1,0 +1,312 @@
+"""The quaternion UKF: configuration validation, tracking accuracy on simulated logs, numerical health,
+the frozen-gyro detector and the accelerometer gates."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from helpers import si_signals
+from imu_replay_node import simulator as sim
+from imu_replay_node.errors import ParameterError
+from ukf_orientation_node import quaternion as quat
+from ukf_orientation_node.config import load_filter_config
+from ukf_orientation_node.evaluation import align_yaw, rotation_errors
+from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter
+
+G = 9.81
+
+
+@pytest.fixture(scope="module")
+def shipped() -> FilterConfig:
+    return load_filter_config()
+
+
+@pytest.fixture(scope="module")
+def sim_log():
+    return sim.simulate(seed=1, duration=40.0, frozen_gyro_episodes=0)
+
+
+def _tilt_deg(q_est, q_true):
+    """Angle between estimated and true gravity direction in the body frame (yaw-free), deg."""
+    up_e = quat.rotate(quat.conjugate(q_est), [0.0, 0.0, 1.0])
+    up_t = quat.rotate(quat.conjugate(q_true), [0.0, 0.0, 1.0])
+    return np.degrees(np.arccos(np.clip(np.sum(up_e * up_t, axis=-1), -1.0, 1.0)))
+
+
+def _rms(x):
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+# -- FilterConfig ------------------------------------------------------------------------------------
+BAD_VALUES = [
+    ("initial_covariance", (0.05,) * 5), ("initial_covariance", (0.05,) * 7), ("initial_covariance", (0.0,) * 6),
+    ("initial_covariance", (0.05, 0.05, -0.05, 0.1, 0.1, 0.1)), ("initial_covariance", (math.nan,) * 6),
+    ("initial_covariance", "abcdef"), ("initial_covariance", None),
+    ("process_noise", (1e-5,) * 3 + (math.inf,) * 3), ("process_noise", ((1, 2),) * 6),
+    ("measurement_noise", (5.0, 5.0, 5.0, 0.01, 0.01, 0.0)),
+    ("gravity", 0.0), ("gravity", -9.81), ("gravity", math.nan), ("gravity", math.inf), ("gravity", True),
+    ("gravity", "9.81"), ("gravity", None),
+    ("mean_tolerance", 0.0), ("mean_tolerance", 2.0),
+    ("mean_max_iterations", 0), ("mean_max_iterations", 1001), ("mean_max_iterations", 2.5),
+    ("mean_max_iterations", True), ("mean_max_iterations", "20"),
+    ("accel_norm_gate", 0.0), ("accel_norm_gate", -1.0), ("accel_norm_gate", math.nan),
+    ("accel_mahalanobis_gate", 0.0), ("accel_mahalanobis_gate", -math.inf),
+    ("frozen_gyro_samples", -1), ("frozen_gyro_samples", 5.0), ("frozen_gyro_samples", False),
+    ("startup_bias_seconds", -1.0), ("startup_bias_seconds", 601.0),
+    ("static_gyro_threshold", 0.0), ("static_accel_threshold", -0.5),
+    ("max_dt", 0.0), ("max_dt", 11.0), ("max_dt", math.inf),
+]
+
+
+@pytest.mark.parametrize("name, value", BAD_VALUES)
+def test_bad_config_value_raises_naming_the_field(name, value):
+    with pytest.raises(ParameterError) as info:
+        FilterConfig(**{name: value})
+    msg = str(info.value)
+    assert f"parameter '{name}'" in msg and "expected" in msg, msg
+    # from a parameters file: the source is named too
+    params = FilterConfig().as_parameters()
+    params[name] = list(value) if isinstance(value, tuple) else value
+    with pytest.raises(ParameterError) as info:
+        FilterConfig.from_parameters(params, source="ukf.yaml")
+    assert str(info.value).startswith("ukf.yaml: ") and f"'{name}'" in str(info.value)
+
+
+def test_replace_validates():
+    with pytest.raises(ParameterError, match="'max_dt'"):
+        FilterConfig().replace(max_dt=-1.0)
+
+
+def test_good_config_values_and_round_trip(shipped):
+    cfg = FilterConfig(accel_norm_gate=math.inf, accel_mahalanobis_gate=16.3, startup_bias_seconds=0.0,
+                       frozen_gyro_samples=0, gravity=10, mean_max_iterations=np.int64(5))
+    assert cfg.gravity == 10.0 and isinstance(cfg.gravity, float) and cfg.mean_max_iterations == 5
+    params = cfg.as_parameters()
+    assert isinstance(params["process_noise"], list) and len(params["process_noise"]) == 6
+    assert FilterConfig.from_parameters({**params, "world_frame": "ignored"}) == cfg
+    assert FilterConfig.from_parameters(shipped.as_parameters()) == shipped
+    assert shipped.measurement_noise == (5.0, 5.0, 5.0, 0.01, 0.01, 0.01)  # config/ukf.yaml
+
+
+# -- tracking a simulated log ----------------------------------------------------------------------------------
+# Measured with config/ukf.yaml and the true calibration, 40 s logs, frozen_gyro_episodes=0:
+#   rotation-angle error after initial yaw alignment, RMSE (max): seed 0 8.17 (12.2), seed 1 2.29 (4.42),
+#   seed 2 3.37 (6.72), seed 3 2.79 (5.94), seed 4 5.41 (9.95), seed 5 2.51 (5.49) deg;
+#   tilt (gravity direction) error RMSE 0.44-0.58 deg, max 1.03-1.37 deg over seeds 0-5.
+# The rotation error is dominated by yaw, which is unobservable and drifts (see the report); with the
+# simulated hand's linear acceleration removed, seed 0 gives 0.4 deg.
+TRACK_RMSE_SEED1 = 3.5
+TRACK_RMSE_ANY = 12.0
+TILT_RMSE = 1.0
+TILT_MAX = 2.5
+
+
+def test_filter_tracks_the_true_attitude(sim_log, shipped):
+    t, gyro, accel = si_signals(sim_log)
+    out = run_filter(t, gyro, accel, shipped)
+    q_aligned, offset = align_yaw(out.q, sim_log.q_true, t)
+    err = np.degrees(rotation_errors(q_aligned, sim_log.q_true))
+    assert _rms(err) < TRACK_RMSE_SEED1, _rms(err)
+    assert err.max() < 2 * TRACK_RMSE_SEED1
+    # the start attitude comes from the accelerometer at yaw 0; the offset is the true initial yaw
+    true_yaw0 = quat.to_euler_zyx(sim_log.q_true[0])[2]
+    assert abs(np.angle(np.exp(1j * (offset - true_yaw0)))) < np.radians(2.0)
+    # without alignment yaw is off by that offset (about 106 deg for this seed)
+    assert np.degrees(rotation_errors(out.q, sim_log.q_true)).mean() > 90.0
+    assert _rms(_tilt_deg(out.q, sim_log.q_true)) < TILT_RMSE
+    # omega tracks the true body rate (gyro noise 0.7 counts = 0.012 rad/s)
+    assert _rms(out.omega - sim_log.omega_true) < 0.03
+
+
+@pytest.mark.parametrize("seed", [0, 2, 3, 4, 5])
+def test_filter_tracks_other_seeds(seed, shipped):
+    log = sim.simulate(seed=seed, duration=40.0, frozen_gyro_episodes=0)
+    t, gyro, accel = si_signals(log)
+    out = run_filter(t, gyro, accel, shipped)
+    q_aligned, _ = align_yaw(out.q, log.q_true, t)
+    assert _rms(np.degrees(rotation_errors(q_aligned, log.q_true))) < TRACK_RMSE_ANY
+    tilt = _tilt_deg(out.q, log.q_true)
+    assert _rms(tilt) < TILT_RMSE and tilt.max() < TILT_MAX
+
+
+# -- a static log ------------------------------------------------------------------------------------------
+def _static_log(n=2000, rpy_deg=(12.0, -25.0, 40.0), seed=0):
+    rng = np.random.default_rng(seed)
+    t = 1.3e9 + np.cumsum(rng.uniform(0.0095, 0.0106, n))
+    q = quat.from_euler_zyx(np.radians(rpy_deg))
+    accel = quat.rotate(quat.conjugate(q), [0.0, 0.0, G]) + rng.normal(0.0, 0.05, (n, 3))
+    gyro = rng.normal(0.0, 0.005, (n, 3))
+    return t, gyro, accel, q
+
+
+@pytest.mark.parametrize("config", ["shipped", "defaults"])
+def test_static_log_converges_to_the_accelerometer_attitude(config, shipped):
+    cfg = shipped if config == "shipped" else FilterConfig()
+    t, gyro, accel, _ = _static_log()
+    accel[0] = [0.0, 0.0, G]  # first sample level: the filter starts ~28 deg away and must converge
+    out = run_filter(t, gyro, accel, cfg)
+    a = accel[1:].mean(axis=0)
+    roll_a, pitch_a = np.arctan2(a[1], a[2]), np.arctan2(-a[0], np.hypot(a[1], a[2]))
+    rpy = quat.to_euler_zyx(out.q)
+    start = np.degrees(np.abs(rpy[0, :2] - [roll_a, pitch_a]))
+    assert start.max() > 20.0
+    # measured: within 0.42 deg after 1 s, max 0.07 deg (shipped) / 0.05 deg (defaults) over the last 10 s
+    late = slice(-1000, None)
+    err = np.degrees(np.abs(rpy[late, :2] - [roll_a, pitch_a]))
+    assert err.max() < 0.5, err.max(axis=0)
+    # omega -> 0: measured |mean omega| over the last 10 s ~1e-4 rad/s, |omega| <= gyro noise (0.005 / axis)
+    assert np.linalg.norm(out.omega[late].mean(axis=0)) < 0.002
+    assert np.linalg.norm(out.omega[late], axis=1).max() < 0.03
+    assert out.accel_used.all() and out.gyro_used.all()
+
+
+def test_attitude_from_accel():
+    q_true = quat.from_euler_zyx([0.3, -0.4, 0.0])
+    a = quat.rotate(quat.conjugate(q_true), [0.0, 0.0, 2.0 * G])  # only the direction matters
+    q = attitude_from_accel(a, yaw=0.0)
+    np.testing.assert_allclose(quat.to_euler_zyx(q), [0.3, -0.4, 0.0], atol=1e-12)
+    np.testing.assert_allclose(quat.to_euler_zyx(attitude_from_accel(a, yaw=1.0))[2], 1.0, atol=1e-12)
+
+
+# -- numerical health -----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("config", ["shipped", "gated defaults"])
+def test_covariance_stays_symmetric_positive_definite_over_a_long_run(config, shipped):
+    log = sim.simulate(seed=2, duration=60.0, frozen_gyro_episodes=1)
+    t, gyro, accel = si_signals(log)
+    cfg = shipped if config == "shipped" else FilterConfig(accel_norm_gate=2.0, accel_mahalanobis_gate=11.3,
+                                                           frozen_gyro_samples=5)
+    out = run_filter(t, gyro, accel, cfg)
+    p = out.covariance
+    assert p.shape == (t.size, 6, 6) and t.size > 5500
+    assert np.all(np.isfinite(p)) and np.all(np.isfinite(out.q)) and np.all(np.isfinite(out.omega))
+    assert np.abs(p - np.swapaxes(p, 1, 2)).max() <= 1e-12
+    eig = np.linalg.eigvalsh(p)
+    assert eig.min() > 0.0, eig.min()
+    assert eig.max() < 10.0
+    np.testing.assert_allclose(np.linalg.norm(out.q, axis=1), 1.0, rtol=0, atol=1e-9)
+    if config == "gated defaults":
+        assert out.status.frozen_episodes == 1 and not out.gyro_used.all()
+
+
+def test_run_filter_equals_step_by_step(shipped):
+    log = sim.simulate(seed=4, duration=12.0, frozen_gyro_episodes=1, frozen_gyro_seconds=1.0)
+    t, gyro, accel = si_signals(log)
+    cfg = shipped.replace(frozen_gyro_samples=5, accel_norm_gate=3.0, startup_bias_seconds=1.0)
+    out = run_filter(t, gyro, accel, cfg)
+    ukf = QuaternionUKF(cfg)
+    for k in range(t.size):
+        st = ukf.step(t[k], gyro[k], accel[k])
+        np.testing.assert_array_equal(ukf.q, out.q[k])
+        np.testing.assert_array_equal(ukf.omega, out.omega[k])
+        np.testing.assert_array_equal(ukf.covariance, out.covariance[k])
+        assert st.accel_used == out.accel_used[k] and st.gyro_used == out.gyro_used[k]
+    assert ukf.status == out.status
+    assert out.status.samples == t.size and out.status.frozen_episodes == 1
+
+
+def test_run_filter_is_deterministic_and_checks_shapes(sim_log, shipped):
+    t, gyro, accel = si_signals(sim_log)
+    a = run_filter(t[:500], gyro[:500], accel[:500], shipped)
+    b = run_filter(t[:500], gyro[:500], accel[:500], shipped)
+    np.testing.assert_array_equal(a.q, b.q)
+    with pytest.raises(ValueError, match="expected gyro and accel of shape"):
+        run_filter(t[:10], gyro[:9], accel[:10], shipped)
+
+
+def test_max_dt_clamps_gaps(shipped):
+    t, gyro, accel, _ = _static_log(n=300)
+    t = t.copy()
+    t[150:] += 5.0  # a 5 s hole in the input
+    out = run_filter(t, gyro, accel, shipped)
+    assert out.status.clamped_steps == 1
+    assert np.all(np.isfinite(out.covariance))
+
+
+# -- frozen gyroscope ---------------------------------------------------------------------------------------
+def test_frozen_gyro_detector_counts_the_episode(shipped):
+    log = sim.simulate(seed=1, duration=40.0, frozen_gyro_episodes=1)
+    t, gyro, accel = si_signals(log)
+    (t0, t1), = log.frozen_intervals
+    inside = (t >= t0) & (t <= t1)
+    assert inside.sum() > 100  # 1.5 s at ~100 Hz
+    out = run_filter(t, gyro, accel, shipped.replace(frozen_gyro_samples=5))
+    assert out.status.frozen_episodes == 1
+    # the 5th identical reading and all following ones are treated as missing
+    idx = np.flatnonzero(inside)
+    expected_unused = np.zeros(t.size, bool)
+    expected_unused[idx[4]: idx[-1] + 1] = True
+    np.testing.assert_array_equal(~out.gyro_used, expected_unused)
+    assert out.status.gyro_frozen_samples == inside.sum() - 4
+    # disabled: no episode, the gyro is always used
+    off = run_filter(t, gyro, accel, shipped.replace(frozen_gyro_samples=0))
+    assert off.status.frozen_episodes == 0 and off.gyro_used.all()
+
+
+def test_frozen_gyro_detector_ignores_the_unfrozen_log(sim_log, shipped):
+    t, gyro, accel = si_signals(sim_log)
+    out = run_filter(t, gyro, accel, shipped.replace(frozen_gyro_samples=5))
+    assert out.status.frozen_episodes == 0 and out.gyro_used.all()
+
+
+# -- accelerometer gates ----------------------------------------------------------------------------------
+SPIKE_T = 10.0  # s after the start, during motion
+
+
+@pytest.fixture(scope="module")
+def spiked(sim_log):
+    t, gyro, accel = si_signals(sim_log)
+    k = int(np.searchsorted(t - t[0], SPIKE_T))
+    big = accel.copy()
+    big[k] += [25.0, -10.0, 15.0]            # a knock: |a| far from g
+    turned = accel.copy()
+    turned[k] = quat.rotate(quat.exp([np.pi / 2, 0.0, 0.0]), accel[k])  # same |a|, direction off by 90 deg
+    assert abs(np.linalg.norm(turned[k]) - np.linalg.norm(accel[k])) < 1e-9
+    return t, gyro, accel, big, turned, k
+
+
+def test_norm_gate_rejects_a_large_spike(spiked, shipped):
+    t, gyro, accel, big, _, k = spiked
+    on = run_filter(t, gyro, big, shipped.replace(accel_norm_gate=3.0))
+    assert not on.accel_used[k]
+    assert on.accel_used[k - 1] and on.accel_used[k + 1]
+    assert on.status.accel_rejected == np.count_nonzero(~on.accel_used) and on.status.accel_rejected < 10
+    off = run_filter(t, gyro, big, shipped)  # gates disabled (inf): accepted
+    assert off.accel_used[k] and off.accel_used.all()
+    # the rejected spike leaves the estimate as without it; the accepted one moves it
+    clean = run_filter(t, gyro, accel, shipped.replace(accel_norm_gate=3.0))
+    jump_on = np.degrees(rotation_errors(on.q[k], clean.q[k]))
+    jump_off = np.degrees(rotation_errors(off.q[k], clean.q[k]))
+    assert jump_on < 0.01 < jump_off
+
+
+def test_mahalanobis_gate_rejects_a_turned_spike(spiked, shipped):
+    t, gyro, accel, _, turned, k = spiked
+    # the norm gate cannot see it (|a| unchanged)
+    assert run_filter(t, gyro, turned, shipped.replace(accel_norm_gate=3.0)).accel_used[k]
+    cfg = shipped.replace(accel_mahalanobis_gate=16.27)  # chi-square 3 dof, p = 0.999
+    on = run_filter(t, gyro, turned, cfg)
+    assert not on.accel_used[k]
+    assert on.accel_used[k - 1] and on.accel_used[k + 1]
+    off = run_filter(t, gyro, turned, shipped)
+    assert off.accel_used[k]
+    # the squared distance that was gated, and the normal one just before
+    ukf = QuaternionUKF(cfg)
+    for j in range(k + 1):
+        st = ukf.step(t[j], gyro[j], turned[j])
+        if j == k - 1:
+            assert st.accel_mahalanobis2 < 16.27
+    assert st.accel_mahalanobis2 > 16.27 and not st.accel_used
+
+
+def test_both_measurements_missing_keeps_the_prediction(shipped):
+    # accelerometer gated and gyro frozen in the same step: prediction only, still healthy
+    t, gyro, accel, _ = _static_log(n=200)
+    gyro = gyro.copy()
+    gyro[100:] = gyro[100]
+    accel = accel.copy()
+    accel[150] *= 3.0
+    out = run_filter(t, gyro, accel, shipped.replace(accel_norm_gate=2.0, frozen_gyro_samples=5))
+    assert not out.accel_used[150] and not out.gyro_used[150]
+    assert np.all(np.isfinite(out.covariance)) and np.linalg.eigvalsh(out.covariance[150]).min() > 0
