@@ -22,3 +22,4 @@ ukf_orientation_node:
     world_frame: world
     qos_depth: 1000
     qos_reliability: reliable
+    qos_history: keep_all

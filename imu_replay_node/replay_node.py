@@ -28,7 +28,6 @@ import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from geometry_msgs.msg import QuaternionStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu
@@ -38,6 +37,7 @@ from imu_replay_node.errors import USER_ERRORS, ParameterError
 from imu_replay_node.logs import imu_path, load_imu_log, load_vicon_log, vicon_path
 from ukf_orientation_node.config import load_calibration
 from ukf_orientation_node.messages import raw_imu_message, set_quaternion, stamp
+from ukf_orientation_node.node import make_qos
 from ukf_orientation_node.quaternion import from_matrix
 
 #: Messages published per timer tick at most when replaying as fast as possible.
@@ -78,6 +78,8 @@ class ImuReplayNode(Node):
             description="subscribers on imu/data_raw to wait for before the first message", **ro))
         self.declare_parameter("wait_timeout", 10.0, ParameterDescriptor(description="s", **ro))
         self.declare_parameter("qos_depth", 1000, ParameterDescriptor(description="publisher history depth", **ro))
+        self.declare_parameter("qos_history", "keep_all", ParameterDescriptor(
+            description="'keep_all' (reliable back-pressure, lossless) or 'keep_last' (qos_depth)", **ro))
 
         p = {name: self.get_parameter(name).value for name in self._parameters}
         if float(p["rate"]) < 0:
@@ -104,7 +106,9 @@ class ImuReplayNode(Node):
         self.stamp_now, self.publish_clock = bool(p["stamp_now"]), bool(p["publish_clock"])
         self.wait_for, self.wait_timeout = int(p["wait_for_subscribers"]), float(p["wait_timeout"])
 
-        qos = QoSProfile(depth=int(p["qos_depth"]), reliability=ReliabilityPolicy.RELIABLE)
+        if p["qos_history"] not in ("keep_all", "keep_last"):
+            raise ParameterError(f"parameter 'qos_history': expected 'keep_all' or 'keep_last', got {p['qos_history']!r}")
+        qos = make_qos(p["qos_history"], int(p["qos_depth"]))
         self.pub_imu = self.create_publisher(Imu, "imu/data_raw", qos)
         self.pub_vicon = self.create_publisher(QuaternionStamped, "vicon/orientation", qos)
         self.pub_clock = self.create_publisher(Clock, "/clock", 10) if self.publish_clock else None

@@ -27,7 +27,7 @@ import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
@@ -60,7 +60,16 @@ _RANGES = {
 }
 _INT_RANGES = {"mean_max_iterations": (1, 1000), "frozen_gyro_samples": (0, 100000)}
 #: Parameters fixed at start-up (frames, QoS); everything in FilterConfig may change at runtime.
-STRUCTURAL = ("world_frame", "qos_depth", "qos_reliability", "position_variance")
+STRUCTURAL = ("world_frame", "qos_depth", "qos_reliability", "qos_history", "position_variance")
+
+
+def make_qos(history: str, depth: int, reliability: str = "reliable") -> QoSProfile:
+    """QoS of the data topics. ``keep_all`` + ``reliable`` gives back-pressure instead of loss: a
+    publisher waits for a slow subscriber rather than overwriting unread messages."""
+    qos = QoSProfile(depth=depth)
+    qos.history = HistoryPolicy.KEEP_ALL if history == "keep_all" else HistoryPolicy.KEEP_LAST
+    qos.reliability = ReliabilityPolicy.BEST_EFFORT if reliability == "best_effort" else ReliabilityPolicy.RELIABLE
+    return qos
 
 
 class UkfOrientationNode(Node):
@@ -91,6 +100,8 @@ class UkfOrientationNode(Node):
             integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
         self.declare_parameter("qos_reliability", "reliable", ParameterDescriptor(
             description="'reliable' or 'best_effort'", **ro))
+        self.declare_parameter("qos_history", "keep_all", ParameterDescriptor(
+            description="'keep_all' (reliable back-pressure: nothing dropped) or 'keep_last' (qos_depth)", **ro))
         self.declare_parameter("position_variance", 1.0e6, ParameterDescriptor(
             description="variance of the (unknown, zero) position in pose, m^2", **ro,
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e12)]))
@@ -103,9 +114,8 @@ class UkfOrientationNode(Node):
         warm_up()   # compile before subscribing, so that no early message waits for numba
         self.world_frame = self.get_parameter("world_frame").value
         self.position_variance = float(self.get_parameter("position_variance").value)
-        qos = QoSProfile(depth=int(self.get_parameter("qos_depth").value))
-        qos.reliability = (ReliabilityPolicy.BEST_EFFORT if self.get_parameter("qos_reliability").value
-                           == "best_effort" else ReliabilityPolicy.RELIABLE)
+        qos = make_qos(self.get_parameter("qos_history").value, int(self.get_parameter("qos_depth").value),
+                       self.get_parameter("qos_reliability").value)
         self.pub_orientation = self.create_publisher(QuaternionStamped, "orientation", qos)
         self.pub_imu = self.create_publisher(Imu, "imu/data", qos)
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "pose", qos)
@@ -120,10 +130,11 @@ class UkfOrientationNode(Node):
         names = {f.name for f in fields(FilterConfig)}
         changes = {}
         for p in params:
-            if p.name == "qos_reliability" and p.value not in ("reliable", "best_effort"):
-                return SetParametersResult(successful=False,
-                                           reason=f"qos_reliability: expected 'reliable' or 'best_effort', "
-                                                  f"got {p.value!r}")
+            for name, allowed in (("qos_reliability", ("reliable", "best_effort")),
+                                  ("qos_history", ("keep_all", "keep_last"))):
+                if p.name == name and p.value not in allowed:
+                    return SetParametersResult(successful=False,
+                                               reason=f"{name}: expected one of {allowed}, got {p.value!r}")
             if p.name in names:
                 value = p.value
                 changes[p.name] = tuple(value) if isinstance(value, (list, tuple, np.ndarray)) else value

@@ -20,7 +20,7 @@ import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from imu_replay_node.errors import USER_ERRORS, ParameterError
 
@@ -87,7 +87,7 @@ class OrientationRecorder(Node):
                 continue
             msgtype = types[topic][0]
             offered = [i.qos_profile for i in infos]
-            qos = QoSProfile(depth=self.depth)
+            qos = QoSProfile(depth=self.depth, history=HistoryPolicy.KEEP_ALL)
             qos.reliability = (ReliabilityPolicy.RELIABLE if all(o.reliability == ReliabilityPolicy.RELIABLE
                                                                 for o in offered) else ReliabilityPolicy.BEST_EFFORT)
             qos.durability = (DurabilityPolicy.TRANSIENT_LOCAL if all(
