@@ -80,8 +80,28 @@ def machine_info() -> dict[str, str]:
     return info
 
 
+def code_state() -> str:
+    """Commit of the project and the tracked source files with uncommitted changes (others edit
+    the source while benchmarks run: the numbers belong to this state)."""
+    import subprocess
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "ukf_orientation_node", "imu_replay_node",
+                                "config"], cwd=REPO, capture_output=True, text=True, timeout=10).stdout.split("\n")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown (no git)"
+    changed = [line[3:] for line in dirty if line.strip()]
+    return head + (f" + uncommitted changes in {', '.join(changed)}" if changed else " (clean)")
+
+
 def machine_table(info: dict[str, str] | None = None) -> str:
-    info = info or machine_info()
+    info = dict(info or machine_info())
+    info["code under test"] = code_state()
+    try:
+        info["load average (1/5/15 min) at writing"] = " / ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        pass
     return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in info.items())
 
 

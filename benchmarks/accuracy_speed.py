@@ -82,17 +82,20 @@ def run_madgwick(t, gyro, accel, q0, gain):
     return q
 
 
-def run_mahony(t, gyro, accel, q0, gain):
-    from ahrs.filters import Mahony
-    f = Mahony(k_P=float(gain))
-    f.k_I = 0.0          # the constructor rejects k_I = 0 ("must be a non-zero number"); the update allows it
-    f.b = np.zeros(3)
-    dt = np.diff(t)
-    q = np.empty((t.size, 4))
-    q[0] = q0
-    for k in range(1, t.size):
-        q[k] = f.updateIMU(q[k - 1], gyro[k], accel[k], dt=dt[k - 1])
-    return q
+def make_mahony(k_i: float):
+    def run_mahony(t, gyro, accel, q0, gain):
+        from ahrs.filters import Mahony
+        f = Mahony(k_P=float(gain))
+        # the constructor rejects k_I = 0 ("must be a non-zero number"); the update itself allows it
+        f.k_I = float(k_i)
+        f.b = np.zeros(3)
+        dt = np.diff(t)
+        q = np.empty((t.size, 4))
+        q[0] = q0
+        for k in range(1, t.size):
+            q[k] = f.updateIMU(q[k - 1], gyro[k], accel[k], dt=dt[k - 1])
+        return q
+    return run_mahony
 
 
 def make_ekf(frame: str):
@@ -149,14 +152,16 @@ class Baseline:
 
 def baselines() -> list[Baseline]:
     return [
-        Baseline("ahrs Madgwick", "beta", np.logspace(-3, 0.5, 15), run_madgwick),
-        Baseline("ahrs Mahony", "k_P (k_I=0)", np.logspace(-2, 1.5, 15), run_mahony),
+        Baseline("ahrs Madgwick", "beta", np.logspace(-3, 1, 17), run_madgwick),
+        Baseline("ahrs Mahony", "k_P (k_I=0)", np.logspace(-2, 2.5, 19), make_mahony(0.0)),
         Baseline("ahrs EKF", "accel noise std", np.logspace(-1.5, 2.0, 15), make_ekf("NED"),
                  note="frame='NED' (see convention check)"),
-        Baseline("imufusion Ahrs", "gain", np.logspace(-2.5, 1.0, 15), make_fusion(False),
+        Baseline("imufusion Ahrs", "gain", np.logspace(-2.5, 2.0, 19), make_fusion(False),
                  note="rejection off"),
-        Baseline("imufusion Ahrs + rejection", "gain", np.logspace(-2.5, 1.0, 15), make_fusion(True),
-                 note="accel rejection 10 deg, recovery 5 s"),
+        Baseline("imufusion Ahrs + rejection", "gain", np.logspace(-2.5, 2.0, 19), make_fusion(True),
+                 note="accel rejection 10 deg, timeout 5 s"),
+        Baseline("ahrs Mahony + bias (k_I=0.3)", "k_P (k_I=0.3)", np.logspace(-2, 2.5, 19), make_mahony(0.3),
+                 note="extra: gyro-bias integral at the library default k_I"),
     ]
 
 
@@ -196,9 +201,9 @@ def _tilt_error(q_est, q_true):
 
 
 CHECK_GAINS = {"ahrs Madgwick": 0.1, "ahrs Mahony": 1.0, "ahrs EKF": 0.5, "imufusion Ahrs": 0.5,
-               "imufusion Ahrs + rejection": 0.5}
+               "imufusion Ahrs + rejection": 0.5, "ahrs Mahony + bias (k_I=0.3)": 1.0}
 SMALL_GAINS = {"ahrs Madgwick": 1e-6, "ahrs Mahony": 1e-6, "ahrs EKF": 1e3, "imufusion Ahrs": 1e-6,
-               "imufusion Ahrs + rejection": 1e-6}
+               "imufusion Ahrs + rejection": 1e-6, "ahrs Mahony + bias (k_I=0.3)": 1e-6}
 
 
 def convention_check(items: list[Baseline]) -> list[dict]:

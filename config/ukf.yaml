@@ -2,8 +2,9 @@
 # Diagonals: orientation x y z (body frame) then angular velocity x y z; or accel x y z then gyro x y z.
 ukf_orientation_node:
   ros__parameters:
-    # initial covariance P0: rad^2, (rad/s)^2
-    initial_covariance: [0.05, 0.05, 0.05, 0.1, 0.1, 0.1]
+    # initial covariance P0: orientation about the world x, y (tilt) and z (heading) axes, rad^2;
+    # angular velocity (rad/s)^2. The start heading defines the world yaw, hence its tiny variance.
+    initial_covariance: [0.05, 0.05, 1.0e-06, 0.1, 0.1, 0.1]
     # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
     process_noise: [1.0e-05, 1.0e-05, 1.0e-05, 10.0, 10.0, 10.0]
     # measurement noise Q: accelerometer (m/s^2)^2, gyroscope (rad/s)^2
@@ -13,8 +14,11 @@ ukf_orientation_node:
     mean_max_iterations: 20
     accel_norm_gate: .inf
     accel_mahalanobis_gate: .inf
-    frozen_gyro_samples: 0
-    startup_bias_seconds: 0.0
+    frozen_gyro_samples: 10
+    frozen_gyro_tolerance: 0.025
+    frozen_accel_motion: 0.3
+    frozen_gyro_pseudo_std: 0.3
+    startup_bias_seconds: 1.0
     static_gyro_threshold: 0.1
     static_accel_threshold: 0.5
     max_dt: 0.1

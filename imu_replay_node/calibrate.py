@@ -5,21 +5,29 @@ Method, per log and then pooled over the logs given:
 1. **Vicon clean-up.** NaN frames are dropouts. A *glitch* is a jump faster than
    ``MAX_BODY_RATE`` (no hand-held board turns that fast) that comes back within
    ``MAX_GLITCH_SECONDS``; the frames in between, and a margin around every jump, are dropped.
-2. **Vicon angular velocity.** Central difference on the manifold,
-   ``omega_i = log(q_{i-1}^-1 q_{i+1}) / (t_{i+1} - t_{i-1})``, body frame, rad/s.
+2. **Vicon angular velocity.** Central difference on the manifold over +-2 frames,
+   ``omega_i = log(q_{i-2}^-1 q_{i+2}) / (t_{i+2} - t_{i-2})``, body frame, rad/s (Vicon stamps
+   jitter, some frames are microseconds apart).
 3. **Clock offset.** The offset ``c`` (Vicon time = IMU time + c) maximises the summed squared
    correlation between each raw gyro channel and the matching Vicon angular velocity component
    sampled at ``t_imu + c`` (coarse grid, then a parabola through the best three points).
    Correlation is invariant to bias and sensitivity, so no calibration is needed for this.
-4. **Frozen samples.** Gyro readings bit-identical on all three channels for
-   ``FROZEN_MIN_SAMPLES`` or more samples in a row are excluded, as are saturated counts.
+4. **Frozen samples.** Stretches where the gyro is stuck (within one count on every channel
+   while the accelerometer shows motion, :class:`~imu_replay_node.faults.FrozenGyroDetector`)
+   are excluded, as are saturated counts.
 5. **Gyroscope.** Per body axis, a robust (Huber IRLS) straight-line fit
-   ``raw = bias + k * omega_vicon`` gives the bias (counts) and ``sensitivity = k * 3300/1023``
-   mV/(rad/s).
+   ``omega_vicon = (raw - bias) / k`` gives the bias (counts) and ``sensitivity = k * 3300/1023``
+   mV/(rad/s). Vicon's rate is the response, not the regressor: its differentiation noise would
+   otherwise bias the slope on axes with little motion (errors in variables).
 6. **Accelerometer.** At quasi-static samples (Vicon angular speed below
    ``STATIC_RATE`` and angular acceleration small) the specific force is gravity expressed in the
    body frame, ``u = R^T [0, 0, 1]`` in g. Per axis a robust fit ``raw = bias + k * u`` gives the
    bias and ``sensitivity = k * 3300/1023`` mV/g (negative on the flipped x and y axes).
+
+7. **Gyroscope, refined.** Starting from step 5, bias and sensitivity are refined so that the
+   integrated gyro reproduces Vicon's relative rotation over 0.3 s windows (robust nonlinear
+   least squares, :func:`refine_gyro_by_integration`): no differentiated Vicon in the fit, and
+   what the filter needs (integrated rates) is what is matched.
 
 The residual of each fit is reported in SI units; so are the samples used and the clock offsets.
 """
@@ -36,6 +44,7 @@ import numpy as np
 from imu_replay_node.calibration import (ACCEL_COLUMNS, ADC_FULL_SCALE, ADC_REFERENCE_MV, G_PER_UNIT,
                                          GYRO_COLUMNS, ImuCalibration)
 from imu_replay_node.errors import LogFormatError, one_line_errors
+from imu_replay_node.faults import FrozenGyroDetector
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset
 from ukf_orientation_node import quaternion as quat
 
@@ -43,7 +52,9 @@ MAX_BODY_RATE = 20.0          # rad/s: faster Vicon steps are glitches
 MAX_GLITCH_SECONDS = 0.5      # a jump and its return within this span bracket a glitch
 GLITCH_MARGIN_FRAMES = 2
 MAX_VICON_GAP = 0.05          # s: no interpolation across longer gaps
-FROZEN_MIN_SAMPLES = 5
+DIFF_HALF_WIDTH = 2           # frames each side of the central difference (Vicon stamps jitter)
+INTEGRATION_STEPS = 30        # IMU samples per gyro-integration window (about 0.3 s)
+FROZEN_WINDOW = 10           # samples, see imu_replay_node.faults
 STATIC_RATE = 0.6             # rad/s
 STATIC_ANGULAR_ACCEL = 6.0    # rad/s^2
 OFFSET_SEARCH = 0.5           # s, +- range of the clock-offset search
@@ -83,10 +94,13 @@ def vicon_motion(vicon: ViconLog) -> ViconMotion:
     glitch_frames = int(np.count_nonzero(bad & valid))
     valid &= ~bad
     omega = np.full((len(t), 3), np.nan)
+    h = DIFF_HALF_WIDTH
     ok = np.zeros(len(t), bool)
-    ok[1:-1] = valid[:-2] & valid[1:-1] & valid[2:] & ((t[2:] - t[:-2]) <= 2 * MAX_VICON_GAP)
+    ok[h:-h] = (t[2 * h:] - t[:-2 * h]) <= 2 * h * MAX_VICON_GAP
+    for k in range(-h, h + 1):
+        ok[h:-h] &= valid[h + k:len(t) - h + k]
     i = np.flatnonzero(ok)
-    omega[i] = quat.log(quat.multiply(quat.conjugate(q[i - 1]), q[i + 1])) / (t[i + 1] - t[i - 1])[:, None]
+    omega[i] = quat.log(quat.multiply(quat.conjugate(q[i - h]), q[i + h])) / (t[i + h] - t[i - h])[:, None]
     return ViconMotion(t=t, q=q, omega=omega, valid=valid & ok, glitch_frames=glitch_frames)
 
 
@@ -99,15 +113,22 @@ def sample_motion(motion: ViconMotion, t_query: np.ndarray) -> tuple[np.ndarray,
     return q, omega, ok
 
 
-def frozen_mask(counts: np.ndarray, min_samples: int = FROZEN_MIN_SAMPLES) -> np.ndarray:
-    """True where the gyro channels are bit-identical for ``min_samples`` samples in a row (or saturated)."""
+def frozen_mask(counts: np.ndarray, window: int = FROZEN_WINDOW) -> np.ndarray:
+    """True where the gyro is stuck or saturated: :class:`FrozenGyroDetector` on raw counts (stuck
+    within 1 count while the accelerometer moves by 3 counts or more); offline, so the first
+    ``window`` samples of each episode are marked too."""
     g = counts[:, list(GYRO_COLUMNS)]
-    same = np.r_[False, np.all(g[1:] == g[:-1], axis=1)]
-    # run id increments at each change; a run's length is its sample count
-    run_id = np.cumsum(~same)
-    lengths = np.bincount(run_id)[run_id]
+    a = counts[:, list(ACCEL_COLUMNS)]
+    detector = FrozenGyroDetector(window, tolerance=1.0, accel_motion=3.0)
+    mask = np.zeros(len(counts), bool)
+    for k in range(len(counts)):
+        was = detector.frozen
+        if detector.update(g[k], a[k]):
+            mask[k] = True
+            if not was:
+                mask[max(0, k - window + 1):k] = True
     saturated = np.any((g <= 1) | (g >= ADC_FULL_SCALE - 1), axis=1)
-    return (lengths >= min_samples) | saturated
+    return mask | saturated
 
 
 def estimate_clock_offset(imu: ImuLog, motion: ViconMotion) -> float:
@@ -170,6 +191,8 @@ class AlignedLog:
     """One log's IMU samples matched to Vicon at the estimated clock offset."""
 
     name: str
+    t: np.ndarray          # (M,) IMU times of the usable samples, s
+    index: np.ndarray      # (M,) their sample numbers in the log
     counts: np.ndarray     # (M, 6) raw counts of usable samples
     q_vicon: np.ndarray    # (M, 4) Vicon attitude at those samples
     omega_vicon: np.ndarray  # (M, 3) Vicon body rate
@@ -190,7 +213,8 @@ def align_log(imu: ImuLog, vicon: ViconLog, name: str = "") -> AlignedLog:
     speed = np.linalg.norm(omega, axis=1)
     static = (speed < STATIC_RATE) & (ang_acc < STATIC_ANGULAR_ACCEL)
     gyro_ok = ~frozen_mask(imu.counts)
-    return AlignedLog(name=name or imu.path.stem, counts=imu.counts[ok], q_vicon=q[ok], omega_vicon=omega[ok],
+    return AlignedLog(name=name or imu.path.stem, t=imu.t[ok], index=np.flatnonzero(ok), counts=imu.counts[ok],
+                      q_vicon=q[ok], omega_vicon=omega[ok],
                       static=static[ok], gyro_ok=gyro_ok[ok], clock_offset=offset,
                       glitch_frames=motion.glitch_frames, dropout_frames=int(np.count_nonzero(~vicon.valid)))
 
@@ -207,16 +231,20 @@ class AxisFit:
 class CalibrationResult:
     calibration: ImuCalibration
     accel: tuple[AxisFit, AxisFit, AxisFit]
-    gyro: tuple[AxisFit, AxisFit, AxisFit]
+    gyro_rate: tuple[AxisFit, AxisFit, AxisFit]   # step 5, the starting point
+    gyro: tuple[AxisFit, AxisFit, AxisFit]        # step 7, what is shipped
     logs: tuple[AlignedLog, ...]
 
     def report(self) -> str:
         """Per-axis table (value, residual, samples) and per-log clock offsets."""
-        lines = ["sensor  axis  bias [counts]  sensitivity              residual (robust sd)  samples"]
+        lines = ["sensor     axis  bias [counts]  sensitivity              residual (robust sd)  samples",
+                 "(gyro-rate: step 5 rate fit; gyro: step 7 integration fit, residual per 0.3 s window, "
+                 "'samples' = windows)"]
         for sensor, fits, unit, runit in (("accel", self.accel, "mV/g", "m/s^2"),
-                                          ("gyro", self.gyro, "mV/(rad/s)", "rad/s")):
+                                          ("gyro-rate", self.gyro_rate, "mV/(rad/s)", "rad/s"),
+                                          ("gyro", self.gyro, "mV/(rad/s)", "rad/win")):
             for axis, f in zip("xyz", fits):
-                lines.append(f"{sensor:<7} {axis:<5} {f.value_bias:13.2f}  {f.value_sensitivity:9.2f} {unit:<12}"
+                lines.append(f"{sensor:<10} {axis:<5} {f.value_bias:13.2f}  {f.value_sensitivity:9.2f} {unit:<12}"
                              f"  {f.residual:8.4f} {runit:<10}  {f.samples:7d}")
         lines.append("")
         lines.append("log           clock offset (Vicon - IMU)  matched samples  quasi-static  frozen/saturated"
@@ -235,28 +263,77 @@ def fit_calibration(logs: Sequence[AlignedLog]) -> CalibrationResult:
     omega = np.concatenate([log.omega_vicon for log in logs])
     static = np.concatenate([log.static for log in logs])
     gyro_ok = np.concatenate([log.gyro_ok for log in logs])
-    # Each log weighs the same in total, whatever its length.
-    log_id = np.concatenate([np.full(len(log.counts), i) for i, log in enumerate(logs)])
-    def per_log_weights(mask):
-        counts_per_log = np.bincount(log_id[mask], minlength=len(logs)).astype(float)
-        return 1.0 / counts_per_log[log_id[mask]]
     if static.sum() < 50 or gyro_ok.sum() < 200:
         raise LogFormatError(logs[0].name, None, "expected enough matched IMU/Vicon samples to calibrate "
                              f"(got {int(static.sum())} quasi-static, {int(gyro_ok.sum())} gyro samples)")
     gravity_body = quat.rotate(quat.conjugate(q[static]), np.array([0.0, 0.0, 1.0]))
     accel_fits, gyro_fits = [], []
     for axis, col in enumerate(ACCEL_COLUMNS):
-        a, b, s = huber_line(gravity_body[:, axis], counts[static, col], per_log_weights(static))
+        a, b, s = huber_line(gravity_body[:, axis], counts[static, col])
         accel_fits.append(AxisFit(a, b * _MV_PER_COUNT, s * _MV_PER_COUNT * G_PER_UNIT / abs(b * _MV_PER_COUNT),
                                   int(static.sum())))
     for axis, col in enumerate(GYRO_COLUMNS):
-        a, b, s = huber_line(omega[gyro_ok, axis], counts[gyro_ok, col], per_log_weights(gyro_ok))
-        gyro_fits.append(AxisFit(a, b * _MV_PER_COUNT, s / abs(b), int(gyro_ok.sum())))
+        # omega on counts (not counts on omega): the regressor must be the low-noise side, else the
+        # Vicon differentiation noise attenuates the slope on axes with little motion.
+        a, b, s = huber_line(counts[gyro_ok, col], omega[gyro_ok, axis])
+        gyro_fits.append(AxisFit(-a / b, _MV_PER_COUNT / b, s, int(gyro_ok.sum())))
+    bias, sens, resid, windows = refine_gyro_by_integration(
+        logs, np.array([f.value_bias for f in gyro_fits]), np.array([f.value_sensitivity for f in gyro_fits]))
+    integrated = tuple(AxisFit(float(b), float(k), resid, windows) for b, k in zip(bias, sens))
     cal = ImuCalibration(accel_bias=[f.value_bias for f in accel_fits],
                          accel_sensitivity=[f.value_sensitivity for f in accel_fits],
-                         gyro_bias=[f.value_bias for f in gyro_fits],
-                         gyro_sensitivity=[f.value_sensitivity for f in gyro_fits])
-    return CalibrationResult(calibration=cal, accel=tuple(accel_fits), gyro=tuple(gyro_fits), logs=tuple(logs))
+                         gyro_bias=bias, gyro_sensitivity=sens)
+    return CalibrationResult(calibration=cal, accel=tuple(accel_fits), gyro_rate=tuple(gyro_fits), gyro=integrated,
+                             logs=tuple(logs))
+
+
+def _integration_windows(log: AlignedLog, length: int, stride: int) -> np.ndarray:
+    """Start positions (into the log's usable samples) of windows of ``length`` steps that are
+    contiguous in the log and free of frozen or saturated gyro samples."""
+    starts = np.arange(0, len(log.t) - length, stride)
+    contiguous = (log.index[starts + length] - log.index[starts]) == length
+    bad = np.r_[0, np.cumsum(~log.gyro_ok)]
+    clean = (bad[starts + length + 1] - bad[starts]) == 0
+    return starts[contiguous & clean]
+
+
+def refine_gyro_by_integration(logs: Sequence[AlignedLog], bias: np.ndarray, sensitivity: np.ndarray,
+                               length: int = INTEGRATION_STEPS, stride: int = 10
+                               ) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Step 7: bias and sensitivity that make the integrated gyro reproduce Vicon's rotation over
+    short windows (``length`` samples), by robust nonlinear least squares.
+
+    Residual per window: ``log((R_a^T R_b)_vicon^-1 * prod_k exp(omega_k dt_k))``, rad. Unlike
+    the rate fit this needs no differentiation of Vicon, so no noise sits in a regressor.
+    Returns (bias, sensitivity, robust residual rad, windows used).
+    """
+    from scipy.optimize import least_squares
+    segments = []
+    for log in logs:
+        starts = _integration_windows(log, length, stride)
+        if starts.size == 0:
+            continue
+        idx = starts[:, None] + np.arange(length + 1)[None, :]
+        raw = log.counts[idx[:, :-1]][:, :, list(GYRO_COLUMNS)]
+        dt = np.diff(log.t[idx], axis=1)
+        rel = quat.multiply(quat.conjugate(log.q_vicon[starts]), log.q_vicon[starts + length])
+        segments.append((raw, dt, rel))
+    if not segments:
+        return bias, sensitivity, float("nan"), 0
+    raw = np.concatenate([r for r, _, _ in segments])
+    dt = np.concatenate([d for _, d, _ in segments])
+    rel = np.concatenate([q for _, _, q in segments])
+
+    def residual(p: np.ndarray) -> np.ndarray:
+        omega = (raw - p[:3]) * (_MV_PER_COUNT / p[3:])
+        q = np.tile([1.0, 0.0, 0.0, 0.0], (len(raw), 1))
+        for k in range(length):
+            q = quat.multiply(q, quat.exp(omega[:, k] * dt[:, k, None]))
+        return quat.log(quat.multiply(quat.conjugate(rel), q)).ravel()
+
+    sol = least_squares(residual, np.r_[bias, sensitivity], loss="soft_l1", f_scale=0.01, x_scale=np.r_[[1.0] * 3, [10.0] * 3])
+    r = residual(sol.x)
+    return sol.x[:3], sol.x[3:], float(1.4826 * np.median(np.abs(r))), len(raw)
 
 
 def calibrate(data_dir: str | Path, datasets: Sequence[int | str]) -> CalibrationResult:

@@ -16,16 +16,10 @@ from scipy.spatial.transform import Rotation
 
 #: The project root (``/work/main``).
 REPO = Path(__file__).resolve().parents[1]
-#: Real rig logs, datasets 1-3 (``../shared/data/hw2_p2`` relative to the project root).
-REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared/data/hw2_p2"
+#: The real rig logs' dataset numbers (the folder itself is REAL_DATA in each test module).
 REAL_DATASETS = (1, 2, 3)
 #: Demo data shipped with the package (simulated log 0).
 DEMO_DATA = REPO / "data"
-
-
-def real_data_available() -> bool:
-    return all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file()
-               and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file() for n in REAL_DATASETS)
 
 
 # -- quaternion layout conversions (ours: w, x, y, z; scipy: x, y, z, w) ----------------------------------

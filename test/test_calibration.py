@@ -1,11 +1,13 @@
 """Sensor model (ImuCalibration), its parameter files, and the Vicon auto-calibration (calibrate_imu)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import yaml
 
-from helpers import REAL_DATA, REAL_DATASETS, real_data_available
+from helpers import REAL_DATASETS
 from imu_replay_node import simulator as sim
 from imu_replay_node.calibrate import accel_tilt_errors, calibrate, main as calibrate_main
 from imu_replay_node.calibration import (ACCEL_COLUMNS, GYRO_COLUMNS, PARAMETER_NAMES, ImuCalibration,
@@ -16,7 +18,11 @@ from ukf_orientation_node import quaternion as quat
 from ukf_orientation_node.config import default_calibration_file, load_calibration
 from ukf_orientation_node.evaluation import match_vicon
 
-needs_real_data = pytest.mark.skipif(not real_data_available(), reason=f"real logs not found in {REAL_DATA}")
+#: Real rig logs (datasets 1-3), ../shared/data/hw2_p2 relative to the project root; tests skip without them.
+REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared/data/hw2_p2"
+needs_real_data = pytest.mark.skipif(
+    not all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file() and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file()
+            for n in REAL_DATASETS), reason=f"real logs not found in {REAL_DATA}")
 
 TRUE = sim.TRUE_CALIBRATION
 G = 9.81
@@ -91,7 +97,7 @@ def test_bad_parameter_raises_naming_it(name, value, fragment):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="BUG calibration.py _vector3: booleans pass as numbers (np.asarray([True, False, True], "
+                   reason="BUG calibration.py:45 _vector3: booleans pass as numbers (np.asarray([True, False, True], "
                    "float) == [1, 0, 1]), so a YAML typo 'gyro_bias: [true, false, true]' is accepted silently, "
                    "unlike FilterConfig, which rejects bools")
 def test_boolean_parameter_is_rejected():
@@ -252,8 +258,12 @@ def test_clock_offset_is_recovered_per_log(sim_result):
     for log, (_, offset) in zip(sim_result.logs, SIM_OFFSETS.values()):
         assert abs(log.clock_offset - offset) < OFFSET_TOL, (log.name, log.clock_offset, offset)
         assert log.dropout_frames > 0 and log.glitch_frames > 0  # the simulator's quirks were seen
-    report = sim_result.report()
-    assert "+30.9 ms" in report and "-18.0 ms" in report
+    # the report lists every log's offset in ms
+    rows = {ln.split()[1]: float(ln.split()[2]) for ln in sim_result.report().splitlines()
+            if ln.startswith("dataset ")}
+    assert set(rows) == {"1", "2"}
+    for n, (_, offset) in SIM_OFFSETS.items():
+        assert abs(rows[str(n)] - 1000 * offset) < 1000 * OFFSET_TOL
 
 
 def test_calibrated_accelerometer_agrees_with_vicon_tilt(sim_result):

@@ -296,5 +296,19 @@ def test_module_does_not_import_ros():
     names |= {node.module.split(".")[0] for node in ast.walk(tree)
               if isinstance(node, ast.ImportFrom) and node.module}
     assert names and not names & {"rclpy", "rosidl_runtime_py", "std_msgs", "sensor_msgs"}
-    assert names <= {"__future__", "argparse", "csv", "sys", "time", "dataclasses", "pathlib",
-                     "typing", "numpy", "scipy", "matplotlib"}
+    assert names <= {"__future__", "argparse", "contextlib", "csv", "ctypes", "sys", "time",
+                     "dataclasses", "pathlib", "typing", "numpy", "scipy", "matplotlib"}
+
+
+def test_blas_thread_limit_is_restored():
+    import ctypes
+    paths = [line.split()[-1] for line in open("/proc/self/maps") if "openblas64" in line]
+    getter = getattr(ctypes.CDLL(paths[0]), "scipy_openblas_get_num_threads64_", None) \
+        if paths else None
+    if getter is None:
+        pytest.skip("numpy is not linked against scipy-openblas64")
+    getter.restype = ctypes.c_int
+    before = getter()
+    with ep._single_threaded_blas():
+        assert getter() == 1
+    assert getter() == before

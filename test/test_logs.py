@@ -3,19 +3,24 @@ field and what was expected; and the one-line error contract of the command-line
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import io
 
-from helpers import (DEMO_DATA, REAL_DATA, REAL_DATASETS, assert_one_line_error, good_imu_fields,
-                     good_vicon_fields, real_data_available, run_module, write_imu_mat)
+from helpers import (DEMO_DATA, REAL_DATASETS, assert_one_line_error, good_imu_fields, good_vicon_fields,
+                     run_module, write_imu_mat)
 from imu_replay_node import calibrate as calibrate_cli
 from imu_replay_node.errors import LogFormatError
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset, load_imu_log, load_vicon_log
 from ukf_orientation_node import batch as batch_cli
 
-needs_real_data = pytest.mark.skipif(not real_data_available(), reason=f"real logs not found in {REAL_DATA}")
+#: Real rig logs (datasets 1-3), ../shared/data/hw2_p2 relative to the project root; tests skip without them.
+REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared/data/hw2_p2"
+needs_real_data = pytest.mark.skipif(
+    not all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file() and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file()
+            for n in REAL_DATASETS), reason=f"real logs not found in {REAL_DATA}")
 
 
 def _load(kind: str):
@@ -338,10 +343,11 @@ def test_ukf_batch_bad_calibration_file_is_one_line(tmp_path, capsys):
     assert_one_line_error(capsys.readouterr().err, str(bad), "parameter 'accel_bias'", "expected 3 numbers")
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason="BUG calibrate.py:98 sample_motion: np.interp on an empty array raises "
-                   "ValueError('array of sample points is empty') when no Vicon frame has two valid neighbours "
-                   "(e.g. every other frame NaN, or a 2-frame Vicon log); not a LogFormatError, so "
-                   "calibrate_imu prints a traceback and exits 1")
+@pytest.mark.xfail(strict=True, raises=ValueError,
+                   reason="BUG calibrate.py sample_motion (np.interp, line 98 at HEAD 4668dc3) raises "
+                   "ValueError('array of sample points is empty') when no Vicon frame has a usable angular rate "
+                   "(e.g. every other frame NaN, or a 2-frame log), a valid file by load_vicon_log's contract; "
+                   "not a LogFormatError, so calibrate_imu prints a traceback and exits 1")
 def test_calibrate_cli_vicon_without_usable_frames_is_one_line(tmp_path, capsys):
     d = _good_data_dir(tmp_path)
     vic_p = d / "vicon" / "viconRot1.mat"
@@ -356,7 +362,8 @@ def test_calibrate_cli_vicon_without_usable_frames_is_one_line(tmp_path, capsys)
     assert_one_line_error(capsys.readouterr().err, str(vic_p))
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason="BUG evaluation.py:74 accuracy() raises ValueError (not LogFormatError) "
+@pytest.mark.xfail(strict=True, raises=ValueError,
+                   reason="BUG evaluation.py:74 (HEAD 4668dc3) accuracy() raises ValueError (not LogFormatError) "
                    "when the Vicon log does not overlap the IMU log in time; ukf_batch (batch.py main -> "
                    "evaluate) then prints a traceback and exits 1 instead of one line / status 2")
 def test_ukf_batch_cli_vicon_not_overlapping_is_one_line(tmp_path, capsys):

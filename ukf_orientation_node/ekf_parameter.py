@@ -58,7 +58,9 @@ Pure numpy/scipy; no ROS imports.  Run ``python -m ukf_orientation_node.ekf_para
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import ctypes
 import sys
 import time
 from dataclasses import dataclass, field
@@ -124,7 +126,7 @@ class Simulation:
 
 
 def simulate(a: float = -1.0, steps: int = 100, seed: int = 0, model: Model = MODEL) -> Simulation:
-    """Simulate x_0..x_N and y_1..y_N with ``default_rng(seed)`` (draw order in module docstring)."""
+    """Simulate x_0..x_N and y_1..y_N with ``default_rng(seed)`` (draw order: module docstring)."""
     if steps < 1:
         raise ValueError("steps must be >= 1")
     rng = np.random.default_rng(seed)
@@ -187,8 +189,9 @@ class EKFResult:
         return np.sqrt(self.P[..., 1, 1])
 
 
-def run_ekf(y: np.ndarray, settings: EKFSettings = EKFSettings(), model: Model = MODEL) -> EKFResult:
-    """EKF over z = (x, a) for observations ``y`` of shape (..., N) (leading axes = independent runs)."""
+def run_ekf(y: np.ndarray, settings: EKFSettings = EKFSettings(),
+            model: Model = MODEL) -> EKFResult:
+    """EKF over z = (x, a) for ``y`` of shape (..., N); leading axes are independent runs."""
     y = np.asarray(y, dtype=float)
     batch, n = y.shape[:-1], y.shape[-1]
     z = np.broadcast_to(np.array([model.x0_mean, settings.a0]), batch + (2,)).copy()
@@ -216,6 +219,38 @@ def run_ekf(y: np.ndarray, settings: EKFSettings = EKFSettings(), model: Model =
 
 
 # --------------------------------------------------------------------------- exact posterior
+
+@contextlib.contextmanager
+def _single_threaded_blas():
+    """Run the loaded OpenBLAS libraries single-threaded inside the block (else a no-op).
+
+    The grid filter does ~10^4 small products (~170 x 170 times 170 x 100): threading them
+    gains little on an idle machine and was ~8x slower on a busy one (measured, 2 cores).
+    """
+    controls = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({line.split()[-1] for line in fh if "openblas" in line and "/" in line})
+        for path in paths:
+            lib = ctypes.CDLL(path)
+            for name in ("scipy_openblas_{}_num_threads64_", "openblas_{}_num_threads64_",
+                         "scipy_openblas_{}_num_threads", "openblas_{}_num_threads"):
+                setter = getattr(lib, name.format("set"), None)
+                getter = getattr(lib, name.format("get"), None)
+                if setter is not None and getter is not None:
+                    getter.restype = ctypes.c_int
+                    controls.append((setter, int(getter())))
+                    break
+    except OSError:
+        pass
+    for setter, _ in controls:
+        setter(ctypes.c_int(1))
+    try:
+        yield
+    finally:
+        for setter, old in controls:
+            setter(ctypes.c_int(old))
+
 
 def _log_normal_pdf(x: np.ndarray, mean: np.ndarray | float, var: float) -> np.ndarray:
     return -0.5 * (x - mean) ** 2 / var - 0.5 * np.log(2.0 * np.pi * var)
@@ -264,16 +299,26 @@ def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.25
     p0 = p0 / p0.sum()
     out = np.empty((len(a_values), n, yb.shape[0]))
     c_norm = dx / np.sqrt(2.0 * np.pi * model.q)
+    with _single_threaded_blas():
+        _grid_filter(x, a_values, folded, p0, lik, shift, model.q, c_norm, out)
+    return out.transpose(2, 1, 0).reshape(batch + (n, len(a_values)))
+
+
+def _grid_filter(x: np.ndarray, a_values: np.ndarray, folded: bool, p0: np.ndarray,
+                 lik: np.ndarray, shift: np.ndarray, q: float, c_norm: float,
+                 out: np.ndarray) -> None:
+    """Inner loop of :func:`grid_log_likelihood`: fills out[ia, k, run] = log p(y_1:k | a)."""
+    n, runs = lik.shape[0], lik.shape[2]
     for ia, a in enumerate(a_values):
         d = x[:, None] - (abs(a) if folded else a) * x[None, :]
-        T = np.exp(-0.5 * d * d / model.q)
+        T = np.exp(-0.5 * d * d / q)                                 # T_ij = phi(x_i - a x_j)
         if folded:
-            s = x[:, None] + abs(a) * x[None, :]
-            T += np.exp(-0.5 * s * s / model.q)
+            d = x[:, None] + abs(a) * x[None, :]
+            T += np.exp(-0.5 * d * d / q)                            # ... + phi(u_i + |a| u_j)
         T *= c_norm
-        p = np.repeat(p0[:, None], yb.shape[0], axis=1)              # (len(x), M)
+        p = np.repeat(p0[:, None], runs, axis=1)                     # (len(x), runs)
         w = np.empty_like(p)
-        total = np.zeros(yb.shape[0])
+        total = np.zeros(runs)
         with np.errstate(divide="ignore"):
             for k in range(n):
                 np.matmul(T, p, out=w)                               # predict
@@ -282,7 +327,6 @@ def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.25
                 total += np.log(c) + shift[k]
                 np.divide(w, np.maximum(c, 1e-300), out=p)           # c = 0: all mass lost
                 out[ia, k] = total
-    return out.transpose(2, 1, 0).reshape(batch + (n, len(a_values)))
 
 
 @dataclass(frozen=True)
@@ -323,15 +367,28 @@ def _trapezoid_weights(a: np.ndarray) -> np.ndarray:
     return w
 
 
+def _abs_posterior_moments(b: np.ndarray, ll_last: np.ndarray, settings: EKFSettings
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of |a| given y_1:N on a uniform grid ``b`` >= 0 (prior folded onto |a|)."""
+    prior = np.logaddexp(_log_normal_pdf(b, settings.a0, settings.var_a0),
+                         _log_normal_pdf(-b, settings.a0, settings.var_a0))
+    lp = (prior + ll_last).reshape(-1, b.size)
+    w = np.exp(lp - lp.max(axis=-1, keepdims=True)) * _trapezoid_weights(b)
+    w /= w.sum(axis=-1, keepdims=True)
+    m = w @ b
+    return m, np.sqrt(np.maximum(w @ b ** 2 - m ** 2, 0.0))
+
+
 def _abs_a_grid(y: np.ndarray, settings: EKFSettings, model: Model, da_coarse: float, dt: float,
                 h_max: float, dx: float, a_max: float | None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """|a| grid for :func:`exact_posterior`, its quadrature weights, and log p(y_1:k | |a|) on
     it, shape (..., N, n).
 
-    A coarse pass (spacing ``da_coarse``) locates the final posterior of |a|: centre c (median
-    over runs of E[|a| | y_1:N]) and width w (smallest std, clipped to [0.005, 0.2]).  The final
-    grid is a_j = tau^-1(j) for the smooth odd map
+    Locate the final posterior of |a|: a coarse pass (spacing ``da_coarse`` on [0, a_max]), then
+    zoom passes (17 points on [min(m - 4 s), max(m + 4 s)] +- the previous spacing) until the
+    spacing resolves the std.  This gives a centre c (median over runs of E[|a| | y_1:N]) and a
+    width w (smallest std).  The final grid is a_j = tau^-1(j) for the smooth odd map
     tau(a) = a / h_max + (asinh((a - c) / w) + asinh((a + c) / w)) / dt,
     i.e. spacing ~ dt w at a = +-c, ~ dt |a -+ c| nearby and at most h_max.  The weights are
     the trapezoidal rule in the uniform variable tau (w_j = 1 / tau'(a_j)), which stays
@@ -341,17 +398,23 @@ def _abs_a_grid(y: np.ndarray, settings: EKFSettings, model: Model, da_coarse: f
     """
     if a_max is None:
         a_max = abs(settings.a0) + 5.0 * np.sqrt(settings.var_a0)
-    coarse = np.linspace(0.0, a_max, int(np.ceil(a_max / da_coarse)) + 1)
-    ll_c = grid_log_likelihood(y, coarse, dx=dx, folded=True, model=model)[..., -1, :]
-    full = np.concatenate([-coarse[:0:-1], coarse])
-    lp = _log_normal_pdf(full, settings.a0, settings.var_a0) + np.concatenate(
-        [ll_c[..., :0:-1], ll_c], axis=-1).reshape(-1, full.size)
-    w = np.exp(lp - lp.max(axis=-1, keepdims=True)) * _trapezoid_weights(full)
-    w /= w.sum(axis=-1, keepdims=True)
-    m = w @ np.abs(full)
-    s = np.sqrt(np.maximum(w @ full ** 2 - m ** 2, 0.0))
+    b = np.linspace(0.0, a_max, int(np.ceil(a_max / da_coarse)) + 1)
+    m, s = _abs_posterior_moments(
+        b, grid_log_likelihood(y, b, dx=dx, folded=True, model=model)[..., -1, :], settings)
+    h = b[1] - b[0]
+    for _ in range(10):
+        if np.min(s) >= h:
+            break
+        lo = max(float(np.min(m - 4.0 * s)) - h, 0.0)
+        hi = min(float(np.max(m + 4.0 * s)) + h, a_max)
+        if (hi - lo) / 16.0 > 0.8 * h:  # the runs' modes are spread out: cannot zoom further
+            break
+        b = np.linspace(lo, hi, 17)
+        m, s = _abs_posterior_moments(
+            b, grid_log_likelihood(y, b, dx=dx, folded=True, model=model)[..., -1, :], settings)
+        h = b[1] - b[0]
     c = float(np.median(m))
-    width = float(np.clip(np.min(s), 0.005, 0.2))
+    width = float(np.clip(np.min(s), 1e-4, 0.2))
 
     def tau(v: np.ndarray) -> np.ndarray:  # smooth, odd, increasing: grid index as a function of a
         return v / h_max + (np.arcsinh((v - c) / width) + np.arcsinh((v + c) / width)) / dt
@@ -360,10 +423,12 @@ def _abs_a_grid(y: np.ndarray, settings: EKFSettings, model: Model, da_coarse: f
         return 1.0 / h_max + (1.0 / np.hypot(width, v - c) + 1.0 / np.hypot(width, v + c)) / dt
 
     target = np.linspace(0.0, tau(a_max), int(np.ceil(tau(a_max))) + 1)
-    dense = np.linspace(0.0, a_max, 20_001)
-    grid = np.interp(target, tau(dense), dense)
-    for _ in range(4):  # Newton polish: the grid must be the exact image of a uniform one
-        grid = np.clip(grid - (tau(grid) - target) / dtau(grid), 0.0, a_max)
+    lo, hi = np.zeros_like(target), np.full_like(target, a_max)
+    for _ in range(60):  # bisection: the grid must be the exact image of a uniform one
+        mid = 0.5 * (lo + hi)
+        below = tau(mid) < target
+        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+    grid = 0.5 * (lo + hi)
     grid[0], grid[-1] = 0.0, a_max
     weights = (target[1] - target[0]) / dtau(grid)  # da = (da/dtau) dtau, exact for the map
     weights[-1] *= 0.5
@@ -398,7 +463,7 @@ DEFAULT_CHECKPOINTS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
 
 @dataclass(frozen=True)
 class MonteCarloResult:
-    """Per-run EKF and exact-posterior summaries, arrays of shape (runs, N); run i uses seed0 + i."""
+    """Per-run EKF and exact-posterior summaries, shape (runs, N); run i uses seed seed0 + i."""
 
     a_true: float
     seed0: int
@@ -417,7 +482,7 @@ class MonteCarloResult:
         ``*_err`` are medians over runs of |estimate - a|, ``*_abs_err`` of |estimate - |a||,
         ``*_cover`` the fraction of runs with |estimate - a| < 2 std (``*_abs_cover``: for |a|,
         using |mu_k| for the EKF and E[|a| | y] +- 2 std(|a|) for the exact posterior);
-        ``ekf_sign_ok`` / ``ekf_stuck`` are the fractions with sign(mu_k) = sign(a) and with
+        ``ekf_sign_ok`` / ``ekf_near_0`` are the fractions with sign(mu_k) = sign(a) and with
         |mu_k| < |a| / 2; ``exact_p_neg`` is the median of P(a < 0 | y_1:k).
         """
         n = self.mu.shape[1]
@@ -434,7 +499,7 @@ class MonteCarloResult:
                 "ekf_sigma": float(np.median(sg)),
                 "ekf_cover": float(np.mean(np.abs(mu - a) < 2.0 * sg)),
                 "ekf_sign_ok": float(np.mean(np.sign(mu) == np.sign(a))),
-                "ekf_stuck": float(np.mean(np.abs(mu) < 0.5 * abs_a)),
+                "ekf_near_0": float(np.mean(np.abs(mu) < 0.5 * abs_a)),
                 "ekf_abs_err": float(np.median(np.abs(np.abs(mu) - abs_a))),
                 "ekf_abs_cover": float(np.mean(np.abs(np.abs(mu) - abs_a) < 2.0 * sg)),
             }
@@ -459,8 +524,8 @@ def monte_carlo(runs: int, steps: int = 100, settings: EKFSettings = EKFSettings
                 exact: bool = True, batch: int = 100, dx: float = 0.4) -> MonteCarloResult:
     """Simulate ``runs`` data sets (seeds seed0, seed0 + 1, ...) and run the EKF on all at once
     (vectorised over runs); with ``exact`` also the exact posterior, ``batch`` runs sharing one
-    grid.  The x-grid step ``dx = 0.4`` (vs 0.25 for single runs) changes posterior moments by
-    < 1e-6 and makes the grid filter ~2.5x cheaper."""
+    grid.  The x-grid step ``dx = 0.4`` (vs 0.25 for single runs) changed the posterior moments of
+    200 runs by <= 3e-6 and makes the grid filter ~2.5x cheaper."""
     if runs < 1 or steps < 1:
         raise ValueError("runs and steps must be >= 1")
     y = np.stack([simulate(a_true, steps, seed0 + i, model).y for i in range(runs)])

@@ -25,8 +25,8 @@ in m/s^2, gyroscope in rad/s, both body frame)::
 
 Beyond the Appendix, and each switchable by :class:`FilterConfig`: the accelerometer update is
 gated against dynamic acceleration (``| |a| - gravity |`` and the innovation's Mahalanobis
-distance); a frozen gyroscope (identical readings for several samples while moving) is treated as
-missing; a gyro bias is estimated from the initial static stretch.
+distance); a frozen gyroscope (stuck within one count for several samples while the board moves)
+is treated as missing; a gyro bias is estimated from the initial static stretch.
 
 The hot path is compiled with numba (``NUMBA_DISABLE_JIT=1`` runs the very same code as plain
 numpy, for debugging): the ROS node and the batch mode both call :meth:`QuaternionUKF.step`, so
@@ -41,6 +41,7 @@ from typing import Iterable
 import numpy as np
 
 from imu_replay_node.errors import ParameterError
+from imu_replay_node.faults import FrozenGyroDetector
 from ukf_orientation_node._jit import njit
 
 N_STATE = 6
@@ -62,7 +63,8 @@ class FilterConfig:
     or (accel x, y, z, gyro x, y, z), body frame.
 
     Attributes:
-        initial_covariance: diagonal of P_0: rad^2 (orientation) and (rad/s)^2 (omega).
+        initial_covariance: diagonal of P_0: rad^2 (orientation about the world x, y, z axes at the
+            start, see :func:`initial_covariance`) and (rad/s)^2 (omega, body).
         process_noise: diagonal of the continuous-time process noise R: rad^2/s and (rad/s)^2/s;
             multiplied by each step's dt.
         measurement_noise: diagonal of Q: (m/s^2)^2 (accelerometer) and (rad/s)^2 (gyroscope).
@@ -73,8 +75,15 @@ class FilterConfig:
             (``inf`` disables).
         accel_mahalanobis_gate: skip it when the accelerometer innovation's squared Mahalanobis
             distance exceeds this (chi-square, 3 dof; ``inf`` disables).
-        frozen_gyro_samples: this many consecutive bit-identical gyro readings mark the gyro as
-            frozen and it is then treated as missing (0 disables).
+        frozen_gyro_samples: window of the frozen-gyro detector, samples (0 disables): the gyro is
+            frozen when over this many samples every channel stays within ``frozen_gyro_tolerance``
+            (peak to peak) while the accelerometer moves by at least ``frozen_accel_motion``; it is
+            then treated as missing until a reading leaves the frozen value by the tolerance.
+        frozen_gyro_tolerance: peak-to-peak gyro spread that counts as stuck, rad/s (about 1 ADC count).
+        frozen_accel_motion: peak-to-peak accelerometer change that shows the board moves, m/s^2.
+        frozen_gyro_pseudo_std: while the gyro is frozen it is replaced by a zero-rate pseudo
+            measurement with this standard deviation, rad/s (a hand-held board's mean rate over a
+            few seconds is near zero); ``inf`` drops the gyro update instead.
         startup_bias_seconds: length of the initial stretch over which, while the board is static,
             the gyro bias is averaged and the start attitude refined (0 disables), s.
         static_gyro_threshold: a sample is static when |gyro| is below this, rad/s ...
@@ -91,6 +100,9 @@ class FilterConfig:
     accel_norm_gate: float = math.inf
     accel_mahalanobis_gate: float = math.inf
     frozen_gyro_samples: int = 0
+    frozen_gyro_tolerance: float = 0.025
+    frozen_accel_motion: float = 0.3
+    frozen_gyro_pseudo_std: float = math.inf
     startup_bias_seconds: float = 0.0
     static_gyro_threshold: float = 0.1
     static_accel_threshold: float = 0.5
@@ -116,6 +128,9 @@ class FilterConfig:
             "static_gyro_threshold": (self.static_gyro_threshold, 0.0, math.inf, False),
             "static_accel_threshold": (self.static_accel_threshold, 0.0, math.inf, False),
             "max_dt": (self.max_dt, 0.0, 10.0, False),
+            "frozen_gyro_tolerance": (self.frozen_gyro_tolerance, -1e-300, 10.0, False),
+            "frozen_accel_motion": (self.frozen_accel_motion, -1e-300, 100.0, False),
+            "frozen_gyro_pseudo_std": (self.frozen_gyro_pseudo_std, 0.0, math.inf, True),
         }
         for name, (value, low, high, inf_ok) in checks.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) \
@@ -301,12 +316,17 @@ def _quaternion_mean(quats, q_init, tol, max_iter):
 
 @njit(cache=True)
 def _predict(q, omega, cov, process_diag, dt, tol, max_iter):
-    """Time update: returns (q-, omega-, P-, gradient-descent iterations)."""
+    """Time update: returns (q-, omega-, P-, C, gradient-descent iterations).
+
+    ``C = Cov(x_k, x_k+1)`` (6x6, body-frame errors at the two means) is what the RTS smoother
+    needs. The sigma points sample ``x_k + w`` (noise added before them), so their cross-covariance
+    ``C_s`` is mapped back with the Gaussian regression ``C = P S^-1 C_s``.
+    """
     s = cov.copy()
     for i in range(N_STATE):
         s[i, i] += process_diag[i] * dt
     s, low = _make_pd(s)
-    xq, xw, _ = _sigma_points(q, omega, low)
+    xq, xw, sig_dev = _sigma_points(q, omega, low)
     yq = _qmul(xq, _qexp(xw * dt))
     q_init = _qmul(q.reshape(1, 4), _qexp(omega.reshape(1, 3) * dt))[0]
     q_pred, errors, iters = _quaternion_mean(yq, q_init, tol, max_iter)
@@ -317,7 +337,8 @@ def _predict(q, omega, cov, process_diag, dt, tol, max_iter):
     dev[:, :3] = errors
     dev[:, 3:] = xw - omega_pred.reshape(1, 3)
     cov_pred = dev.T @ dev / N_SIGMA
-    return q_pred, omega_pred, 0.5 * (cov_pred + cov_pred.T), iters
+    cross = cov @ _chol_solve(low, sig_dev.T @ dev / N_SIGMA)
+    return q_pred, omega_pred, 0.5 * (cov_pred + cov_pred.T), cross, iters
 
 
 @njit(cache=True)
@@ -379,6 +400,20 @@ def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanob
 # ---------------------------------------------------------------------------------------------
 # Per-sample filter object (what the node calls) and whole-log runner (what the batch calls)
 # ---------------------------------------------------------------------------------------------
+def initial_covariance(q: np.ndarray, diagonal: Iterable[float]) -> np.ndarray:
+    """P_0 (6x6, body-frame errors) from ``initial_covariance``: its orientation part is given
+    about the **world** axes (x, y: tilt, z: heading) and rotated into the body frame at ``q``.
+
+    The start heading defines the world frame's yaw, so a tiny z variance pins that gauge (the
+    smoother then cannot shift the whole log's yaw)."""
+    from ukf_orientation_node.quaternion import to_matrix
+    d = np.asarray(tuple(diagonal), dtype=float)
+    r = to_matrix(q)
+    cov = np.diag(d)
+    cov[:3, :3] = r.T @ np.diag(d[:3]) @ r
+    return cov
+
+
 def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
     """Body-to-world quaternion (w, x, y, z) whose gravity matches the specific force ``accel``
     (body frame, m/s^2; +z up when level): roll and pitch from gravity, the given yaw (rad)."""
@@ -425,12 +460,14 @@ class QuaternionUKF:
         self.t: float | None = None
         self.gyro_bias = np.zeros(3)
         self.status = FilterStatus()
-        self._prev_gyro = np.full(3, np.nan)
-        self._identical_run = 0
+        self.frozen_detector = FrozenGyroDetector(self.config.frozen_gyro_samples, self.config.frozen_gyro_tolerance,
+                                                  self.config.frozen_accel_motion)
         self._t0 = math.nan
         self._static_sum_gyro = np.zeros(3)
         self._static_sum_accel = np.zeros(3)
         self._static_n = 0
+        self.last_cross = np.zeros((6, 6))
+        self.last_prediction = (self.q, self.omega, self.covariance)
 
     @property
     def initialized(self) -> bool:
@@ -438,13 +475,20 @@ class QuaternionUKF:
 
     def set_config(self, config: FilterConfig) -> None:
         """Use new tuning from the next sample on (the state is kept)."""
+        d = self.frozen_detector
+        if (config.frozen_gyro_samples, config.frozen_gyro_tolerance, config.frozen_accel_motion) != \
+                (d.window, d.tolerance, d.accel_motion):
+            episodes = d.episodes
+            self.frozen_detector = FrozenGyroDetector(config.frozen_gyro_samples, config.frozen_gyro_tolerance,
+                                                      config.frozen_accel_motion)
+            self.frozen_detector.episodes = episodes
         self.config = config
 
     def _initialize(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
         cfg = self.config
         self.q = attitude_from_accel(accel)
         self.omega = np.zeros(3)
-        self.covariance = np.diag(np.asarray(cfg.initial_covariance, dtype=float))
+        self.covariance = initial_covariance(self.q, cfg.initial_covariance)
         self.t = t
         self._t0 = t
         self.status.startup_done = cfg.startup_bias_seconds <= 0.0
@@ -490,31 +534,34 @@ class QuaternionUKF:
             st.clamped_steps += 1
         self.t = float(t)
 
-        # Frozen gyroscope: bit-identical readings for several samples.
-        if np.array_equal(gyro, self._prev_gyro):
-            self._identical_run += 1
-        else:
-            self._identical_run = 0
-        self._prev_gyro = gyro.copy()
-        frozen = cfg.frozen_gyro_samples > 0 and self._identical_run >= cfg.frozen_gyro_samples - 1
+        frozen = self.frozen_detector.update(gyro, accel)
         if frozen:
             st.gyro_frozen_samples += 1
-            if self._identical_run == cfg.frozen_gyro_samples - 1:
-                st.frozen_episodes += 1
+        st.frozen_episodes = self.frozen_detector.episodes
 
         if not st.startup_done:
             self._startup(float(t), gyro, accel)
         gyro_corrected = gyro - self.gyro_bias
         use_accel = abs(float(np.linalg.norm(accel)) - cfg.gravity) <= cfg.accel_norm_gate
         z = np.concatenate((accel, gyro_corrected))
+        meas_diag = np.asarray(cfg.measurement_noise)
+        use_gyro = not frozen
+        if frozen and math.isfinite(cfg.frozen_gyro_pseudo_std):
+            z[3:] = 0.0
+            meas_diag = meas_diag.copy()
+            meas_diag[3:] = cfg.frozen_gyro_pseudo_std ** 2
+            use_gyro = True
 
         if dt > 0.0:
-            self.q, self.omega, self.covariance, st.mean_iterations = _predict(
+            self.q, self.omega, self.covariance, self.last_cross, st.mean_iterations = _predict(
                 self.q, self.omega, self.covariance, np.asarray(cfg.process_noise), dt,
                 cfg.mean_tolerance, cfg.mean_max_iterations)
+        else:  # first sample: the identity transition
+            self.last_cross = self.covariance.copy()
+        self.last_prediction = (self.q, self.omega, self.covariance)
         self.q, self.omega, self.covariance, st.accel_used, st.accel_mahalanobis2 = _update(
-            self.q, self.omega, self.covariance, z, np.asarray(cfg.measurement_noise),
-            use_accel, not frozen, cfg.gravity, cfg.accel_mahalanobis_gate)
+            self.q, self.omega, self.covariance, z, meas_diag,
+            use_accel, use_gyro, cfg.gravity, cfg.accel_mahalanobis_gate)
         st.gyro_used = not frozen
         if not st.accel_used:
             st.accel_rejected += 1
@@ -556,9 +603,13 @@ class FilterOutput:
 
 
 def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-               config: FilterConfig | None = None) -> FilterOutput:
+               config: FilterConfig | None = None, smooth: bool = False) -> FilterOutput:
     """Run :class:`QuaternionUKF` over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s,
-    ``accel`` (T, 3) m/s^2, body frame; the same per-sample code the ROS node runs."""
+    ``accel`` (T, 3) m/s^2, body frame; the same per-sample code the ROS node runs.
+
+    With ``smooth=True`` the result is the unscented Rauch-Tung-Striebel smoother's
+    (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only).
+    """
     t = np.asarray(t, dtype=float)
     gyro = np.ascontiguousarray(gyro, dtype=float)
     accel = np.ascontiguousarray(accel, dtype=float)
@@ -571,6 +622,8 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     cov = np.empty((n, 6, 6))
     accel_used = np.empty(n, dtype=bool)
     gyro_used = np.empty(n, dtype=bool)
+    if smooth:
+        q_pred, omega_pred, cov_pred, cross = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty((n, 6, 6))
     for k in range(n):
         st = ukf.step(t[k], gyro[k], accel[k])
         q[k] = ukf.q
@@ -578,14 +631,55 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
         cov[k] = ukf.covariance
         accel_used[k] = st.accel_used
         gyro_used[k] = st.gyro_used
+        if smooth:
+            q_pred[k], omega_pred[k], cov_pred[k] = ukf.last_prediction
+            cross[k] = ukf.last_cross
+    if smooth and n > 1:
+        q, omega, cov = rts_smooth(q, omega, cov, q_pred, omega_pred, cov_pred, cross)
     return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used,
                         gyro_used=gyro_used, status=ukf.status)
+
+
+@njit(cache=True)
+def rts_smooth(q_f, omega_f, cov_f, q_p, omega_p, cov_p, cross):
+    """Unscented RTS smoother on the manifold (backward pass over a filtered run).
+
+    Inputs per sample ``k`` (T of each): the filtered estimate ``(q_f, omega_f, cov_f)[k]``, the
+    prediction into ``k`` ``(q_p, omega_p, cov_p)[k]`` and ``cross[k] = Cov(x_k-1, x_k)``. For
+    ``k = T-2 .. 0``::
+
+        G_k   = C_k+1 P-_k+1^-1
+        d     = ( log(q-_k+1^-1 q^s_k+1),  omega^s_k+1 - omega-_k+1 )
+        q^s_k = q_k * exp((G_k d)[:3]),  omega^s_k = omega_k + (G_k d)[3:]
+        P^s_k = P_k + G_k (P^s_k+1 - P-_k+1) G_k^T
+
+    Returns the smoothed ``(q, omega, covariance)``.
+    """
+    n = q_f.shape[0]
+    q_s = q_f.copy()
+    omega_s = omega_f.copy()
+    cov_s = cov_f.copy()
+    for k in range(n - 2, -1, -1):
+        pp, low = _make_pd(cov_p[k + 1])
+        gain = _chol_solve(low, np.ascontiguousarray(cross[k + 1].T)).T
+        d = np.empty(6)
+        d[:3] = _qlog(_qmul(_qconj(q_p[k + 1].copy().reshape(1, 4)), q_s[k + 1].copy().reshape(1, 4)))[0]
+        d[3:] = omega_s[k + 1] - omega_p[k + 1]
+        dx = gain @ d
+        qk = _qmul(q_f[k].copy().reshape(1, 4), _qexp(dx[:3].copy().reshape(1, 3)))[0]
+        q_s[k] = qk / np.sqrt(np.sum(qk ** 2))
+        omega_s[k] = omega_f[k] + dx[3:]
+        c = cov_f[k] + gain @ (cov_s[k + 1] - pp) @ gain.T
+        c, _ = _make_pd(c)
+        cov_s[k] = c
+    return q_s, omega_s, cov_s
 
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel variant before real data arrives, so that
     a node's first messages do not wait for the compiler."""
-    ukf = QuaternionUKF(FilterConfig(frozen_gyro_samples=2, accel_norm_gate=1.0, accel_mahalanobis_gate=5.0))
+    ukf = QuaternionUKF(FilterConfig(frozen_gyro_samples=2, frozen_accel_motion=1.0, accel_norm_gate=1.0,
+                                     accel_mahalanobis_gate=5.0))
     level = np.array([0.0, 0.0, 9.81])
     for k, accel in enumerate((level, level, level * 2.0, level)):
         ukf.step(0.01 * k, np.zeros(3), accel)
