@@ -170,6 +170,37 @@ def run_ours(t, gyro, accel, q0, config):
     return out.q
 
 
+def run_gyro_only(t, gyro, accel, q0, _gain=None):
+    """Reference: integrate the gyro from q0 (body rates, right-multiplied); no accelerometer."""
+    q = np.empty((t.size, 4))
+    q[0] = q0
+    rot = quat.exp(gyro[1:] * np.diff(t)[:, None])
+    for k in range(1, t.size):
+        q[k] = quat.multiply(q[k - 1], rot[k - 1])
+    return q
+
+
+def run_ours_no_gravity_axis(t, gyro, accel, q0, config):
+    """Diagnostic: ours with the component of every measurement update's orientation correction
+    about the gravity axis (world z, i.e. pure heading) removed; what an accelerometer cannot
+    observe directly. Wraps ``ukf._update`` (first argument and first result: the quaternion)."""
+    from ukf_orientation_node import ukf as ukf_mod
+    original = ukf_mod._update
+
+    def update(q, *args):
+        res = original(q, *args)
+        dq = quat.log(quat.multiply(quat.conjugate(q), res[0]))      # body-frame correction
+        up = quat.to_matrix(q)[2, :]                                # world z in body axes
+        dq = dq - np.dot(dq, up) * up
+        return (quat.multiply(q, quat.exp(dq)),) + tuple(res[1:])
+
+    ukf_mod._update = update
+    try:
+        return run_filter(t, gyro, accel, config).q
+    finally:
+        ukf_mod._update = original
+
+
 # ---------------------------------------------------------------------------------------------
 # Convention check on synthetic data
 # ---------------------------------------------------------------------------------------------
@@ -336,6 +367,16 @@ def main(argv=None) -> int:
         q = run_ours(dd["t"], dd["gyro"], dd["accel"], dd["q0"], config)
         ours[d] = score(q, d)
     print("ours: " + ", ".join(f"{d}: {ours[d].rotation_rmse:.2f} deg" for d in datasets), flush=True)
+    diagnostics = {}
+    for d in datasets:
+        dd = data[d]
+        row = {"gyro integration only": score(run_gyro_only(dd["t"], dd["gyro"], dd["accel"], dd["q0"]), d)}
+        try:
+            row["ours, heading part of the updates removed"] = score(
+                run_ours_no_gravity_axis(dd["t"], dd["gyro"], dd["accel"], dd["q0"], config), d)
+        except Exception as exc:  # noqa: BLE001 - the source may have changed its kernels' signature
+            print(f"diagnostic skipped: {type(exc).__name__}: {exc}", flush=True)
+        diagnostics[d] = row
 
     # baselines: full grid once, then leave-one-out selection
     results = {}
@@ -431,6 +472,14 @@ def main(argv=None) -> int:
                           ("at grid edge for " + ", ".join(res["edge"])) if res["edge"] else "interior",
                           b.note])
 
+    diag_rows = []
+    for d in datasets:
+        diag_rows.append([d, "ours (shipped)", f"{ours[d].rotation_rmse:.2f}", f"{ours[d].yaw_rmse:.2f}"])
+        for k, a in diagnostics[d].items():
+            diag_rows.append([d, k, f"{a.rotation_rmse:.2f}", f"{a.yaw_rmse:.2f}"])
+        b = results[best_base]["chosen"][d][1]
+        diag_rows.append([d, f"best baseline ({best_base})", f"{b.rotation_rmse:.2f}", f"{b.yaw_rmse:.2f}"])
+
     png = out / "accuracy_speed.png"
     plot(png, names, means, chart_speed)
 
@@ -481,6 +530,18 @@ Ours: `ukf.run_filter`, i.e. the per-sample `QuaternionUKF.step` loop the node r
 Python glue per sample), kernels compiled/loaded from cache before timing. Baselines: the same
 per-sample Python loop over the libraries' update methods (`ahrs` is pure numpy; `imufusion` is C).
 
+### Where the difference comes from (diagnostic) [deg]
+
+{_common.md_table(['dataset', 'run', 'rotation angle', 'yaw'], diag_rows)}
+
+The baselines' errors are mostly heading (yaw) drift, close to plain gyro integration: their
+accelerometer feedback corrects tilt only (Madgwick/Mahony/Fusion rotate about an axis
+perpendicular to gravity by construction). Ours corrects heading too: its covariance correlates
+tilt and heading errors through the body-frame rate error, so each accelerometer update also
+moves the estimate about the gravity axis. Removing exactly that part of every update (second
+row) brings ours back to the baselines' level. The `ahrs` EKF, whose quaternion covariance can
+carry such correlations too, sits in between.
+
 ### Frame-convention check (synthetic data, before scoring)
 
 Static: board held at roll 0.4, pitch -0.3 rad for 20 s, filter started level; error = angle
@@ -491,11 +552,15 @@ passes with < 1 deg in both tests.
 
 {_common.md_table(['filter', 'static tilt err [deg]', 'conj', 'rotation err [deg]', 'conj', 'verdict'], conv_rows)}
 
-All baselines return body-to-world (w, x, y, z), the same as ours: no conjugation needed. `ahrs`
+Verdicts above are computed, not assumed; as measured, all baselines return body-to-world
+(w, x, y, z), the same as ours: no conjugation needed. `ahrs`
 EKF's `frame='ENU'` uses `a_ref = [0, 0, -1]` and flips upside down on specific-force input
 (+g on z when level); `frame='NED'` (`a_ref = [0, 0, 1]`) matches this data and, without a
 magnetometer, nothing else depends on the frame. `ahrs` Madgwick and Mahony return the prior
 unchanged (no accelerometer correction at all) for a sample whose gyro reads exactly zero.
+`imufusion` 1.3.3: `AhrsSettings(convention=...)` ignores the keyword (it stays NWU; the property
+setter works, used here), `rejection_timeout` is in seconds, and the binding's default settings
+are all 0 (= gyroscope range, acceleration and magnetic rejection off), unlike the C library's.
 
 ![accuracy and speed](accuracy_speed.png)
 
@@ -514,7 +579,8 @@ unchanged (no accelerometer correction at all) for a sample whose gyro reads exa
                            grid_rotation_rmse={f"{g:.6g}@{d}": a.rotation_rmse for (g, d), a in r["table"].items()})
                    for n, r in results.items()},
         means=means, speed={k: dict(samples_per_s=r, times=t) for k, (r, t) in speed.items()},
-        numpy_speed=numpy_res, convention=conv, machine=_common.machine_info(), elapsed_s=elapsed)
+        numpy_speed=numpy_res, convention=conv, machine=_common.machine_info(), elapsed_s=elapsed,
+        diagnostics={d: {k: asdict(a) for k, a in row.items()} for d, row in diagnostics.items()})
     (out / "accuracy_speed.json").write_text(json.dumps(dump, indent=1))
     print(f"wrote {out / 'results.md'}, {png}, {out / 'accuracy_speed.json'} ({elapsed:.0f} s)")
     return 0

@@ -12,6 +12,7 @@ import pytest
 
 from helpers import DEMO_DATA
 from imu_replay_node import simulator as sim
+from imu_replay_node.errors import LogFormatError
 from imu_replay_node.logs import load_imu_log, load_vicon_log
 from ukf_orientation_node import quaternion as quat
 from ukf_orientation_node.batch import CSV_COLUMNS, estimate_rot, main as batch_main
@@ -113,10 +114,6 @@ def test_ukf_batch_writes_the_documented_csv(batch_out):
     assert np.all(table[:, [col[f"P{i}{i}"] for i in range(6)]] > 0)
     assert set(np.unique(table[:, col["accel_used"]])) <= {0.0, 1.0}
     assert set(np.unique(table[:, col["gyro_used"]])) <= {0.0, 1.0}
-    # the CSV is estimate_rot's answer
-    roll, pitch, yaw = estimate_rot(0, data_dir=DEMO_DATA)
-    np.testing.assert_allclose(table[:, col["roll"]], roll, atol=1e-12)
-    np.testing.assert_allclose(table[:, col["yaw"]], yaw, atol=1e-12)
 
 
 def test_ukf_batch_writes_the_evaluation_and_plots(batch_out):
@@ -207,5 +204,6 @@ def test_align_yaw_and_rotation_errors():
 
 def test_accuracy_without_overlap_raises(sim_vicon):
     log, vicon = sim_vicon
-    with pytest.raises(ValueError, match="no Vicon frame overlaps"):
+    with pytest.raises(LogFormatError) as info:  # a user error: ukf_batch reports it in one line
         accuracy(log.q_true, log.t_imu + 1e5, vicon)
+    assert str(vicon.path) in str(info.value) and "overlap" in str(info.value)

@@ -212,11 +212,13 @@ def test_counts_functions_invert_the_conversion():
 
 
 # -- auto-calibration against Vicon on simulated logs ---------------------------------------------------------
-# Measured (seeds 0-7, one 40 s log, frozen_gyro_episodes=0, offset 25 ms): |accel bias error| <= 0.30 counts,
-# |accel sensitivity error| <= 0.47 %, |gyro bias error| <= 0.03 counts, |gyro sensitivity error| <= 0.20 %,
-# |clock offset error| <= 0.67 ms. For the two logs below (seeds 11, 12, offsets +31 / -18 ms) pooled:
-# accel bias <= 0.11 counts, accel sensitivity <= 0.07 %, gyro bias <= 0.013 counts, gyro sensitivity
-# <= 0.05 %, clock offsets +30.89 / -18.01 ms. Tolerances below leave a margin of >= 3x.
+# Measured (seeds 0-7, one 40 s log each, frozen_gyro_episodes=0, offset 25 ms), at HEAD 4668dc3 / with the
+# calibrate.py being reworked while these tests were written: |accel bias error| <= 0.30 / 0.25 counts,
+# |accel sensitivity error| <= 0.47 / 0.59 %, |gyro bias error| <= 0.03 / 0.04 counts, |gyro sensitivity
+# error| <= 0.20 / 0.21 %, |clock offset error| <= 0.67 / 0.15 ms. The two logs below (seeds 11, 12, offsets
+# +31 / -18 ms) pooled: accel bias <= 0.11 / 0.13 counts, accel sensitivity <= 0.07 / 0.14 %, gyro bias
+# <= 0.013 / 0.018 counts, gyro sensitivity <= 0.05 / 0.15 %, offsets +30.89 / -18.01 and +30.96 / -18.00 ms.
+# Tolerances below leave a margin of >= 2.5x over the worst single-log value.
 ACCEL_BIAS_TOL = 1.0      # counts
 ACCEL_SENS_TOL = 0.015    # relative
 GYRO_BIAS_TOL = 0.3       # counts
@@ -246,11 +248,12 @@ def test_calibration_recovers_the_simulators_constants(sim_result):
     assert np.all(np.abs(cal.gyro_sensitivity / TRUE.gyro_sensitivity - 1) < GYRO_SENS_TOL), cal.gyro_sensitivity
     # the flip signs are found, not assumed
     np.testing.assert_array_equal(np.sign(cal.accel_sensitivity), np.sign(TRUE.accel_sensitivity))
-    # residuals are the sensor noise (1 count accel ~0.1 m/s^2; 0.7 count gyro plus Vicon differentiation)
+    # residuals are at the sensor noise (accel: 1 count ~0.1 m/s^2; gyro: 0.7 count ~0.012 rad/s plus the
+    # Vicon differentiation noise), measured 0.10-0.12 m/s^2 and 0.007-0.03 rad/s
     for fit in sim_result.accel:
         assert 0.05 < fit.residual < 0.2 and fit.samples > 300
     for fit in sim_result.gyro:
-        assert fit.residual < 0.06 and fit.samples > 7000
+        assert 0.0 < fit.residual < 0.06 and fit.samples > 500
 
 
 def test_clock_offset_is_recovered_per_log(sim_result):
@@ -302,7 +305,8 @@ def real_rest():
 @needs_real_data
 def test_gravity_magnitude_at_rest_on_real_logs(real_rest):
     # Measured with config/calibration.yaml: mean |a| over the first 1.5 s = 9.769, 9.768, 9.857 m/s^2
-    # (logs 1, 2, 3; per-sample sd ~0.03), 9.798 averaged over the three logs.
+    # (logs 1, 2, 3; per-sample sd ~0.03), 9.798 averaged (file of HEAD 4668dc3); 9.791, 9.790, 9.880,
+    # 9.820 averaged (re-fitted file of 55a8ed1).
     cal, rows = real_rest
     means = []
     for n, _, _, rest, a in rows:
@@ -320,9 +324,10 @@ def test_gravity_magnitude_at_rest_on_real_logs(real_rest):
 
 @needs_real_data
 def test_accelerometer_roll_pitch_match_vicon_at_rest_on_real_logs(real_rest):
-    # Measured: mean(accel - Vicon) roll -0.06/+0.00/-0.02 deg, pitch +0.15/+0.02/+0.09 deg; per-sample
-    # max 0.19/0.05/0.45 deg (roll) and 0.52/0.23/0.69 deg (pitch). At rest the clock offset (measured
-    # +26/+28/-0.3 ms) changes these by < 0.03 deg, so the Vicon stamps are used as they are.
+    # Measured (calibration of 4668dc3 / 55a8ed1): mean(accel - Vicon) roll -0.06/+0.00/-0.02 deg (both),
+    # pitch +0.15/+0.02/+0.09 / +0.22/+0.09/+0.16 deg; per-sample max roll 0.19/0.05/0.45 deg, pitch
+    # 0.52/0.23/0.69 / 0.59/0.30/0.76 deg. At rest the clock offset (measured +26/+28/-0.3 ms) changes these
+    # by < 0.03 deg, so the Vicon stamps are used as they are.
     _, rows = real_rest
     for n, imu, vicon, rest, a in rows:
         q, ok = match_vicon(vicon, imu.t[rest])

@@ -312,3 +312,17 @@ def test_blas_thread_limit_is_restored():
     with ep._single_threaded_blas():
         assert getter() == 1
     assert getter() == before
+
+
+def test_cli_explosive_a_skips_exact_posterior_or_fails_cleanly(tmp_path, capsys):
+    # a = 1.3: |x| ~ 1e11 is beyond the grid filter -> EKF outputs only, warning on stderr
+    assert ep.main(["--a-true", "1.3", "--out", str(tmp_path / "a")]) == 0
+    assert (tmp_path / "a" / "ekf.png").stat().st_size > 10_000
+    assert len(_read_csv(tmp_path / "a" / "ekf.csv")) == 101
+    assert not (tmp_path / "a" / "exact_posterior.csv").exists()
+    assert "exact posterior skipped" in capsys.readouterr().err
+    # a = 3, N = 1000 overflows float64: one error line, exit 2, nothing written
+    assert ep.main(["--a-true", "3", "--steps", "1000", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error:" in err[0]
+    assert not (tmp_path / "b").exists()

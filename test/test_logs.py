@@ -311,7 +311,7 @@ def test_cli_bad_file_subprocess(tmp_path, tool):
     proc = run_module(CLI[tool][0], *_cli_args(tool, d, tmp_path))
     assert proc.returncode == 2, proc.stderr
     line = assert_one_line_error(proc.stderr, str(named), "not a readable MATLAB .mat file")
-    assert line.endswith(")")
+    assert line.split(": error: ")[0] in (tool, CLI[tool][0].rsplit(".", 1)[1] + ".py")  # the program's name
 
 
 @pytest.mark.parametrize("tool", sorted(CLI))
@@ -344,7 +344,7 @@ def test_ukf_batch_bad_calibration_file_is_one_line(tmp_path, capsys):
 
 
 @pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="BUG calibrate.py sample_motion (np.interp, line 98 at HEAD 4668dc3) raises "
+                   reason="BUG calibrate.py sample_motion (np.interp, line 112 at 55a8ed1) raises "
                    "ValueError('array of sample points is empty') when no Vicon frame has a usable angular rate "
                    "(e.g. every other frame NaN, or a 2-frame log), a valid file by load_vicon_log's contract; "
                    "not a LogFormatError, so calibrate_imu prints a traceback and exits 1")
@@ -362,10 +362,8 @@ def test_calibrate_cli_vicon_without_usable_frames_is_one_line(tmp_path, capsys)
     assert_one_line_error(capsys.readouterr().err, str(vic_p))
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="BUG evaluation.py:74 (HEAD 4668dc3) accuracy() raises ValueError (not LogFormatError) "
-                   "when the Vicon log does not overlap the IMU log in time; ukf_batch (batch.py main -> "
-                   "evaluate) then prints a traceback and exits 1 instead of one line / status 2")
+# evaluation.py:74 at 55a8ed1 raised a plain ValueError here (traceback, exit 1); fixed in the working tree
+# (LogFormatError) while these tests were written.
 def test_ukf_batch_cli_vicon_not_overlapping_is_one_line(tmp_path, capsys):
     d = _good_data_dir(tmp_path)
     vic_p = d / "vicon" / "viconRot1.mat"

@@ -9,9 +9,10 @@ import pytest
 
 from helpers import si_signals
 from imu_replay_node import simulator as sim
+from imu_replay_node.calibration import read_node_parameters
 from imu_replay_node.errors import ParameterError
 from ukf_orientation_node import quaternion as quat
-from ukf_orientation_node.config import load_filter_config
+from ukf_orientation_node.config import default_params_file, load_filter_config
 from ukf_orientation_node.evaluation import align_yaw, rotation_errors
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter
 
@@ -75,10 +76,10 @@ def test_bad_config_value_raises_naming_the_field(name, value):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="BUG ukf.py:111/122 (HEAD 4668dc3) FilterConfig.__post_init__: 'gravity' (and the "
+                   reason="BUG ukf.py:123/137 (55a8ed1) FilterConfig.__post_init__: 'gravity' (and the "
                    "static_*_threshold fields) are checked against (0, inf] with inf_ok=False, but "
                    "`low < value <= high` admits inf when high is math.inf; a filter with gravity=inf then "
-                   "hangs forever in _make_pd (ukf.py:239: the jitter loop never ends on a non-finite matrix)")
+                   "hangs forever in _make_pd (ukf.py:254: the jitter loop never ends on a non-finite matrix)")
 def test_infinite_gravity_is_rejected():
     try:
         FilterConfig(gravity=math.inf)  # never run a filter with it: it does not return
@@ -101,18 +102,22 @@ def test_good_config_values_and_round_trip(shipped):
     assert isinstance(params["process_noise"], list) and len(params["process_noise"]) == 6
     assert FilterConfig.from_parameters({**params, "world_frame": "ignored"}) == cfg
     assert FilterConfig.from_parameters(shipped.as_parameters()) == shipped
-    assert shipped.measurement_noise == (5.0, 5.0, 5.0, 0.01, 0.01, 0.01)  # config/ukf.yaml
+    # the shipped file's values arrive unchanged
+    raw = read_node_parameters(default_params_file(), "ukf_orientation_node")
+    assert list(shipped.measurement_noise) == [float(x) for x in raw["measurement_noise"]]
+    assert shipped.frozen_gyro_samples == raw["frozen_gyro_samples"]
 
 
 # -- tracking a simulated log ----------------------------------------------------------------------------------
-# Measured with config/ukf.yaml and the true calibration, 40 s logs, frozen_gyro_episodes=0:
-#   rotation-angle error after initial yaw alignment, RMSE (max): seed 0 8.17 (12.2), seed 1 2.29 (4.42),
-#   seed 2 3.37 (6.72), seed 3 2.79 (5.94), seed 4 5.41 (9.95), seed 5 2.51 (5.49) deg;
-#   tilt (gravity direction) error RMSE 0.44-0.58 deg, max 1.03-1.37 deg over seeds 0-5.
-# The rotation error is dominated by yaw, which is unobservable and drifts (see the report); with the
-# simulated hand's linear acceleration removed, seed 0 gives 0.4 deg.
-TRACK_RMSE_SEED1 = 3.5
-TRACK_RMSE_ANY = 12.0
+# Measured with config/ukf.yaml and the true calibration, 40 s logs, frozen_gyro_episodes=0, rotation-angle
+# error after initial yaw alignment, RMSE (max), seeds 0..5:
+#   config of 55a8ed1 (heading-pinned P0, startup bias): 1.53 (3.24), 1.43 (2.80), 0.80 (1.95), 0.58 (1.25),
+#     0.91 (2.15), 0.98 (1.96) deg;
+#   config of 4668dc3 (isotropic P0): 8.17, 2.29, 3.37, 2.79, 5.41, 2.51 deg -- yaw drifted: the accelerometer
+#     update, fed the simulated hand's linear acceleration, moved the unobservable yaw (see the report).
+#   Tilt (gravity direction) error RMSE 0.44-0.59 deg, max 1.03-1.47 deg over seeds 0-5 with both.
+TRACK_RMSE_SEED1 = 3.0
+TRACK_RMSE_ANY = 4.0
 TILT_RMSE = 1.0
 TILT_MAX = 2.5
 
@@ -241,7 +246,7 @@ def test_max_dt_clamps_gaps(shipped):
 # -- frozen gyroscope ---------------------------------------------------------------------------------------
 # Measured (seeds 0-2, 40 s, one 1.5 s episode = 151 samples) with the bit-identical detector of the first
 # release: window 5 -> 1 episode, 147/151 samples of the episode flagged, none outside; with the tolerance
-# based FrozenGyroDetector (work in progress while these tests were written): window 5 -> 138-146/151 flagged
+# based FrozenGyroDetector of 55a8ed1 (imu_replay_node/faults.py): window 5 -> 138-146/151 flagged
 # inside, 13-17 samples (0.4 %) flagged outside in 6-7 short spurious episodes; window 20 -> exactly
 # 1 episode, 132/151 flagged, none outside. The contract below holds for both.
 def _frozen_mask(log, t):

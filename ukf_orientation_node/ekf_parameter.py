@@ -133,9 +133,10 @@ def simulate(a: float = -1.0, steps: int = 100, seed: int = 0, model: Model = MO
     x = np.empty(steps + 1)
     x[0] = model.x0_mean + np.sqrt(model.x0_var) * rng.standard_normal()
     w = rng.standard_normal((steps, 2))
-    for k in range(1, steps + 1):
-        x[k] = a * x[k - 1] + np.sqrt(model.q) * w[k - 1, 0]
-    y = np.sqrt(x[1:] ** 2 + 1.0) + np.sqrt(model.r) * w[:, 1]
+    with np.errstate(over="ignore", invalid="ignore"):  # |a| > 1 may overflow: caller checks
+        for k in range(1, steps + 1):
+            x[k] = a * x[k - 1] + np.sqrt(model.q) * w[k - 1, 0]
+        y = np.sqrt(x[1:] ** 2 + 1.0) + np.sqrt(model.r) * w[:, 1]
     return Simulation(a=float(a), seed=int(seed), x=x, y=y)
 
 
@@ -261,7 +262,7 @@ def _x_half_width(y: np.ndarray, model: Model) -> float:
     return float(max(np.max(y) + 8.0, abs(model.x0_mean) + 10.0 * np.sqrt(model.x0_var)))
 
 
-MAX_X_POINTS = 4000
+MAX_X_POINTS = 1500  # per axis; a = -1, N = 100 needs ~170 (max y ~ 35)
 
 
 def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.25,
@@ -285,8 +286,8 @@ def grid_log_likelihood(y: np.ndarray, a_values: np.ndarray, *, dx: float = 0.25
         raise ValueError("observations must be finite")
     half = _x_half_width(y, model)
     if half / dx > MAX_X_POINTS:
-        raise ValueError(f"max(y) = {np.max(y):.3g} needs more than {MAX_X_POINTS} x-grid points; "
-                         "the grid filter is meant for |a| <~ 1.1")
+        raise ValueError(f"max(y) = {np.max(y):.3g} needs more than {MAX_X_POINTS} x-grid "
+                         "points (|x| grows too fast for the grid filter)")
     u = (np.arange(int(np.ceil(half / dx))) + 0.5) * dx              # u >= 0 midpoints
     x = u if folded else np.concatenate([-u[::-1], u])
     # log-likelihood of every y_k at every grid point, shifted per (k, run) to avoid underflow
@@ -567,14 +568,12 @@ def format_table(rows: list[dict[str, float]]) -> str:
 def plot(sim: Simulation, ekf: EKFResult, post: Posterior | None, path: Path | str,
          settings: EKFSettings = EKFSettings()) -> None:
     """Left: true a and mu_k +- sigma_k against k.  Right: the exact posterior p(a | y_1:k)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
     k = np.arange(1, sim.y.size + 1)
     ncols = 1 if post is None else 2
-    fig, axes = plt.subplots(1, ncols, figsize=(6.0 * ncols, 4.2), squeeze=False,
-                             sharey=True, constrained_layout=True)
+    fig = Figure(figsize=(6.0 * ncols, 4.2), layout="constrained")
+    axes = fig.subplots(1, ncols, squeeze=False, sharey=True)
     ax = axes[0, 0]
     ax.axhline(sim.a, color="tab:red", ls="--", lw=1.5, label=f"true a = {sim.a:g}")
     ax.axhline(-sim.a, color="tab:red", ls=":", lw=1.0, label=f"-a = {-sim.a:g} (same data law)")
@@ -601,7 +600,6 @@ def plot(sim: Simulation, ekf: EKFResult, post: Posterior | None, path: Path | s
         ax.legend(loc="lower right", fontsize=8)
         ax.set_ylim(-2.5, 2.5)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def write_ekf_csv(path: Path | str, sim: Simulation, ekf: EKFResult) -> None:
@@ -687,39 +685,52 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``ekf_parameter_estimation``; returns the exit code."""
     args = build_parser().parse_args(argv)
     settings = EKFSettings(a0=args.a0, var_a0=args.var_a0, q_a=args.q_a)
+    sim = simulate(args.a_true, args.steps, args.seed)
+    if not np.all(np.isfinite(sim.y)) or np.max(np.abs(sim.y)) > 1e100:
+        print("ekf_parameter_estimation: error: the simulation diverged (|x| > 1e100); "
+              "use fewer --steps or a smaller |--a-true|", file=sys.stderr)
+        return 2
+    ekf = run_ekf(sim.y, settings)
     try:
-        sim = simulate(args.a_true, args.steps, args.seed)
-        ekf = run_ekf(sim.y, settings)
         post = exact_posterior(sim.y, settings)
-        mc = None
-        if args.monte_carlo:
-            t0 = time.perf_counter()
+    except ValueError as exc:  # |x| too large for the grid filter: EKF outputs only
+        print(f"ekf_parameter_estimation: warning: exact posterior skipped: {exc}",
+              file=sys.stderr)
+        post = None
+    mc = None
+    if args.monte_carlo:
+        t0 = time.perf_counter()
+        try:
             mc = monte_carlo(args.monte_carlo, args.steps, settings, a_true=args.a_true,
                              seed0=args.seed)
-            mc_time = time.perf_counter() - t0
-    except (ValueError, MemoryError) as exc:
-        print(f"ekf_parameter_estimation: error: {exc}", file=sys.stderr)
-        return 2
+        except ValueError as exc:
+            print(f"ekf_parameter_estimation: warning: Monte Carlo without the exact posterior: "
+                  f"{exc}", file=sys.stderr)
+            mc = monte_carlo(args.monte_carlo, args.steps, settings, a_true=args.a_true,
+                             seed0=args.seed, exact=False)
+        mc_time = time.perf_counter() - t0
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    written = [out / "ekf.csv", out / "ekf.png"]
     write_ekf_csv(out / "ekf.csv", sim, ekf)
-    write_posterior_csv(out / "exact_posterior.csv", post)
     plot(sim, ekf, post, out / "ekf.png", settings)
-    n = args.steps
-    print(f"seed {args.seed}, N = {n}, true a = {args.a_true:g}, prior a ~ N({settings.a0:g}, "
-          f"{settings.var_a0:g}), q_a = {settings.q_a:g}")
+    print(f"seed {args.seed}, N = {args.steps}, true a = {args.a_true:g}, prior a ~ "
+          f"N({settings.a0:g}, {settings.var_a0:g}), q_a = {settings.q_a:g}")
     print(f"EKF:   mu_N = {ekf.mu[-1]:+.4f}, sigma_N = {ekf.sigma[-1]:.4f}")
-    print(f"exact: E[a|y] = {post.mean[-1]:+.4f}, std = {post.std[-1]:.4f}, "
-          f"P(a<0|y) = {post.prob_negative[-1]:.4f}, E[|a| | y] = {post.abs_mean[-1]:.4f} "
-          f"+- {post.abs_std[-1]:.4f}")
+    if post is not None:
+        write_posterior_csv(out / "exact_posterior.csv", post)
+        written.append(out / "exact_posterior.csv")
+        print(f"exact: E[a|y] = {post.mean[-1]:+.4f}, std = {post.std[-1]:.4f}, "
+              f"P(a<0|y) = {post.prob_negative[-1]:.4f}, E[|a| | y] = {post.abs_mean[-1]:.4f} "
+              f"+- {post.abs_std[-1]:.4f}")
     if mc is not None:
         rows = mc.table()
         write_table_csv(out / "monte_carlo.csv", rows)
+        written.append(out / "monte_carlo.csv")
         print(f"Monte Carlo: {args.monte_carlo} runs (seeds {args.seed}.."
               f"{args.seed + args.monte_carlo - 1}), {mc_time:.1f} s")
         print(format_table(rows))
-    print(f"wrote {out / 'ekf.csv'}, {out / 'exact_posterior.csv'}, {out / 'ekf.png'}"
-          + (f", {out / 'monte_carlo.csv'}" if mc is not None else ""))
+    print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from imu_replay_node.calibrate import MAX_VICON_GAP, vicon_motion
+from imu_replay_node.errors import LogFormatError
 from imu_replay_node.logs import ViconLog
 from ukf_orientation_node import quaternion as quat
 
@@ -71,7 +72,7 @@ def accuracy(q_est: np.ndarray, t: np.ndarray, vicon: ViconLog, yaw_aligned: boo
     """RMS rotation-angle and Euler errors (deg) of ``q_est`` (T, 4) at ``t`` (T,) against ``vicon``."""
     q_true, ok = match_vicon(vicon, t, clock_offset)
     if ok.sum() == 0:
-        raise ValueError(f"{vicon.path}: no Vicon frame overlaps the estimate's time span")
+        raise LogFormatError(vicon.path, "ts", "expected Vicon frames overlapping the IMU log in time, found none")
     q_est, t, q_true = q_est[ok], np.asarray(t)[ok], q_true[ok]
     offset = 0.0
     if yaw_aligned:
@@ -81,6 +82,27 @@ def accuracy(q_est: np.ndarray, t: np.ndarray, vicon: ViconLog, yaw_aligned: boo
     rms = lambda x: float(np.degrees(np.sqrt(np.mean(x ** 2))))  # noqa: E731
     return Accuracy(rotation_rmse=rms(rot), roll_rmse=rms(e[:, 0]), pitch_rmse=rms(e[:, 1]), yaw_rmse=rms(e[:, 2]),
                     samples=int(ok.sum()), yaw_aligned=yaw_aligned, yaw_offset_deg=float(np.degrees(offset)))
+
+
+#: chi-square(3) quantile of the 3-sigma probability 0.9973 (a "3-sigma" bound on a 3-D error).
+CHI2_3DOF_3SIGMA = 14.156
+
+
+def consistency(q_est: np.ndarray, covariance: np.ndarray, t: np.ndarray, vicon: ViconLog,
+                clock_offset: float = 0.0) -> tuple[float, float]:
+    """How honest the reported orientation covariance is.
+
+    Per matched sample, the body-frame error ``e = log(q_est^-1 q_vicon)`` (initial yaw aligned)
+    and its squared Mahalanobis distance ``d2 = e^T P^-1 e`` under the filter's 3x3 orientation
+    covariance. Returns (fraction of samples with d2 <= 14.156, the chi-square(3) 3-sigma bound;
+    mean d2, which is 3 for a perfectly calibrated covariance).
+    """
+    q_true, ok = match_vicon(vicon, t, clock_offset)
+    q_est, q_true, cov = q_est[ok], q_true[ok], covariance[ok][:, :3, :3]
+    q_est, _ = align_yaw(q_est, q_true, np.asarray(t)[ok])
+    e = quat.log(quat.multiply(quat.conjugate(q_est), q_true))
+    d2 = np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[:, :, None])[:, :, 0])
+    return float(np.mean(d2 <= CHI2_3DOF_3SIGMA)), float(np.mean(d2))
 
 
 def markdown_table(rows: list[tuple[str, Accuracy]]) -> str:

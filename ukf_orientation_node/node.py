@@ -12,14 +12,18 @@ the batch mode) with the time of ``header.stamp``. Publishes, with the input's s
 
 Service ``~/reset`` (std_srvs/Trigger) re-initialises the filter from the next message.
 
-Input handling: a message with a non-finite field is dropped and counted; a stamp equal to the
+Input handling (every case counted, see ``/diagnostics``): a message with a non-finite field, or
+a component beyond ``max_angular_rate``/``max_acceleration``, is dropped; a stamp equal to the
 previous one is dropped; an older stamp (a looped replay, a restarted source) resets the filter
-when ``reset_on_time_jump`` is true and is dropped otherwise.
+when ``reset_on_time_jump`` is true and is dropped otherwise; a gap longer than ``max_dt`` is
+bridged with a step of ``max_dt`` (counted as ``clamped_steps``). ``/diagnostics`` reports the
+input stale after ``stale_timeout`` s without messages.
 """
 from __future__ import annotations
 
 import math
 import sys
+import time
 from dataclasses import fields
 
 import numpy as np
@@ -28,6 +32,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
@@ -72,6 +77,66 @@ def make_qos(history: str, depth: int, reliability: str = "reliable") -> QoSProf
     return qos
 
 
+class Diagnostics:
+    """``/diagnostics`` (diagnostic_msgs/DiagnosticArray) of the filter node, every ``period`` s:
+    input rate, drop and reject counters, frozen-gyro episodes, resets, covariance trace, processing
+    time per sample (mean and max since the last report); WARN when no input arrived for
+    ``stale_timeout`` s (stale), ERROR when the filter state is not finite."""
+
+    def __init__(self, node: "UkfOrientationNode", period: float):
+        self.node = node
+        self.pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.timer = node.create_timer(period, self.publish)
+        self._window_start = time.monotonic()
+        self._inputs = 0
+        self._proc_sum = 0.0
+        self._proc_max = 0.0
+        self._processed = 0
+        self.last_input: float | None = None
+        self.last_status: DiagnosticStatus | None = None
+
+    def on_input(self) -> None:
+        self._inputs += 1
+        self.last_input = time.monotonic()
+
+    def on_processed(self, seconds: float) -> None:
+        self._processed += 1
+        self._proc_sum += seconds
+        self._proc_max = max(self._proc_max, seconds)
+
+    def publish(self) -> None:
+        node = self.node
+        now = time.monotonic()
+        span = max(now - self._window_start, 1e-9)
+        stale_after = float(node.get_parameter("stale_timeout").value)
+        ukf = node.ukf
+        status = DiagnosticStatus(name="ukf_orientation_node: filter", hardware_id="imu")
+        finite = bool(np.all(np.isfinite(ukf.q)) and np.all(np.isfinite(ukf.covariance)))
+        if not finite:
+            status.level, status.message = DiagnosticStatus.ERROR, "filter state not finite"
+        elif self.last_input is None:
+            status.level, status.message = DiagnosticStatus.WARN, "no input yet"
+        elif now - self.last_input > stale_after:
+            status.level, status.message = DiagnosticStatus.WARN, f"stale input: none for {now - self.last_input:.1f} s"
+        else:
+            status.level, status.message = DiagnosticStatus.OK, "ok"
+        st = ukf.status
+        values = {"input_rate_hz": f"{self._inputs / span:.1f}",
+                  "seconds_since_input": "inf" if self.last_input is None else f"{now - self.last_input:.3f}",
+                  **{k: str(v) for k, v in node.counters.items()},
+                  "accel_rejected": str(st.accel_rejected), "frozen_gyro_episodes": str(st.frozen_episodes),
+                  "frozen_gyro_samples": str(st.gyro_frozen_samples), "clamped_steps": str(st.clamped_steps),
+                  "covariance_trace": f"{float(np.trace(ukf.covariance)):.6g}",
+                  "processing_time_mean_ms": f"{1e3 * self._proc_sum / max(self._processed, 1):.4f}",
+                  "processing_time_max_ms": f"{1e3 * self._proc_max:.4f}"}
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = node.get_clock().now().to_msg()
+        self.pub.publish(msg)
+        self.last_status = status
+        self._window_start, self._inputs, self._proc_sum, self._proc_max, self._processed = now, 0, 0.0, 0.0, 0
+
+
 class UkfOrientationNode(Node):
     """The filter node (see module docstring); ``parameter_overrides`` as for any rclpy Node."""
 
@@ -107,6 +172,18 @@ class UkfOrientationNode(Node):
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e12)]))
         self.declare_parameter("reset_on_time_jump", True, ParameterDescriptor(
             description="reset the filter when a stamp goes backwards (looped replay)"))
+        self.declare_parameter("max_angular_rate", 20.0, ParameterDescriptor(
+            description="messages with a |gyro| component above this are rejected, rad/s (sensor range ~11)",
+            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=1000.0)]))
+        self.declare_parameter("max_acceleration", 80.0, ParameterDescriptor(
+            description="messages with an |accel| component above this are rejected, m/s^2 (sensor range ~50)",
+            floating_point_range=[FloatingPointRange(from_value=1.0, to_value=10000.0)]))
+        self.declare_parameter("diagnostics_period", 1.0, ParameterDescriptor(
+            description="period of /diagnostics, s", floating_point_range=[FloatingPointRange(
+                from_value=0.05, to_value=3600.0)], **ro))
+        self.declare_parameter("stale_timeout", 1.0, ParameterDescriptor(
+            description="input older than this is reported stale on /diagnostics, s",
+            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=3600.0)]))
 
         self._config = FilterConfig.from_parameters(
             {f.name: self.get_parameter(f.name).value for f in fields(FilterConfig)})
@@ -121,9 +198,10 @@ class UkfOrientationNode(Node):
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "pose", qos)
         self.sub = self.create_subscription(Imu, "imu/data_raw", self._on_imu, qos)
         self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
-        self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_duplicate_stamp": 0,
-                         "dropped_old_stamp": 0, "resets": 0, "time_jump_resets": 0}
+        self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_out_of_range": 0,
+                         "dropped_duplicate_stamp": 0, "dropped_old_stamp": 0, "resets": 0, "time_jump_resets": 0}
         self._last_t: float | None = None
+        self.diagnostics = Diagnostics(self, float(self.get_parameter("diagnostics_period").value))
 
     # -- parameters -------------------------------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -168,8 +246,13 @@ class UkfOrientationNode(Node):
         w = msg.angular_velocity
         accel = (a.x, a.y, a.z)
         gyro = (w.x, w.y, w.z)
+        self.diagnostics.on_input()
         if not all(math.isfinite(v) for v in accel + gyro):
             self.counters["dropped_nonfinite"] += 1
+            return
+        if (max(abs(v) for v in gyro) > self.get_parameter("max_angular_rate").value
+                or max(abs(v) for v in accel) > self.get_parameter("max_acceleration").value):
+            self.counters["dropped_out_of_range"] += 1
             return
         t = seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec)
         if self._last_t is not None:
@@ -184,6 +267,7 @@ class UkfOrientationNode(Node):
                 self.reset_filter()
                 self.counters["time_jump_resets"] += 1
         self._last_t = t
+        started = time.perf_counter()
         self.ukf.step(t, gyro, accel)
         orientation, imu, pose = filter_messages(msg.header, self.ukf.q, self.ukf.omega, self.ukf.covariance,
                                                  msg, self.world_frame, self.position_variance)
@@ -191,6 +275,7 @@ class UkfOrientationNode(Node):
         self.pub_imu.publish(imu)
         self.pub_pose.publish(pose)
         self.counters["published"] += 1
+        self.diagnostics.on_processed(time.perf_counter() - started)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -1,0 +1,202 @@
+"""Reliability: bad messages, property-based robustness, diagnostics, process faults, soak."""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from conftest import DEMO_DATA, REPO, console_script, spin_until
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from geometry_msgs.msg import QuaternionStamped  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import QoSProfile  # noqa: E402
+
+from imu_replay_node.simulator import TRUE_CALIBRATION, simulate  # noqa: E402
+from ukf_orientation_node.messages import raw_imu_message  # noqa: E402
+from ukf_orientation_node.node import UkfOrientationNode  # noqa: E402
+from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF  # noqa: E402
+
+
+def _msg(t, gyro, accel):
+    return raw_imu_message(t, "imu_link", np.asarray(accel, float), np.asarray(gyro, float), np.ones(3), np.ones(3))
+
+
+def _state_ok(node: UkfOrientationNode) -> bool:
+    u = node.ukf
+    cov = u.covariance
+    return (bool(np.all(np.isfinite(u.q)) and np.all(np.isfinite(cov)) and abs(np.linalg.norm(u.q) - 1) < 1e-9)
+            and np.allclose(cov, cov.T) and bool(np.all(np.linalg.eigvalsh(cov) > 0)))
+
+
+def test_out_of_range_and_gaps_are_counted_and_filtering_goes_on(ros_context):
+    node = UkfOrientationNode(context=ros_context, parameter_overrides=[Parameter("max_dt", value=0.05)])
+    try:
+        node._on_imu(_msg(1.0, (0, 0, 0), (0, 0, 9.81)))
+        node._on_imu(_msg(1.01, (50.0, 0, 0), (0, 0, 9.81)))        # beyond max_angular_rate (20 rad/s)
+        node._on_imu(_msg(1.02, (0, 0, 0), (0, 0, 500.0)))          # beyond max_acceleration (80 m/s^2)
+        node._on_imu(_msg(1.03, (0, 0, 0), (0, 0, 9.81)))
+        node._on_imu(_msg(31.03, (0, 0, 0), (0, 0, 9.81)))          # a 30 s gap: bridged with max_dt
+        assert node.counters["dropped_out_of_range"] == 2 and node.counters["published"] == 3
+        assert node.ukf.status.clamped_steps == 1
+        assert _state_ok(node)
+        node._on_imu(_msg(0.0, (0, 0, 0), (0, 0, 0.0)))             # zero accel, stamp back: reset
+        node._on_imu(_msg(0.01, (0.1, 0, 0), (0, 0, 9.81)))
+        assert node.counters["time_jump_resets"] == 1 and _state_ok(node)
+    finally:
+        node.destroy_node()
+
+
+finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False)
+value = st.one_of(finite, st.sampled_from([0.0, math.nan, math.inf, -math.inf, 1e300, -1e-300, 25.0]))
+sample = st.tuples(st.sampled_from([0.0, 1e-9, 0.001, 0.01, 0.01, 0.01, -0.01, 5.0, -100.0]),
+                   st.tuples(value, value, value), st.tuples(value, value, value))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(sample, min_size=1, max_size=60))
+def test_no_message_sequence_breaks_the_filter(ros_context, sequence):
+    """Property: whatever arrives (NaN, Inf, huge or zero values, any stamp order or gap), the node
+    never raises and everything it publishes is finite with a positive definite covariance."""
+    node = UkfOrientationNode(context=ros_context)
+    published = []
+    node.pub_imu.publish = published.append                       # capture without DDS
+    try:
+        t = 1000.0
+        for dt, gyro, accel in sequence:
+            t = max(t + dt, 1e-3)
+            node._on_imu(_msg(t, gyro, accel))
+            assert _state_ok(node)
+        for m in published:
+            assert np.all(np.isfinite([m.orientation.w, m.orientation.x, m.orientation.y, m.orientation.z]))
+            cov = np.array(m.orientation_covariance).reshape(3, 3)
+            assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(0.5 * (cov + cov.T)) > 0)
+            assert np.all(np.isfinite(m.angular_velocity_covariance))
+    finally:
+        node.destroy_node()
+
+
+def test_diagnostics_report_counters_and_stale_input(ros_context, executor_with):
+    node = UkfOrientationNode(context=ros_context, parameter_overrides=[
+        Parameter("diagnostics_period", value=0.1), Parameter("stale_timeout", value=0.3)])
+    probe = Node("probe", context=ros_context)
+    got = []
+    probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
+    ex = executor_with(node, probe)
+    for k in range(20):
+        node._on_imu(_msg(1.0 + 0.01 * k, (0, 0, 0), (0, 0, 9.81)))
+    node._on_imu(_msg(2.0, (math.nan, 0, 0), (0, 0, 9.81)))
+    assert spin_until(ex, lambda: any(s.level == DiagnosticStatus.OK for m in got for s in m.status), timeout=10)
+    ok = next(s for m in got for s in m.status if s.level == DiagnosticStatus.OK)
+    values = {kv.key: kv.value for kv in ok.values}
+    for key in ("input_rate_hz", "dropped_nonfinite", "frozen_gyro_episodes", "resets", "covariance_trace",
+                "processing_time_mean_ms", "processing_time_max_ms", "accel_rejected"):
+        assert key in values, key
+    assert values["dropped_nonfinite"] == "1" and values["published"] == "20"
+    assert float(values["processing_time_max_ms"]) > 0 and float(values["covariance_trace"]) > 0
+    assert spin_until(ex, lambda: any("stale" in s.message for m in got for s in m.status), timeout=10)
+    stale = next(s for m in got for s in m.status if "stale" in s.message)
+    assert stale.level == DiagnosticStatus.WARN
+
+
+def _proc(name, *ros_args):
+    return subprocess.Popen(console_script(name) + ["--ros-args", *ros_args], env=os.environ.copy(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _end(proc, sig=signal.SIGINT):
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return proc.communicate(timeout=20)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()[0]
+
+
+@pytest.mark.timeout(180)
+def test_filter_killed_and_restarted_mid_replay_initialises_and_publishes(ros_context, executor_with):
+    probe = Node("probe", context=ros_context)
+    got = []
+    probe.create_subscription(QuaternionStamped, "orientation", got.append, QoSProfile(depth=10000))
+    ex = executor_with(probe)
+    filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"))
+    replay = _proc("imu_replay_node", "-p", f"data_dir:={DEMO_DATA}", "-p", "dataset:=0", "-p", "rate:=2.0",
+                   "-p", "wait_for_subscribers:=1", "-p", "wait_timeout:=60.0")
+    try:
+        assert spin_until(ex, lambda: len(got) > 200, timeout=60), "no output before the kill"
+        filt.kill()
+        filt.communicate(timeout=10)
+        n_before = len(got)
+        stamps_before = got[-1].header.stamp.sec + 1e-9 * got[-1].header.stamp.nanosec
+        filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"))
+        assert spin_until(ex, lambda: len(got) > n_before + 200, timeout=60), "restarted filter did not publish"
+        after = got[n_before:]
+        t_after = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in after])
+        assert t_after[0] > stamps_before and np.all(np.diff(t_after) > 0)
+        q = np.array([[m.quaternion.w, m.quaternion.x, m.quaternion.y, m.quaternion.z] for m in after])
+        assert np.all(np.isfinite(q)) and np.allclose(np.linalg.norm(q, axis=1), 1.0)
+        assert replay.poll() is None            # the replay never noticed
+    finally:
+        _end(replay)
+        _end(filt)
+
+
+@pytest.mark.timeout(120)
+def test_replay_killed_filter_keeps_running_and_reports_stale(ros_context, executor_with):
+    node = UkfOrientationNode(context=ros_context, parameter_overrides=[
+        Parameter("diagnostics_period", value=0.2), Parameter("stale_timeout", value=0.5)])
+    probe = Node("probe", context=ros_context)
+    diags, out = [], []
+    probe.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 100)
+    probe.create_subscription(QuaternionStamped, "orientation", out.append, QoSProfile(depth=10000))
+    ex = executor_with(node, probe)
+    replay = _proc("imu_replay_node", "-p", f"data_dir:={DEMO_DATA}", "-p", "dataset:=0", "-p", "rate:=1.0",
+                   "-p", "wait_for_subscribers:=1")
+    try:
+        assert spin_until(ex, lambda: len(out) > 100, timeout=60)
+        replay.kill()
+        replay.communicate(timeout=10)
+        n = len(out)
+        diags.clear()
+        assert spin_until(ex, lambda: any("stale" in s.message for m in diags for s in m.status), timeout=20)
+        assert node.context.ok() and len(out) >= n
+        assert _state_ok(node)
+    finally:
+        _end(replay)
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.timeout(300)
+def test_soak_one_hour_at_100hz_memory_flat_and_unit_quaternion():
+    log = simulate(seed=3, duration=60.0, frozen_gyro_episodes=1)
+    gyro, accel = TRUE_CALIBRATION.gyro(log.counts), TRUE_CALIBRATION.accel(log.counts)
+    t0 = log.t_imu - log.t_imu[0]
+    period = t0[-1] + 0.01
+    ukf = QuaternionUKF(FilterConfig(frozen_gyro_samples=10, frozen_gyro_pseudo_std=0.3))
+    n_total = int(3600 * len(t0) / period)                         # one hour of samples
+    rss = []
+    worst_norm = 0.0
+    for k in range(n_total):
+        i = k % len(t0)
+        ukf.step((k // len(t0)) * period + t0[i], gyro[i], accel[i])
+        worst_norm = max(worst_norm, abs(float(np.linalg.norm(ukf.q)) - 1.0))
+        if k % 36000 == 0:
+            rss.append(_rss_bytes())
+    assert n_total >= 360_000 * 0.95
+    assert worst_norm < 1e-9
+    assert np.all(np.isfinite(ukf.covariance)) and np.all(np.linalg.eigvalsh(ukf.covariance) > 0)
+    # flat memory: after warm-up, resident size grows by less than 5 MB over the hour
+    assert max(rss[2:]) - rss[1] < 5 * 2 ** 20, [r // 2 ** 20 for r in rss]

@@ -1,0 +1,189 @@
+"""Reproducible tuning of the filter with leave-one-out validation over the Vicon logs.
+
+Usage::
+
+    python tools/tune.py --data-dir ../shared/data/hw2_p2 --dataset 1 --dataset 2 --dataset 3 \\
+        [--target filter|smoother] [--write config/ukf.yaml] [--report tools/tuning.md]
+
+Procedure (all of it deterministic):
+
+1. **Leave-one-out.** For each log L: calibrate with ``calibrate_imu``'s method on the *other*
+   logs only, tune on the other logs only (step 2), then run on L with that calibration and that
+   tuning and measure. These held-out numbers are the honest estimate for unseen logs.
+2. **Tuning** = coordinate descent in log space over the noise parameters (R, Q, the frozen-gyro
+   pseudo-measurement and the accelerometer gates): each round tries every parameter at
+   x/4, x/2, 2x, 4x (gates: a few fixed values) and keeps any change that lowers the objective,
+   the mean rotation-angle RMSE (initial yaw aligned) over the training logs; three rounds.
+3. **Shipped values** = step 2 on all logs (the calibration shipped is ``calibrate_imu`` on all
+   logs too). ``--write`` rewrites those keys of the given parameters file in place.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from imu_replay_node.calibrate import align_log, fit_calibration  # noqa: E402
+from imu_replay_node.calibration import ImuCalibration  # noqa: E402
+from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
+from ukf_orientation_node.config import load_filter_config  # noqa: E402
+from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency  # noqa: E402
+from ukf_orientation_node.ukf import FilterConfig, run_filter  # noqa: E402
+
+#: (name, how to read it from a config, how to write it back) of each tuned scalar.
+VECTOR_KNOBS = {
+    "orientation_process_noise": ("process_noise", slice(0, 3)),
+    "rate_process_noise": ("process_noise", slice(3, 6)),
+    "accel_noise": ("measurement_noise", slice(0, 3)),
+    "gyro_noise": ("measurement_noise", slice(3, 6)),
+}
+SCALAR_KNOBS = ("frozen_gyro_pseudo_std",)
+GATE_VALUES = {"accel_norm_gate": (math.inf, 4.0, 2.0, 1.0), "accel_mahalanobis_gate": (math.inf, 50.0, 20.0, 10.0)}
+FACTORS = (0.25, 0.5, 2.0, 4.0)
+ROUNDS = 3
+
+
+def get_knob(cfg: FilterConfig, name: str) -> float:
+    if name in VECTOR_KNOBS:
+        field, sl = VECTOR_KNOBS[name]
+        return float(getattr(cfg, field)[sl][0])
+    return float(getattr(cfg, name))
+
+
+def set_knob(cfg: FilterConfig, name: str, value: float) -> FilterConfig:
+    if name in VECTOR_KNOBS:
+        field, sl = VECTOR_KNOBS[name]
+        v = list(getattr(cfg, field))
+        v[sl] = [value] * 3
+        return cfg.replace(**{field: tuple(v)})
+    return cfg.replace(**{name: value})
+
+
+@dataclass
+class Log:
+    name: str
+    imu: ImuLog
+    vicon: ViconLog
+
+
+def run(cfg: FilterConfig, cal: ImuCalibration, log: Log, smooth: bool):
+    return run_filter(log.imu.t, cal.gyro(log.imu.counts), cal.accel(log.imu.counts), cfg, smooth=smooth)
+
+
+def objective(cfg: FilterConfig, cal: ImuCalibration, logs: Sequence[Log], smooth: bool) -> float:
+    return float(np.mean([accuracy(run(cfg, cal, log, smooth).q, log.imu.t, log.vicon).rotation_rmse
+                          for log in logs]))
+
+
+def tune(start: FilterConfig, cal: ImuCalibration, logs: Sequence[Log], smooth: bool,
+         verbose: bool = False) -> tuple[FilterConfig, float]:
+    """Coordinate descent (step 2 of the module docstring)."""
+    best_cfg, best = start, objective(start, cal, logs, smooth)
+    for rnd in range(ROUNDS):
+        improved = False
+        for name in list(VECTOR_KNOBS) + list(SCALAR_KNOBS) + list(GATE_VALUES):
+            x0 = get_knob(best_cfg, name)
+            candidates = GATE_VALUES[name] if name in GATE_VALUES else [x0 * f for f in FACTORS]
+            for x in candidates:
+                if x == x0:
+                    continue
+                cfg = set_knob(best_cfg, name, x)
+                score = objective(cfg, cal, logs, smooth)
+                if score < best - 1e-3:
+                    best_cfg, best, improved = cfg, score, True
+                    if verbose:
+                        print(f"    round {rnd + 1}: {name} = {x:.4g} -> {best:.3f} deg", flush=True)
+        if not improved:
+            break
+    return best_cfg, best
+
+
+def calibrate_on(logs_by_name: dict, names: Sequence[str], aligned: dict) -> ImuCalibration:
+    return fit_calibration([aligned[n] for n in names]).calibration
+
+
+def describe(cfg: FilterConfig) -> str:
+    return ", ".join(f"{k} {get_knob(cfg, k):.3g}" for k in list(VECTOR_KNOBS) + list(SCALAR_KNOBS)
+                     + list(GATE_VALUES))
+
+
+def write_params(path: Path, cfg: FilterConfig) -> None:
+    """Rewrite the tuned keys of a ROS parameters file, keeping its comments and other keys."""
+    text = path.read_text()
+    for key in ("process_noise", "measurement_noise", "frozen_gyro_pseudo_std", "accel_norm_gate",
+                "accel_mahalanobis_gate"):
+        value = getattr(cfg, key)
+        if isinstance(value, tuple):
+            rendered = "[" + ", ".join(f"{v:.6g}" for v in value) + "]"
+        else:
+            rendered = ".inf" if value == math.inf else f"{value:.6g}"
+        text, n = re.subn(rf"(?m)^(\s*{key}:).*$", rf"\1 {rendered}", text)
+        if n != 1:
+            raise SystemExit(f"{path}: expected exactly one '{key}:' line, found {n}")
+    path.write_text(text)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data-dir", type=Path, required=True)
+    parser.add_argument("--dataset", action="append", required=True)
+    parser.add_argument("--target", choices=("filter", "smoother"), default="filter",
+                        help="tune the online filter or the offline smoother (default: filter)")
+    parser.add_argument("--write", type=Path, help="parameters file whose tuned keys are rewritten")
+    parser.add_argument("--report", type=Path, help="write the leave-one-out table (markdown) here")
+    args = parser.parse_args(argv)
+    smooth = args.target == "smoother"
+    logs = {}
+    aligned = {}
+    for n in args.dataset:
+        imu, vicon = load_dataset(args.data_dir, n)
+        logs[n] = Log(f"dataset {n}", imu, vicon)
+        aligned[n] = align_log(imu, vicon, name=f"dataset {n}")
+    start = load_filter_config()
+    rows = []
+    print(f"leave-one-out ({args.target}):", flush=True)
+    for held in args.dataset:
+        train = [n for n in args.dataset if n != held]
+        cal = calibrate_on(logs, train, aligned)
+        cfg, train_score = tune(start, cal, [logs[n] for n in train], smooth)
+        out = run(cfg, cal, logs[held], smooth)
+        acc: Accuracy = accuracy(out.q, logs[held].imu.t, logs[held].vicon)
+        inside, nees = consistency(out.q, out.covariance, logs[held].imu.t, logs[held].vicon)
+        rows.append((held, acc, inside, nees, train_score))
+        print(f"  held out {held}: rotation {acc.rotation_rmse:.2f} deg (roll {acc.roll_rmse:.2f}, pitch "
+              f"{acc.pitch_rmse:.2f}, yaw {acc.yaw_rmse:.2f}); within 3-sigma {100 * inside:.1f} %, mean NEES "
+              f"{nees:.2f}; train {train_score:.2f} deg; {describe(cfg)}", flush=True)
+    mean = float(np.mean([r[1].rotation_rmse for r in rows]))
+    print(f"  mean held-out rotation RMSE: {mean:.2f} deg")
+    cal_all = calibrate_on(logs, args.dataset, aligned)
+    final, score = tune(start, cal_all, list(logs.values()), smooth, verbose=True)
+    print(f"all logs: {score:.2f} deg with {describe(final)}")
+    if args.report:
+        lines = [f"Leave-one-out ({args.target}; calibration and tuning on the other logs, initial yaw aligned)", "",
+                 "| held-out log | rotation RMSE [deg] | roll [deg] | pitch [deg] | yaw [deg] | within 3-sigma "
+                 "| mean NEES | train RMSE [deg] |", "|---|---|---|---|---|---|---|---|"]
+        for held, acc, inside, nees, train_score in rows:
+            lines.append(f"| {held} | {acc.rotation_rmse:.2f} | {acc.roll_rmse:.2f} | {acc.pitch_rmse:.2f} | "
+                         f"{acc.yaw_rmse:.2f} | {100 * inside:.1f} % | {nees:.2f} | {train_score:.2f} |")
+        lines += [f"| **mean** | **{mean:.2f}** | {np.mean([r[1].roll_rmse for r in rows]):.2f} | "
+                  f"{np.mean([r[1].pitch_rmse for r in rows]):.2f} | {np.mean([r[1].yaw_rmse for r in rows]):.2f} | "
+                  f"{100 * np.mean([r[2] for r in rows]):.1f} % | {np.mean([r[3] for r in rows]):.2f} | |", "",
+                  f"Shipped (tuned on all logs, {score:.2f} deg in-sample): {describe(final)}", ""]
+        args.report.write_text("\n".join(lines))
+    if args.write:
+        write_params(args.write, final)
+        print(f"wrote {args.write}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
