@@ -180,6 +180,27 @@ def run_gyro_only(t, gyro, accel, q0, _gain=None):
     return q
 
 
+def ablations(config) -> list[tuple[str, dict]]:
+    """Ours with one robustness feature of the shipped configuration switched off at a time
+    (only features that the shipped configuration switches on)."""
+    items = []
+    fields_ = set(config.as_parameters())
+    if getattr(config, "frozen_gyro_samples", 0):
+        items.append(("ours, frozen-gyro detector off", dict(frozen_gyro_samples=0)))
+    if getattr(config, "startup_bias_seconds", 0.0):
+        items.append(("ours, start-up gyro bias off", dict(startup_bias_seconds=0.0)))
+    if getattr(config, "accel_norm_gate", float("inf")) != float("inf"):
+        items.append(("ours, accelerometer norm gate off", dict(accel_norm_gate=float("inf"))))
+    if getattr(config, "accel_mahalanobis_gate", float("inf")) != float("inf"):
+        items.append(("ours, Mahalanobis gate off", dict(accel_mahalanobis_gate=float("inf"))))
+    off = {k: v for k, v in (("frozen_gyro_samples", 0), ("startup_bias_seconds", 0.0),
+                             ("accel_norm_gate", float("inf")), ("accel_mahalanobis_gate", float("inf")))
+           if k in fields_}
+    if len(items) > 1:
+        items.append(("ours, all of these off", off))
+    return items
+
+
 def run_ours_no_gravity_axis(t, gyro, accel, q0, config):
     """Diagnostic: ours with the component of every measurement update's orientation correction
     about the gravity axis (world z, i.e. pure heading) removed; what an accelerometer cannot
@@ -368,14 +389,24 @@ def main(argv=None) -> int:
         ours[d] = score(q, d)
     print("ours: " + ", ".join(f"{d}: {ours[d].rotation_rmse:.2f} deg" for d in datasets), flush=True)
     diagnostics = {}
+    ours_status = {}
     for d in datasets:
         dd = data[d]
-        row = {"gyro integration only": score(run_gyro_only(dd["t"], dd["gyro"], dd["accel"], dd["q0"]), d)}
+        out_d = run_filter(dd["t"], dd["gyro"], dd["accel"], config)
+        ours_status[d] = out_d.status
+        row = {}
+        for label, change in ablations(config):
+            try:
+                row[label] = score(run_filter(dd["t"], dd["gyro"], dd["accel"], config.replace(**change)).q, d)
+            except Exception as exc:  # noqa: BLE001 - the source may have renamed a parameter
+                print(f"diagnostic '{label}' skipped: {type(exc).__name__}: {exc}", flush=True)
         try:
-            row["ours, heading part of the updates removed"] = score(
+            row["ours, heading part of every update removed"] = score(
                 run_ours_no_gravity_axis(dd["t"], dd["gyro"], dd["accel"], dd["q0"], config), d)
         except Exception as exc:  # noqa: BLE001 - the source may have changed its kernels' signature
             print(f"diagnostic skipped: {type(exc).__name__}: {exc}", flush=True)
+        row["gyro integration only (no accelerometer)"] = score(
+            run_gyro_only(dd["t"], dd["gyro"], dd["accel"], dd["q0"]), d)
         diagnostics[d] = row
 
     # baselines: full grid once, then leave-one-out selection
@@ -473,12 +504,25 @@ def main(argv=None) -> int:
                           b.note])
 
     diag_rows = []
-    for d in datasets:
-        diag_rows.append([d, "ours (shipped)", f"{ours[d].rotation_rmse:.2f}", f"{ours[d].yaw_rmse:.2f}"])
-        for k, a in diagnostics[d].items():
-            diag_rows.append([d, k, f"{a.rotation_rmse:.2f}", f"{a.yaw_rmse:.2f}"])
-        b = results[best_base]["chosen"][d][1]
-        diag_rows.append([d, f"best baseline ({best_base})", f"{b.rotation_rmse:.2f}", f"{b.yaw_rmse:.2f}"])
+    diag_labels = ["ours (shipped)"] + list(diagnostics[datasets[0]]) + [f"best baseline ({best_base})"]
+    diag_mean = {}
+    for label in diag_labels:
+        vals = []
+        for d in datasets:
+            if label == "ours (shipped)":
+                a = ours[d]
+            elif label.startswith("best baseline"):
+                a = results[best_base]["chosen"][d][1]
+            else:
+                a = diagnostics[d].get(label)
+            vals.append(a)
+        if any(a is None for a in vals):
+            continue
+        diag_mean[label] = float(np.mean([a.rotation_rmse for a in vals]))
+        diag_rows.append([label] + [f"{a.rotation_rmse:.2f}" for a in vals]
+                         + [f"{diag_mean[label]:.2f}", f"{np.mean([a.yaw_rmse for a in vals]):.2f}"])
+    frozen_note = ", ".join(f"{d}: {getattr(ours_status[d], 'frozen_episodes', 0)} episode(s), "
+                            f"{getattr(ours_status[d], 'gyro_frozen_samples', 0)} samples" for d in datasets)
 
     png = out / "accuracy_speed.png"
     plot(png, names, means, chart_speed)
@@ -530,17 +574,17 @@ Ours: `ukf.run_filter`, i.e. the per-sample `QuaternionUKF.step` loop the node r
 Python glue per sample), kernels compiled/loaded from cache before timing. Baselines: the same
 per-sample Python loop over the libraries' update methods (`ahrs` is pure numpy; `imufusion` is C).
 
-### Where the difference comes from (diagnostic) [deg]
+### Where the difference comes from (diagnostic): rotation-angle RMSE [deg]
 
-{_common.md_table(['dataset', 'run', 'rotation angle', 'yaw'], diag_rows)}
+{_common.md_table(['run'] + [f'dataset {d}' for d in datasets] + ['mean', 'mean yaw RMSE'], diag_rows)}
 
-The baselines' errors are mostly heading (yaw) drift, close to plain gyro integration: their
-accelerometer feedback corrects tilt only (Madgwick/Mahony/Fusion rotate about an axis
-perpendicular to gravity by construction). Ours corrects heading too: its covariance correlates
-tilt and heading errors through the body-frame rate error, so each accelerometer update also
-moves the estimate about the gravity axis. Removing exactly that part of every update (second
-row) brings ours back to the baselines' level. The `ahrs` EKF, whose quaternion covariance can
-carry such correlations too, sits in between.
+Rows: ours with one feature of the shipped configuration switched off at a time
+(`FilterConfig.replace`); ours with the component of every measurement update's correction about
+the gravity axis removed (the heading part, which an accelerometer cannot observe directly; a
+wrapper around `ukf._update`); plain integration of the calibrated gyro from the start attitude.
+The baselines have none of ours' input checks: a frozen gyro (see `shared/data/README.md`) is
+integrated as if it were real. Frozen-gyro detections by ours with the shipped configuration:
+{frozen_note}.
 
 ### Frame-convention check (synthetic data, before scoring)
 

@@ -437,10 +437,11 @@ def section(results: list[dict], breakdown: dict, args, elapsed: float) -> str:
         sustained = highest_clean_rate(cfg["phases"], BACKLOG_P99_MS)
         p99_100 = ph.get(100.0, {}).get("p99_ms", float("nan"))
         ok_lat = p99_100 <= TARGET_P99_MS
-        ok_rate = best is not None and best >= TARGET_RATE
+        ok_rate = sustained is not None and sustained >= TARGET_RATE
         verdict.append([cfg["label"], f"{p99_100:.2f} ms -> {'met' if ok_lat else 'NOT met'}",
-                        (f"{best:.0f} msg/s" if best is not None else "none") + f" -> {'met' if ok_rate else 'NOT met'}",
-                        f"{sustained:.0f} msg/s" if sustained is not None else "none",
+                        (f"{sustained:.0f} msg/s" if sustained is not None else "none")
+                        + f" -> {'met' if ok_rate else 'NOT met'}",
+                        f"{best:.0f} msg/s" if best is not None else "none",
                         str(cfg.get("node_counters", {}) or "n/a"),
                         cfg.get("recorder_summary", "-")])
     bd = [[k, f"{v:.1f}"] for k, v in breakdown.items() if not k.startswith("_")]
@@ -455,7 +456,7 @@ default topics to an mcap bag in a temp dir). This benchmark process publishes `
 cyclically; stamped with the wall clock) at a fixed rate for {args.duration:g} s per rate, and
 subscribes to `orientation` (reliable, depth 10000) in an executor thread. Latency = receive time -
 publish time of the message with the same `header.stamp` (one monotonic clock, one process);
-loss = published - received after a drain (until all are back or 1 s without messages).
+loss = published - received after a drain.
 Node CPU is the node process's CPU time over the phase (100 % = one core); the machine has
 {os.cpu_count()} cores shared by node, recorder and this process. ROS: localhost only, domain
 {os.environ['ROS_DOMAIN_ID']}, Fast DDS (rmw default). The node's QoS is whatever `config/ukf.yaml` and
@@ -464,15 +465,18 @@ average after the phase: other work on the machine shows up there and in the lat
 
 ### Targets
 
-{_common.md_table(['configuration', 'p99 at 100 Hz (target <= 2 ms)', 'highest rate with zero loss (target >= 2000 msg/s)', f'... and p99 <= {BACKLOG_P99_MS:g} ms (no backlog)', 'node counters at shutdown', 'recorder bag'], verdict)}
+{_common.md_table(['configuration', 'p99 at 100 Hz (target <= 2 ms)', f'highest rate sustained: zero loss, on schedule, p99 <= {BACKLOG_P99_MS:g} ms (target >= 2000 msg/s)', 'highest rate with zero loss, backlog allowed', 'node counters at shutdown', 'recorder bag'], verdict)}
 
 ### Per rate
 
-{_common.md_table(['configuration', 'rate [Hz]', 'published/s', 'published', 'received', 'lost', 'p50 [ms]', 'p99 [ms]', 'max [ms]', 'node CPU [%]', 'node CPU [us/msg]', 'node RSS [MB]', 'recorder CPU [%]', 'load'], rows)}
+{_common.md_table(['configuration', 'rate [Hz]', 'published/s', 'published', 'received', 'not received (within the drain)', 'p50 [ms]', 'p99 [ms]', 'max [ms]', 'node CPU [%]', 'node CPU [us/msg]', 'node RSS [MB]', 'recorder CPU [%]', 'load'], rows)}
 
-"Highest rate with zero loss" counts a rate as held when nothing was lost and the publisher kept
-within 5 % of the rate; "no backlog" in addition asks p99 <= {BACKLOG_P99_MS:g} ms, i.e. the node kept up
-instead of working off a queue that would grow without bound in a longer run.
+A rate is "sustained" when nothing was lost, the publisher kept within 5 % of the rate and p99 <=
+{BACKLOG_P99_MS:g} ms, i.e. the node kept up instead of working off a queue that would grow without bound
+in a longer run. With reliable keep_all QoS on both ends a slow node back-pressures instead of
+dropping, so "zero loss" alone holds at rates the node cannot keep up with (see the latencies);
+"not received" counts messages still queued when the drain gave up ({DRAIN_MAX:g} s after the last
+publication, or {DRAIN_IDLE:g} s without any message).
 
 ### Where the node's time goes (one callback, in-process, us per message)
 

@@ -20,6 +20,7 @@ import _common  # noqa: E402
 _common.pin_threads()
 
 import argparse  # noqa: E402
+import os  # noqa: E402
 import subprocess  # noqa: E402
 import time  # noqa: E402
 
@@ -36,7 +37,14 @@ def main(argv=None) -> int:
     ap.add_argument("--node-factor", type=int, default=100, help="length of scaling.py's node feed (x dataset 1)")
     args = ap.parse_args(argv)
 
-    common = ["--data-dir", str(args.data_dir), "--out", str(args.out)]
+    out = args.out.resolve()
+    try:                      # the children run in the project root: pass paths valid there
+        out_arg = str(out.relative_to(_common.REPO))
+    except ValueError:
+        out_arg = str(out)
+    data_dir = args.data_dir if args.data_dir.is_absolute() else Path(os.path.relpath(args.data_dir.resolve(),
+                                                                                      _common.REPO))
+    common = ["--data-dir", str(data_dir), "--out", out_arg]
     jobs = [
         ("accuracy_speed.py", common + ["--datasets", *args.datasets]),
         ("node_latency.py", common),
@@ -45,7 +53,7 @@ def main(argv=None) -> int:
     started = time.monotonic()
     failed = []
     for script, extra in jobs:
-        cmd = [sys.executable, str(HERE / script), *extra]
+        cmd = [sys.executable, str(Path('benchmarks') / script), *extra]
         print(f"\n=== {' '.join(cmd)}", flush=True)
         t0 = time.monotonic()
         try:

@@ -71,7 +71,7 @@ def filter_worker(data_dir: str, dataset: str, factor: int) -> dict:
     t, gyro, accel = tiled(data_dir, dataset, factor)
     n = t.size
     run_filter(t[:50], gyro[:50], accel[:50], config)
-    repeats = 3 if n < 500_000 else 1
+    repeats = 7 if n < 20_000 else (3 if n < 500_000 else 1)
     times = []
     growth = None
     for r in range(repeats):
@@ -86,12 +86,14 @@ def filter_worker(data_dir: str, dataset: str, factor: int) -> dict:
         del out
     gc.collect()
     traced = None
+    traced_excess = None
     if n <= TRACEMALLOC_MAX_SAMPLES:      # exact allocation peak (tracemalloc slows the loop ~12x)
         import tracemalloc
         tracemalloc.start()
         base = tracemalloc.get_traced_memory()[0]
         out = run_filter(t, gyro, accel, config)
         traced = (tracemalloc.get_traced_memory()[1] - base) / n
+        traced_excess = (tracemalloc.get_traced_memory()[1] - base) - n * OUTPUT_BYTES_PER_SAMPLE
         tracemalloc.stop()
         del out
         gc.collect()
@@ -109,6 +111,7 @@ def filter_worker(data_dir: str, dataset: str, factor: int) -> dict:
                 us_per_sample=1e6 * min(times) / n, samples_per_s=n / min(times),
                 rss_growth_bytes=int(growth), rss_growth_per_sample=growth / n,
                 output_bytes_per_sample=OUTPUT_BYTES_PER_SAMPLE, tracemalloc_peak_per_sample=traced,
+                tracemalloc_excess_bytes=traced_excess,
                 stream_us_per_sample=1e6 * stream_s / n, stream_rss_mb=[x / 2 ** 20 for x in rss_trace],
                 stream_rss_growth_mb=(max(rss_trace) - rss_trace[0]) / 2 ** 20,
                 final_q=[float(x) for x in ukf.q])
@@ -181,7 +184,8 @@ def section(filter_rows: list[dict], node: dict | None, elapsed: float) -> str:
         rows.append([f"{r['factor']}x", f"{r['samples']:,}", f"{r['us_per_sample']:.1f}", f"{r['samples_per_s']:,.0f}",
                      f"{len(r['run_filter_times'])}", f"{r['rss_growth_bytes'] / 2 ** 20:.1f}",
                      f"{r['rss_growth_per_sample']:.0f}",
-                     "-" if r.get("tracemalloc_peak_per_sample") is None else f"{r['tracemalloc_peak_per_sample']:.0f}",
+                     "-" if r.get("tracemalloc_peak_per_sample") is None else
+                     f"{r['tracemalloc_peak_per_sample']:.0f} ({r['tracemalloc_excess_bytes'] / 1024:+.0f} KiB in all)",
                      f"{r['output_bytes_per_sample']}",
                      f"{r['stream_us_per_sample']:.1f}", f"{r['stream_rss_growth_mb']:.2f}"])
     base = filter_rows[0]["us_per_sample"] if filter_rows else float("nan")
@@ -197,7 +201,7 @@ streaming loop (`QuaternionUKF.step` only, as in the node) must not grow at all.
 
 ### `run_filter` (batch) and `QuaternionUKF.step` (streaming)
 
-{_common.md_table(['length', 'samples', 'run_filter us/sample', 'samples/s', 'runs (best of)', 'RSS growth [MB]', 'RSS growth per sample [B]', 'tracemalloc peak per sample [B]', 'output arrays per sample [B]', 'streaming us/sample', 'streaming RSS growth [MB]'], rows)}
+{_common.md_table(['length', 'samples', 'run_filter us/sample', 'samples/s', 'runs (best of)', 'RSS growth [MB]', 'RSS growth per sample [B]', 'tracemalloc peak per sample [B] (excess over outputs)', 'output arrays per sample [B]', 'streaming us/sample', 'streaming RSS growth [MB]'], rows)}
 
 Time per sample relative to 1x: {ratio}. RSS growth of a short log is below the allocator's
 granularity (freed input temporaries are reused), hence the exact `tracemalloc` peak for logs up to

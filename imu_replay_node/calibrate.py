@@ -66,6 +66,7 @@ _MV_PER_COUNT = ADC_REFERENCE_MV / ADC_FULL_SCALE
 class ViconMotion:
     """Cleaned Vicon trajectory: quaternions (w, x, y, z) body-to-world and body rates (rad/s)."""
 
+    path: Path
     t: np.ndarray
     q: np.ndarray
     omega: np.ndarray
@@ -101,11 +102,14 @@ def vicon_motion(vicon: ViconLog) -> ViconMotion:
         ok[h:-h] &= valid[h + k:len(t) - h + k]
     i = np.flatnonzero(ok)
     omega[i] = quat.log(quat.multiply(quat.conjugate(q[i - h]), q[i + h])) / (t[i + h] - t[i - h])[:, None]
-    return ViconMotion(t=t, q=q, omega=omega, valid=valid & ok, glitch_frames=glitch_frames)
+    return ViconMotion(path=vicon.path, t=t, q=q, omega=omega, valid=valid & ok, glitch_frames=glitch_frames)
 
 
 def sample_motion(motion: ViconMotion, t_query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vicon quaternion and body rate at ``t_query`` (already in Vicon time): (q, omega, ok)."""
+    if np.count_nonzero(motion.valid) < 2:
+        raise LogFormatError(motion.path, "rots", "expected Vicon frames with usable angular rates (runs of 5 or "
+                             "more consecutive finite frames), found fewer than 2")
     q, ok = quat.interpolate(motion.t, motion.q, t_query, motion.valid, MAX_VICON_GAP)
     omega = np.empty((len(t_query), 3))
     for k in range(3):

@@ -41,6 +41,9 @@ _COUNTS_TO_MV = ADC_REFERENCE_MV / ADC_FULL_SCALE
 
 def _vector3(name: str, value, *, nonzero: bool = False, source: str = "") -> np.ndarray:
     where = f"{source}: " if source else ""
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, (list, tuple))
+                                               and any(isinstance(x, (bool, np.bool_)) for x in value)):
+        raise ParameterError(f"{where}parameter '{name}': expected 3 numbers (x, y, z), got booleans {value!r}")
     try:
         v = np.asarray(value, dtype=float)
     except (TypeError, ValueError):

@@ -96,10 +96,6 @@ def test_bad_parameter_raises_naming_it(name, value, fragment):
         ImuCalibration(**{**_params(), name: value})
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="BUG calibration.py:45 _vector3: booleans pass as numbers (np.asarray([True, False, True], "
-                   "float) == [1, 0, 1]), so a YAML typo 'gyro_bias: [true, false, true]' is accepted silently, "
-                   "unlike FilterConfig, which rejects bools")
 def test_boolean_parameter_is_rejected():
     params = _params()
     params["gyro_bias"] = [True, False, True]

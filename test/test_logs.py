@@ -343,11 +343,6 @@ def test_ukf_batch_bad_calibration_file_is_one_line(tmp_path, capsys):
     assert_one_line_error(capsys.readouterr().err, str(bad), "parameter 'accel_bias'", "expected 3 numbers")
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="BUG calibrate.py sample_motion (np.interp, line 112 at 55a8ed1) raises "
-                   "ValueError('array of sample points is empty') when no Vicon frame has a usable angular rate "
-                   "(e.g. every other frame NaN, or a 2-frame log), a valid file by load_vicon_log's contract; "
-                   "not a LogFormatError, so calibrate_imu prints a traceback and exits 1")
 def test_calibrate_cli_vicon_without_usable_frames_is_one_line(tmp_path, capsys):
     d = _good_data_dir(tmp_path)
     vic_p = d / "vicon" / "viconRot1.mat"

@@ -236,11 +236,6 @@ def test_euler_near_gimbal_lock_reproduces_the_rotation(pitch):
     assert quat.angle(quat.multiply(quat.conjugate(q), quat.from_euler_zyx(rpy))) < 1e-7
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="BUG quaternion.py:163/165 to_euler_zyx (roll/yaw atan2): at pitch exactly "
-                   "+-90 deg both atan2 arguments are rounding noise, so the returned roll/yaw do not even keep "
-                   "the defined combination (roll -+ yaw): from_euler_zyx(to_euler_zyx(q)) is 12 deg away from q "
-                   "for (roll, pitch, yaw) = (0.4, pi/2, -0.3)")
 @pytest.mark.parametrize("pitch", [np.pi / 2, -np.pi / 2])
 def test_euler_at_exact_gimbal_lock_reproduces_the_rotation(pitch):
     q = quat.from_euler_zyx([0.4, pitch, -0.3])

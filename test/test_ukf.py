@@ -75,11 +75,6 @@ def test_bad_config_value_raises_naming_the_field(name, value):
     assert str(info.value).startswith("ukf.yaml: ") and f"'{name}'" in str(info.value)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="BUG ukf.py:123/137 (55a8ed1) FilterConfig.__post_init__: 'gravity' (and the "
-                   "static_*_threshold fields) are checked against (0, inf] with inf_ok=False, but "
-                   "`low < value <= high` admits inf when high is math.inf; a filter with gravity=inf then "
-                   "hangs forever in _make_pd (ukf.py:254: the jitter loop never ends on a non-finite matrix)")
 def test_infinite_gravity_is_rejected():
     try:
         FilterConfig(gravity=math.inf)  # never run a filter with it: it does not return

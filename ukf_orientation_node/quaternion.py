@@ -160,9 +160,15 @@ def to_euler_zyx(q: ArrayLike) -> np.ndarray:
     """
     q = np.asarray(q, dtype=float)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    sin_pitch = 2 * (w * y - z * x)
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    pitch = np.arcsin(np.clip(sin_pitch, -1.0, 1.0))
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    # Gimbal lock (|pitch| = 90 deg): only yaw -+ roll is defined; report roll 0 (as scipy does)
+    # and the yaw that reproduces the rotation, from R[0,1] = -sin(yaw), R[1,1] = cos(yaw).
+    locked = np.abs(sin_pitch) >= 1.0 - 1e-14
+    roll = np.where(locked, 0.0, roll)
+    yaw = np.where(locked, np.arctan2(-2 * (x * y - w * z), 1 - 2 * (x * x + z * z)), yaw)
     return np.stack([roll, pitch, yaw], axis=-1)
 
 

@@ -134,7 +134,7 @@ class FilterConfig:
         }
         for name, (value, low, high, inf_ok) in checks.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) \
-                    or not (low < value <= high or (inf_ok and value == math.inf)):
+                    or not ((low < value <= high and math.isfinite(value)) or (inf_ok and value == math.inf)):
                 raise ParameterError(f"parameter '{name}': expected a number in ({low:g}, {high:g}]"
                                      f"{' or inf' if inf_ok else ''}, got {value!r}")
             object.__setattr__(self, name, float(value))
@@ -251,10 +251,15 @@ def _make_pd(a):
     a = 0.5 * (a + a.T)
     low, ok = _cholesky(a)
     jitter = 1e-12 * max(np.trace(a) / a.shape[0], 1e-12)
-    while not ok:
+    tries = 0
+    while not ok and tries < 40:
         a = a + jitter * np.eye(a.shape[0])
         jitter *= 10.0
+        tries += 1
         low, ok = _cholesky(a)
+    if not ok:  # non-finite input: fall back to the identity rather than loop forever
+        a = np.eye(a.shape[0])
+        low = np.eye(a.shape[0])
     return a, low
 
 
