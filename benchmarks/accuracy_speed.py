@@ -48,6 +48,7 @@ _common.pin_threads()
 
 import argparse  # noqa: E402
 import hashlib  # noqa: E402
+import importlib.util  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
@@ -356,6 +357,10 @@ def main(argv=None) -> int:
         numpy_worker(str(args.data_dir), args.numpy_worker[0], int(args.numpy_worker[1]))
         return 0
 
+    missing = [m for m in ("ahrs", "imufusion") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise SystemExit(f"accuracy_speed: missing baseline package(s) {missing}: "
+                         f"{sys.executable} -m pip install -r requirements-bench.txt")
     started = time.monotonic()
     datasets = [str(d) for d in args.datasets]
     config = load_filter_config()
@@ -524,6 +529,22 @@ def main(argv=None) -> int:
     frozen_note = ", ".join(f"{d}: {getattr(ours_status[d], 'frozen_episodes', 0)} episode(s), "
                             f"{getattr(ours_status[d], 'gyro_frozen_samples', 0)} samples" for d in datasets)
 
+    # cross-check: Mahony (k_I = 0) and Fusion without rejection implement the same update
+    same_note = ""
+    if "ahrs Mahony" in results and "imufusion Ahrs" in results:
+        tm, tf = results["ahrs Mahony"]["table"], results["imufusion Ahrs"]["table"]
+        common = [k for k in tm if any(abs(k[0] - g) < 1e-9 * k[0] and k[1] == d for (g, d) in tf)]
+        diffs = []
+        for (g, d) in common:
+            kf = next(k for k in tf if abs(k[0] - g) < 1e-9 * g and k[1] == d)
+            if np.isfinite(tm[(g, d)].rotation_rmse) and np.isfinite(tf[kf].rotation_rmse):
+                diffs.append(abs(tm[(g, d)].rotation_rmse - tf[kf].rotation_rmse))
+        if diffs:
+            same_note = (f"Cross-check: `ahrs` Mahony with k_I = 0 and `imufusion` without rejection are the same "
+                         f"complementary update (gyro + gain * (a x g_est)); at the {len(diffs)} gain/log pairs "
+                         f"both grids share, their RMSEs differ by at most {max(diffs):.3f} deg (float32 vs "
+                         f"float64), two independent implementations agreeing.")
+
     png = out / "accuracy_speed.png"
     plot(png, names, means, chart_speed)
 
@@ -542,8 +563,9 @@ initial yaw offset (mean over the first second). Roll and yaw RMSE are inflated 
 near pitch = +-90 deg (Euler singularity); the rotation angle is the metric to compare.
 
 * **ours**: `config/ukf.yaml` as shipped (sha256 `{params_sha}`), tuned elsewhere (`tools/tune`),
-  not re-tuned here; if that tuning used these logs, ours is an in-sample figure while the
-  baselines' are held-out.
+  not re-tuned here. The shipped tuning (and `config/calibration.yaml`, which every filter here
+  uses) is fitted on these same logs, so ours is an **in-sample** figure while the baselines' are
+  held-out; `tools/tune` reports ours' own leave-one-out figure (`tools/tuning.md`).
 * **baselines**: gain chosen by {loo_note} (1-D grid; criterion: mean rotation-angle RMSE on the
   training logs), scored on the held-out log.
 
@@ -560,6 +582,8 @@ Best baseline: **{best_base}** ({means[best_base][0]:.2f} deg); ours {means[name
 ### Tuning of the baselines
 
 {_common.md_table(['filter', 'parameter', 'grid', 'chosen per held-out log', 'optimum', 'settings'], grid_rows)}
+
+{same_note}
 
 Other settings at the libraries' defaults: Madgwick/Mahony/EKF `ahrs` 0.4.0 (EKF `P0 = I`, gyro
 noise variance 0.3^2, `frame='NED'`), Mahony `k_I = 0` (set after construction: the constructor

@@ -6,18 +6,18 @@ ukf_orientation_node:
     # angular velocity (rad/s)^2. The start heading defines the world yaw, hence its tiny variance.
     initial_covariance: [0.05, 0.05, 1.0e-06, 0.1, 0.1, 0.1]
     # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
-    process_noise: [1.0e-05, 1.0e-05, 1.0e-05, 10.0, 10.0, 10.0]
+    process_noise: [1e-05, 1e-05, 1e-05, 160.0, 160.0, 160.0]
     # measurement noise Q: accelerometer (m/s^2)^2, gyroscope (rad/s)^2
-    measurement_noise: [5.0, 5.0, 5.0, 0.01, 0.01, 0.01]
+    measurement_noise: [10.0, 10.0, 10.0, 0.005, 0.005, 0.005]
     gravity: 9.81
     mean_tolerance: 1.0e-06
     mean_max_iterations: 20
-    accel_norm_gate: .inf
+    accel_norm_gate: 2.0
     accel_mahalanobis_gate: .inf
     frozen_gyro_samples: 10
     frozen_gyro_tolerance: 0.025
     frozen_accel_motion: 0.3
-    frozen_gyro_pseudo_std: 0.3
+    frozen_gyro_pseudo_std: 0.6
     startup_bias_seconds: 1.0
     static_gyro_threshold: 0.1
     static_accel_threshold: 0.5

@@ -24,16 +24,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from geometry_msgs.msg import QuaternionStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu
 
 from imu_replay_node.calibration import PARAMETER_NAMES, ImuCalibration
-from imu_replay_node.errors import USER_ERRORS, ParameterError
+from imu_replay_node.errors import ParameterError
 from imu_replay_node.logs import imu_path, load_imu_log, load_vicon_log, vicon_path
 from ukf_orientation_node.config import load_calibration
 from ukf_orientation_node.messages import raw_imu_message, set_quaternion, stamp
@@ -188,28 +186,8 @@ class ImuReplayNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``imu_replay_node`` (``ros2 run ukf_orientation imu_replay_node``)."""
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = None
-    code = 0
-    try:
-        node = ImuReplayNode()
-        while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        # let reliable transport deliver the tail before the publishers disappear
-        deadline = time.monotonic() + 1.0
-        while rclpy.ok() and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.05)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (*USER_ERRORS, rclpy.exceptions.InvalidParameterValueException) as exc:
-        print(f"imu_replay_node: error: {exc}", file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
-
+    from ukf_orientation_node.ros_main import run_node
+    return run_node("imu_replay_node", ImuReplayNode, args, done=lambda node: node.done, drain_seconds=1.0)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -148,7 +148,7 @@ def test_bag_values_equal_batch_with_rosbags_and_mcap_readers(pipeline_bag, tmp_
     assert from_bag.rotation_rmse == pytest.approx(direct.rotation_rmse, abs=0.05)
     assert evaluate_bag(batch_bag)[0].rotation_rmse == pytest.approx(direct.rotation_rmse, abs=0.05)
     info = bag_info(bag)
-    assert f"/orientation" in info and str(len(imu)) in info and "geometry_msgs/msg/QuaternionStamped" in info
+    assert "/orientation" in info and str(len(imu)) in info and "geometry_msgs/msg/QuaternionStamped" in info
 
 
 def _recorder_with_feed(ros_context, executor_with, bag: Path, n: int, storage: str = "mcap"):
@@ -178,7 +178,7 @@ def test_recorder_closes_bag_cleanly_on_signals(ros_context, executor_with, tmp_
     assert rec.returncode == 0, out
     assert (bag / "metadata.yaml").is_file()
     msgs = _read(bag)["/imu/data_raw"]
-    assert len(msgs) == 500 and f"/imu/data_raw 500" in out
+    assert len(msgs) == 500 and "/imu/data_raw 500" in out
     assert [m.angular_velocity.x for _, m in msgs] == [s.angular_velocity.x for s in sent]
     import yaml
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]

@@ -166,7 +166,7 @@ def test_imu_log_good_file_round_trips(tmp_path):
 def _vicon_case(name):
     f = good_vicon_fields(20)
     rots, ts = f["rots"], f["ts"]
-    scaled, reflected, garbage, near = rots.copy(), rots.copy(), rots.copy(), rots.copy()
+    scaled, reflected, garbage = rots.copy(), rots.copy(), rots.copy()
     scaled[:, :, 3] *= 1.1
     reflected[:, :, 6] = reflected[:, :, 6] @ np.diag([1.0, 1.0, -1.0])
     garbage[:, :, 11] = np.arange(9.0).reshape(3, 3)

@@ -5,7 +5,6 @@ import math
 import os
 import signal
 import subprocess
-import time
 
 import numpy as np
 import pytest

@@ -313,18 +313,20 @@ def test_norm_gate_rejects_a_large_spike(spiked, shipped):
     assert not on.accel_used[k]
     assert on.accel_used[k - 1] and on.accel_used[k + 1]
     assert on.status.accel_rejected == np.count_nonzero(~on.accel_used) and on.status.accel_rejected < 10
-    off = run_filter(t, gyro, big, shipped)  # gates disabled (inf): accepted
+    ungated = shipped.replace(accel_norm_gate=math.inf, accel_mahalanobis_gate=math.inf)
+    off = run_filter(t, gyro, big, ungated)  # gates disabled (inf): accepted
     assert off.accel_used[k] and off.accel_used.all()
     # the rejected spike leaves the estimate (almost) as without the spike, the accepted one moves it;
-    # measured 0.013 deg (only the gyro update of that step is missing) vs 1.02 deg
-    clean = run_filter(t, gyro, accel, shipped)
+    # measured 0.003 deg vs 0.44 deg with the shipped tuning (0.013 vs 1.02 with accel noise 5 (m/s^2)^2)
+    clean = run_filter(t, gyro, accel, ungated)
     jump_on = np.degrees(rotation_errors(on.q[k], clean.q[k]))
     jump_off = np.degrees(rotation_errors(off.q[k], clean.q[k]))
-    assert jump_on < 0.05 and jump_off > 0.5, (jump_on, jump_off)
+    assert jump_on < 0.05 and jump_off > 0.2 and jump_off > 20 * jump_on, (jump_on, jump_off)
 
 
 def test_mahalanobis_gate_rejects_a_turned_spike(spiked, shipped):
     t, gyro, accel, _, turned, k = spiked
+    shipped = shipped.replace(accel_norm_gate=math.inf, accel_mahalanobis_gate=math.inf)
     # the norm gate cannot see it (|a| unchanged)
     assert run_filter(t, gyro, turned, shipped.replace(accel_norm_gate=3.0)).accel_used[k]
     cfg = shipped.replace(accel_mahalanobis_gate=16.27)  # chi-square 3 dof, p = 0.999

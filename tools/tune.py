@@ -10,7 +10,8 @@ Procedure (all of it deterministic):
 1. **Leave-one-out.** For each log L: calibrate with ``calibrate_imu``'s method on the *other*
    logs only, tune on the other logs only (step 2), then run on L with that calibration and that
    tuning and measure. These held-out numbers are the honest estimate for unseen logs.
-2. **Tuning** = coordinate descent in log space over the noise parameters (R, Q, the frozen-gyro
+2. **Tuning** = starting from the ``FilterConfig`` defaults (physically motivated, see its
+   docstring), coordinate descent in log space over the noise parameters (R, Q, the frozen-gyro
    pseudo-measurement and the accelerometer gates): each round tries every parameter at
    x/4, x/2, 2x, 4x (gates: a few fixed values) and keeps any change that lowers the objective,
    the mean rotation-angle RMSE (initial yaw aligned) over the training logs; three rounds.
@@ -35,7 +36,6 @@ sys.path.insert(0, str(REPO))
 from imu_replay_node.calibrate import align_log, fit_calibration  # noqa: E402
 from imu_replay_node.calibration import ImuCalibration  # noqa: E402
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
-from ukf_orientation_node.config import load_filter_config  # noqa: E402
 from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency  # noqa: E402
 from ukf_orientation_node.ukf import FilterConfig, run_filter  # noqa: E402
 
@@ -116,16 +116,21 @@ def describe(cfg: FilterConfig) -> str:
                      + list(GATE_VALUES))
 
 
+def _yaml_float(v: float) -> str:
+    return ".inf" if v == math.inf else repr(float(f"{v:.6g}"))
+
+
 def write_params(path: Path, cfg: FilterConfig) -> None:
     """Rewrite the tuned keys of a ROS parameters file, keeping its comments and other keys."""
     text = path.read_text()
     for key in ("process_noise", "measurement_noise", "frozen_gyro_pseudo_std", "accel_norm_gate",
                 "accel_mahalanobis_gate"):
         value = getattr(cfg, key)
+        # floats with a decimal point: ROS's YAML parser types 10 as an integer and rejects mixed lists
         if isinstance(value, tuple):
-            rendered = "[" + ", ".join(f"{v:.6g}" for v in value) + "]"
+            rendered = "[" + ", ".join(_yaml_float(v) for v in value) + "]"
         else:
-            rendered = ".inf" if value == math.inf else f"{value:.6g}"
+            rendered = _yaml_float(value)
         text, n = re.subn(rf"(?m)^(\s*{key}:).*$", rf"\1 {rendered}", text)
         if n != 1:
             raise SystemExit(f"{path}: expected exactly one '{key}:' line, found {n}")
@@ -148,36 +153,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         imu, vicon = load_dataset(args.data_dir, n)
         logs[n] = Log(f"dataset {n}", imu, vicon)
         aligned[n] = align_log(imu, vicon, name=f"dataset {n}")
-    start = load_filter_config()
+    start = FilterConfig()      # the documented starting point; never the shipped (all-log) tuning
     rows = []
     print(f"leave-one-out ({args.target}):", flush=True)
     for held in args.dataset:
         train = [n for n in args.dataset if n != held]
         cal = calibrate_on(logs, train, aligned)
         cfg, train_score = tune(start, cal, [logs[n] for n in train], smooth)
-        out = run(cfg, cal, logs[held], smooth)
-        acc: Accuracy = accuracy(out.q, logs[held].imu.t, logs[held].vicon)
-        inside, nees = consistency(out.q, out.covariance, logs[held].imu.t, logs[held].vicon)
-        rows.append((held, acc, inside, nees, train_score))
-        print(f"  held out {held}: rotation {acc.rotation_rmse:.2f} deg (roll {acc.roll_rmse:.2f}, pitch "
-              f"{acc.pitch_rmse:.2f}, yaw {acc.yaw_rmse:.2f}); within 3-sigma {100 * inside:.1f} %, mean NEES "
-              f"{nees:.2f}; train {train_score:.2f} deg; {describe(cfg)}", flush=True)
-    mean = float(np.mean([r[1].rotation_rmse for r in rows]))
-    print(f"  mean held-out rotation RMSE: {mean:.2f} deg")
+        for mode in (False, True):          # the tuned configuration, filtered and smoothed
+            out = run(cfg, cal, logs[held], mode)
+            acc: Accuracy = accuracy(out.q, logs[held].imu.t, logs[held].vicon)
+            inside, nees = consistency(out.q, out.covariance, logs[held].imu.t, logs[held].vicon)
+            rows.append((held, "smoother" if mode else "filter", acc, inside, nees, train_score))
+            print(f"  held out {held}, {rows[-1][1]}: rotation {acc.rotation_rmse:.2f} deg (roll {acc.roll_rmse:.2f}, "
+                  f"pitch {acc.pitch_rmse:.2f}, yaw {acc.yaw_rmse:.2f}); within 3-sigma {100 * inside:.1f} %, "
+                  f"mean NEES {nees:.2f}; train {train_score:.2f} deg; {describe(cfg)}", flush=True)
+    means = {m: float(np.mean([r[2].rotation_rmse for r in rows if r[1] == m])) for m in ("filter", "smoother")}
+    print("  mean held-out rotation RMSE: " + ", ".join(f"{m} {v:.2f} deg" for m, v in means.items()))
     cal_all = calibrate_on(logs, args.dataset, aligned)
     final, score = tune(start, cal_all, list(logs.values()), smooth, verbose=True)
     print(f"all logs: {score:.2f} deg with {describe(final)}")
     if args.report:
-        lines = [f"Leave-one-out ({args.target}; calibration and tuning on the other logs, initial yaw aligned)", "",
-                 "| held-out log | rotation RMSE [deg] | roll [deg] | pitch [deg] | yaw [deg] | within 3-sigma "
-                 "| mean NEES | train RMSE [deg] |", "|---|---|---|---|---|---|---|---|"]
-        for held, acc, inside, nees, train_score in rows:
-            lines.append(f"| {held} | {acc.rotation_rmse:.2f} | {acc.roll_rmse:.2f} | {acc.pitch_rmse:.2f} | "
+        lines = [f"Leave-one-out: calibration and tuning ({args.target} objective) on the other logs, run on the "
+                 "held-out log; initial yaw aligned.", "",
+                 "| held-out log | mode | rotation RMSE [deg] | roll [deg] | pitch [deg] | yaw [deg] | within 3-sigma "
+                 "| mean NEES | train RMSE [deg] |", "|---|---|---|---|---|---|---|---|---|"]
+        for held, mode, acc, inside, nees, train_score in rows:
+            lines.append(f"| {held} | {mode} | {acc.rotation_rmse:.2f} | {acc.roll_rmse:.2f} | {acc.pitch_rmse:.2f} | "
                          f"{acc.yaw_rmse:.2f} | {100 * inside:.1f} % | {nees:.2f} | {train_score:.2f} |")
-        lines += [f"| **mean** | **{mean:.2f}** | {np.mean([r[1].roll_rmse for r in rows]):.2f} | "
-                  f"{np.mean([r[1].pitch_rmse for r in rows]):.2f} | {np.mean([r[1].yaw_rmse for r in rows]):.2f} | "
-                  f"{100 * np.mean([r[2] for r in rows]):.1f} % | {np.mean([r[3] for r in rows]):.2f} | |", "",
-                  f"Shipped (tuned on all logs, {score:.2f} deg in-sample): {describe(final)}", ""]
+        for mode in ("filter", "smoother"):
+            sel = [r for r in rows if r[1] == mode]
+            lines.append(f"| **mean** | {mode} | **{means[mode]:.2f}** | {np.mean([r[2].roll_rmse for r in sel]):.2f} | "
+                         f"{np.mean([r[2].pitch_rmse for r in sel]):.2f} | {np.mean([r[2].yaw_rmse for r in sel]):.2f} | "
+                         f"{100 * np.mean([r[3] for r in sel]):.1f} % | {np.mean([r[4] for r in sel]):.2f} | |")
+        lines += ["", f"Shipped (tuned on all logs, {score:.2f} deg in-sample): {describe(final)}", ""]
         args.report.write_text("\n".join(lines))
     if args.write:
         write_params(args.write, final)

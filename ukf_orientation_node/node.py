@@ -27,9 +27,7 @@ import time
 from dataclasses import fields
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -37,9 +35,10 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
-from imu_replay_node.errors import USER_ERRORS, ParameterError
+from imu_replay_node.errors import ParameterError
 from imu_replay_node.stamps import seconds_from_stamp
 from ukf_orientation_node.config import load_filter_config
+from ukf_orientation_node.ros_main import run_node
 from ukf_orientation_node.messages import filter_messages
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, warm_up
 
@@ -57,6 +56,9 @@ _DESCRIPTIONS = {
     "static_gyro_threshold": "static if |gyro| below this, rad/s (start-up bias)",
     "static_accel_threshold": "static if ||a| - gravity| below this, m/s^2 (start-up bias)",
     "max_dt": "longer time steps are clamped to this, s",
+    "frozen_gyro_tolerance": "peak-to-peak gyro spread that counts as stuck, rad/s",
+    "frozen_accel_motion": "peak-to-peak accelerometer change that shows motion (frozen-gyro detector), m/s^2",
+    "frozen_gyro_pseudo_std": "std of the zero-rate pseudo measurement replacing a frozen gyro, rad/s (.inf: skip)",
 }
 _RANGES = {
     "gravity": (0.1, 100.0), "mean_tolerance": (1e-15, 1.0), "max_dt": (1e-6, 10.0),
@@ -280,27 +282,9 @@ class UkfOrientationNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``ukf_orientation_node`` (``ros2 run ukf_orientation ukf_orientation_node``)."""
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = None
-    code = 0
-    try:
-        node = UkfOrientationNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except USER_ERRORS as exc:
-        print(f"ukf_orientation_node: error: {exc}", file=sys.stderr)
-        code = 2
-    except rclpy.exceptions.InvalidParameterValueException as exc:
-        print(f"ukf_orientation_node: error: {exc}", file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            print(f"ukf_orientation_node: shutting down: {node.counters}", file=sys.stderr, flush=True)
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
-
+    def finish(node: UkfOrientationNode) -> None:
+        print(f"ukf_orientation_node: shutting down: {node.counters}", file=sys.stderr, flush=True)
+    return run_node("ukf_orientation_node", UkfOrientationNode, args, finish=finish)
 
 if __name__ == "__main__":
     sys.exit(main())

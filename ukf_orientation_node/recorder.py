@@ -16,13 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from imu_replay_node.errors import USER_ERRORS, ParameterError
+from imu_replay_node.errors import ParameterError
+from ukf_orientation_node.ros_main import run_node
 
 DEFAULT_TOPICS = ["imu/data_raw", "orientation", "imu/data", "pose", "vicon/orientation"]
 
@@ -121,26 +120,10 @@ class OrientationRecorder(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``orientation_recorder`` (``ros2 run ukf_orientation orientation_recorder``)."""
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = None
-    code = 0
-    try:
-        node = OrientationRecorder()
-        while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.05)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (*USER_ERRORS, rclpy.exceptions.InvalidParameterValueException) as exc:
-        print(f"orientation_recorder: error: {exc}", file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            node.close()
-            print(node.summary(), flush=True)
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
-
+    def finish(node: OrientationRecorder) -> None:
+        node.close()
+        print(node.summary(), flush=True)
+    return run_node("orientation_recorder", OrientationRecorder, args, done=lambda node: node.done, finish=finish)
 
 if __name__ == "__main__":
     sys.exit(main())

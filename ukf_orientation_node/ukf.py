@@ -62,6 +62,12 @@ class FilterConfig:
     ``ukf_orientation_node`` (``config/ukf.yaml``); diagonals are ordered (rot x, y, z, omega x, y, z)
     or (accel x, y, z, gyro x, y, z), body frame.
 
+    The defaults are the physically motivated starting point of ``tools/tune.py``: a tilt known to a
+    few degrees and the heading pinned (it defines the world yaw); orientation process noise for
+    unmodelled gyro errors (1e-5 rad^2/s, 0.2 deg/sqrt(s)); rate process noise for a hand's angular
+    accelerations (10 (rad/s)^2/s); accelerometer noise dominated by the hand's linear acceleration
+    (5 (m/s^2)^2, about 0.2 g); gyro noise a little above the calibration residual (0.1 rad/s).
+
     Attributes:
         initial_covariance: diagonal of P_0: rad^2 (orientation about the world x, y, z axes at the
             start, see :func:`initial_covariance`) and (rad/s)^2 (omega, body).
@@ -91,19 +97,19 @@ class FilterConfig:
         max_dt: a time step longer than this is clamped to it (gaps in the input), s.
     """
 
-    initial_covariance: tuple[float, ...] = _diag3x2(0.05, 0.1)
-    process_noise: tuple[float, ...] = _diag3x2(1e-4, 10.0)
-    measurement_noise: tuple[float, ...] = _diag3x2(0.5, 0.01)
+    initial_covariance: tuple[float, ...] = (0.05, 0.05, 1e-6, 0.1, 0.1, 0.1)
+    process_noise: tuple[float, ...] = _diag3x2(1e-5, 10.0)
+    measurement_noise: tuple[float, ...] = _diag3x2(5.0, 0.01)
     gravity: float = 9.81
     mean_tolerance: float = 1e-6
     mean_max_iterations: int = 20
     accel_norm_gate: float = math.inf
     accel_mahalanobis_gate: float = math.inf
-    frozen_gyro_samples: int = 0
+    frozen_gyro_samples: int = 10
     frozen_gyro_tolerance: float = 0.025
     frozen_accel_motion: float = 0.3
-    frozen_gyro_pseudo_std: float = math.inf
-    startup_bias_seconds: float = 0.0
+    frozen_gyro_pseudo_std: float = 0.3
+    startup_bias_seconds: float = 1.0
     static_gyro_threshold: float = 0.1
     static_accel_threshold: float = 0.5
     max_dt: float = 0.1

@@ -1,0 +1,57 @@
+"""The one ``main`` of the package's ROS console scripts: init, spin, clean shutdown, one-line errors."""
+from __future__ import annotations
+
+import sys
+import time
+from typing import Callable
+
+import rclpy
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+from imu_replay_node.errors import USER_ERRORS
+
+
+def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = None, *,
+             done: Callable[[Node], bool] = lambda node: False, drain_seconds: float = 0.0,
+             finish: Callable[[Node], None] | None = None) -> int:
+    """Run a node until ``done(node)``, SIGINT or SIGTERM; exit status 0.
+
+    Start-up problems (unreadable params file, bad parameter, bad log) print
+    ``<prog>: error: <message>`` on stderr and give status 2. ``drain_seconds`` keeps spinning after
+    ``done`` so reliable transport can deliver the tail; ``finish(node)`` runs before the node is
+    destroyed, also after a signal (the recorder closes its bag there).
+    """
+    try:
+        rclpy.init(args=args if args is not None else sys.argv)
+    except RCLError as exc:
+        print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    node = None
+    code = 0
+    # One executor for the node's life: rclpy.spin_once(node) adds and removes the node on every
+    # call, which costs hundreds of microseconds per message.
+    executor = SingleThreadedExecutor()
+    try:
+        node = make_node()
+        executor.add_node(node)
+        while rclpy.ok() and not done(node):
+            executor.spin_once(timeout_sec=0.05)
+        deadline = time.monotonic() + drain_seconds
+        while rclpy.ok() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (*USER_ERRORS, ParameterException) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        code = 2
+    finally:
+        executor.shutdown(timeout_sec=0)
+        if node is not None:
+            if finish is not None:
+                finish(node)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
