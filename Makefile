@@ -26,10 +26,11 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
+	$(VENV)/bin/pip install -q --disable-pip-version-check -r requirements-bench.txt
 	$(PY) benchmarks/run_all.py --data-dir ../shared/data/hw2_p2
 
 demo-data: $(STAMP)
-	$(PY) -m imu_replay_node.simulator --out data --dataset 0 --seed 0
+	$(PY) -m imu_replay_node.simulator --out data --dataset 0 --seed 0 --duration 40 --frozen-gyro-episodes 0
 
 clean:
 	rm -rf $(VENV) build install log out *.egg-info

@@ -258,9 +258,10 @@ def summarize(bench: Bench, rate: float, raw: dict) -> dict:
 
 
 def run_configuration(label: str, with_recorder: bool, rates: list[float], duration: float,
-                      accel: np.ndarray, gyro: np.ndarray, workdir: Path, history: str) -> dict:
+                      accel: np.ndarray, gyro: np.ndarray, workdir: Path, history: str,
+                      params_file: str = "config/ukf.yaml") -> dict:
     print(f"== {label}", flush=True)
-    node_cmd = [sys.executable, "-m", "ukf_orientation_node.node", "--ros-args", "--params-file", "config/ukf.yaml"]
+    node_cmd = [sys.executable, "-m", "ukf_orientation_node.node", "--ros-args", "--params-file", params_file]
     node = Child("node", node_cmd, workdir)
     recorder = None
     bag = workdir / "bag"
@@ -445,12 +446,13 @@ def section(results: list[dict], breakdown: dict, args, elapsed: float) -> str:
                         str(cfg.get("node_counters", {}) or "n/a"),
                         cfg.get("recorder_summary", "-")])
     bd = [[k, f"{v:.1f}"] for k, v in breakdown.items() if not k.startswith("_")]
+    failures = "".join(f"\n**{cfg['label']}: FAILED** - {cfg['error'][:1500]}\n" for cfg in results if cfg.get("error"))
     return f"""## ROS node latency and throughput (`benchmarks/node_latency.py`)
 
 Command: `{_common.command_line()}` (run time {elapsed:.0f} s).
 
 The filter node runs in its own process (`python -m ukf_orientation_node.node --ros-args --params-file
-config/ukf.yaml`), optionally with the recorder (`python -m ukf_orientation_node.recorder`, all five
+{args.params_file}`), optionally with the recorder (`python -m ukf_orientation_node.recorder`, all five
 default topics to an mcap bag in a temp dir). This benchmark process publishes `sensor_msgs/Imu` on
 `imu/data_raw` (reliable, depth 1000, {args.publisher_history}; dataset 1 calibrated with `load_calibration()`, replayed
 cyclically; stamped with the wall clock) at a fixed rate for {args.duration:g} s per rate, and
@@ -464,6 +466,7 @@ the node's defaults say (reliable; history as configured). "load" is the machine
 average after the phase: other work on the machine shows up there and in the latencies.
 
 ### Targets
+{failures}
 
 {_common.md_table(['configuration', 'p99 at 100 Hz (target <= 2 ms)', f'highest rate sustained: zero loss, on schedule, p99 <= {BACKLOG_P99_MS:g} ms (target >= 2000 msg/s)', 'highest rate with zero loss, backlog allowed', 'node counters at shutdown', 'recorder bag'], verdict)}
 
@@ -504,6 +507,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", nargs="+", type=float, default=list(DEFAULT_RATES), help="input rates, Hz")
     ap.add_argument("--duration", type=float, default=4.0, help="seconds per rate (default 4)")
     ap.add_argument("--no-recorder", action="store_true", help="skip the 'node + recorder' configuration")
+    ap.add_argument("--params-file", default="config/ukf.yaml",
+                    help="parameters file of the node, relative to the project root (default config/ukf.yaml)")
     ap.add_argument("--publisher-history", choices=("keep_all", "keep_last"), default="keep_all",
                     help="history of the benchmark's imu/data_raw publisher (default keep_all, as imu_replay_node)")
     ap.add_argument("--out", type=Path, default=_common.BENCH_DIR, help="output folder (default benchmarks/)")
@@ -518,10 +523,18 @@ def main(argv=None) -> int:
         for label, rec in configs:
             wd = workroot / label.replace(" ", "_").replace("+", "plus")
             wd.mkdir(parents=True)
-            results.append(run_configuration(label, rec, args.rates, args.duration, accel, gyro, wd,
-                                             args.publisher_history))
+            try:
+                results.append(run_configuration(label, rec, args.rates, args.duration, accel, gyro, wd,
+                                                 args.publisher_history, args.params_file))
+            except RuntimeError as exc:        # the node did not come up: report it, do not hide it
+                print(f"  FAILED: {exc}", flush=True)
+                results.append(dict(label=label, with_recorder=rec, phases=[], error=str(exc)))
         print("== callback breakdown (in-process)", flush=True)
-        breakdown = callback_breakdown(accel, gyro)
+        try:
+            breakdown = callback_breakdown(accel, gyro)
+        except Exception as exc:  # noqa: BLE001 - e.g. the shipped parameters do not load
+            print(f"  FAILED: {type(exc).__name__}: {exc}", flush=True)
+            breakdown = {f"_failed: {type(exc).__name__}: {exc}": float("nan")}
         for k, v in breakdown.items():
             print(f"  {k}: {v:.1f} us", flush=True)
     finally:

@@ -6,7 +6,7 @@ ukf_orientation_node:
     # angular velocity (rad/s)^2. The start heading defines the world yaw, hence its tiny variance.
     initial_covariance: [0.05, 0.05, 1.0e-06, 0.1, 0.1, 0.1]
     # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
-    process_noise: [1e-05, 1e-05, 1e-05, 160.0, 160.0, 160.0]
+    process_noise: [1.0e-05, 1.0e-05, 1.0e-05, 160.0, 160.0, 160.0]
     # measurement noise Q: accelerometer (m/s^2)^2, gyroscope (rad/s)^2
     measurement_noise: [10.0, 10.0, 10.0, 0.005, 0.005, 0.005]
     gravity: 9.81

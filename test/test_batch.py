@@ -207,3 +207,45 @@ def test_accuracy_without_overlap_raises(sim_vicon):
     with pytest.raises(LogFormatError) as info:  # a user error: ukf_batch reports it in one line
         accuracy(log.q_true, log.t_imu + 1e5, vicon)
     assert str(vicon.path) in str(info.value) and "overlap" in str(info.value)
+
+
+def test_self_calibration_recovers_a_gyro_scale_error_and_keeps_a_good_one():
+    """A 5 % z-sensitivity error (about what separates the real logs) is found again from the
+    accelerometer innovations alone, and a correct calibration is left alone."""
+    from imu_replay_node.calibration import ImuCalibration
+    from imu_replay_node.logs import ImuLog
+    from ukf_orientation_node.batch import run_log, self_calibrate_gyro_scale
+    from ukf_orientation_node.config import load_filter_config
+    log = sim.simulate(seed=4, duration=40.0, frozen_gyro_episodes=0)
+    imu = ImuLog(path=Path("sim"), counts=log.counts.astype(float), t=log.t_imu)
+    true = sim.TRUE_CALIBRATION
+    cfg = load_filter_config()
+    kept = self_calibrate_gyro_scale(imu, true, cfg)
+    assert np.allclose(kept.gyro_sensitivity, true.gyro_sensitivity)
+    wrong_sens = np.array(true.gyro_sensitivity) * [1.0, 1.0, 1.05]
+    wrong = ImuCalibration(accel_bias=true.accel_bias, accel_sensitivity=true.accel_sensitivity,
+                           gyro_bias=true.gyro_bias, gyro_sensitivity=wrong_sens)
+    fixed = self_calibrate_gyro_scale(imu, wrong, cfg)
+    ratio = np.array(fixed.gyro_sensitivity) / np.array(true.gyro_sensitivity)
+    assert abs(ratio[2] - 1.0) < 0.02 and np.allclose(ratio[:2], 1.0, atol=0.02), ratio
+
+    def err(cal, self_calibrate):
+        out = run_log(imu, cal, cfg, self_calibrate=self_calibrate).output
+        q, _ = align_yaw(out.q, log.q_true, log.t_imu)
+        return float(np.degrees(np.sqrt(np.mean(rotation_errors(q, log.q_true) ** 2))))
+    assert err(wrong, True) < 0.7 * err(wrong, False)
+
+
+def test_shipped_parameter_files_hold_numbers_not_strings():
+    """PyYAML (YAML 1.1) reads ``1e-05`` as a string and ROS reads ``10`` as an integer: every
+    numeric parameter the batch mode reads must come out as a float (or an int where declared)."""
+    from dataclasses import fields
+
+    from ukf_orientation_node.config import load_filter_parameters
+    from ukf_orientation_node.ukf import FilterConfig
+    params = load_filter_parameters()
+    for f in fields(FilterConfig):
+        value = params[f.name]
+        items = value if isinstance(value, list) else [value]
+        expected = int if f.name in ("mean_max_iterations", "frozen_gyro_samples") else float
+        assert all(type(v) is expected for v in items), (f.name, value)

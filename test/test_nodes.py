@@ -200,3 +200,32 @@ def test_replay_rejects_bad_inputs(ros_context, tmp_path):
         ImuReplayNode(context=ros_context)
     with pytest.raises(ParameterError, match="gyro_sensitivity"):
         _replay(ros_context, gyro_sensitivity=[1.0, 0.0, 1.0])
+
+
+@pytest.mark.timeout(60)
+def test_replay_loop_stamp_now_and_clock(ros_context, executor_with, tmp_path):
+    import time as _time
+
+    import scipy.io
+    from rosgraph_msgs.msg import Clock
+    # a short log: the first 50 samples of the demo log, no Vicon
+    imu = scipy.io.loadmat(str(DEMO_DATA / "imu" / "imuRaw0.mat"))
+    short = tmp_path / "imuRaw5.mat"
+    scipy.io.savemat(short, {"vals": imu["vals"][:, :50], "ts": imu["ts"][:, :50]})
+    wall_start = _time.time()
+    replay = ImuReplayNode(context=ros_context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {"imu_file": str(short), "rate": 0.0, "loop": True, "stamp_now": True,
+                                           "publish_clock": True, "wait_for_subscribers": 1}.items()])
+    probe = Probe(ros_context)
+    clock = []
+    probe.create_subscription(Clock, "/clock", clock.append, DEEP)
+    ex = executor_with(replay, probe)
+    assert spin_until(ex, lambda: len(probe.got["imu/data_raw"]) >= 120 and replay.loops >= 2, timeout=30)
+    assert not replay.done and replay.published["vicon/orientation"] == 0
+    t = np.array([_t(m.header) for m in probe.got["imu/data_raw"]])
+    # stamped from "now" on, and each loop starts the log again (stamps go back once per loop)
+    assert abs(t[0] - wall_start) < 5.0
+    assert np.count_nonzero(np.diff(t) < 0) >= 1 and np.allclose(t[50] - t[0], 0.0, atol=1e-6)
+    # /clock carries the same log time, published before each message
+    clock_t = np.array([m.clock.sec + 1e-9 * m.clock.nanosec for m in clock])
+    assert len(clock_t) >= 100 and np.isin(np.round(t[:50], 6), np.round(clock_t, 6)).all()

@@ -56,9 +56,10 @@ def test_filter_node_process_params_file_and_cli_override(ros_context, executor_
         for k in range(20):
             pub.publish(raw_imu_message(5.0 + 0.01 * k, "imu_link", np.array([0, 0, 9.81]), np.zeros(3),
                                         np.ones(3), np.ones(3)))
-        assert spin_until(ex, lambda: len(got) == 20, timeout=20)
-        assert got[0].header.frame_id == "odom_test"
-        assert got[-1].header.stamp.sec == 5 and got[-1].header.stamp.nanosec == 190_000_000
+        mine = lambda: [m for m in got if m.header.stamp.sec == 5]  # noqa: E731 - only the stamps sent here
+        assert spin_until(ex, lambda: len(mine()) == 20, timeout=30)
+        assert mine()[0].header.frame_id == "odom_test"
+        assert mine()[-1].header.stamp.nanosec == 190_000_000
         client = AsyncParameterClient(probe, "ukf_orientation_node")
         assert client.wait_for_services(timeout_sec=10)
         fut = client.get_parameters(["measurement_noise", "gravity"])

@@ -36,6 +36,7 @@ sys.path.insert(0, str(REPO))
 from imu_replay_node.calibrate import align_log, fit_calibration  # noqa: E402
 from imu_replay_node.calibration import ImuCalibration  # noqa: E402
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
+from ukf_orientation_node.batch import self_calibrate_gyro_scale  # noqa: E402
 from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency  # noqa: E402
 from ukf_orientation_node.ukf import FilterConfig, run_filter  # noqa: E402
 
@@ -117,7 +118,14 @@ def describe(cfg: FilterConfig) -> str:
 
 
 def _yaml_float(v: float) -> str:
-    return ".inf" if v == math.inf else repr(float(f"{v:.6g}"))
+    """A float that both PyYAML (YAML 1.1: ``1e-05`` would be a string) and ROS's parser read as
+    a double (``10`` would be an integer): always a mantissa with a decimal point."""
+    if v == math.inf:
+        return ".inf"
+    mantissa, _, exponent = f"{v:.6g}".partition("e")
+    if "." not in mantissa:
+        mantissa += ".0"
+    return mantissa + (f"e{exponent}" if exponent else "")
 
 
 def write_params(path: Path, cfg: FilterConfig) -> None:
@@ -145,6 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="tune the online filter or the offline smoother (default: filter)")
     parser.add_argument("--write", type=Path, help="parameters file whose tuned keys are rewritten")
     parser.add_argument("--report", type=Path, help="write the leave-one-out table (markdown) here")
+    parser.add_argument("--self-calibrate", action="store_true",
+                        help="self-calibrate the gyro scale on each held-out log, as estimate_rot does")
     args = parser.parse_args(argv)
     smooth = args.target == "smoother"
     logs = {}
@@ -160,8 +170,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         train = [n for n in args.dataset if n != held]
         cal = calibrate_on(logs, train, aligned)
         cfg, train_score = tune(start, cal, [logs[n] for n in train], smooth)
+        # what estimate_rot does on an unseen log: adapt the gyro scale to it (no Vicon involved)
+        held_cal = self_calibrate_gyro_scale(logs[held].imu, cal, cfg) if args.self_calibrate else cal
         for mode in (False, True):          # the tuned configuration, filtered and smoothed
-            out = run(cfg, cal, logs[held], mode)
+            out = run(cfg, held_cal, logs[held], mode)
             acc: Accuracy = accuracy(out.q, logs[held].imu.t, logs[held].vicon)
             inside, nees = consistency(out.q, out.covariance, logs[held].imu.t, logs[held].vicon)
             rows.append((held, "smoother" if mode else "filter", acc, inside, nees, train_score))
@@ -175,7 +187,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"all logs: {score:.2f} deg with {describe(final)}")
     if args.report:
         lines = [f"Leave-one-out: calibration and tuning ({args.target} objective) on the other logs, run on the "
-                 "held-out log; initial yaw aligned.", "",
+                 "held-out log" + (" after self-calibrating its gyro scale" if args.self_calibrate else "")
+                 + "; initial yaw aligned.", "",
                  "| held-out log | mode | rotation RMSE [deg] | roll [deg] | pitch [deg] | yaw [deg] | within 3-sigma "
                  "| mean NEES | train RMSE [deg] |", "|---|---|---|---|---|---|---|---|---|"]
         for held, mode, acc, inside, nees, train_score in rows:

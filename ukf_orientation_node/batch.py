@@ -41,8 +41,13 @@ class BatchResult:
         return quat.to_euler_zyx(self.output.q)
 
 
-def run_log(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig, smooth: bool = False) -> BatchResult:
-    """Calibrate a raw log and filter it sample by sample (``smooth``: then RTS-smooth it)."""
+def run_log(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig, smooth: bool = False,
+            self_calibrate: bool = False) -> BatchResult:
+    """Calibrate a raw log and filter it sample by sample (``smooth``: then RTS-smooth it;
+    ``self_calibrate``: first adapt the gyro sensitivities to this log, see
+    :func:`self_calibrate_gyro_scale`)."""
+    if self_calibrate:
+        calibration = self_calibrate_gyro_scale(imu, calibration, config)
     accel = calibration.accel(imu.counts)
     gyro = calibration.gyro(imu.counts)
     # the times the node reads from replayed message stamps (ns resolution), for identical output
@@ -50,15 +55,69 @@ def run_log(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig, smoo
     return BatchResult(imu=imu, accel=accel, gyro=gyro, output=run_filter(t, gyro, accel, config, smooth=smooth))
 
 
-#: Grading is offline, so ``estimate_rot`` returns the RTS smoother's estimate (README: why).
+#: Relative gyro sensitivity factors tried per axis by :func:`self_calibrate_gyro_scale`.
+SCALE_FACTORS = tuple(np.round(np.arange(0.94, 1.0601, 0.02), 2))
+#: Relative drop of the mean innovation distance needed to change an axis' sensitivity.
+MIN_GAIN = 0.01
+
+
+def self_calibrate_gyro_scale(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig,
+                              factors: Sequence[float] = SCALE_FACTORS, min_gain: float = MIN_GAIN
+                              ) -> ImuCalibration:
+    """Per-log gyro sensitivities by maximum likelihood of the accelerometer innovations (no Vicon).
+
+    The rig's logs differ in gyro sensitivity by a few per cent. A scale error turns into
+    orientation error that the accelerometer sees whenever the turn is not about gravity, so the
+    mean squared Mahalanobis distance of the accelerometer innovations (the innovation likelihood
+    with Q fixed) is smallest near the true scale. Per body axis (z, x, y), each factor of
+    ``factors`` times the current sensitivity is tried with the others fixed; the best one is taken
+    only if it lowers the mean distance by at least ``min_gain`` (relative), and then refined by a
+    parabola through its neighbours. On an axis the log hardly turns about, the cost is flat and
+    the calibration is kept.
+    """
+    accel = calibration.accel(imu.counts)
+    t = quantize_to_stamps(imu.t)
+    base = np.array(calibration.gyro_sensitivity)
+    gyro_base = calibration.gyro(imu.counts)
+    sens = base.copy()
+
+    def cost(s: np.ndarray) -> float:
+        return float(np.nanmean(run_filter(t, gyro_base * (base / s), accel, config).accel_mahalanobis2))
+
+    factors = np.asarray(factors, dtype=float)
+    for axis in (2, 0, 1):
+        costs = []
+        for f in factors:
+            s = sens.copy()
+            s[axis] *= f
+            costs.append(cost(s))
+        costs = np.asarray(costs)
+        k = int(np.argmin(costs))
+        reference = costs[int(np.argmin(np.abs(factors - 1.0)))]
+        if costs[k] > (1.0 - min_gain) * reference:
+            continue
+        f = factors[k]
+        if 0 < k < len(factors) - 1:
+            y0, y1, y2 = costs[k - 1:k + 2]
+            curvature = y0 - 2 * y1 + y2
+            if curvature > 0:
+                f = factors[k] + 0.5 * (factors[k + 1] - factors[k]) * (y0 - y2) / curvature
+        sens[axis] *= f
+    return ImuCalibration(accel_bias=calibration.accel_bias, accel_sensitivity=calibration.accel_sensitivity,
+                          gyro_bias=calibration.gyro_bias, gyro_sensitivity=sens)
+
+
+#: Grading is offline, so ``estimate_rot`` self-calibrates the gyro scale on the log and returns
+#: the RTS smoother's estimate (README: why).
 ESTIMATE_ROT_SMOOTHS = True
+ESTIMATE_ROT_SELF_CALIBRATES = True
 
 
 def estimate_rot(data_num: int | str, data_dir: str | Path = ".") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Roll, pitch, yaw (rad, ZYX: R = Rz(yaw) Ry(pitch) Rx(roll)), each a (T,) array, one per IMU sample
     of ``<data_dir>/imu/imuRaw<data_num>.mat``, with the shipped calibration and parameters."""
     result = run_log(load_imu_log(imu_path(data_dir, data_num)), load_calibration(), load_filter_config(),
-                     smooth=ESTIMATE_ROT_SMOOTHS)
+                     smooth=ESTIMATE_ROT_SMOOTHS, self_calibrate=ESTIMATE_ROT_SELF_CALIBRATES)
     rpy = result.rpy
     return rpy[:, 0].copy(), rpy[:, 1].copy(), rpy[:, 2].copy()
 
@@ -97,6 +156,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--plots", action="store_true", help="write the analysis plots (PNG)")
     parser.add_argument("--smooth", action="store_true", help="offline: RTS-smooth the filter's estimate "
                         "(uses future samples; what estimate_rot returns)")
+    parser.add_argument("--self-calibrate", action="store_true", help="offline: first fit the gyro "
+                        "sensitivities to each log by innovation likelihood (no Vicon; what estimate_rot does)")
     parser.add_argument("--bag", type=Path, help="also write the nodes' topics to this rosbag2 bag (mcap); "
                         "with several datasets, one bag per dataset under PATH/datasetN")
     args = parser.parse_args(argv)
@@ -107,7 +168,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows: list[tuple[str, Accuracy]] = []
     honesty: list[str] = []
     for n in args.dataset:
-        result = run_log(load_imu_log(imu_path(args.data_dir, n)), calibration, config, smooth=args.smooth)
+        result = run_log(load_imu_log(imu_path(args.data_dir, n)), calibration, config, smooth=args.smooth,
+                         self_calibrate=args.self_calibrate)
         csv_path = args.out / f"estimate{n}.csv"
         write_csv(csv_path, result)
         print(f"dataset {n}: {len(result.imu)} samples -> {csv_path}")

@@ -601,6 +601,8 @@ class FilterOutput:
         omega: (T, 3) body angular velocity estimates, rad/s.
         covariance: (T, 6, 6) body-frame error covariances.
         accel_used, gyro_used: (T,) bool, which measurements each step used.
+        accel_mahalanobis2: (T,) squared Mahalanobis distance of each accelerometer innovation
+            (NaN where the accelerometer was gated by its norm).
         status: the filter's counters at the end.
     """
 
@@ -610,6 +612,7 @@ class FilterOutput:
     covariance: np.ndarray
     accel_used: np.ndarray
     gyro_used: np.ndarray
+    accel_mahalanobis2: np.ndarray
     status: FilterStatus = field(default_factory=FilterStatus)
 
 
@@ -633,6 +636,7 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     cov = np.empty((n, 6, 6))
     accel_used = np.empty(n, dtype=bool)
     gyro_used = np.empty(n, dtype=bool)
+    accel_d2 = np.empty(n)
     if smooth:
         q_pred, omega_pred, cov_pred, cross = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty((n, 6, 6))
     for k in range(n):
@@ -641,6 +645,7 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
         omega[k] = ukf.omega
         cov[k] = ukf.covariance
         accel_used[k] = st.accel_used
+        accel_d2[k] = st.accel_mahalanobis2
         gyro_used[k] = st.gyro_used
         if smooth:
             q_pred[k], omega_pred[k], cov_pred[k] = ukf.last_prediction
@@ -648,7 +653,7 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     if smooth and n > 1:
         q, omega, cov = rts_smooth(q, omega, cov, q_pred, omega_pred, cov_pred, cross)
     return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used,
-                        gyro_used=gyro_used, status=ukf.status)
+                        gyro_used=gyro_used, accel_mahalanobis2=accel_d2, status=ukf.status)
 
 
 @njit(cache=True)
