@@ -18,6 +18,7 @@ ukf_orientation_node:
     frozen_gyro_tolerance: 0.025
     frozen_accel_motion: 0.3
     frozen_gyro_pseudo_std: 0.6
+    gyro_saturation: 5.5
     startup_bias_seconds: 1.0
     static_gyro_threshold: 0.1
     static_accel_threshold: 0.5

@@ -154,7 +154,7 @@ def estimate_clock_offset(imu: ImuLog, motion: ViconMotion) -> float:
     grid = np.arange(-OFFSET_SEARCH, OFFSET_SEARCH + 1e-12, OFFSET_STEP)
     scores = np.array([score(c) for c in grid])
     if not np.isfinite(scores).any():
-        raise LogFormatError(motion_path(imu), "ts", "expected IMU and Vicon logs that overlap in time "
+        raise LogFormatError(imu.path, "ts", "expected IMU and Vicon logs that overlap in time "
                              f"(IMU {imu.t[0]:.3f}..{imu.t[-1]:.3f} s), found too few common samples")
     k = int(np.nanargmax(scores))
     if 0 < k < len(grid) - 1 and np.all(np.isfinite(scores[k - 1:k + 2])):
@@ -163,10 +163,6 @@ def estimate_clock_offset(imu: ImuLog, motion: ViconMotion) -> float:
         if denom < 0:
             return float(grid[k] + 0.5 * OFFSET_STEP * (y0 - y2) / denom)
     return float(grid[k])
-
-
-def motion_path(imu: ImuLog) -> Path:
-    return imu.path
 
 
 def huber_line(x: np.ndarray, y: np.ndarray, prior_weights: np.ndarray | None = None,

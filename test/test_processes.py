@@ -69,6 +69,7 @@ def test_filter_node_process_params_file_and_cli_override(ros_context, executor_
         assert gravity.double_value == 9.81     # from the params file
     finally:
         out = _stop(proc)
+        print(out)                       # shown by pytest when the test fails
     assert proc.returncode == 0, out
     assert "'published': 20" in out
 
@@ -83,8 +84,9 @@ def test_replay_process_publishes_the_whole_log_and_exits_0(ros_context, executo
         got = []
         probe.create_subscription(Imu, "imu/data_raw", got.append, QoSProfile(depth=10000))
         ex = executor_with(probe)
-        assert spin_until(ex, lambda: proc.poll() is not None and len(got) >= 4023, timeout=60)
-        out = proc.communicate(timeout=10)[0]
+        ok = spin_until(ex, lambda: proc.poll() is not None and len(got) >= 4023, timeout=60)
+        out = _stop(proc)
+        assert ok, f"received {len(got)} of 4023; replay exit {proc.returncode}:\n{out}"
     finally:
         _stop(proc)
     assert proc.returncode == 0, out

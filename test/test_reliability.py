@@ -199,3 +199,15 @@ def test_soak_one_hour_at_100hz_memory_flat_and_unit_quaternion():
     assert np.all(np.isfinite(ukf.covariance)) and np.all(np.linalg.eigvalsh(ukf.covariance) > 0)
     # flat memory: after warm-up, resident size grows by less than 5 MB over the hour
     assert max(rss[2:]) - rss[1] < 5 * 2 ** 20, [r // 2 ** 20 for r in rss]
+
+
+def test_saturated_gyro_samples_are_not_used_and_counted():
+    ukf = QuaternionUKF(FilterConfig(gyro_saturation=5.5))
+    level = np.array([0.0, 0.0, 9.81])
+    for k in range(5):
+        ukf.step(0.01 * k, np.zeros(3), level)
+    st = ukf.step(0.05, np.array([-5.75, 0.0, 0.0]), level)      # clipped at the ADC's end
+    assert not st.gyro_used and st.gyro_saturated_samples == 1 and st.accel_used
+    assert np.all(np.isfinite(ukf.q)) and abs(ukf.omega[0]) < 1.0    # the clipped value was not taken
+    st = ukf.step(0.06, np.array([1.0, 0.0, 0.0]), level)
+    assert st.gyro_used and st.gyro_saturated_samples == 1

@@ -59,6 +59,7 @@ _DESCRIPTIONS = {
     "frozen_gyro_tolerance": "peak-to-peak gyro spread that counts as stuck, rad/s",
     "frozen_accel_motion": "peak-to-peak accelerometer change that shows motion (frozen-gyro detector), m/s^2",
     "frozen_gyro_pseudo_std": "std of the zero-rate pseudo measurement replacing a frozen gyro, rad/s (.inf: skip)",
+    "gyro_saturation": "gyro samples with a component this large are saturated and not used, rad/s (.inf: off)",
 }
 _RANGES = {
     "gravity": (0.1, 100.0), "mean_tolerance": (1e-15, 1.0), "max_dt": (1e-6, 10.0),
@@ -66,8 +67,6 @@ _RANGES = {
     "static_accel_threshold": (0.0, 100.0),
 }
 _INT_RANGES = {"mean_max_iterations": (1, 1000), "frozen_gyro_samples": (0, 100000)}
-#: Parameters fixed at start-up (frames, QoS); everything in FilterConfig may change at runtime.
-STRUCTURAL = ("world_frame", "qos_depth", "qos_reliability", "qos_history", "position_variance")
 
 
 def make_qos(history: str, depth: int, reliability: str = "reliable") -> QoSProfile:
@@ -127,7 +126,8 @@ class Diagnostics:
                   "seconds_since_input": "inf" if self.last_input is None else f"{now - self.last_input:.3f}",
                   **{k: str(v) for k, v in node.counters.items()},
                   "accel_rejected": str(st.accel_rejected), "frozen_gyro_episodes": str(st.frozen_episodes),
-                  "frozen_gyro_samples": str(st.gyro_frozen_samples), "clamped_steps": str(st.clamped_steps),
+                  "frozen_gyro_samples": str(st.gyro_frozen_samples),
+                  "saturated_gyro_samples": str(st.gyro_saturated_samples), "clamped_steps": str(st.clamped_steps),
                   "covariance_trace": f"{float(np.trace(ukf.covariance)):.6g}",
                   "processing_time_mean_ms": f"{1e3 * self._proc_sum / max(self._processed, 1):.4f}",
                   "processing_time_max_ms": f"{1e3 * self._proc_max:.4f}"}

@@ -184,24 +184,6 @@ def from_euler_zyx(rpy: ArrayLike) -> np.ndarray:
                      cr * cp * sy - sr * sp * cy], axis=-1)
 
 
-def from_two_vectors(a: ArrayLike, b: ArrayLike) -> np.ndarray:
-    """Shortest rotation taking direction ``a`` onto direction ``b`` (both (..., 3), any length)."""
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    c = _cross(a, b)
-    d = np.sum(a * b, axis=-1)
-    q = np.concatenate([(1.0 + d)[..., None], c], axis=-1)
-    # Opposite vectors: rotate by pi about any axis orthogonal to a.
-    opposite = d < -1.0 + 1e-12
-    if np.any(opposite):
-        helper = np.where(np.abs(a[..., :1]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
-        axis = _cross(a, helper)
-        q = np.where(opposite[..., None], np.concatenate([np.zeros_like(d)[..., None], axis], -1), q)
-    return normalize(q)
-
-
 def interpolate(t_src: ArrayLike, q_src: ArrayLike, t_query: ArrayLike, valid: ArrayLike | None = None,
                 max_gap: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Slerp a quaternion time series ``q_src`` (N, 4) at ``t_src`` (N,) to times ``t_query`` (M,).

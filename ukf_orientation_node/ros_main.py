@@ -1,7 +1,9 @@
 """The one ``main`` of the package's ROS console scripts: init, spin, clean shutdown, one-line errors."""
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 import time
 from typing import Callable
 
@@ -10,6 +12,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 from imu_replay_node.errors import USER_ERRORS
 
@@ -19,13 +22,18 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
              finish: Callable[[Node], None] | None = None) -> int:
     """Run a node until ``done(node)``, SIGINT or SIGTERM; exit status 0.
 
-    Start-up problems (unreadable params file, bad parameter, bad log) print
-    ``<prog>: error: <message>`` on stderr and give status 2. ``drain_seconds`` keeps spinning after
-    ``done`` so reliable transport can deliver the tail; ``finish(node)`` runs before the node is
-    destroyed, also after a signal (the recorder closes its bag there).
+    SIGINT and SIGTERM only set a flag that the spin loop checks every 50 ms, so the node stops
+    between callbacks with its context still valid (rclpy's own handlers shut the context down
+    asynchronously, in the middle of whatever the executor does). Start-up problems (unreadable
+    params file, bad parameter, bad log) print ``<prog>: error: <message>`` on stderr and give
+    status 2. ``drain_seconds`` keeps spinning after ``done`` so reliable transport can deliver
+    the tail; ``finish(node)`` runs before the node is destroyed, also after a signal (the
+    recorder closes its bag there).
     """
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        rclpy.init(args=args if args is not None else sys.argv)
+        rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     except RCLError as exc:
         print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
@@ -37,10 +45,10 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
     try:
         node = make_node()
         executor.add_node(node)
-        while rclpy.ok() and not done(node):
+        while not stop.is_set() and rclpy.ok() and not done(node):
             executor.spin_once(timeout_sec=0.05)
         deadline = time.monotonic() + drain_seconds
-        while rclpy.ok() and time.monotonic() < deadline:
+        while not stop.is_set() and rclpy.ok() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -48,10 +56,13 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
         print(f"{prog}: error: {exc}", file=sys.stderr)
         code = 2
     finally:
-        executor.shutdown(timeout_sec=0)
         if node is not None:
             if finish is not None:
                 finish(node)
+            executor.remove_node(node)
             node.destroy_node()
+        executor.shutdown()
         rclpy.try_shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     return code

@@ -26,7 +26,7 @@ in m/s^2, gyroscope in rad/s, both body frame)::
 Beyond the Appendix, and each switchable by :class:`FilterConfig`: the accelerometer update is
 gated against dynamic acceleration (``| |a| - gravity |`` and the innovation's Mahalanobis
 distance); a frozen gyroscope (stuck within one count for several samples while the board moves)
-is treated as missing; a gyro bias is estimated from the initial static stretch.
+is replaced by a zero-rate pseudo measurement and a saturated one is not used; a gyro bias is estimated from the initial static stretch.
 
 The hot path is compiled with numba (``NUMBA_DISABLE_JIT=1`` runs the very same code as plain
 numpy, for debugging): the ROS node and the batch mode both call :meth:`QuaternionUKF.step`, so
@@ -43,6 +43,7 @@ import numpy as np
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.faults import FrozenGyroDetector
 from ukf_orientation_node._jit import njit
+from ukf_orientation_node.quaternion import from_euler_zyx, to_euler_zyx, to_matrix
 
 N_STATE = 6
 N_SIGMA = 2 * N_STATE
@@ -87,6 +88,9 @@ class FilterConfig:
             then treated as missing until a reading leaves the frozen value by the tolerance.
         frozen_gyro_tolerance: peak-to-peak gyro spread that counts as stuck, rad/s (about 1 ADC count).
         frozen_accel_motion: peak-to-peak accelerometer change that shows the board moves, m/s^2.
+        gyro_saturation: a gyro sample with a component this large (rad/s) is taken as saturated
+            and not used (with the shipped calibration the rig's 10-bit gyro clips at -5.75 rad/s on x,
+            its shortest side); ``inf``: off.
         frozen_gyro_pseudo_std: while the gyro is frozen it is replaced by a zero-rate pseudo
             measurement with this standard deviation, rad/s (a hand-held board's mean rate over a
             few seconds is near zero); ``inf`` drops the gyro update instead.
@@ -109,6 +113,7 @@ class FilterConfig:
     frozen_gyro_tolerance: float = 0.025
     frozen_accel_motion: float = 0.3
     frozen_gyro_pseudo_std: float = 0.3
+    gyro_saturation: float = 5.5
     startup_bias_seconds: float = 1.0
     static_gyro_threshold: float = 0.1
     static_accel_threshold: float = 0.5
@@ -137,6 +142,7 @@ class FilterConfig:
             "frozen_gyro_tolerance": (self.frozen_gyro_tolerance, -1e-300, 10.0, False),
             "frozen_accel_motion": (self.frozen_accel_motion, -1e-300, 100.0, False),
             "frozen_gyro_pseudo_std": (self.frozen_gyro_pseudo_std, 0.0, math.inf, True),
+            "gyro_saturation": (self.gyro_saturation, 0.0, math.inf, True),
         }
         for name, (value, low, high, inf_ok) in checks.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) \
@@ -417,7 +423,6 @@ def initial_covariance(q: np.ndarray, diagonal: Iterable[float]) -> np.ndarray:
 
     The start heading defines the world frame's yaw, so a tiny z variance pins that gauge (the
     smoother then cannot shift the whole log's yaw)."""
-    from ukf_orientation_node.quaternion import to_matrix
     d = np.asarray(tuple(diagonal), dtype=float)
     r = to_matrix(q)
     cov = np.diag(d)
@@ -428,7 +433,6 @@ def initial_covariance(q: np.ndarray, diagonal: Iterable[float]) -> np.ndarray:
 def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
     """Body-to-world quaternion (w, x, y, z) whose gravity matches the specific force ``accel``
     (body frame, m/s^2; +z up when level): roll and pitch from gravity, the given yaw (rad)."""
-    from ukf_orientation_node.quaternion import from_euler_zyx
     ax, ay, az = (float(v) for v in accel)
     roll = math.atan2(ay, az)
     pitch = math.atan2(-ax, math.hypot(ay, az))
@@ -447,6 +451,7 @@ class FilterStatus:
     accel_rejected: int = 0
     gyro_frozen_samples: int = 0
     frozen_episodes: int = 0
+    gyro_saturated_samples: int = 0
     clamped_steps: int = 0
     startup_done: bool = False
 
@@ -518,8 +523,7 @@ class QuaternionUKF:
             self.status.startup_done = True
             if self._static_n >= 10:
                 self.gyro_bias = self._static_sum_gyro / self._static_n
-                yaw = float(np.arctan2(2 * (self.q[0] * self.q[3] + self.q[1] * self.q[2]),
-                                       1 - 2 * (self.q[2] ** 2 + self.q[3] ** 2)))
+                yaw = float(to_euler_zyx(self.q)[2])
                 self.q = attitude_from_accel(self._static_sum_accel / self._static_n, yaw)
                 self.omega = self.omega - self.gyro_bias
 
@@ -556,8 +560,11 @@ class QuaternionUKF:
         use_accel = abs(float(np.linalg.norm(accel)) - cfg.gravity) <= cfg.accel_norm_gate
         z = np.concatenate((accel, gyro_corrected))
         meas_diag = np.asarray(cfg.measurement_noise)
-        use_gyro = not frozen
-        if frozen and math.isfinite(cfg.frozen_gyro_pseudo_std):
+        saturated = bool(np.max(np.abs(gyro)) >= cfg.gyro_saturation)
+        if saturated:
+            st.gyro_saturated_samples += 1
+        use_gyro = not (frozen or saturated)
+        if frozen and not saturated and math.isfinite(cfg.frozen_gyro_pseudo_std):
             z[3:] = 0.0
             meas_diag = meas_diag.copy()
             meas_diag[3:] = cfg.frozen_gyro_pseudo_std ** 2
@@ -573,22 +580,11 @@ class QuaternionUKF:
         self.q, self.omega, self.covariance, st.accel_used, st.accel_mahalanobis2 = _update(
             self.q, self.omega, self.covariance, z, meas_diag,
             use_accel, use_gyro, cfg.gravity, cfg.accel_mahalanobis_gate)
-        st.gyro_used = not frozen
+        st.gyro_used = use_gyro and not frozen
         if not st.accel_used:
             st.accel_rejected += 1
         st.samples += 1
         return st
-
-    @property
-    def orientation_covariance(self) -> np.ndarray:
-        """3x3 orientation covariance about the body axes, rad^2."""
-        return self.covariance[:3, :3]
-
-    def orientation_covariance_world(self) -> np.ndarray:
-        """3x3 orientation covariance about the fixed world axes, rad^2 (R P_body R^T)."""
-        from ukf_orientation_node.quaternion import to_matrix
-        r = to_matrix(self.q)
-        return r @ self.covariance[:3, :3] @ r.T
 
 
 @dataclass(frozen=True)
