@@ -35,8 +35,8 @@ def raw_imu_message(t: float, frame_id: str, accel: np.ndarray, gyro: np.ndarray
     msg.orientation_covariance[0] = -1.0
     msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (float(v) for v in accel)
     msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (float(v) for v in gyro)
-    msg.linear_acceleration_covariance = np.diag(np.asarray(accel_variance, float)).ravel().tolist()
-    msg.angular_velocity_covariance = np.diag(np.asarray(gyro_variance, float)).ravel().tolist()
+    msg.linear_acceleration_covariance = np.diag(np.asarray(accel_variance, float)).ravel()
+    msg.angular_velocity_covariance = np.diag(np.asarray(gyro_variance, float)).ravel()
     return msg
 
 
@@ -68,9 +68,10 @@ def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: n
     imu.header.stamp = header.stamp
     imu.header.frame_id = header.frame_id
     set_quaternion(imu.orientation, q_wxyz)
-    imu.orientation_covariance = cov_world.ravel().tolist()
+    # numpy arrays of the right size take the generated setters' fast path (lists are checked per element)
+    imu.orientation_covariance = cov_world.ravel()
     imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (float(v) for v in omega)
-    imu.angular_velocity_covariance = np.asarray(covariance[3:, 3:]).ravel().tolist()
+    imu.angular_velocity_covariance = np.ascontiguousarray(covariance[3:, 3:]).ravel()
     if imu_in is not None:
         imu.linear_acceleration = imu_in.linear_acceleration
         imu.linear_acceleration_covariance = imu_in.linear_acceleration_covariance
@@ -82,5 +83,5 @@ def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: n
     cov6 = np.zeros((6, 6))
     cov6[:3, :3] = np.eye(3) * position_variance
     cov6[3:, 3:] = cov_world
-    pose.pose.covariance = cov6.ravel().tolist()
+    pose.pose.covariance = cov6.ravel()
     return orientation, imu, pose
