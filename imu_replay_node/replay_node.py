@@ -13,7 +13,9 @@ Publishes
 
 Stamps are the log's unix times, or shifted so the first sample is "now" (``stamp_now``).
 ``rate`` is the playback speed (1.0 real time, 0 as fast as possible). Before the first message
-it waits up to ``wait_timeout`` s for ``wait_for_subscribers`` subscribers on ``imu/data_raw``.
+it waits up to ``wait_timeout`` s for ``wait_for_subscribers`` subscribers on ``imu/data_raw``, then
+``start_delay`` s more (the subscriber side of discovery completes a little later; a volatile
+reader would miss what was sent before).
 At the end of the log (unless ``loop``) it logs a summary and the process exits 0.
 """
 from __future__ import annotations
@@ -75,6 +77,9 @@ class ImuReplayNode(Node):
         self.declare_parameter("wait_for_subscribers", 0, ParameterDescriptor(
             description="subscribers on imu/data_raw to wait for before the first message", **ro))
         self.declare_parameter("wait_timeout", 10.0, ParameterDescriptor(description="s", **ro))
+        self.declare_parameter("start_delay", 1.0, ParameterDescriptor(
+            description="s to wait after the subscribers appeared: discovery completes on the subscriber's "
+                        "side a little later, and a volatile reader misses what was sent before", **ro))
         self.declare_parameter("qos_depth", 1000, ParameterDescriptor(description="publisher history depth", **ro))
         self.declare_parameter("qos_history", "keep_all", ParameterDescriptor(
             description="'keep_all' (reliable back-pressure, lossless) or 'keep_last' (qos_depth)", **ro))
@@ -103,6 +108,8 @@ class ImuReplayNode(Node):
         self.rate, self.loop = float(p["rate"]), bool(p["loop"])
         self.stamp_now, self.publish_clock = bool(p["stamp_now"]), bool(p["publish_clock"])
         self.wait_for, self.wait_timeout = int(p["wait_for_subscribers"]), float(p["wait_timeout"])
+        self.start_delay = float(p["start_delay"])
+        self._matched_at: float | None = None
 
         if p["qos_history"] not in ("keep_all", "keep_last"):
             raise ParameterError(f"parameter 'qos_history': expected 'keep_all' or 'keep_last', got {p['qos_history']!r}")
@@ -141,9 +148,14 @@ class ImuReplayNode(Node):
         if self.done:
             return
         if self._start_wall is None:
-            waited = time.monotonic() - self._created
+            now = time.monotonic()
+            waited = now - self._created
             if self.pub_imu.get_subscription_count() < self.wait_for and waited < self.wait_timeout:
                 return
+            if self.wait_for > 0:
+                self._matched_at = self._matched_at or now
+                if now - self._matched_at < self.start_delay:
+                    return
             if self.pub_imu.get_subscription_count() < self.wait_for:
                 self.get_logger().warning(f"starting after {waited:.1f} s with "
                                           f"{self.pub_imu.get_subscription_count()} of {self.wait_for} subscribers")

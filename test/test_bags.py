@@ -158,6 +158,7 @@ def _recorder_with_feed(ros_context, executor_with, bag: Path, n: int, storage: 
     pub = probe.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=n))
     ex = executor_with(probe)
     assert spin_until(ex, lambda: pub.get_subscription_count() >= 1, timeout=30), "recorder did not subscribe"
+    spin_until(ex, lambda: False, timeout=1.0)   # the recorder's side of discovery completes a little later
     sent = []
     for k in range(n):
         msg = raw_imu_message(1000.0 + 0.001 * k, "imu_link", np.array([0.0, 0.0, 9.81]),

@@ -53,9 +53,16 @@ def test_filter_node_process_params_file_and_cli_override(ros_context, executor_
         ex = executor_with(probe)
         assert spin_until(ex, lambda: pub.get_subscription_count() >= 1 and probe.count_publishers("orientation"),
                           timeout=30), "filter node did not come up"
+        # Discovery finishes on the node's side a little after ours: knock until the node answers
+        # (a volatile reader misses what was sent before it matched), then send the real messages.
+        level = (np.array([0, 0, 9.81]), np.zeros(3), np.ones(3), np.ones(3))
+        for k in range(100):
+            pub.publish(raw_imu_message(4.0 + 0.001 * k, "imu_link", *level))
+            if spin_until(ex, lambda: len(got) > 0, timeout=0.2):
+                break
+        assert got, "filter node never answered"
         for k in range(20):
-            pub.publish(raw_imu_message(5.0 + 0.01 * k, "imu_link", np.array([0, 0, 9.81]), np.zeros(3),
-                                        np.ones(3), np.ones(3)))
+            pub.publish(raw_imu_message(5.0 + 0.01 * k, "imu_link", *level))
         mine = lambda: [m for m in got if m.header.stamp.sec == 5]  # noqa: E731 - only the stamps sent here
         assert spin_until(ex, lambda: len(mine()) == 20, timeout=30)
         assert mine()[0].header.frame_id == "odom_test"
@@ -71,7 +78,7 @@ def test_filter_node_process_params_file_and_cli_override(ros_context, executor_
         out = _stop(proc)
         print(out)                       # shown by pytest when the test fails
     assert proc.returncode == 0, out
-    assert "'published': 20" in out
+    assert f"'published': {len(got)}" in out            # everything it published arrived here
 
 
 @pytest.mark.timeout(90)
