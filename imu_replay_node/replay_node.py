@@ -180,6 +180,12 @@ class ImuReplayNode(Node):
                 self.done = True
                 self.get_logger().info(f"log finished: published {self.published}")
 
+    def wait_for_delivery(self, timeout: float = 10.0) -> bool:
+        """Block until every subscriber acknowledged everything published (reliable QoS), so the
+        tail of the log is not lost when the process exits."""
+        from rclpy.duration import Duration
+        return all(pub.wait_for_all_acked(Duration(seconds=timeout)) for pub in (self.pub_imu, self.pub_vicon))
+
     def _publish(self, t: float, kind: int, i: int) -> None:
         if self.pub_clock is not None:
             self.pub_clock.publish(Clock(clock=stamp(t)))
@@ -199,7 +205,11 @@ class ImuReplayNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Console script ``imu_replay_node`` (``ros2 run ukf_orientation imu_replay_node``)."""
     from ukf_orientation_node.ros_main import run_node
-    return run_node("imu_replay_node", ImuReplayNode, args, done=lambda node: node.done, drain_seconds=1.0)
+    def finish(node: ImuReplayNode) -> None:
+        if node.done and not node.wait_for_delivery():
+            node.get_logger().warning("not every subscriber acknowledged the last messages within 10 s")
+    return run_node("imu_replay_node", ImuReplayNode, args, done=lambda node: node.done, drain_seconds=0.2,
+                    finish=finish)
 
 if __name__ == "__main__":
     sys.exit(main())

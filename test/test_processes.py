@@ -19,6 +19,7 @@ from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import Imu  # noqa: E402
 
+from imu_replay_node.logs import load_imu_log  # noqa: E402
 from ukf_orientation_node.messages import raw_imu_message  # noqa: E402
 
 CONFIG = REPO / "config"
@@ -93,7 +94,10 @@ def test_replay_process_publishes_the_whole_log_and_exits_0(ros_context, executo
         ex = executor_with(probe)
         ok = spin_until(ex, lambda: proc.poll() is not None and len(got) >= 4023, timeout=60)
         out = _stop(proc)
-        assert ok, f"received {len(got)} of 4023; replay exit {proc.returncode}:\n{out}"
+        stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in got])
+        log_t = load_imu_log(DEMO_DATA / "imu" / "imuRaw0.mat").t
+        missing = np.flatnonzero(~np.isin(np.round(log_t, 6), np.round(stamps, 6)))
+        assert ok, f"received {len(got)} of 4023 (missing samples {missing[:20]}); exit {proc.returncode}:\n{out}"
     finally:
         _stop(proc)
     assert proc.returncode == 0, out
