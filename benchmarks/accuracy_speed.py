@@ -72,15 +72,20 @@ NUMPY_SAMPLES = 400
 # ---------------------------------------------------------------------------------------------
 # Baselines: each is run(t, gyro rad/s, accel m/s^2, q0 (w,x,y,z) body-to-world, gain) -> (T, 4)
 # ---------------------------------------------------------------------------------------------
-def run_madgwick(t, gyro, accel, q0, gain):
-    from ahrs.filters import Madgwick
-    f = Madgwick(gain=float(gain))
+def _ahrs_loop(update, t, gyro, accel, q0):
+    """Run an ahrs filter's ``update(q_prev, gyro, accel, dt=...)`` over a log from ``q0``."""
     dt = np.diff(t)
     q = np.empty((t.size, 4))
     q[0] = q0
     for k in range(1, t.size):
-        q[k] = f.updateIMU(q[k - 1], gyro[k], accel[k], dt=dt[k - 1])
+        q[k] = update(q[k - 1], gyro[k], accel[k], dt=dt[k - 1])
     return q
+
+
+def run_madgwick(t, gyro, accel, q0, gain):
+    from ahrs.filters import Madgwick
+    f = Madgwick(gain=float(gain))
+    return _ahrs_loop(f.updateIMU, t, gyro, accel, q0)
 
 
 def make_mahony(k_i: float):
@@ -90,12 +95,7 @@ def make_mahony(k_i: float):
         # the constructor rejects k_I = 0 ("must be a non-zero number"); the update itself allows it
         f.k_I = float(k_i)
         f.b = np.zeros(3)
-        dt = np.diff(t)
-        q = np.empty((t.size, 4))
-        q[0] = q0
-        for k in range(1, t.size):
-            q[k] = f.updateIMU(q[k - 1], gyro[k], accel[k], dt=dt[k - 1])
-        return q
+        return _ahrs_loop(f.updateIMU, t, gyro, accel, q0)
     return run_mahony
 
 
@@ -104,12 +104,7 @@ def make_ekf(frame: str):
         from ahrs.filters import EKF
         # gain = accelerometer noise std (of the normalised accelerometer); gyro std stays 0.3 rad/s
         f = EKF(frame=frame, var_acc=float(gain) ** 2)
-        dt = np.diff(t)
-        q = np.empty((t.size, 4))
-        q[0] = q0
-        for k in range(1, t.size):
-            q[k] = f.update(q[k - 1], gyro[k], accel[k], dt=dt[k - 1])
-        return q
+        return _ahrs_loop(f.update, t, gyro, accel, q0)
     return run_ekf
 
 
