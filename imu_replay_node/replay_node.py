@@ -36,7 +36,7 @@ from imu_replay_node.calibration import PARAMETER_NAMES, ImuCalibration
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.logs import imu_path, load_imu_log, load_vicon_log, vicon_path
 from ukf_orientation_node.config import load_calibration
-from ukf_orientation_node.messages import raw_imu_message, set_quaternion, stamp
+from ukf_orientation_node.messages import raw_imu_message, stamp, vicon_message
 from ukf_orientation_node.node import make_qos
 from ukf_orientation_node.quaternion import from_matrix
 
@@ -194,11 +194,7 @@ class ImuReplayNode(Node):
                                                  self.accel_variance, self.gyro_variance))
             self.published["imu/data_raw"] += 1
         else:
-            msg = QuaternionStamped()
-            msg.header.stamp = stamp(t)
-            msg.header.frame_id = self.world_frame
-            set_quaternion(msg.quaternion, self.vicon_q[i])
-            self.pub_vicon.publish(msg)
+            self.pub_vicon.publish(vicon_message(t, self.world_frame, self.vicon_q[i]))
             self.published["vicon/orientation"] += 1
 
 

@@ -3,7 +3,6 @@ ROS logs in a temp dir, and fixtures for in-process node tests (a fresh context 
 from __future__ import annotations
 
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -67,11 +66,6 @@ def executor_with(ros_context):
 
 
 def console_script(name: str) -> list[str]:
-    """Command of a console script: the venv's bin/, colcon's lib/<pkg>/, else ``python -m``."""
-    import shutil
-    import sysconfig
-    modules = {"imu_replay_node": "imu_replay_node.replay_node", "ukf_orientation_node": "ukf_orientation_node.node",
-               "orientation_recorder": "ukf_orientation_node.recorder", "ukf_batch": "ukf_orientation_node.batch",
-               "calibrate_imu": "imu_replay_node.calibrate", "ukf_bag": "ukf_orientation_node.bags"}
-    exe = shutil.which(name, path=os.pathsep.join([sysconfig.get_path("scripts"), os.environ.get("PATH", "")]))
-    return [exe] if exe else [sys.executable, "-m", modules[name]]
+    """Command of a console script (the package's own resolver, as the demo uses it)."""
+    from ukf_orientation_node.demo import executable
+    return executable(name)

@@ -35,10 +35,9 @@ def write_batch_bag(path: Path, result, config_world_frame: str = "world", posit
     from rclpy.serialization import serialize_message
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from ukf_orientation_node.messages import filter_messages, raw_imu_message, set_quaternion, stamp
+    from ukf_orientation_node.messages import filter_messages, raw_imu_message, vicon_message
     from ukf_orientation_node.quaternion import from_matrix
     from ukf_orientation_node.recorder import qos_from_rclpy
-    from geometry_msgs.msg import QuaternionStamped
 
     if Path(path).exists():
         raise LogFormatError(path, None, "bag already exists; refusing to overwrite it")
@@ -70,11 +69,7 @@ def write_batch_bag(path: Path, result, config_world_frame: str = "world", posit
                     filter_messages(raw.header, out.q[k], out.omega[k], out.covariance[k], raw,
                                     config_world_frame, position_variance)))
             else:
-                m = QuaternionStamped()
-                m.header.stamp = stamp(t)
-                m.header.frame_id = config_world_frame
-                set_quaternion(m.quaternion, vq[k])
-                msgs = (("/vicon/orientation", m),)
+                msgs = (("/vicon/orientation", vicon_message(t, config_world_frame, vq[k])),)
             for name, msg in msgs:
                 w.write(conns[name], ns, serialize_message(msg))
                 counts[name] += 1

@@ -29,12 +29,17 @@ from ukf_orientation_node.evaluation import markdown_table
 RECORDED_TOPICS = ["/imu/data_raw", "/orientation", "/imu/data", "/pose", "/vicon/orientation"]
 
 
+#: Console scripts and the modules behind them (the fallback when no script is installed).
+CONSOLE_SCRIPTS = {"imu_replay_node": "imu_replay_node.replay_node", "ukf_orientation_node": "ukf_orientation_node.node",
+                   "orientation_recorder": "ukf_orientation_node.recorder", "ukf_batch": "ukf_orientation_node.batch",
+                   "calibrate_imu": "imu_replay_node.calibrate", "ukf_bag": "ukf_orientation_node.bags"}
+
+
 def executable(name: str) -> list[str]:
-    """Console script of this environment (venv bin/ or colcon's lib/ukf_orientation/), else ``python -m``."""
-    modules = {"imu_replay_node": "imu_replay_node.replay_node", "ukf_orientation_node": "ukf_orientation_node.node",
-               "orientation_recorder": "ukf_orientation_node.recorder"}
+    """Command of a console script: this environment's scripts folder (the venv's bin/) or PATH, else
+    ``python -m <module>``."""
     found = which(name, path=os.pathsep.join([sysconfig.get_path("scripts"), os.environ.get("PATH", "")]))
-    return [found] if found else [sys.executable, "-m", modules[name]]
+    return [found] if found else [sys.executable, "-m", CONSOLE_SCRIPTS[name]]
 
 
 def wait_for_graph(timeout: float) -> bool:

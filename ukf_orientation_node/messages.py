@@ -25,6 +25,15 @@ def set_quaternion(msg_q, q_wxyz: np.ndarray) -> None:
     msg_q.w, msg_q.x, msg_q.y, msg_q.z = (float(v) for v in q_wxyz)
 
 
+def vicon_message(t: float, world_frame: str, q_wxyz: np.ndarray) -> QuaternionStamped:
+    """Vicon ground truth as published on ``vicon/orientation``: body-to-world at Vicon's stamp ``t``."""
+    msg = QuaternionStamped()
+    msg.header.stamp = stamp(t)
+    msg.header.frame_id = world_frame
+    set_quaternion(msg.quaternion, q_wxyz)
+    return msg
+
+
 def raw_imu_message(t: float, frame_id: str, accel: np.ndarray, gyro: np.ndarray,
                     accel_variance: np.ndarray, gyro_variance: np.ndarray) -> Imu:
     """Calibrated IMU sample: specific force (m/s^2) and body rate (rad/s), no orientation
