@@ -32,9 +32,11 @@ BENCH_DOMAIN_ID = "93"
 
 
 def pin_threads() -> None:
-    """One BLAS/OpenMP/numba thread: timings do not depend on the thread pool."""
+    """One BLAS/OpenMP/numba thread: timings do not depend on the thread pool
+    (``UKF_BENCH_NUMBA_THREADS`` sets numba's, for the runs that measure its threads)."""
     for name in THREAD_VARS:
         os.environ[name] = "1"
+    os.environ["NUMBA_NUM_THREADS"] = os.environ.get("UKF_BENCH_NUMBA_THREADS", "1")
 
 
 def ros_environment(domain_id: str | None = None) -> dict:

@@ -53,6 +53,7 @@ import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
 import subprocess  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 from typing import Callable  # noqa: E402
@@ -62,7 +63,7 @@ import numpy as np  # noqa: E402
 from ukf_orientation_node import quaternion as quat  # noqa: E402
 from ukf_orientation_node.config import default_params_file, load_filter_config  # noqa: E402
 from ukf_orientation_node.evaluation import Accuracy, accuracy  # noqa: E402
-from ukf_orientation_node.ukf import attitude_from_accel, run_filter, warm_up  # noqa: E402
+from ukf_orientation_node.ukf import QuaternionUKF, attitude_from_accel, run_filter, warm_up  # noqa: E402
 
 G = 9.81
 SPEED_REPEATS = 5
@@ -197,14 +198,21 @@ def ablations(config) -> list[tuple[str, dict]]:
     return items
 
 
-def run_ours_no_gravity_axis(t, gyro, accel, q0, config):
+def run_ours_no_gravity_axis(t, gyro, accel, config):
     """Diagnostic: ours with the component of every measurement update's orientation correction
     about the gravity axis (world z, i.e. pure heading) removed; what an accelerometer cannot
-    observe directly. Wraps ``ukf._update`` (first argument and first result: the quaternion)."""
+    observe directly. Wraps ``ukf._update`` (first argument and first result: the quaternion),
+    which only takes effect with numba off (compiled code calls the compiled kernel): run it via
+    :func:`no_heading_in_subprocess`."""
+    import numba
     from ukf_orientation_node import ukf as ukf_mod
+    if not numba.config.DISABLE_JIT:
+        raise RuntimeError("the _update wrapper needs NUMBA_DISABLE_JIT=1")
     original = ukf_mod._update
+    calls = [0]
 
     def update(q, *args):
+        calls[0] += 1
         res = original(q, *args)
         dq = quat.log(quat.multiply(quat.conjugate(q), res[0]))      # body-frame correction
         up = quat.to_matrix(q)[2, :]                                # world z in body axes
@@ -213,9 +221,28 @@ def run_ours_no_gravity_axis(t, gyro, accel, q0, config):
 
     ukf_mod._update = update
     try:
-        return run_filter(t, gyro, accel, config).q
+        q = run_filter(t, gyro, accel, config).q
     finally:
         ukf_mod._update = original
+    if calls[0] != len(t):
+        raise RuntimeError(f"the _update wrapper ran {calls[0]} times for {len(t)} samples")
+    return q
+
+
+def no_heading_worker(data_dir: str, dataset: str, out: str) -> None:
+    """Subprocess body (NUMBA_DISABLE_JIT=1): :func:`run_ours_no_gravity_axis` on one log, q to ``out``."""
+    t, gyro, accel, _imu, _vic = _common.load_signals(data_dir, dataset)
+    np.save(out, run_ours_no_gravity_axis(t, gyro, accel, load_filter_config()))
+
+
+def no_heading_in_subprocess(data_dir: str, dataset: str) -> np.ndarray:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = str(Path(tmp) / "q.npy")
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--data-dir", str(data_dir),
+               "--no-heading-worker", str(dataset), out]
+        subprocess.run(cmd, env=dict(os.environ, NUMBA_DISABLE_JIT="1"), capture_output=True, text=True,
+                       timeout=900, check=True)
+        return np.load(out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -314,6 +341,40 @@ def numpy_worker(data_dir: str, dataset: str, samples: int) -> None:
     print(json.dumps(dict(samples_per_s=rate, samples=n, times=times, jit_disabled=jit_disabled)))
 
 
+FILTER_COUNTS = (1, 4, 16)
+
+
+def filters_worker(data_dir: str, dataset: str, k: int) -> None:
+    """Subprocess body: ``run_filters`` with ``k`` configurations of one log (the shipped one with
+    the accelerometer noise scaled 0.1 .. 10, log-spaced), best of 3; prints json."""
+    import numba
+    from ukf_orientation_node.ukf import run_filters
+    t, gyro, accel, _imu, _vic = _common.load_signals(data_dir, dataset)
+    config = load_filter_config()
+    noise = np.asarray(config.measurement_noise)
+    configs = [config.replace(measurement_noise=tuple(np.r_[noise[:3] * s, noise[3:]]))
+               for s in (np.logspace(-1, 1, k) if k > 1 else [1.0])]
+    run_filters(t[:50], gyro[:50], accel[:50], configs)        # compile or load from cache
+    rate, times = best_rate(lambda: run_filters(t, gyro, accel, configs), t.size * k, 3)
+    print(json.dumps(dict(filters=k, threads=numba.get_num_threads(), filter_samples_per_s=rate, times=times)))
+
+
+def filters_speed(data_dir: str, dataset: str) -> list[dict]:
+    """``run_filters`` throughput for :data:`FILTER_COUNTS` filters on 1 and all numba threads."""
+    rows = []
+    for threads in sorted({1, os.cpu_count() or 1}):
+        for k in FILTER_COUNTS:
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--data-dir", str(data_dir),
+                   "--filters-worker", str(dataset), str(k)]
+            try:
+                res = subprocess.run(cmd, env=dict(os.environ, UKF_BENCH_NUMBA_THREADS=str(threads)), capture_output=True,
+                                     text=True, timeout=600, check=True)
+                rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+            except (subprocess.SubprocessError, ValueError, IndexError) as exc:
+                rows.append(dict(filters=k, threads=threads, error=f"{type(exc).__name__}: {exc}"))
+    return rows
+
+
 def numpy_speed(data_dir: str, dataset: str) -> dict:
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     cmd = [sys.executable, str(Path(__file__).resolve()), "--data-dir", str(data_dir),
@@ -347,7 +408,15 @@ def main(argv=None) -> int:
     ap.add_argument("--datasets", nargs="+", default=["1", "2", "3"], help="dataset numbers (default 1 2 3)")
     ap.add_argument("--out", type=Path, default=_common.BENCH_DIR, help="output folder (default benchmarks/)")
     ap.add_argument("--numpy-worker", nargs=2, metavar=("DATASET", "SAMPLES"), help=argparse.SUPPRESS)
+    ap.add_argument("--no-heading-worker", nargs=2, metavar=("DATASET", "OUT"), help=argparse.SUPPRESS)
+    ap.add_argument("--filters-worker", nargs=2, metavar=("DATASET", "K"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.filters_worker:
+        filters_worker(str(args.data_dir), args.filters_worker[0], int(args.filters_worker[1]))
+        return 0
+    if args.no_heading_worker:
+        no_heading_worker(str(args.data_dir), *args.no_heading_worker)
+        return 0
     if args.numpy_worker:
         numpy_worker(str(args.data_dir), args.numpy_worker[0], int(args.numpy_worker[1]))
         return 0
@@ -402,8 +471,8 @@ def main(argv=None) -> int:
                 print(f"diagnostic '{label}' skipped: {type(exc).__name__}: {exc}", flush=True)
         try:
             row["ours, heading part of every update removed"] = score(
-                run_ours_no_gravity_axis(dd["t"], dd["gyro"], dd["accel"], dd["q0"], config), d)
-        except Exception as exc:  # noqa: BLE001 - the source may have changed its kernels' signature
+                no_heading_in_subprocess(str(args.data_dir), d), d)
+        except (Exception, subprocess.SubprocessError) as exc:  # noqa: BLE001 - e.g. kernels' signature changed
             print(f"diagnostic skipped: {type(exc).__name__}: {exc}", flush=True)
         row["gyro integration only (no accelerometer)"] = score(
             run_gyro_only(dd["t"], dd["gyro"], dd["accel"], dd["q0"]), d)
@@ -437,6 +506,12 @@ def main(argv=None) -> int:
     n0 = dd["t"].size
     speed = {}
     speed["ours (numba, run_filter)"] = best_rate(lambda: run_filter(dd["t"], dd["gyro"], dd["accel"], config), n0)
+
+    def per_sample_loop():
+        ukf = QuaternionUKF(config)
+        for k in range(n0):
+            ukf.step(dd["t"][k], dd["gyro"][k], dd["accel"][k])
+    speed["ours, QuaternionUKF.step per sample (the node's call)"] = best_rate(per_sample_loop, n0)
     for b in items:
         g = results[b.name]["chosen"][d0][0]
         speed[b.name] = best_rate(lambda b=b, g=g: b.run(dd["t"], dd["gyro"], dd["accel"], dd["q0"], g), n0)
@@ -444,6 +519,9 @@ def main(argv=None) -> int:
         print(f"speed {k}: {r:,.0f} samples/s", flush=True)
     numpy_res = numpy_speed(str(args.data_dir), d0)
     print(f"speed ours (NUMBA_DISABLE_JIT=1): {numpy_res}", flush=True)
+    many_res = filters_speed(str(args.data_dir), d0)
+    for r in many_res:
+        print(f"speed run_filters: {r}", flush=True)
 
     # ------------------------------------------------------------------ report
     out = args.out
@@ -479,7 +557,7 @@ def main(argv=None) -> int:
     sp_rows = []
     chart_speed = {}
     for k, (r, times) in speed.items():
-        label = names[0] if k.startswith("ours") else k
+        label = names[0] if k == "ours (numba, run_filter)" else k
         chart_speed[label] = r
         sp_rows.append([k, f"{r:,.0f}", f"{1e6 / r:.1f}", f"{min(times) * 1e3:.1f}"])
     if "samples_per_s" in numpy_res:
@@ -491,6 +569,12 @@ def main(argv=None) -> int:
     else:
         sp_rows.append(["ours, NUMBA_DISABLE_JIT=1 (alternative tried)", "failed: " + numpy_res.get("error", "?"),
                         "", ""])
+
+    single = speed["ours (numba, run_filter)"][0]
+    many_rows = [[str(r["filters"]), str(r["threads"]), "failed: " + r["error"], "", ""] if "error" in r else
+                 [str(r["filters"]), str(r["threads"]), f"{r['filter_samples_per_s']:,.0f}",
+                  f"{1e6 / r['filter_samples_per_s']:.1f}", f"{r['filter_samples_per_s'] / single:.2f}"]
+                 for r in many_res]
 
     conv_rows = [[r["filter"], f"{r['tilt_err']:.3f}", f"{r['tilt_err_conj']:.1f}", f"{r['rot_err']:.3f}",
                   f"{r['rot_err_conj']:.1f}", r["verdict"] + ("" if r["used"] else " (not used)")] for r in conv]
@@ -589,9 +673,21 @@ refuses 0), Fusion `imufusion` 1.3.3 convention NWU, `skip_startup()` after `set
 
 {_common.md_table(['filter', 'samples/s', 'us/sample', 'best run [ms]'], sp_rows)}
 
-Ours: `ukf.run_filter`, i.e. the per-sample `QuaternionUKF.step` loop the node runs (numba kernels,
-Python glue per sample), kernels compiled/loaded from cache before timing. Baselines: the same
-per-sample Python loop over the libraries' update methods (`ahrs` is pure numpy; `imufusion` is C).
+Ours: `ukf.run_filter` loops the compiled filter step (`ukf._step`: input checks, predict,
+update) over the log in compiled code; "QuaternionUKF.step per sample" calls that same step once
+per sample from Python, as the ROS node does. Kernels compiled/loaded from cache before timing.
+Baselines: a per-sample Python loop over the libraries' update methods (`ahrs` is pure numpy;
+`imufusion` is C).
+
+### Many filters at once (`ukf.run_filters`, dataset {d0}, best of 3, one subprocess per row)
+
+{_common.md_table(['filters', 'numba threads', 'filter-samples/s', 'us per filter-sample', 'vs. one run_filter above'], many_rows)}
+
+`run_filters(t, gyro, accel, configs)` runs K configurations of one log (here the shipped one with
+the accelerometer noise scaled 0.1 .. 10) in one compiled call, the filters spread over numba's
+threads (`NUMBA_NUM_THREADS`); each result equals `run_filter` with that configuration (tested).
+It is what a tuner needs. Per filter the work is the same as `run_filter`'s, so the gain comes
+from the threads (this machine: {os.cpu_count()} cores), not from sharing work between filters.
 
 ### Where the difference comes from (diagnostic): rotation-angle RMSE [deg]
 
@@ -600,7 +696,8 @@ per-sample Python loop over the libraries' update methods (`ahrs` is pure numpy;
 Rows: ours with one feature of the shipped configuration switched off at a time
 (`FilterConfig.replace`); ours with the component of every measurement update's correction about
 the gravity axis removed (the heading part, which an accelerometer cannot observe directly; a
-wrapper around `ukf._update`); plain integration of the calibrated gyro from the start attitude.
+wrapper around `ukf._update`, run with `NUMBA_DISABLE_JIT=1` in a subprocess so that the wrapper
+is what the step calls); plain integration of the calibrated gyro from the start attitude.
 The baselines have none of ours' input checks: a frozen gyro (see `shared/data/README.md`) is
 integrated as if it were real. Frozen-gyro detections by ours with the shipped configuration:
 {frozen_note}.
@@ -642,7 +739,7 @@ are all 0 (= gyroscope range, acceleration and magnetic rejection off), unlike t
                            grid_rotation_rmse={f"{g:.6g}@{d}": a.rotation_rmse for (g, d), a in r["table"].items()})
                    for n, r in results.items()},
         means=means, speed={k: dict(samples_per_s=r, times=t) for k, (r, t) in speed.items()},
-        numpy_speed=numpy_res, convention=conv, machine=_common.machine_info(), elapsed_s=elapsed,
+        numpy_speed=numpy_res, run_filters_speed=many_res, convention=conv, machine=_common.machine_info(), elapsed_s=elapsed,
         diagnostics={d: {k: asdict(a) for k, a in row.items()} for d, row in diagnostics.items()})
     (out / "accuracy_speed.json").write_text(json.dumps(dump, indent=1))
     print(f"wrote {out / 'results.md'}, {png}, {out / 'accuracy_speed.json'} ({elapsed:.0f} s)")

@@ -4,17 +4,18 @@
 Command (from the project root)::
 
     .venv/bin/python benchmarks/node_latency.py --data-dir ../shared/data/hw2_p2 [--rates 100 500 1000 2000 4000]
-        [--duration 4] [--no-recorder] [--out benchmarks]
+        [--duration 4] [--no-recorder] [--no-executor-comparison] [--out benchmarks]
 
-Set-up, per configuration ("node only", then "node + recorder"):
+Set-up, per configuration ("node only", "node + recorder", both with the default ``--executor events``,
+then "node only" with ``--executor single_threaded`` for comparison):
 
-* the filter node in its own process: ``python -m ukf_orientation_node.node --ros-args --params-file
+* the filter node in its own process: ``python -m ukf_orientation_node.node --executor E --ros-args --params-file
   config/ukf.yaml`` (``qos_depth`` 1000, reliable); with the recorder also ``python -m
   ukf_orientation_node.recorder`` (all five default topics, mcap bag in a temp dir);
 * in this process: a publisher of ``sensor_msgs/Imu`` on ``imu/data_raw`` (reliable, depth 1000)
   replaying dataset 1 calibrated with ``load_calibration()`` (cyclically), stamped with the wall
   clock at publication; a subscriber on ``orientation`` (reliable, depth 10000) in a spinning
-  executor thread. The node copies each input's ``header.stamp`` to its output, so a dict
+  ``EventsExecutor`` thread. The node copies each input's ``header.stamp`` to its output, so a dict
   stamp -> publish time gives latency = receive time - publish time (``time.perf_counter_ns``,
   one clock, one process);
 * per rate: ``rate * duration`` messages on a fixed schedule, then a drain until every message has
@@ -133,7 +134,7 @@ class Bench:
     def __init__(self, accel: np.ndarray, gyro: np.ndarray, history: str = "keep_all"):
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.experimental import EventsExecutor
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
         from geometry_msgs.msg import QuaternionStamped
@@ -159,7 +160,7 @@ class Bench:
         self.recv: list[tuple[int, int]] = []   # (stamp ns, receive perf_counter_ns)
         self._last_stamp = 0
         self._k = 0
-        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor = EventsExecutor(context=self.ctx)     # the lightest receiver rclpy has
         self.executor.add_node(self.node)
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._spin, daemon=True)
@@ -259,18 +260,19 @@ def summarize(bench: Bench, rate: float, raw: dict) -> dict:
 
 def run_configuration(label: str, with_recorder: bool, rates: list[float], duration: float,
                       accel: np.ndarray, gyro: np.ndarray, workdir: Path, history: str,
-                      params_file: str = "config/ukf.yaml") -> dict:
+                      params_file: str = "config/ukf.yaml", executor: str = "events") -> dict:
     print(f"== {label}", flush=True)
-    node_cmd = [sys.executable, "-m", "ukf_orientation_node.node", "--ros-args", "--params-file", params_file]
+    node_cmd = [sys.executable, "-m", "ukf_orientation_node.node", "--executor", executor,
+                "--ros-args", "--params-file", params_file]
     node = Child("node", node_cmd, workdir)
     recorder = None
     bag = workdir / "bag"
     bench = None
     phases = []
-    info: dict = dict(label=label, with_recorder=with_recorder)
+    info: dict = dict(label=label, with_recorder=with_recorder, executor=executor)
     try:
         if with_recorder:
-            rec_cmd = [sys.executable, "-m", "ukf_orientation_node.recorder", "--ros-args",
+            rec_cmd = [sys.executable, "-m", "ukf_orientation_node.recorder", "--executor", executor, "--ros-args",
                        "-p", f"output:={bag}", "-p", "stop_after_idle:=5.0"]
             recorder = Child("recorder", rec_cmd, workdir)
         bench = Bench(accel, gyro, history)
@@ -374,35 +376,38 @@ def callback_breakdown(accel: np.ndarray, gyro: np.ndarray, n: int = 3000) -> di
         raw = serialize_message(msgs[0])
         timed("deserialise one Imu (subscription take)", lambda r: deserialize_message(r, Imu), [raw] * n)
 
-        # whole path in one process: publish a burst, let a SingleThreadedExecutor run the node over it
+        # whole path in one process: publish a burst, let each executor run the node over it
         from rclpy.executors import SingleThreadedExecutor
+        from rclpy.experimental import EventsExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        node.reset_filter()
         src = rclpy.create_node("burst_source", context=ctx)
         pub = src.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(node)
-        deadline = time.monotonic() + 10.0
-        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.05)
         burst = 1000
-        t1 = 1.8e9
-        bmsgs = [raw_imu_message(t1 + 0.01 * k, "imu_link", accel[k % len(accel)], gyro[k % len(gyro)],
-                                 [0.01] * 3, [1e-4] * 3) for k in range(burst)]
-        timed("_warm", pub.publish, bmsgs[:1])   # warm the writer
-        before = node.counters["received"]
-        t = time.perf_counter()
-        for m in bmsgs:
-            pub.publish(m)
-        t_publish = time.perf_counter() - t
-        deadline = time.monotonic() + 30.0
-        while node.counters["received"] - before < burst and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.05)
-        got = node.counters["received"] - before
-        res["executor + take + callback (burst of 1000 through DDS, in-process)"] = (
-            1e6 * (time.perf_counter() - t - t_publish) / max(got, 1))
-        res["_burst_received"] = float(got)
-        ex.shutdown(timeout_sec=2.0)
+        for j, (kind, make) in enumerate((("EventsExecutor", EventsExecutor), ("SingleThreadedExecutor",
+                                                                             SingleThreadedExecutor))):
+            node.reset_filter()
+            ex = make(context=ctx)
+            ex.add_node(node)
+            deadline = time.monotonic() + 10.0
+            while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
+            t1 = 1.8e9 + 1000.0 * j
+            bmsgs = [raw_imu_message(t1 + 0.01 * k, "imu_link", accel[k % len(accel)], gyro[k % len(gyro)],
+                                     [0.01] * 3, [1e-4] * 3) for k in range(burst)]
+            before = node.counters["received"]
+            t = time.perf_counter()
+            for m in bmsgs:
+                pub.publish(m)
+            t_publish = time.perf_counter() - t
+            deadline = time.monotonic() + 30.0
+            while node.counters["received"] - before < burst and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
+            got = node.counters["received"] - before
+            res[f"{kind}: take + callback (burst of 1000 through DDS, in-process)"] = (
+                1e6 * (time.perf_counter() - t - t_publish) / max(got, 1))
+            res[f"_burst_received_{kind}"] = float(got)
+            ex.remove_node(node)
+            ex.shutdown(timeout_sec=2.0)
         src.destroy_node()
         node.destroy_node()
         return res
@@ -451,12 +456,13 @@ def section(results: list[dict], breakdown: dict, args, elapsed: float) -> str:
 
 Command: `{_common.command_line()}` (run time {elapsed:.0f} s).
 
-The filter node runs in its own process (`python -m ukf_orientation_node.node --ros-args --params-file
-{args.params_file}`), optionally with the recorder (`python -m ukf_orientation_node.recorder`, all five
-default topics to an mcap bag in a temp dir). This benchmark process publishes `sensor_msgs/Imu` on
+The filter node runs in its own process (`python -m ukf_orientation_node.node --executor events --ros-args
+--params-file {args.params_file}`), optionally with the recorder (`python -m ukf_orientation_node.recorder
+--executor events`, all five default topics to an mcap bag in a temp dir); the last configuration
+runs the node with `--executor single_threaded` (rclpy's classic executor) for comparison. This benchmark process publishes `sensor_msgs/Imu` on
 `imu/data_raw` (reliable, depth 1000, {args.publisher_history}; dataset 1 calibrated with `load_calibration()`, replayed
 cyclically; stamped with the wall clock) at a fixed rate for {args.duration:g} s per rate, and
-subscribes to `orientation` (reliable, depth 10000) in an executor thread. Latency = receive time -
+subscribes to `orientation` (reliable, depth 10000) in an `EventsExecutor` thread. Latency = receive time -
 publish time of the message with the same `header.stamp` (one monotonic clock, one process);
 loss = published - received after a drain.
 Node CPU is the node process's CPU time over the phase (100 % = one core); the machine has
@@ -488,9 +494,9 @@ publication, or {DRAIN_IDLE:g} s without any message).
 "whole callback" is `UkfOrientationNode._on_imu` called directly (filter step, the three output
 messages, three publishes without subscribers, input checks); the lines under it are its parts
 timed alone, plus the cost of deserialising an `Imu` (what the subscription's take does). The
-last line is the full in-process path (publish a burst of 1000 into the node's subscription and
-let a `SingleThreadedExecutor` process it): per message it adds the rclpy executor's wait-set
-and take overhead to the callback. The node's CPU per message under load (table above) includes
+last lines are the full in-process path (publish a burst of 1000 into the node's subscription and
+let an executor process it): per message they add the executor's overhead (for the
+`SingleThreadedExecutor` a wait set rebuilt per message) and the take to the callback. The node's CPU per message under load (table above) includes
 in addition the DDS threads (reliable transport, acknowledgements) and is higher at low rates,
 where nothing is batched.
 
@@ -507,6 +513,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", nargs="+", type=float, default=list(DEFAULT_RATES), help="input rates, Hz")
     ap.add_argument("--duration", type=float, default=4.0, help="seconds per rate (default 4)")
     ap.add_argument("--no-recorder", action="store_true", help="skip the 'node + recorder' configuration")
+    ap.add_argument("--no-executor-comparison", action="store_true",
+                    help="skip the node with the classic single_threaded executor")
     ap.add_argument("--params-file", default="config/ukf.yaml",
                     help="parameters file of the node, relative to the project root (default config/ukf.yaml)")
     ap.add_argument("--publisher-history", choices=("keep_all", "keep_last"), default="keep_all",
@@ -519,13 +527,16 @@ def main(argv=None) -> int:
     workroot = Path(tempfile.mkdtemp(prefix="ukf_bench_latency_"))
     results = []
     try:
-        configs = [("node only", False)] + ([] if args.no_recorder else [("node + recorder", True)])
-        for label, rec in configs:
+        configs = [("node only", False, "events")]
+        configs += [] if args.no_recorder else [("node + recorder", True, "events")]
+        configs += [] if args.no_executor_comparison else [("node only, single_threaded executor", False,
+                                                            "single_threaded")]
+        for label, rec, executor in configs:
             wd = workroot / label.replace(" ", "_").replace("+", "plus")
             wd.mkdir(parents=True)
             try:
                 results.append(run_configuration(label, rec, args.rates, args.duration, accel, gyro, wd,
-                                                 args.publisher_history, args.params_file))
+                                                 args.publisher_history, args.params_file, executor))
             except RuntimeError as exc:        # the node did not come up: report it, do not hide it
                 print(f"  FAILED: {exc}", flush=True)
                 results.append(dict(label=label, with_recorder=rec, phases=[], error=str(exc)))

@@ -42,9 +42,10 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout=15.0) -> str:
 
 
 @pytest.mark.timeout(90)
-def test_filter_node_process_params_file_and_cli_override(ros_context, executor_with):
+@pytest.mark.parametrize("executor", ["events", "single_threaded"])
+def test_filter_node_process_params_file_and_cli_override(ros_context, executor_with, executor):
     proc = _start(console_script("ukf_orientation_node") + [
-        "--ros-args", "--params-file", str(CONFIG / "ukf.yaml"), "-p", "world_frame:=odom_test",
+        "--executor", executor, "--ros-args", "--params-file", str(CONFIG / "ukf.yaml"), "-p", "world_frame:=odom_test",
         "-p", "measurement_noise:=[3.0, 3.0, 3.0, 0.02, 0.02, 0.02]"])
     try:
         probe = Node("probe", context=ros_context)
@@ -120,6 +121,48 @@ def test_nodes_exit_2_with_one_clear_line_on_bad_start(script, args, needle):
     errors = [line for line in proc.stderr.splitlines() if "error:" in line]
     assert len(errors) == 1 and needle in errors[0], proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.timeout(60)
+def test_bad_executor_option_exits_2_naming_the_choices():
+    proc = subprocess.run(console_script("ukf_orientation_node") + ["--executor", "multi"], env=os.environ.copy(),
+                          cwd=REPO, capture_output=True, text=True, timeout=45)
+    assert proc.returncode == 2
+    errors = [line for line in proc.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "--executor" in errors[0] and "single_threaded" in errors[0], proc.stderr
+
+
+@pytest.mark.timeout(120)
+def test_filter_node_on_sim_time_follows_the_replayed_clock(ros_context, executor_with):
+    """use_sim_time with the (default) events executor: the node's timer runs on /clock from the
+    replay, so /diagnostics comes every diagnostics_period of *log* time, stamped with log time."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    log_t = load_imu_log(DEMO_DATA / "imu" / "imuRaw0.mat").t
+    node = _start(console_script("ukf_orientation_node") + [
+        "--ros-args", "-p", "use_sim_time:=true", "-p", "diagnostics_period:=0.5"])
+    replay = None
+    try:
+        probe = Node("probe", context=ros_context)
+        diags = []
+        probe.create_subscription(DiagnosticArray, "/diagnostics", diags.append, QoSProfile(depth=100))
+        ex = executor_with(probe)
+        assert spin_until(ex, lambda: probe.count_publishers("/diagnostics") >= 1, timeout=30)
+        replay = _start(console_script("imu_replay_node") + [
+            "--ros-args", "-p", f"data_dir:={DEMO_DATA}", "-p", "dataset:=0", "-p", "rate:=4.0",
+            "-p", "publish_clock:=true", "-p", "wait_for_subscribers:=1"])
+        assert spin_until(ex, lambda: sum(d.status[0].message == "ok" for d in diags) >= 6, timeout=60), \
+            [d.status[0].message for d in diags]
+    finally:
+        if replay is not None:
+            print(_stop(replay))
+        out = _stop(node)
+        print(out)
+    assert node.returncode == 0, out
+    stamps = np.array([d.header.stamp.sec + 1e-9 * d.header.stamp.nanosec for d in diags
+                       if d.status[0].message == "ok"])
+    assert np.all((stamps >= log_t[0] - 1.0) & (stamps <= log_t[-1] + 1.0)), (stamps, log_t[[0, -1]])
+    # reports 0.5 s of log time apart (the first one follows the jump from wall to log time)
+    assert np.allclose(np.diff(stamps)[1:], 0.5, atol=0.05), np.diff(stamps)
 
 
 @pytest.mark.timeout(240)

@@ -14,7 +14,8 @@ from imu_replay_node.errors import ParameterError
 from ukf_orientation_node import quaternion as quat
 from ukf_orientation_node.config import default_params_file, load_filter_config
 from ukf_orientation_node.evaluation import align_yaw, rotation_errors
-from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter
+from ukf_orientation_node import ukf as ukf_mod
+from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter, run_filters
 
 G = 9.81
 
@@ -220,12 +221,61 @@ def test_run_filter_equals_step_by_step(shipped):
     assert out.status.samples == t.size and out.status.frozen_episodes >= 1 and not out.gyro_used.all()
 
 
+def test_run_filters_equals_run_filter_for_each_configuration(shipped):
+    """Several configurations at once (different noise, detector windows, gates, start-up) give
+    exactly what each gives alone."""
+    log = sim.simulate(seed=5, duration=10.0, frozen_gyro_episodes=1, frozen_gyro_seconds=1.0)
+    t, gyro, accel = si_signals(log)
+    configs = [shipped, shipped.replace(frozen_gyro_samples=25, accel_norm_gate=1.0),
+               shipped.replace(measurement_noise=(1.0,) * 3 + (0.05,) * 3, frozen_gyro_samples=0),
+               shipped.replace(startup_bias_seconds=0.0, accel_mahalanobis_gate=4.0, frozen_gyro_pseudo_std=math.inf)]
+    many = run_filters(t, gyro, accel, configs)
+    assert len(many) == len(configs) and run_filters(t, gyro, accel, []) == []
+    for cfg, got in zip(configs, many):
+        one = run_filter(t, gyro, accel, cfg)
+        for name in ("q", "omega", "covariance", "accel_used", "gyro_used", "accel_mahalanobis2"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(one, name), err_msg=name)
+        assert (got.status.samples, got.status.frozen_episodes, got.status.accel_rejected) == \
+            (one.status.samples, one.status.frozen_episodes, one.status.accel_rejected)
+    assert not np.array_equal(many[0].q, many[2].q)        # the configurations did differ
+
+
+def test_compiled_quaternion_helpers_match_the_quaternion_module():
+    rng = np.random.default_rng(3)
+    qs = quat.normalize(rng.normal(size=(200, 4)))
+    locked = quat.from_euler_zyx(np.array([[0.3, np.pi / 2, 1.0], [0.0, -np.pi / 2, -2.0]]))
+    for q in np.vstack([qs, locked]):
+        np.testing.assert_allclose(ukf_mod._rotation_matrix(q), quat.to_matrix(q), atol=1e-15)
+        assert ukf_mod._yaw(q) == pytest.approx(quat.to_euler_zyx(q)[2], abs=1e-12)
+    for a in rng.normal(size=(50, 3)) * 9.81:
+        yaw = float(rng.uniform(-3, 3))
+        rpy = np.array([math.atan2(a[1], a[2]), math.atan2(-a[0], math.hypot(a[1], a[2])), yaw])
+        np.testing.assert_allclose(attitude_from_accel(a, yaw), quat.from_euler_zyx(rpy), atol=1e-15)
+
+
+def test_plain_numpy_mode_runs_the_same_code(tmp_path, shipped):
+    """NUMBA_DISABLE_JIT=1 (debugging) runs the very same step uncompiled: same result to rounding."""
+    import os
+    import subprocess
+    import sys
+    log = sim.simulate(seed=6, duration=8.0, frozen_gyro_episodes=0)
+    t, gyro, accel = si_signals(log)
+    np.savez(tmp_path / "in.npz", t=t[:150], gyro=gyro[:150], accel=accel[:150])
+    code = ("import sys, numpy as np; from ukf_orientation_node.ukf import run_filter; "
+            "from ukf_orientation_node.config import load_filter_config; d = np.load(sys.argv[1]); "
+            "np.save(sys.argv[2], run_filter(d['t'], d['gyro'], d['accel'], load_filter_config()).q)")
+    subprocess.run([sys.executable, "-c", code, str(tmp_path / "in.npz"), str(tmp_path / "q.npy")], check=True,
+                   env=dict(os.environ, NUMBA_DISABLE_JIT="1"), timeout=120)
+    np.testing.assert_allclose(np.load(tmp_path / "q.npy"), run_filter(t[:150], gyro[:150], accel[:150], shipped).q,
+                               atol=1e-12)
+
+
 def test_run_filter_is_deterministic_and_checks_shapes(sim_log, shipped):
     t, gyro, accel = si_signals(sim_log)
     a = run_filter(t[:500], gyro[:500], accel[:500], shipped)
     b = run_filter(t[:500], gyro[:500], accel[:500], shipped)
     np.testing.assert_array_equal(a.q, b.q)
-    with pytest.raises(ValueError, match="expected gyro and accel of shape"):
+    with pytest.raises(ValueError, match="gyro and accel of shape"):
         run_filter(t[:10], gyro[:9], accel[:10], shipped)
 
 

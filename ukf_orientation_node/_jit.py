@@ -1,4 +1,4 @@
-"""``njit``: numba's compiler when available, else the identity (plain numpy, same code).
+"""``njit`` and ``prange``: numba's compiler when available, else the identity (plain numpy, same code).
 
 Set ``NUMBA_DISABLE_JIT=1`` to run the kernels uncompiled (slow, for debugging and for the
 benchmark's numpy figure).
@@ -7,8 +7,10 @@ from __future__ import annotations
 
 try:
     from numba import njit as _numba_njit
+    from numba import prange
 except ImportError:  # pragma: no cover - numba is a declared dependency
     _numba_njit = None
+    prange = range
 
 
 def njit(*args, **kwargs):

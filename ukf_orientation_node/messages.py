@@ -55,9 +55,12 @@ def world_orientation_covariance(q_wxyz: np.ndarray, cov_body: np.ndarray) -> np
     return r @ cov_body @ r.T
 
 
+FilterMessages = tuple[QuaternionStamped, Imu, PoseWithCovarianceStamped]
+
+
 def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: np.ndarray,
-                    imu_in: Imu | None, world_frame: str, position_variance: float
-                    ) -> tuple[QuaternionStamped, Imu, PoseWithCovarianceStamped]:
+                    imu_in: Imu | None, world_frame: str, position_variance: float,
+                    out: FilterMessages | None = None) -> FilterMessages:
     """The filter node's three outputs for one estimate.
 
     Args:
@@ -66,14 +69,16 @@ def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: n
         imu_in: the input message (its linear acceleration and covariance are passed through), or None.
         world_frame: frame_id of ``orientation`` and ``pose``.
         position_variance: variance (m^2) published for the (unknown, zero) position in ``pose``.
+        out: messages from an earlier call to fill in again instead of building new ones (the node
+            does this: ``publish`` serialises at once, and building messages costs more than filling
+            them); every field written here is overwritten, so no value of the earlier call remains.
     """
     cov_world = world_orientation_covariance(q_wxyz, covariance[:3, :3])
-    orientation = QuaternionStamped()
+    orientation, imu, pose = out if out is not None else (QuaternionStamped(), Imu(), PoseWithCovarianceStamped())
     orientation.header.stamp = header.stamp
     orientation.header.frame_id = world_frame
     set_quaternion(orientation.quaternion, q_wxyz)
 
-    imu = Imu()
     imu.header.stamp = header.stamp
     imu.header.frame_id = header.frame_id
     set_quaternion(imu.orientation, q_wxyz)
@@ -81,11 +86,15 @@ def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: n
     imu.orientation_covariance = cov_world.ravel()
     imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (float(v) for v in omega)
     imu.angular_velocity_covariance = np.ascontiguousarray(covariance[3:, 3:]).ravel()
+    a = imu.linear_acceleration      # copied by value: ``out`` must not share parts with an input
     if imu_in is not None:
-        imu.linear_acceleration = imu_in.linear_acceleration
+        a_in = imu_in.linear_acceleration
+        a.x, a.y, a.z = a_in.x, a_in.y, a_in.z
         imu.linear_acceleration_covariance = imu_in.linear_acceleration_covariance
+    else:
+        a.x = a.y = a.z = 0.0
+        imu.linear_acceleration_covariance = _UNKNOWN_COVARIANCE
 
-    pose = PoseWithCovarianceStamped()
     pose.header.stamp = header.stamp
     pose.header.frame_id = world_frame
     set_quaternion(pose.pose.pose.orientation, q_wxyz)
@@ -94,3 +103,6 @@ def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: n
     cov6[3:, 3:] = cov_world
     pose.pose.covariance = cov6.ravel()
     return orientation, imu, pose
+
+
+_UNKNOWN_COVARIANCE = np.zeros(9)

@@ -203,6 +203,7 @@ class UkfOrientationNode(Node):
         self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_out_of_range": 0,
                          "dropped_duplicate_stamp": 0, "dropped_old_stamp": 0, "resets": 0, "time_jump_resets": 0}
         self._last_t: float | None = None
+        self._out = None      # the three output messages, filled in again for every input
         self.diagnostics = Diagnostics(self, float(self.get_parameter("diagnostics_period").value))
 
     # -- parameters -------------------------------------------------------------------------------
@@ -271,8 +272,9 @@ class UkfOrientationNode(Node):
         self._last_t = t
         started = time.perf_counter()
         self.ukf.step(t, gyro, accel)
-        orientation, imu, pose = filter_messages(msg.header, self.ukf.q, self.ukf.omega, self.ukf.covariance,
-                                                 msg, self.world_frame, self.position_variance)
+        self._out = orientation, imu, pose = filter_messages(
+            msg.header, self.ukf.q, self.ukf.omega, self.ukf.covariance, msg, self.world_frame,
+            self.position_variance, out=self._out)
         self.pub_orientation.publish(orientation)
         self.pub_imu.publish(imu)
         self.pub_pose.publish(pose)

@@ -1,6 +1,15 @@
-"""The one ``main`` of the package's ROS console scripts: init, spin, clean shutdown, one-line errors."""
+"""The one ``main`` of the package's ROS console scripts: init, spin, clean shutdown, one-line errors.
+
+Every node script accepts, before ``--ros-args``, ``--executor {events,single_threaded}``:
+``events`` (the default) is rclpy's C++ ``EventsExecutor`` (``rclpy.experimental``, Jazzy since
+rclpy 7.1.4), which takes and dispatches each message without rebuilding a wait set and roughly
+halves the filter node's CPU per message (``benchmarks/results.md``); ``single_threaded`` is the
+classic ``SingleThreadedExecutor``. Where the events executor does not exist the scripts say so on
+stderr and use the classic one.
+"""
 from __future__ import annotations
 
+import argparse
 import signal
 import sys
 import threading
@@ -13,8 +22,34 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import remove_ros_args
 
 from imu_replay_node.errors import USER_ERRORS
+
+
+EXECUTORS = ("events", "single_threaded")
+
+
+def make_executor(kind: str, prog: str = "node"):
+    """The executor named ``kind`` (one of :data:`EXECUTORS`) on the default context."""
+    if kind == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            print(f"{prog}: rclpy has no EventsExecutor (needs rclpy >= 7.1.4): using single_threaded",
+                  file=sys.stderr)
+        else:
+            return EventsExecutor()
+    return SingleThreadedExecutor()
+
+
+def parse_script_args(prog: str, args: list[str]) -> argparse.Namespace:
+    """The non-ROS command-line options of a node script (``argparse`` exits 2 on bad ones)."""
+    parser = argparse.ArgumentParser(prog=prog, description="ROS 2 node of ukf_orientation; ROS "
+                                     "arguments (parameters, remapping) follow --ros-args")
+    parser.add_argument("--executor", choices=EXECUTORS, default="events",
+                        help="rclpy executor: events (C++ EventsExecutor, default) or single_threaded")
+    return parser.parse_args(remove_ros_args(args)[1:])
 
 
 def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = None, *,
@@ -30,10 +65,12 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
     the tail; ``finish(node)`` runs before the node is destroyed, also after a signal (the
     recorder closes its bag there).
     """
+    args = list(args if args is not None else sys.argv)
+    options = parse_script_args(prog, args)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except RCLError as exc:
         print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
@@ -41,7 +78,7 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
     code = 0
     # One executor for the node's life: rclpy.spin_once(node) adds and removes the node on every
     # call, which costs hundreds of microseconds per message.
-    executor = SingleThreadedExecutor()
+    executor = make_executor(options.executor, prog)
     try:
         node = make_node()
         executor.add_node(node)

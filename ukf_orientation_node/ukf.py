@@ -41,9 +41,8 @@ from typing import Iterable
 import numpy as np
 
 from imu_replay_node.errors import ParameterError
-from imu_replay_node.faults import FrozenGyroDetector
-from ukf_orientation_node._jit import njit
-from ukf_orientation_node.quaternion import from_euler_zyx, to_euler_zyx, to_matrix
+from imu_replay_node.faults import DET_EPISODES, DET_SIZE, frozen_gyro_update
+from ukf_orientation_node._jit import njit, prange
 
 N_STATE = 6
 N_SIGMA = 2 * N_STATE
@@ -415,7 +414,233 @@ def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanob
 
 
 # ---------------------------------------------------------------------------------------------
-# Per-sample filter object (what the node calls) and whole-log runner (what the batch calls)
+# One filter step, compiled: input conditioning (dt clamp, frozen and saturated gyro, start-up
+# bias, norm gate) + predict + update. The node's per-sample calls and the batch's whole-log loop
+# run this one function, so they agree sample for sample.
+# ---------------------------------------------------------------------------------------------
+# Layout of the packed configuration (FilterConfig -> float array, see _pack_config):
+(P_GRAVITY, P_MEAN_TOL, P_MEAN_ITER, P_NORM_GATE, P_MAHALANOBIS_GATE, P_FROZEN_WINDOW, P_FROZEN_TOL,
+ P_FROZEN_MOTION, P_PSEUDO_STD, P_SATURATION, P_STARTUP_SECONDS, P_STATIC_GYRO, P_STATIC_ACCEL,
+ P_MAX_DT) = range(14)
+P_INITIAL_COV, P_PROCESS, P_MEASUREMENT = 14, 20, 26      # 6 values each
+N_PARAMS = 32
+# Layout of the filter's scalar state:
+(A_T, A_T0, A_INITIALIZED, A_STARTUP_DONE, A_STATIC_N) = range(5)
+A_GYRO_BIAS, A_SUM_GYRO, A_SUM_ACCEL = 5, 8, 11            # 3 values each
+A_ACCEL_D2 = 14
+N_AUX = 15
+# Layout of the counters (int64), the last step's flags included:
+(C_SAMPLES, C_ACCEL_REJECTED, C_FROZEN_SAMPLES, C_FROZEN_EPISODES, C_SATURATED, C_CLAMPED,
+ C_MEAN_ITERATIONS, C_ACCEL_USED, C_GYRO_USED) = range(9)
+N_COUNTS = 9
+
+
+def _pack_config(cfg: FilterConfig) -> np.ndarray:
+    p = np.empty(N_PARAMS)
+    p[:P_INITIAL_COV] = (cfg.gravity, cfg.mean_tolerance, cfg.mean_max_iterations, cfg.accel_norm_gate,
+                         cfg.accel_mahalanobis_gate, cfg.frozen_gyro_samples, cfg.frozen_gyro_tolerance,
+                         cfg.frozen_accel_motion, cfg.frozen_gyro_pseudo_std, cfg.gyro_saturation,
+                         cfg.startup_bias_seconds, cfg.static_gyro_threshold, cfg.static_accel_threshold,
+                         cfg.max_dt)
+    p[P_INITIAL_COV:P_PROCESS] = cfg.initial_covariance
+    p[P_PROCESS:P_MEASUREMENT] = cfg.process_noise
+    p[P_MEASUREMENT:] = cfg.measurement_noise
+    return p
+
+
+@njit(cache=True)
+def _rotation_matrix(q):
+    """Body-to-world rotation matrix of one unit quaternion (w, x, y, z) (``quaternion.to_matrix``)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    r = np.empty((3, 3))
+    r[0, 0] = 1 - 2 * (y * y + z * z)
+    r[0, 1] = 2 * (x * y - w * z)
+    r[0, 2] = 2 * (x * z + w * y)
+    r[1, 0] = 2 * (x * y + w * z)
+    r[1, 1] = 1 - 2 * (x * x + z * z)
+    r[1, 2] = 2 * (y * z - w * x)
+    r[2, 0] = 2 * (x * z - w * y)
+    r[2, 1] = 2 * (y * z + w * x)
+    r[2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+@njit(cache=True)
+def _yaw(q):
+    """ZYX yaw of one unit quaternion, rad (``quaternion.to_euler_zyx(q)[2]``, gimbal lock included)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    if abs(2 * (w * y - z * x)) >= 1.0 - 1e-14:
+        return math.atan2(-2 * (x * y - w * z), 1 - 2 * (x * x + z * z))
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+@njit(cache=True)
+def _attitude_from_accel(accel, yaw):
+    """Quaternion whose gravity matches ``accel`` (roll, pitch) with the given yaw
+    (``quaternion.from_euler_zyx``)."""
+    roll = math.atan2(accel[1], accel[2])
+    pitch = math.atan2(-accel[0], math.hypot(accel[1], accel[2]))
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
+@njit(cache=True)
+def _initial_covariance(q, diagonal):
+    r = _rotation_matrix(q)
+    cov = np.diag(diagonal.copy())
+    cov[:3, :3] = r.T @ np.diag(diagonal[:3].copy()) @ r
+    return cov
+
+
+@njit(cache=True)
+def _norm3(v):
+    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+@njit(cache=True)
+def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_omega, pred_cov, cross,
+          params, t, gyro, accel):
+    """Process one IMU sample in place (see :meth:`QuaternionUKF.step`).
+
+    State: ``q`` (4,), ``omega`` (3,), ``cov`` (6, 6), ``aux`` (N_AUX), ``counts`` (N_COUNTS), the
+    detector's ``det``/``det_gyro``/``det_accel``; written for the smoother: the prediction into
+    this sample ``pred_*`` and ``cross`` = Cov(x_k-1, x_k). ``params``: :func:`_pack_config`.
+    """
+    gravity = params[P_GRAVITY]
+    if aux[A_INITIALIZED] == 0.0:
+        q[:] = _attitude_from_accel(accel, 0.0)
+        omega[:] = 0.0
+        cov[:, :] = _initial_covariance(q, params[P_INITIAL_COV:P_PROCESS])
+        aux[A_T] = t
+        aux[A_T0] = t
+        aux[A_INITIALIZED] = 1.0
+        aux[A_STARTUP_DONE] = 1.0 if params[P_STARTUP_SECONDS] <= 0.0 else 0.0
+    dt = t - aux[A_T]
+    if dt > params[P_MAX_DT]:
+        dt = params[P_MAX_DT]
+        counts[C_CLAMPED] += 1
+    aux[A_T] = t
+
+    frozen = frozen_gyro_update(det, det_gyro, det_accel, gyro, accel, int(params[P_FROZEN_WINDOW]),
+                                params[P_FROZEN_TOL], params[P_FROZEN_MOTION])
+    if frozen:
+        counts[C_FROZEN_SAMPLES] += 1
+    counts[C_FROZEN_EPISODES] = int(det[DET_EPISODES])
+
+    accel_norm = _norm3(accel)
+    if aux[A_STARTUP_DONE] == 0.0:
+        # average gyro and accelerometer over the initial static stretch; at its end take the mean
+        # gyro as bias and re-level the attitude (heading kept) from the mean accelerometer
+        static = _norm3(gyro) < params[P_STATIC_GYRO] and abs(accel_norm - gravity) < params[P_STATIC_ACCEL]
+        if static:
+            for k in range(3):
+                aux[A_SUM_GYRO + k] += gyro[k]
+                aux[A_SUM_ACCEL + k] += accel[k]
+            aux[A_STATIC_N] += 1.0
+        if not static or t - aux[A_T0] >= params[P_STARTUP_SECONDS]:
+            aux[A_STARTUP_DONE] = 1.0
+            n_static = aux[A_STATIC_N]
+            if n_static >= 10:
+                mean_accel = np.empty(3)
+                for k in range(3):
+                    aux[A_GYRO_BIAS + k] = aux[A_SUM_GYRO + k] / n_static
+                    mean_accel[k] = aux[A_SUM_ACCEL + k] / n_static
+                q[:] = _attitude_from_accel(mean_accel, _yaw(q))
+                for k in range(3):
+                    omega[k] -= aux[A_GYRO_BIAS + k]
+
+    use_accel = abs(accel_norm - gravity) <= params[P_NORM_GATE]
+    z = np.empty(6)
+    meas_diag = params[P_MEASUREMENT:].copy()
+    saturated = False
+    for k in range(3):
+        z[k] = accel[k]
+        z[3 + k] = gyro[k] - aux[A_GYRO_BIAS + k]
+        if abs(gyro[k]) >= params[P_SATURATION]:
+            saturated = True
+    if saturated:
+        counts[C_SATURATED] += 1
+    use_gyro = not (frozen or saturated)
+    pseudo_std = params[P_PSEUDO_STD]
+    if frozen and not saturated and math.isfinite(pseudo_std):
+        for k in range(3):
+            z[3 + k] = 0.0
+            meas_diag[3 + k] = pseudo_std * pseudo_std
+        use_gyro = True
+
+    if dt > 0.0:
+        q_p, omega_p, cov_p, c, iters = _predict(q, omega, cov, params[P_PROCESS:P_MEASUREMENT], dt,
+                                                 params[P_MEAN_TOL], int(params[P_MEAN_ITER]))
+        q[:] = q_p
+        omega[:] = omega_p
+        cov[:, :] = cov_p
+        cross[:, :] = c
+        counts[C_MEAN_ITERATIONS] = iters
+    else:  # first sample: the identity transition
+        cross[:, :] = cov
+    pred_q[:] = q
+    pred_omega[:] = omega
+    pred_cov[:, :] = cov
+    q_u, omega_u, cov_u, accel_used, d2 = _update(q, omega, cov, z, meas_diag, use_accel, use_gyro,
+                                                  gravity, params[P_MAHALANOBIS_GATE])
+    q[:] = q_u
+    omega[:] = omega_u
+    cov[:, :] = cov_u
+    aux[A_ACCEL_D2] = d2
+    counts[C_ACCEL_USED] = 1 if accel_used else 0
+    counts[C_GYRO_USED] = 1 if (use_gyro and not frozen) else 0
+    if not accel_used:
+        counts[C_ACCEL_REJECTED] += 1
+    counts[C_SAMPLES] += 1
+
+
+@njit(cache=True)
+def _run_log(t, gyro, accel, params, window_rows, keep_predictions, q_out, omega_out, cov_out, accel_used,
+             gyro_used, accel_d2, q_pred, omega_pred, cov_pred, cross, counts, aux):
+    """:func:`_step` over a whole log from a fresh filter, writing each sample's results
+    (``counts`` and ``aux``, zero on entry, hold the filter's counters and scalar state at the end).
+
+    ``window_rows``: rows of the detector's buffers (>= the configured window). With
+    ``keep_predictions`` the predictions and cross-covariances are written too (for the smoother).
+    """
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    omega = np.zeros(3)
+    cov = np.diag(params[P_INITIAL_COV:P_PROCESS].copy())
+    det = np.zeros(DET_SIZE)
+    det_gyro = np.zeros((window_rows, 3))
+    det_accel = np.zeros((window_rows, 3))
+    pq, pw, pc, cr = np.empty(4), np.empty(3), np.empty((6, 6)), np.empty((6, 6))
+    for k in range(t.shape[0]):
+        _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pq, pw, pc, cr, params, t[k], gyro[k], accel[k])
+        q_out[k] = q
+        omega_out[k] = omega
+        cov_out[k] = cov
+        accel_used[k] = counts[C_ACCEL_USED] != 0
+        gyro_used[k] = counts[C_GYRO_USED] != 0
+        accel_d2[k] = aux[A_ACCEL_D2]
+        if keep_predictions:
+            q_pred[k] = pq
+            omega_pred[k] = pw
+            cov_pred[k] = pc
+            cross[k] = cr
+
+
+@njit(cache=True, parallel=True)
+def _run_logs(t, gyro, accel, params, window_rows, q_out, omega_out, cov_out, accel_used, gyro_used,
+              accel_d2, counts, aux):
+    """:func:`_run_log` for K filters at once: ``params`` (K, N_PARAMS), outputs with a leading K,
+    the filters spread over numba's threads (``NUMBA_NUM_THREADS``)."""
+    dummy4, dummy3, dummy66 = np.empty((1, 4)), np.empty((1, 3)), np.empty((1, 6, 6))
+    for j in prange(params.shape[0]):
+        _run_log(t, gyro, accel, params[j], window_rows, False, q_out[j], omega_out[j], cov_out[j],
+                 accel_used[j], gyro_used[j], accel_d2[j], dummy4, dummy3, dummy66, dummy66, counts[j], aux[j])
+
+
+# ---------------------------------------------------------------------------------------------
+# Python API: per-sample filter object (what the node calls) and whole-log runners (the batch)
 # ---------------------------------------------------------------------------------------------
 def initial_covariance(q: np.ndarray, diagonal: Iterable[float]) -> np.ndarray:
     """P_0 (6x6, body-frame errors) from ``initial_covariance``: its orientation part is given
@@ -423,20 +648,13 @@ def initial_covariance(q: np.ndarray, diagonal: Iterable[float]) -> np.ndarray:
 
     The start heading defines the world frame's yaw, so a tiny z variance pins that gauge (the
     smoother then cannot shift the whole log's yaw)."""
-    d = np.asarray(tuple(diagonal), dtype=float)
-    r = to_matrix(q)
-    cov = np.diag(d)
-    cov[:3, :3] = r.T @ np.diag(d[:3]) @ r
-    return cov
+    return _initial_covariance(np.asarray(q, dtype=float), np.asarray(tuple(diagonal), dtype=float))
 
 
 def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
     """Body-to-world quaternion (w, x, y, z) whose gravity matches the specific force ``accel``
     (body frame, m/s^2; +z up when level): roll and pitch from gravity, the given yaw (rad)."""
-    ax, ay, az = (float(v) for v in accel)
-    roll = math.atan2(ay, az)
-    pitch = math.atan2(-ax, math.hypot(ay, az))
-    return from_euler_zyx(np.array([roll, pitch, yaw]))
+    return _attitude_from_accel(np.asarray(accel, dtype=float), float(yaw))
 
 
 @dataclass
@@ -455,6 +673,15 @@ class FilterStatus:
     clamped_steps: int = 0
     startup_done: bool = False
 
+    @classmethod
+    def _from_state(cls, counts: np.ndarray, aux: np.ndarray) -> "FilterStatus":
+        c = [int(v) for v in counts]
+        return cls(accel_used=bool(c[C_ACCEL_USED]), gyro_used=bool(c[C_GYRO_USED]),
+                   accel_mahalanobis2=float(aux[A_ACCEL_D2]), mean_iterations=c[C_MEAN_ITERATIONS],
+                   samples=c[C_SAMPLES], accel_rejected=c[C_ACCEL_REJECTED], gyro_frozen_samples=c[C_FROZEN_SAMPLES],
+                   frozen_episodes=c[C_FROZEN_EPISODES], gyro_saturated_samples=c[C_SATURATED],
+                   clamped_steps=c[C_CLAMPED], startup_done=bool(aux[A_STARTUP_DONE]))
+
 
 class QuaternionUKF:
     """Quaternion UKF over (q, omega), one sample at a time.
@@ -462,70 +689,53 @@ class QuaternionUKF:
     >>> ukf = QuaternionUKF(FilterConfig())
     >>> ukf.step(t, gyro_rad_s, accel_m_s2)   # first call initialises from the accelerometer
     >>> ukf.q, ukf.omega, ukf.covariance     # (w, x, y, z) body-to-world, rad/s body, 6x6 body-frame
+
+    The step is the compiled :func:`_step`; the state lives in arrays it updates in place (the
+    properties return copies).
     """
 
     def __init__(self, config: FilterConfig | None = None):
         self.config = config or FilterConfig()
+        self._params = _pack_config(self.config)
         self.reset()
 
     def reset(self) -> None:
         """Forget the state; the next :meth:`step` initialises from its accelerometer reading."""
-        self.q = np.array([1.0, 0.0, 0.0, 0.0])
-        self.omega = np.zeros(3)
-        self.covariance = np.diag(np.asarray(self.config.initial_covariance, dtype=float))
-        self.t: float | None = None
-        self.gyro_bias = np.zeros(3)
-        self.status = FilterStatus()
-        self.frozen_detector = FrozenGyroDetector(self.config.frozen_gyro_samples, self.config.frozen_gyro_tolerance,
-                                                  self.config.frozen_accel_motion)
-        self._t0 = math.nan
-        self._static_sum_gyro = np.zeros(3)
-        self._static_sum_accel = np.zeros(3)
-        self._static_n = 0
-        self.last_cross = np.zeros((6, 6))
-        self.last_prediction = (self.q, self.omega, self.covariance)
+        self._q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._omega = np.zeros(3)
+        self._cov = np.diag(np.asarray(self.config.initial_covariance, dtype=float))
+        self._aux = np.zeros(N_AUX)
+        self._aux[A_ACCEL_D2] = math.nan
+        self._counts = np.zeros(N_COUNTS, dtype=np.int64)
+        self._new_detector(episodes=0)
+        self._pred = (np.empty(4), np.empty(3), np.empty((6, 6)), np.zeros((6, 6)))
 
-    @property
-    def initialized(self) -> bool:
-        return self.t is not None
+    def _new_detector(self, episodes: int) -> None:
+        rows = max(self.config.frozen_gyro_samples, 1)
+        self._det = np.zeros(DET_SIZE)
+        self._det[DET_EPISODES] = episodes
+        self._det_gyro = np.zeros((rows, 3))
+        self._det_accel = np.zeros((rows, 3))
+
+    q = property(lambda self: self._q.copy(), doc="body-to-world orientation (w, x, y, z)")
+    omega = property(lambda self: self._omega.copy(), doc="body angular velocity, rad/s")
+    covariance = property(lambda self: self._cov.copy(), doc="6x6 covariance of the body-frame error")
+    t = property(lambda self: float(self._aux[A_T]) if self.initialized else None, doc="time of the last sample, s")
+    initialized = property(lambda self: bool(self._aux[A_INITIALIZED]))
+    gyro_bias = property(lambda self: self._aux[A_GYRO_BIAS:A_GYRO_BIAS + 3].copy(),
+                         doc="gyro bias from the start-up stretch, rad/s (zero until it ends)")
+    status = property(lambda self: FilterStatus._from_state(self._counts, self._aux),
+                      doc="flags of the last step and counters since the last reset")
 
     def set_config(self, config: FilterConfig) -> None:
-        """Use new tuning from the next sample on (the state is kept)."""
-        d = self.frozen_detector
-        if (config.frozen_gyro_samples, config.frozen_gyro_tolerance, config.frozen_accel_motion) != \
-                (d.window, d.tolerance, d.accel_motion):
-            episodes = d.episodes
-            self.frozen_detector = FrozenGyroDetector(config.frozen_gyro_samples, config.frozen_gyro_tolerance,
-                                                      config.frozen_accel_motion)
-            self.frozen_detector.episodes = episodes
+        """Use new tuning from the next sample on (the state is kept; a changed frozen-gyro
+        detector starts over, its episode count kept)."""
+        old = self.config
         self.config = config
-
-    def _initialize(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
-        cfg = self.config
-        self.q = attitude_from_accel(accel)
-        self.omega = np.zeros(3)
-        self.covariance = initial_covariance(self.q, cfg.initial_covariance)
-        self.t = t
-        self._t0 = t
-        self.status.startup_done = cfg.startup_bias_seconds <= 0.0
-
-    def _startup(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
-        """Average gyro and accelerometer over the initial static stretch; at its end take the
-        average gyro as bias and re-level the attitude from the average accelerometer."""
-        cfg = self.config
-        static = (float(np.linalg.norm(gyro)) < cfg.static_gyro_threshold
-                  and abs(float(np.linalg.norm(accel)) - cfg.gravity) < cfg.static_accel_threshold)
-        if static:
-            self._static_sum_gyro += gyro
-            self._static_sum_accel += accel
-            self._static_n += 1
-        if not static or t - self._t0 >= cfg.startup_bias_seconds:
-            self.status.startup_done = True
-            if self._static_n >= 10:
-                self.gyro_bias = self._static_sum_gyro / self._static_n
-                yaw = float(to_euler_zyx(self.q)[2])
-                self.q = attitude_from_accel(self._static_sum_accel / self._static_n, yaw)
-                self.omega = self.omega - self.gyro_bias
+        self._params = _pack_config(config)
+        if (config.frozen_gyro_samples, config.frozen_gyro_tolerance, config.frozen_accel_motion) != \
+                (old.frozen_gyro_samples, old.frozen_gyro_tolerance, old.frozen_accel_motion):
+            self._new_detector(episodes=int(self._det[DET_EPISODES]))
 
     def step(self, t: float, gyro: Iterable[float], accel: Iterable[float]) -> FilterStatus:
         """Process one IMU sample.
@@ -537,54 +747,10 @@ class QuaternionUKF:
 
         The caller guarantees finite inputs and increasing ``t`` (the node and the batch check).
         """
-        cfg = self.config
-        gyro = np.asarray(gyro, dtype=float)
-        accel = np.asarray(accel, dtype=float)
-        st = self.status
-        if not self.initialized:
-            self._initialize(float(t), gyro, accel)
-        dt = float(t) - self.t
-        if dt > cfg.max_dt:
-            dt = cfg.max_dt
-            st.clamped_steps += 1
-        self.t = float(t)
-
-        frozen = self.frozen_detector.update(gyro, accel)
-        if frozen:
-            st.gyro_frozen_samples += 1
-        st.frozen_episodes = self.frozen_detector.episodes
-
-        if not st.startup_done:
-            self._startup(float(t), gyro, accel)
-        gyro_corrected = gyro - self.gyro_bias
-        use_accel = abs(float(np.linalg.norm(accel)) - cfg.gravity) <= cfg.accel_norm_gate
-        z = np.concatenate((accel, gyro_corrected))
-        meas_diag = np.asarray(cfg.measurement_noise)
-        saturated = bool(np.max(np.abs(gyro)) >= cfg.gyro_saturation)
-        if saturated:
-            st.gyro_saturated_samples += 1
-        use_gyro = not (frozen or saturated)
-        if frozen and not saturated and math.isfinite(cfg.frozen_gyro_pseudo_std):
-            z[3:] = 0.0
-            meas_diag = meas_diag.copy()
-            meas_diag[3:] = cfg.frozen_gyro_pseudo_std ** 2
-            use_gyro = True
-
-        if dt > 0.0:
-            self.q, self.omega, self.covariance, self.last_cross, st.mean_iterations = _predict(
-                self.q, self.omega, self.covariance, np.asarray(cfg.process_noise), dt,
-                cfg.mean_tolerance, cfg.mean_max_iterations)
-        else:  # first sample: the identity transition
-            self.last_cross = self.covariance.copy()
-        self.last_prediction = (self.q, self.omega, self.covariance)
-        self.q, self.omega, self.covariance, st.accel_used, st.accel_mahalanobis2 = _update(
-            self.q, self.omega, self.covariance, z, meas_diag,
-            use_accel, use_gyro, cfg.gravity, cfg.accel_mahalanobis_gate)
-        st.gyro_used = use_gyro and not frozen
-        if not st.accel_used:
-            st.accel_rejected += 1
-        st.samples += 1
-        return st
+        _step(self._q, self._omega, self._cov, self._aux, self._counts, self._det, self._det_gyro,
+              self._det_accel, *self._pred, self._params, float(t), np.asarray(gyro, dtype=float),
+              np.asarray(accel, dtype=float))
+        return self.status
 
 
 @dataclass(frozen=True)
@@ -612,44 +778,62 @@ class FilterOutput:
     status: FilterStatus = field(default_factory=FilterStatus)
 
 
+def _log_arrays(t, gyro, accel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = np.ascontiguousarray(t, dtype=float)
+    gyro = np.ascontiguousarray(gyro, dtype=float)
+    accel = np.ascontiguousarray(accel, dtype=float)
+    n = t.shape[0]
+    if t.ndim != 1 or gyro.shape != (n, 3) or accel.shape != (n, 3):
+        raise ValueError(f"expected t of shape (T,) and gyro and accel of shape (T, 3), got "
+                         f"{t.shape}, {gyro.shape} and {accel.shape}")
+    return t, gyro, accel
+
+
 def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                config: FilterConfig | None = None, smooth: bool = False) -> FilterOutput:
-    """Run :class:`QuaternionUKF` over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s,
-    ``accel`` (T, 3) m/s^2, body frame; the same per-sample code the ROS node runs.
+    """Run the filter over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s, ``accel`` (T, 3)
+    m/s^2, body frame; the same compiled step the ROS node runs, looped in compiled code.
 
     With ``smooth=True`` the result is the unscented Rauch-Tung-Striebel smoother's
     (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only).
     """
-    t = np.asarray(t, dtype=float)
-    gyro = np.ascontiguousarray(gyro, dtype=float)
-    accel = np.ascontiguousarray(accel, dtype=float)
+    t, gyro, accel = _log_arrays(t, gyro, accel)
+    config = config or FilterConfig()
     n = t.shape[0]
-    if gyro.shape != (n, 3) or accel.shape != (n, 3):
-        raise ValueError(f"expected gyro and accel of shape ({n}, 3), got {gyro.shape} and {accel.shape}")
-    ukf = QuaternionUKF(config)
-    q = np.empty((n, 4))
-    omega = np.empty((n, 3))
-    cov = np.empty((n, 6, 6))
-    accel_used = np.empty(n, dtype=bool)
-    gyro_used = np.empty(n, dtype=bool)
-    accel_d2 = np.empty(n)
-    if smooth:
-        q_pred, omega_pred, cov_pred, cross = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty((n, 6, 6))
-    for k in range(n):
-        st = ukf.step(t[k], gyro[k], accel[k])
-        q[k] = ukf.q
-        omega[k] = ukf.omega
-        cov[k] = ukf.covariance
-        accel_used[k] = st.accel_used
-        accel_d2[k] = st.accel_mahalanobis2
-        gyro_used[k] = st.gyro_used
-        if smooth:
-            q_pred[k], omega_pred[k], cov_pred[k] = ukf.last_prediction
-            cross[k] = ukf.last_cross
+    q, omega, cov = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6))
+    accel_used, gyro_used, accel_d2 = np.empty(n, dtype=bool), np.empty(n, dtype=bool), np.empty(n)
+    m = n if smooth else 1
+    q_p, omega_p, cov_p, cross = np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 6, 6)), np.empty((m, 6, 6))
+    counts, aux = np.zeros(N_COUNTS, dtype=np.int64), np.zeros(N_AUX)
+    aux[A_ACCEL_D2] = math.nan
+    _run_log(t, gyro, accel, _pack_config(config), max(config.frozen_gyro_samples, 1), smooth, q, omega, cov,
+             accel_used, gyro_used, accel_d2, q_p, omega_p, cov_p, cross, counts, aux)
     if smooth and n > 1:
-        q, omega, cov = rts_smooth(q, omega, cov, q_pred, omega_pred, cov_pred, cross)
-    return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used,
-                        gyro_used=gyro_used, accel_mahalanobis2=accel_d2, status=ukf.status)
+        q, omega, cov = rts_smooth(q, omega, cov, q_p, omega_p, cov_p, cross)
+    return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used, gyro_used=gyro_used,
+                        accel_mahalanobis2=accel_d2, status=FilterStatus._from_state(counts, aux))
+
+
+def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+                configs: Iterable[FilterConfig]) -> list[FilterOutput]:
+    """:func:`run_filter` (no smoothing) for several configurations of one log in one compiled
+    call, the filters run in parallel over numba's threads (``NUMBA_NUM_THREADS``); for tuning.
+    Each result equals ``run_filter(t, gyro, accel, config)``."""
+    t, gyro, accel = _log_arrays(t, gyro, accel)
+    configs = list(configs)
+    k, n = len(configs), t.shape[0]
+    if k == 0:
+        return []
+    params = np.stack([_pack_config(c) for c in configs])
+    q, omega, cov = np.empty((k, n, 4)), np.empty((k, n, 3)), np.empty((k, n, 6, 6))
+    accel_used, gyro_used, accel_d2 = np.empty((k, n), dtype=bool), np.empty((k, n), dtype=bool), np.empty((k, n))
+    counts, aux = np.zeros((k, N_COUNTS), dtype=np.int64), np.zeros((k, N_AUX))
+    aux[:, A_ACCEL_D2] = math.nan
+    _run_logs(t, gyro, accel, params, max(max(c.frozen_gyro_samples for c in configs), 1), q, omega, cov,
+              accel_used, gyro_used, accel_d2, counts, aux)
+    return [FilterOutput(t=t, q=q[j], omega=omega[j], covariance=cov[j], accel_used=accel_used[j],
+                         gyro_used=gyro_used[j], accel_mahalanobis2=accel_d2[j],
+                         status=FilterStatus._from_state(counts[j], aux[j])) for j in range(k)]
 
 
 @njit(cache=True)
