@@ -159,6 +159,11 @@ class ImuReplayNode(Node):
             if self.pub_imu.get_subscription_count() < self.wait_for:
                 self.get_logger().warning(f"starting after {waited:.1f} s with "
                                           f"{self.pub_imu.get_subscription_count()} of {self.wait_for} subscribers")
+            if self.wait_for > 0:
+                readers = sorted({(e.node_namespace.rstrip("/") + "/" + e.node_name)
+                                  for e in self.get_subscriptions_info_by_topic(self.pub_imu.topic_name)})
+                self.get_logger().info(f"starting: {self.pub_imu.get_subscription_count()} subscriber(s) on "
+                                       f"{self.pub_imu.topic_name} ({', '.join(readers) or 'none in the graph yet'})")
             self._start_wall = time.monotonic()
             self._shift = (time.time() - self._t0()) if self.stamp_now else 0.0
             self._pending = next(self._events, None)

@@ -173,6 +173,32 @@ def test_parameters_validated_runtime_changes_and_read_only(ros_context, executo
         _filter(ros_context, initial_covariance=[0.1, 0.1, 0.0, 0.1, 0.1, 0.1])
 
 
+def test_parameter_ranges_are_the_filter_configs(ros_context):
+    """One table (ukf.FLOAT_RANGES / INT_RANGES): the descriptors show it and both ends hold."""
+    from ukf_orientation_node.ukf import FLOAT_RANGES, INT_RANGES
+    ukf = _filter(ros_context)
+    try:
+        for name, (low, high, low_inclusive, inf_ok) in FLOAT_RANGES.items():
+            ranges = ukf.describe_parameter(name).floating_point_range
+            if inf_ok:
+                assert not ranges, name
+            else:
+                assert (ranges[0].from_value, ranges[0].to_value) == (low, high), name
+            kept = ukf.get_parameter(name).value
+            for value, ok in ((high, True), (high * 1.5 + 1.0, False), (low, low_inclusive)):
+                res = ukf.set_parameters([Parameter(name, value=float(value))])[0]
+                assert res.successful == ok, (name, value, res.reason)
+                if not ok:
+                    assert ukf.get_parameter(name).value == kept
+                ukf.set_parameters([Parameter(name, value=kept)])
+        for name, (low, high) in INT_RANGES.items():
+            ranges = ukf.describe_parameter(name).integer_range
+            assert (ranges[0].from_value, ranges[0].to_value) == (low, high), name
+            assert not ukf.set_parameters([Parameter(name, value=high + 1)])[0].successful
+    finally:
+        ukf.destroy_node()
+
+
 @pytest.mark.timeout(60)
 def test_reset_service(ros_context, executor_with):
     ukf, probe = _filter(ros_context), Probe(ros_context)

@@ -238,6 +238,10 @@ def test_run_filters_equals_run_filter_for_each_configuration(shipped):
         assert (got.status.samples, got.status.frozen_episodes, got.status.accel_rejected) == \
             (one.status.samples, one.status.frozen_episodes, one.status.accel_rejected)
     assert not np.array_equal(many[0].q, many[2].q)        # the configurations did differ
+    for cfg, got in zip(configs[:2], run_filters(t, gyro, accel, configs[:2], smooth=True)):
+        one = run_filter(t, gyro, accel, cfg, smooth=True)
+        for name in ("q", "omega", "covariance"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(one, name), err_msg=f"smoothed {name}")
 
 
 def test_compiled_quaternion_helpers_match_the_quaternion_module():

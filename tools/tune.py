@@ -38,7 +38,7 @@ from imu_replay_node.calibration import ImuCalibration  # noqa: E402
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
 from ukf_orientation_node.batch import self_calibrate_gyro_scale  # noqa: E402
 from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency  # noqa: E402
-from ukf_orientation_node.ukf import FilterConfig, run_filter  # noqa: E402
+from ukf_orientation_node.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
 
 #: (name, how to read it from a config, how to write it back) of each tuned scalar.
 VECTOR_KNOBS = {
@@ -80,25 +80,30 @@ def run(cfg: FilterConfig, cal: ImuCalibration, log: Log, smooth: bool):
     return run_filter(log.imu.t, cal.gyro(log.imu.counts), cal.accel(log.imu.counts), cfg, smooth=smooth)
 
 
-def objective(cfg: FilterConfig, cal: ImuCalibration, logs: Sequence[Log], smooth: bool) -> float:
-    return float(np.mean([accuracy(run(cfg, cal, log, smooth).q, log.imu.t, log.vicon).rotation_rmse
-                          for log in logs]))
+def objectives(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence[Log], smooth: bool) -> list[float]:
+    """Mean rotation-angle RMSE over ``logs`` of each configuration (all of them in one
+    ``run_filters`` call per log, in parallel over numba's threads)."""
+    scores = np.zeros(len(cfgs))
+    for log in logs:
+        outs = run_filters(log.imu.t, cal.gyro(log.imu.counts), cal.accel(log.imu.counts), cfgs, smooth=smooth)
+        scores += [accuracy(out.q, log.imu.t, log.vicon).rotation_rmse for out in outs]
+    return list(scores / len(logs))
 
 
 def tune(start: FilterConfig, cal: ImuCalibration, logs: Sequence[Log], smooth: bool,
          verbose: bool = False) -> tuple[FilterConfig, float]:
-    """Coordinate descent (step 2 of the module docstring)."""
-    best_cfg, best = start, objective(start, cal, logs, smooth)
+    """Coordinate descent (step 2 of the module docstring). A knob's candidates differ from the
+    current configuration in that knob only, so they are scored together; they are then accepted
+    in order, as if tried one by one."""
+    best_cfg, best = start, objectives([start], cal, logs, smooth)[0]
     for rnd in range(ROUNDS):
         improved = False
         for name in list(VECTOR_KNOBS) + list(SCALAR_KNOBS) + list(GATE_VALUES):
             x0 = get_knob(best_cfg, name)
-            candidates = GATE_VALUES[name] if name in GATE_VALUES else [x0 * f for f in FACTORS]
-            for x in candidates:
-                if x == x0:
-                    continue
-                cfg = set_knob(best_cfg, name, x)
-                score = objective(cfg, cal, logs, smooth)
+            candidates = [x for x in (GATE_VALUES[name] if name in GATE_VALUES else [x0 * f for f in FACTORS])
+                          if x != x0]
+            cfgs = [set_knob(best_cfg, name, x) for x in candidates]
+            for x, cfg, score in zip(candidates, cfgs, objectives(cfgs, cal, logs, smooth)):
                 if score < best - 1e-3:
                     best_cfg, best, improved = cfg, score, True
                     if verbose:

@@ -40,7 +40,7 @@ from imu_replay_node.stamps import seconds_from_stamp
 from ukf_orientation_node.config import load_filter_config
 from ukf_orientation_node.ros_main import run_node
 from ukf_orientation_node.messages import filter_messages
-from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, warm_up
+from ukf_orientation_node.ukf import FLOAT_RANGES, INT_RANGES, FilterConfig, QuaternionUKF, warm_up
 
 _DESCRIPTIONS = {
     "initial_covariance": "diagonal of the initial covariance: rad^2 (rot x y z), (rad/s)^2 (omega x y z)",
@@ -61,14 +61,6 @@ _DESCRIPTIONS = {
     "frozen_gyro_pseudo_std": "std of the zero-rate pseudo measurement replacing a frozen gyro, rad/s (.inf: skip)",
     "gyro_saturation": "gyro samples with a component this large are saturated and not used, rad/s (.inf: off)",
 }
-_RANGES = {
-    "gravity": (0.1, 100.0), "mean_tolerance": (1e-15, 1.0), "max_dt": (1e-6, 10.0),
-    "startup_bias_seconds": (0.0, 600.0), "static_gyro_threshold": (0.0, 100.0),
-    "static_accel_threshold": (0.0, 100.0),
-}
-_INT_RANGES = {"mean_max_iterations": (1, 1000), "frozen_gyro_samples": (0, 100000)}
-
-
 def make_qos(history: str, depth: int, reliability: str = "reliable") -> QoSProfile:
     """QoS of the data topics. ``keep_all`` + ``reliable`` gives back-pressure instead of loss: a
     publisher waits for a slow subscriber rather than overwriting unread messages."""
@@ -152,11 +144,13 @@ class UkfOrientationNode(Node):
             value = getattr(defaults, f.name)
             value = list(value) if isinstance(value, tuple) else value
             desc = ParameterDescriptor(description=_DESCRIPTIONS.get(f.name, f.name))
-            if f.name in _RANGES:
-                lo, hi = _RANGES[f.name]
+            # the ranges FilterConfig checks; a descriptor range cannot also allow inf, so the
+            # gates that may be inf, and the exclusive lower ends, are left to FilterConfig
+            if f.name in FLOAT_RANGES and not FLOAT_RANGES[f.name][3]:
+                lo, hi, _, _ = FLOAT_RANGES[f.name]
                 desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
-            if f.name in _INT_RANGES:
-                lo, hi = _INT_RANGES[f.name]
+            if f.name in INT_RANGES:
+                lo, hi = INT_RANGES[f.name]
                 desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
             self.declare_parameter(f.name, value, desc)
         ro = dict(read_only=True)

@@ -56,6 +56,26 @@ def _diag3x2(rot: float, rate: float) -> tuple[float, ...]:
     return (rot,) * 3 + (rate,) * 3
 
 
+#: Valid values of the scalar fields of :class:`FilterConfig` (also the ROS parameters' descriptor
+#: ranges): name -> (low, high, low included, inf also allowed); high is always included.
+FLOAT_RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "gravity": (0.0, 100.0, False, False),
+    "mean_tolerance": (0.0, 1.0, False, False),
+    "accel_norm_gate": (0.0, 1000.0, False, True),
+    "accel_mahalanobis_gate": (0.0, 1e6, False, True),
+    "frozen_gyro_tolerance": (0.0, 10.0, True, False),
+    "frozen_accel_motion": (0.0, 100.0, True, False),
+    "frozen_gyro_pseudo_std": (0.0, 100.0, False, True),
+    "gyro_saturation": (0.0, 1000.0, False, True),
+    "startup_bias_seconds": (0.0, 600.0, True, False),
+    "static_gyro_threshold": (0.0, 100.0, False, False),
+    "static_accel_threshold": (0.0, 100.0, False, False),
+    "max_dt": (0.0, 10.0, False, False),
+}
+#: name -> (low, high), both included.
+INT_RANGES: dict[str, tuple[int, int]] = {"mean_max_iterations": (1, 1000), "frozen_gyro_samples": (0, 100000)}
+
+
 @dataclass(frozen=True)
 class FilterConfig:
     """Tuning and switches of :class:`QuaternionUKF`. Every field is a ROS parameter of
@@ -129,27 +149,15 @@ class FilterConfig:
                 raise ParameterError(f"parameter '{name}': expected 6 positive finite numbers "
                                      f"(a positive definite diagonal), got {value!r}")
             object.__setattr__(self, name, tuple(float(x) for x in arr))
-        checks = {
-            "gravity": (self.gravity, 0.0, math.inf, False),
-            "mean_tolerance": (self.mean_tolerance, 0.0, 1.0, False),
-            "accel_norm_gate": (self.accel_norm_gate, 0.0, math.inf, True),
-            "accel_mahalanobis_gate": (self.accel_mahalanobis_gate, 0.0, math.inf, True),
-            "startup_bias_seconds": (self.startup_bias_seconds, -1e-300, 600.0, False),
-            "static_gyro_threshold": (self.static_gyro_threshold, 0.0, math.inf, False),
-            "static_accel_threshold": (self.static_accel_threshold, 0.0, math.inf, False),
-            "max_dt": (self.max_dt, 0.0, 10.0, False),
-            "frozen_gyro_tolerance": (self.frozen_gyro_tolerance, -1e-300, 10.0, False),
-            "frozen_accel_motion": (self.frozen_accel_motion, -1e-300, 100.0, False),
-            "frozen_gyro_pseudo_std": (self.frozen_gyro_pseudo_std, 0.0, math.inf, True),
-            "gyro_saturation": (self.gyro_saturation, 0.0, math.inf, True),
-        }
-        for name, (value, low, high, inf_ok) in checks.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) \
-                    or not ((low < value <= high and math.isfinite(value)) or (inf_ok and value == math.inf)):
-                raise ParameterError(f"parameter '{name}': expected a number in ({low:g}, {high:g}]"
-                                     f"{' or inf' if inf_ok else ''}, got {value!r}")
+        for name, (low, high, low_inclusive, inf_ok) in FLOAT_RANGES.items():
+            value = getattr(self, name)
+            finite = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            inside = finite and (low <= value if low_inclusive else low < value) and value <= high
+            if not (inside or (inf_ok and isinstance(value, float) and value == math.inf)):
+                raise ParameterError(f"parameter '{name}': expected a number in {'[' if low_inclusive else '('}"
+                                     f"{low:g}, {high:g}]{' or inf' if inf_ok else ''}, got {value!r}")
             object.__setattr__(self, name, float(value))
-        for name, low, high in (("mean_max_iterations", 1, 1000), ("frozen_gyro_samples", 0, 100000)):
+        for name, (low, high) in INT_RANGES.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
                 raise ParameterError(f"parameter '{name}': expected an integer in [{low}, {high}], got {value!r}")
@@ -629,14 +637,21 @@ def _run_log(t, gyro, accel, params, window_rows, keep_predictions, q_out, omega
 
 
 @njit(cache=True, parallel=True)
-def _run_logs(t, gyro, accel, params, window_rows, q_out, omega_out, cov_out, accel_used, gyro_used,
-              accel_d2, counts, aux):
-    """:func:`_run_log` for K filters at once: ``params`` (K, N_PARAMS), outputs with a leading K,
-    the filters spread over numba's threads (``NUMBA_NUM_THREADS``)."""
-    dummy4, dummy3, dummy66 = np.empty((1, 4)), np.empty((1, 3)), np.empty((1, 6, 6))
+def _run_logs(t, gyro, accel, params, window_rows, smooth, q_out, omega_out, cov_out, accel_used, gyro_used,
+              accel_d2, q_pred, omega_pred, cov_pred, cross, counts, aux):
+    """:func:`_run_log` (then, with ``smooth``, :func:`rts_smooth`) for K filters at once:
+    ``params`` (K, N_PARAMS), arrays with a leading K (the prediction arrays may have one row per
+    filter when not smoothing), the filters spread over numba's threads (``NUMBA_NUM_THREADS``)."""
     for j in prange(params.shape[0]):
-        _run_log(t, gyro, accel, params[j], window_rows, False, q_out[j], omega_out[j], cov_out[j],
-                 accel_used[j], gyro_used[j], accel_d2[j], dummy4, dummy3, dummy66, dummy66, counts[j], aux[j])
+        _run_log(t, gyro, accel, params[j], window_rows, smooth, q_out[j], omega_out[j], cov_out[j],
+                 accel_used[j], gyro_used[j], accel_d2[j], q_pred[j], omega_pred[j], cov_pred[j], cross[j],
+                 counts[j], aux[j])
+        if smooth and t.shape[0] > 1:
+            q_s, omega_s, cov_s = rts_smooth(q_out[j], omega_out[j], cov_out[j], q_pred[j], omega_pred[j],
+                                             cov_pred[j], cross[j])
+            q_out[j][:] = q_s
+            omega_out[j][:] = omega_s
+            cov_out[j][:] = cov_s
 
 
 # ---------------------------------------------------------------------------------------------
@@ -815,10 +830,10 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
 
 
 def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-                configs: Iterable[FilterConfig]) -> list[FilterOutput]:
-    """:func:`run_filter` (no smoothing) for several configurations of one log in one compiled
-    call, the filters run in parallel over numba's threads (``NUMBA_NUM_THREADS``); for tuning.
-    Each result equals ``run_filter(t, gyro, accel, config)``."""
+                configs: Iterable[FilterConfig], smooth: bool = False) -> list[FilterOutput]:
+    """:func:`run_filter` for several configurations of one log in one compiled call, the filters
+    run in parallel over numba's threads (``NUMBA_NUM_THREADS``); what a tuner needs. Each result
+    equals ``run_filter(t, gyro, accel, config, smooth)``."""
     t, gyro, accel = _log_arrays(t, gyro, accel)
     configs = list(configs)
     k, n = len(configs), t.shape[0]
@@ -827,10 +842,13 @@ def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     params = np.stack([_pack_config(c) for c in configs])
     q, omega, cov = np.empty((k, n, 4)), np.empty((k, n, 3)), np.empty((k, n, 6, 6))
     accel_used, gyro_used, accel_d2 = np.empty((k, n), dtype=bool), np.empty((k, n), dtype=bool), np.empty((k, n))
+    m = n if smooth else 1
+    q_p, omega_p, cov_p, cross = (np.empty((k, m, 4)), np.empty((k, m, 3)), np.empty((k, m, 6, 6)),
+                                  np.empty((k, m, 6, 6)))
     counts, aux = np.zeros((k, N_COUNTS), dtype=np.int64), np.zeros((k, N_AUX))
     aux[:, A_ACCEL_D2] = math.nan
-    _run_logs(t, gyro, accel, params, max(max(c.frozen_gyro_samples for c in configs), 1), q, omega, cov,
-              accel_used, gyro_used, accel_d2, counts, aux)
+    _run_logs(t, gyro, accel, params, max(max(c.frozen_gyro_samples for c in configs), 1), smooth, q, omega, cov,
+              accel_used, gyro_used, accel_d2, q_p, omega_p, cov_p, cross, counts, aux)
     return [FilterOutput(t=t, q=q[j], omega=omega[j], covariance=cov[j], accel_used=accel_used[j],
                          gyro_used=gyro_used[j], accel_mahalanobis2=accel_d2[j],
                          status=FilterStatus._from_state(counts[j], aux[j])) for j in range(k)]
