@@ -61,6 +61,8 @@ _DESCRIPTIONS = {
     "frozen_gyro_pseudo_std": "std of the zero-rate pseudo measurement replacing a frozen gyro, rad/s (.inf: skip)",
     "gyro_saturation": "gyro samples with a component this large are saturated and not used, rad/s (.inf: off)",
 }
+
+
 def make_qos(history: str, depth: int, reliability: str = "reliable") -> QoSProfile:
     """QoS of the data topics. ``keep_all`` + ``reliable`` gives back-pressure instead of loss: a
     publisher waits for a slow subscriber rather than overwriting unread messages."""

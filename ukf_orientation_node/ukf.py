@@ -26,11 +26,14 @@ in m/s^2, gyroscope in rad/s, both body frame)::
 Beyond the Appendix, and each switchable by :class:`FilterConfig`: the accelerometer update is
 gated against dynamic acceleration (``| |a| - gravity |`` and the innovation's Mahalanobis
 distance); a frozen gyroscope (stuck within one count for several samples while the board moves)
-is replaced by a zero-rate pseudo measurement and a saturated one is not used; a gyro bias is estimated from the initial static stretch.
+is replaced by a zero-rate pseudo measurement and a saturated one is not used; a gyro bias is
+estimated from the initial static stretch.
 
-The hot path is compiled with numba (``NUMBA_DISABLE_JIT=1`` runs the very same code as plain
-numpy, for debugging): the ROS node and the batch mode both call :meth:`QuaternionUKF.step`, so
-their outputs agree sample for sample.
+One compiled function, :func:`_step`, processes a sample (all of the above, predict, update);
+``NUMBA_DISABLE_JIT=1`` runs the very same code as plain numpy, for debugging. The ROS node calls
+it once per message through :meth:`QuaternionUKF.step`; :func:`run_filter` (the batch mode) loops
+it over a log in compiled code and :func:`run_filters` does that for many configurations in
+parallel; so their outputs agree sample for sample.
 """
 from __future__ import annotations
 
