@@ -701,6 +701,12 @@ class FilterStatus:
                    clamped_steps=c[C_CLAMPED], startup_done=bool(aux[A_STARTUP_DONE]))
 
 
+def _vector3(v) -> np.ndarray:
+    """A contiguous float64 copy-if-needed of a 3-vector: the one array type ``_step`` is compiled for
+    (a strided row of a Fortran-ordered array would make numba compile another variant)."""
+    return np.ascontiguousarray(v, dtype=float)
+
+
 class QuaternionUKF:
     """Quaternion UKF over (q, omega), one sample at a time.
 
@@ -766,8 +772,7 @@ class QuaternionUKF:
         The caller guarantees finite inputs and increasing ``t`` (the node and the batch check).
         """
         _step(self._q, self._omega, self._cov, self._aux, self._counts, self._det, self._det_gyro,
-              self._det_accel, *self._pred, self._params, float(t), np.asarray(gyro, dtype=float),
-              np.asarray(accel, dtype=float))
+              self._det_accel, *self._pred, self._params, float(t), _vector3(gyro), _vector3(accel))
         return self.status
 
 
