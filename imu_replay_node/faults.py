@@ -3,57 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ukf_orientation_node._jit import njit
-
-# Layout of the detector's scalar state (one float array, so the compiled filter step can own it):
-DET_COUNT, DET_FROZEN, DET_EPISODES, DET_STUCK = 0, 1, 2, 3     # DET_STUCK: 3 values (x, y, z)
-DET_SIZE = 6
-
-
-@njit(cache=True)
-def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tolerance, accel_motion):
-    """One step of the frozen-gyro detector (see :class:`FrozenGyroDetector`), in place.
-
-    ``det`` (``DET_SIZE``) holds the sample count, the frozen flag, the episode count and the stuck
-    value; ``gyro_window``/``accel_window`` (>= ``window`` rows, 3 columns) the last samples.
-    Returns True while the gyro is judged frozen (always False with ``window`` 0).
-    """
-    if window <= 0:
-        return False
-    n = int(det[DET_COUNT])
-    i = n % window
-    for k in range(3):
-        gyro_window[i, k] = gyro[k]
-        accel_window[i, k] = accel[k]
-    n += 1
-    det[DET_COUNT] = n
-    if det[DET_FROZEN] != 0.0:
-        for k in range(3):
-            if abs(gyro[k] - det[DET_STUCK + k]) > tolerance:
-                det[DET_FROZEN] = 0.0
-    elif n >= window:
-        gyro_spread = 0.0
-        accel_spread = 0.0
-        for k in range(3):
-            g_hi = g_lo = gyro_window[0, k]
-            a_hi = a_lo = accel_window[0, k]
-            for j in range(1, window):
-                g_hi = max(g_hi, gyro_window[j, k])
-                g_lo = min(g_lo, gyro_window[j, k])
-                a_hi = max(a_hi, accel_window[j, k])
-                a_lo = min(a_lo, accel_window[j, k])
-            gyro_spread = max(gyro_spread, g_hi - g_lo)
-            accel_spread = max(accel_spread, a_hi - a_lo)
-        if gyro_spread <= tolerance and accel_spread >= accel_motion:
-            det[DET_FROZEN] = 1.0
-            det[DET_EPISODES] += 1.0
-            for k in range(3):
-                g_hi = g_lo = gyro_window[0, k]
-                for j in range(1, window):
-                    g_hi = max(g_hi, gyro_window[j, k])
-                    g_lo = min(g_lo, gyro_window[j, k])
-                det[DET_STUCK + k] = 0.5 * (g_hi + g_lo)
-    return det[DET_FROZEN] != 0.0
+from ukf_orientation_node.ukf import DET_EPISODES, DET_FROZEN, DET_SIZE, frozen_gyro_update
 
 
 class FrozenGyroDetector:
@@ -66,7 +16,8 @@ class FrozenGyroDetector:
     quiet accelerometer, so rest is not flagged); the episode ends with the first gyro reading
     farther than ``tolerance`` from the stuck value. Units are the caller's (counts or SI).
 
-    The step is :func:`frozen_gyro_update`, the same compiled code the filter runs.
+    The step is :func:`ukf_orientation_node.ukf.frozen_gyro_update`, the compiled code the filter
+    runs (it lives next to the filter step: numba's cache only notices edits to a kernel's own file).
     """
 
     def __init__(self, window: int, tolerance: float, accel_motion: float):

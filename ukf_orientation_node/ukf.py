@@ -44,7 +44,6 @@ from typing import Iterable
 import numpy as np
 
 from imu_replay_node.errors import ParameterError
-from imu_replay_node.faults import DET_EPISODES, DET_SIZE, frozen_gyro_update
 from ukf_orientation_node._jit import njit, prange
 
 N_STATE = 6
@@ -422,6 +421,55 @@ def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanob
     cov_new = cov - gain @ szz @ gain.T
     cov_new, _ = _make_pd(cov_new)
     return q_new, omega_new, cov_new, use_accel, accel_d2
+
+
+# ---------------------------------------------------------------------------------------------
+# Frozen-gyro detector, compiled (the filter step below and imu_replay_node.faults use it)
+# ---------------------------------------------------------------------------------------------
+# Layout of the detector's scalar state (one float array, so the compiled filter step can own it):
+DET_COUNT, DET_FROZEN, DET_EPISODES, DET_STUCK = 0, 1, 2, 3     # DET_STUCK: 3 values (x, y, z)
+DET_SIZE = 6
+
+
+@njit(cache=True)
+def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tolerance, accel_motion):
+    """One step of the frozen-gyro detector (``imu_replay_node.faults.FrozenGyroDetector``), in place.
+
+    ``det`` (``DET_SIZE``) holds the sample count, the frozen flag, the episode count and the stuck
+    value; ``gyro_window``/``accel_window`` (>= ``window`` rows, 3 columns) the last samples.
+    Returns True while the gyro is judged frozen (always False with ``window`` 0).
+    """
+    if window <= 0:
+        return False
+    n = int(det[DET_COUNT])
+    i = n % window
+    for k in range(3):
+        gyro_window[i, k] = gyro[k]
+        accel_window[i, k] = accel[k]
+    n += 1
+    det[DET_COUNT] = n
+    if det[DET_FROZEN] != 0.0:
+        for k in range(3):
+            if abs(gyro[k] - det[DET_STUCK + k]) > tolerance:
+                det[DET_FROZEN] = 0.0
+    elif n >= window:
+        g_hi, g_lo = np.empty(3), np.empty(3)
+        accel_spread = 0.0
+        for k in range(3):
+            g_hi[k] = g_lo[k] = gyro_window[0, k]
+            a_hi = a_lo = accel_window[0, k]
+            for j in range(1, window):
+                g_hi[k] = max(g_hi[k], gyro_window[j, k])
+                g_lo[k] = min(g_lo[k], gyro_window[j, k])
+                a_hi = max(a_hi, accel_window[j, k])
+                a_lo = min(a_lo, accel_window[j, k])
+            accel_spread = max(accel_spread, a_hi - a_lo)
+        if np.max(g_hi - g_lo) <= tolerance and accel_spread >= accel_motion:
+            det[DET_FROZEN] = 1.0
+            det[DET_EPISODES] += 1.0
+            for k in range(3):
+                det[DET_STUCK + k] = 0.5 * (g_hi[k] + g_lo[k])
+    return det[DET_FROZEN] != 0.0
 
 
 # ---------------------------------------------------------------------------------------------
