@@ -26,7 +26,7 @@ import time  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 #: Per-benchmark wall-clock limits, s (every wait inside the scripts has its own timeout too).
-TIMEOUTS = {"accuracy_speed.py": 600, "node_latency.py": 600, "scaling.py": 900}
+TIMEOUTS = {"accuracy_speed.py": 900, "node_latency.py": 600, "scaling.py": 900}
 
 
 def main(argv=None) -> int:
