@@ -255,3 +255,22 @@ def test_replay_loop_stamp_now_and_clock(ros_context, executor_with, tmp_path):
     # /clock carries the same log time, published before each message
     clock_t = np.array([m.clock.sec + 1e-9 * m.clock.nanosec for m in clock])
     assert len(clock_t) >= 100 and np.isin(np.round(t[:50], 6), np.round(clock_t, 6)).all()
+
+
+def test_filled_again_output_messages_equal_fresh_ones():
+    """The node fills its three output messages again for every input (``out=``): nothing of the
+    previous estimate or input may remain, and nothing may be shared with an input message."""
+    from ukf_orientation_node.messages import filter_messages
+    rng = np.random.default_rng(2)
+    out = None
+    inputs = [raw_imu_message(10.0 + k, "imu_link", rng.normal(size=3), rng.normal(size=3), [0.1] * 3, [0.2] * 3)
+              for k in range(3)]
+    for k, imu_in in enumerate(inputs + [None]):
+        header = (imu_in or inputs[0]).header
+        q = quat.normalize(rng.normal(size=4))
+        omega, a = rng.normal(size=3), rng.normal(size=(6, 6))
+        cov = a @ a.T + np.eye(6)
+        fresh = filter_messages(header, q, omega, cov, imu_in, "world", 4.0)
+        out = filter_messages(header, q, omega, cov, imu_in, "world", 4.0, out=out)
+        assert out == fresh, k
+    assert inputs[-1].linear_acceleration.x != 0.0      # the None call did not zero the last input

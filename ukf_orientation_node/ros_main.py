@@ -63,7 +63,8 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
     params file, bad parameter, bad log) print ``<prog>: error: <message>`` on stderr and give
     status 2. ``drain_seconds`` keeps spinning after ``done`` so reliable transport can deliver
     the tail; ``finish(node)`` runs before the node is destroyed, also after a signal (the
-    recorder closes its bag there).
+    recorder closes its bag there). ``args`` is the whole command line, program name first
+    (default ``sys.argv``): ``--executor`` (:func:`parse_script_args`) before ``--ros-args``.
     """
     args = list(args if args is not None else sys.argv)
     options = parse_script_args(prog, args)
