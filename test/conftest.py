@@ -2,6 +2,7 @@
 ROS logs in a temp dir, and fixtures for in-process node tests (a fresh context per test)."""
 from __future__ import annotations
 
+import gc
 import os
 import tempfile
 import time
@@ -44,6 +45,11 @@ def ros_context():
         yield ctx
     finally:
         rclpy.try_shutdown(context=ctx)
+        # A node a test did not destroy keeps its DDS readers (and so a subscription that a later
+        # test's publisher counts, but nobody serves) until garbage collection frees it and the
+        # context's participant: do both now, not at some later collection.
+        gc.collect()
+        ctx.destroy()
 
 
 @pytest.fixture

@@ -171,6 +171,7 @@ def test_parameters_validated_runtime_changes_and_read_only(ros_context, executo
     assert not ro.successful and ukf.get_parameter("world_frame").value == "world"
     with pytest.raises(InvalidParameterValueException):
         _filter(ros_context, initial_covariance=[0.1, 0.1, 0.0, 0.1, 0.1, 0.1])
+    ukf.destroy_node()
 
 
 def test_parameter_ranges_are_the_filter_configs(ros_context):

@@ -85,13 +85,15 @@ def test_filter_node_process_params_file_and_cli_override(ros_context, executor_
 
 @pytest.mark.timeout(90)
 def test_replay_process_publishes_the_whole_log_and_exits_0(ros_context, executor_with):
+    # a topic of its own: no node of another test can be the subscriber the replay waits for
     proc = _start(console_script("imu_replay_node") + [
         "--ros-args", "--params-file", str(CONFIG / "calibration.yaml"), "-p", f"data_dir:={DEMO_DATA}",
-        "-p", "dataset:=0", "-p", "rate:=0.0", "-p", "wait_for_subscribers:=1", "-p", "qos_depth:=10000"])
+        "-p", "dataset:=0", "-p", "rate:=0.0", "-p", "wait_for_subscribers:=1", "-p", "qos_depth:=10000",
+        "-r", "imu/data_raw:=replay_test/imu"])
     try:
         probe = Node("probe", context=ros_context)
         got = []
-        probe.create_subscription(Imu, "imu/data_raw", got.append, QoSProfile(depth=10000))
+        probe.create_subscription(Imu, "replay_test/imu", got.append, QoSProfile(depth=10000))
         ex = executor_with(probe)
         ok = spin_until(ex, lambda: proc.poll() is not None and len(got) >= 4023, timeout=60)
         out = _stop(proc)
@@ -99,7 +101,7 @@ def test_replay_process_publishes_the_whole_log_and_exits_0(ros_context, executo
         log_t = load_imu_log(DEMO_DATA / "imu" / "imuRaw0.mat").t
         missing = np.flatnonzero(~np.isin(np.round(log_t, 6), np.round(stamps, 6)))
         assert ok, (f"received {len(got)} of 4023 (missing samples {missing[:20]}); the probe sees "
-                    f"{probe.count_publishers('imu/data_raw')} publisher(s); exit {proc.returncode}:\n{out}")
+                    f"{probe.count_publishers('replay_test/imu')} publisher(s); exit {proc.returncode}:\n{out}")
     finally:
         _stop(proc)
     assert proc.returncode == 0, out
