@@ -187,48 +187,53 @@ class FilterConfig:
 
 # ---------------------------------------------------------------------------------------------
 # Compiled kernels: arrays of sigma points are (12, 4) quaternions and (12, 3) vectors.
-# Written with whole-column array expressions so that the same code runs under plain numpy.
+# Small loops over rows and explicit sums instead of array expressions: at these sizes numba's
+# temporaries and BLAS calls cost more than the arithmetic. The same code runs under plain numpy.
 # ---------------------------------------------------------------------------------------------
 @njit(cache=True)
 def _qmul(a, b):
     """Row-wise Hamilton product of (n, 4) arrays (either may have one row)."""
-    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
-    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
     n = max(a.shape[0], b.shape[0])
     out = np.empty((n, 4))
-    out[:, 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[:, 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[:, 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[:, 3] = aw * bz + ax * by - ay * bx + az * bw
+    for i in range(n):
+        ia = i if a.shape[0] > 1 else 0
+        ib = i if b.shape[0] > 1 else 0
+        aw, ax, ay, az = a[ia, 0], a[ia, 1], a[ia, 2], a[ia, 3]
+        bw, bx, by, bz = b[ib, 0], b[ib, 1], b[ib, 2], b[ib, 3]
+        out[i, 0] = aw * bw - ax * bx - ay * by - az * bz
+        out[i, 1] = aw * bx + ax * bw + ay * bz - az * by
+        out[i, 2] = aw * by - ax * bz + ay * bw + az * bx
+        out[i, 3] = aw * bz + ax * by - ay * bx + az * bw
     return out
 
 
 @njit(cache=True)
 def _qexp(v):
     """Rotation vectors (n, 3), rad -> unit quaternions (n, 4)."""
-    angle = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2 + v[:, 2] ** 2)
-    half = 0.5 * angle
-    k = np.where(angle < 1e-8, 0.5 - angle * angle / 48.0, np.sin(half) / np.maximum(angle, 1e-300))
     out = np.empty((v.shape[0], 4))
-    out[:, 0] = np.cos(half)
-    out[:, 1] = v[:, 0] * k
-    out[:, 2] = v[:, 1] * k
-    out[:, 3] = v[:, 2] * k
+    for i in range(v.shape[0]):
+        angle = math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2)
+        half = 0.5 * angle
+        k = 0.5 - angle * angle / 48.0 if angle < 1e-8 else math.sin(half) / angle
+        out[i, 0] = math.cos(half)
+        out[i, 1] = v[i, 0] * k
+        out[i, 2] = v[i, 1] * k
+        out[i, 3] = v[i, 2] * k
     return out
 
 
 @njit(cache=True)
 def _qlog(q):
     """Unit quaternions (n, 4) -> shortest rotation vectors (n, 3) (q and -q give the same)."""
-    sign = np.where(q[:, 0] < 0.0, -1.0, 1.0)
-    w = np.minimum(np.abs(q[:, 0]), 1.0)
-    s = np.sqrt(q[:, 1] ** 2 + q[:, 2] ** 2 + q[:, 3] ** 2)
-    angle = 2.0 * np.arctan2(s, w)
-    k = sign * np.where(s < 1e-12, 2.0, angle / np.maximum(s, 1e-300))
     out = np.empty((q.shape[0], 3))
-    out[:, 0] = q[:, 1] * k
-    out[:, 1] = q[:, 2] * k
-    out[:, 2] = q[:, 3] * k
+    for i in range(q.shape[0]):
+        sign = -1.0 if q[i, 0] < 0.0 else 1.0
+        w = min(abs(q[i, 0]), 1.0)
+        s = math.sqrt(q[i, 1] ** 2 + q[i, 2] ** 2 + q[i, 3] ** 2)
+        k = sign * (2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s)
+        out[i, 0] = q[i, 1] * k
+        out[i, 1] = q[i, 2] * k
+        out[i, 2] = q[i, 3] * k
     return out
 
 
@@ -256,13 +261,18 @@ def _cholesky(a):
     n = a.shape[0]
     low = np.zeros((n, n))
     for j in range(n):
-        s = a[j, j] - np.dot(low[j, :j], low[j, :j])
+        s = a[j, j]
+        for k in range(j):          # explicit sums: a BLAS call per dot costs more than the dot
+            s -= low[j, k] * low[j, k]
         if not s > 0.0:
             return low, False
         d = math.sqrt(s)
         low[j, j] = d
         for i in range(j + 1, n):
-            low[i, j] = (a[i, j] - np.dot(low[i, :j], low[j, :j])) / d
+            acc = a[i, j]
+            for k in range(j):
+                acc -= low[i, k] * low[j, k]
+            low[i, j] = acc / d
     return low, True
 
 
@@ -304,6 +314,22 @@ def _chol_solve(low, b):
                 acc -= low[k, i] * x[k, c]
             x[i, c] = acc / low[i, i]
     return x
+
+
+@njit(cache=True)
+def _mm(a, b):
+    """``a @ b`` for the filter's small matrices by explicit sums (a BLAS call costs more than the
+    product at these sizes); either operand may be a transposed view."""
+    n, k = a.shape
+    m = b.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for r in range(k):
+                acc += a[i, r] * b[r, j]
+            out[i, j] = acc
+    return out
 
 
 @njit(cache=True)
@@ -362,8 +388,8 @@ def _predict(q, omega, cov, process_diag, dt, tol, max_iter):
     dev = np.empty((N_SIGMA, N_STATE))
     dev[:, :3] = errors
     dev[:, 3:] = xw - omega_pred.reshape(1, 3)
-    cov_pred = dev.T @ dev / N_SIGMA
-    cross = cov @ _chol_solve(low, sig_dev.T @ dev / N_SIGMA)
+    cov_pred = _mm(dev.T, dev) / N_SIGMA
+    cross = _mm(cov, _chol_solve(low, _mm(sig_dev.T, dev) / N_SIGMA))
     return q_pred, omega_pred, 0.5 * (cov_pred + cov_pred.T), cross, iters
 
 
@@ -386,12 +412,12 @@ def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanob
     accel_d2 = np.nan
     if use_accel:
         za = np.ascontiguousarray(zc[:, :3])
-        saa = za.T @ za / N_SIGMA
+        saa = _mm(za.T, za) / N_SIGMA
         for k in range(3):
             saa[k, k] += meas_diag[k]
         saa, lowa = _make_pd(saa)
         nu_a = (z[:3] - zbar[:3]).reshape(3, 1)
-        accel_d2 = (nu_a.T @ _chol_solve(lowa, nu_a))[0, 0]
+        accel_d2 = _mm(nu_a.T, _chol_solve(lowa, nu_a))[0, 0]
         if accel_d2 > mahalanobis_gate:
             use_accel = False
     m = (3 if use_accel else 0) + (3 if use_gyro else 0)
@@ -408,17 +434,17 @@ def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanob
     for j in range(m):
         zc_used[:, j] = zc[:, rows[j]]
         nu[j, 0] = z[rows[j]] - zbar[rows[j]]
-    szz = zc_used.T @ zc_used / N_SIGMA
+    szz = _mm(zc_used.T, zc_used) / N_SIGMA
     for j in range(m):
         szz[j, j] += meas_diag[rows[j]]
-    sxz = dev.T @ zc_used / N_SIGMA
+    sxz = _mm(dev.T, zc_used) / N_SIGMA
     szz, lowz = _make_pd(szz)
     gain = _chol_solve(lowz, np.ascontiguousarray(sxz.T)).T         # K = Sxz Szz^-1 (Szz symmetric)
-    d = (gain @ nu)[:, 0]
+    d = _mm(gain, nu)[:, 0]
     q_new = _qmul(q.reshape(1, 4), _qexp(d[:3].copy().reshape(1, 3)))[0]
     q_new = q_new / np.sqrt(np.sum(q_new ** 2))
     omega_new = omega + d[3:]
-    cov_new = cov - gain @ szz @ gain.T
+    cov_new = cov - _mm(_mm(gain, szz), gain.T)
     cov_new, _ = _make_pd(cov_new)
     return q_new, omega_new, cov_new, use_accel, accel_d2
 
