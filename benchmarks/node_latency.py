@@ -367,9 +367,11 @@ def callback_breakdown(accel: np.ndarray, gyro: np.ndarray, n: int = 3000) -> di
         data = [(t0 + 0.01 * k, gyro[k % len(gyro)], accel[k % len(accel)]) for k in range(n)]
         timed("QuaternionUKF.step", lambda d: ukf.step(*d), data)
         q, om, cov = ukf.q, ukf.omega, ukf.covariance
-        timed("filter_messages (3 output messages)",
+        timed("filter_messages, 3 new output messages",
               lambda m: filter_messages(m.header, q, om, cov, m, "world", 1e6), msgs)
         o, i, p = filter_messages(msgs[0].header, q, om, cov, msgs[0], "world", 1e6)
+        timed("filter_messages, filling the same 3 again (the node's path)",
+              lambda m: filter_messages(m.header, q, om, cov, m, "world", 1e6, out=(o, i, p)), msgs)
         timed("publish orientation", node.pub_orientation.publish, [o] * n)
         timed("publish imu/data", node.pub_imu.publish, [i] * n)
         timed("publish pose", node.pub_pose.publish, [p] * n)
@@ -492,7 +494,7 @@ publication, or {DRAIN_IDLE:g} s without any message).
 {_common.md_table(['part', 'us'], bd)}
 
 "whole callback" is `UkfOrientationNode._on_imu` called directly (filter step, the three output
-messages, three publishes without subscribers, input checks); the lines under it are its parts
+messages filled in again, three publishes without subscribers, input checks); the lines under it are its parts
 timed alone, plus the cost of deserialising an `Imu` (what the subscription's take does). The
 last lines are the full in-process path (publish a burst of 1000 into the node's subscription and
 let an executor process it): per message they add the executor's overhead (for the

@@ -249,7 +249,7 @@ def test_compiled_quaternion_helpers_match_the_quaternion_module():
     qs = quat.normalize(rng.normal(size=(200, 4)))
     locked = quat.from_euler_zyx(np.array([[0.3, np.pi / 2, 1.0], [0.0, -np.pi / 2, -2.0]]))
     for q in np.vstack([qs, locked]):
-        np.testing.assert_allclose(ukf_mod._rotation_matrix(q), quat.to_matrix(q), atol=1e-15)
+        np.testing.assert_allclose(ukf_mod.rotation_matrix(q), quat.to_matrix(q), atol=1e-15)
         assert ukf_mod._yaw(q) == pytest.approx(quat.to_euler_zyx(q)[2], abs=1e-12)
     for a in rng.normal(size=(50, 3)) * 9.81:
         yaw = float(rng.uniform(-3, 3))

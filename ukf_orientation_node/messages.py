@@ -12,7 +12,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
 from sensor_msgs.msg import Imu
 
 from imu_replay_node.stamps import stamp_from_seconds
-from ukf_orientation_node.quaternion import to_matrix
+from ukf_orientation_node.ukf import rotation_matrix
 
 
 def stamp(t: float) -> Time:
@@ -51,7 +51,7 @@ def raw_imu_message(t: float, frame_id: str, accel: np.ndarray, gyro: np.ndarray
 
 def world_orientation_covariance(q_wxyz: np.ndarray, cov_body: np.ndarray) -> np.ndarray:
     """Body-frame orientation-error covariance (3x3, rad^2) re-expressed about the world axes."""
-    r = to_matrix(q_wxyz)
+    r = rotation_matrix(np.ascontiguousarray(q_wxyz, dtype=float))
     return r @ cov_body @ r.T
 
 
