@@ -344,6 +344,18 @@ def numpy_worker(data_dir: str, dataset: str, samples: int) -> None:
 FILTER_COUNTS = (1, 4, 16)
 
 
+def _worker_json(args: list[str], env: dict[str, str], timeout: float) -> dict:
+    """Run this script with ``args`` (a worker flag) and extra ``env``; its last stdout line as
+    json, or ``{"error": ...}`` if it failed."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), *args]
+    try:
+        res = subprocess.run(cmd, env={**os.environ, **env}, capture_output=True, text=True, timeout=timeout,
+                             check=True)
+        return json.loads(res.stdout.strip().splitlines()[-1])
+    except (subprocess.SubprocessError, ValueError, IndexError) as exc:
+        return dict(error=f"{type(exc).__name__}: {exc}")
+
+
 def filters_worker(data_dir: str, dataset: str, k: int) -> None:
     """Subprocess body: ``run_filters`` with ``k`` configurations of one log (the shipped one with
     the accelerometer noise scaled 0.1 .. 10, log-spaced), best of 3; prints json."""
@@ -364,26 +376,15 @@ def filters_speed(data_dir: str, dataset: str) -> list[dict]:
     rows = []
     for threads in sorted({1, os.cpu_count() or 1}):
         for k in FILTER_COUNTS:
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--data-dir", str(data_dir),
-                   "--filters-worker", str(dataset), str(k)]
-            try:
-                res = subprocess.run(cmd, env=dict(os.environ, UKF_BENCH_NUMBA_THREADS=str(threads)), capture_output=True,
-                                     text=True, timeout=600, check=True)
-                rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
-            except (subprocess.SubprocessError, ValueError, IndexError) as exc:
-                rows.append(dict(filters=k, threads=threads, error=f"{type(exc).__name__}: {exc}"))
+            rows.append({"filters": k, "threads": threads, **_worker_json(
+                ["--data-dir", str(data_dir), "--filters-worker", str(dataset), str(k)],
+                {"UKF_BENCH_NUMBA_THREADS": str(threads)}, timeout=600)})
     return rows
 
 
 def numpy_speed(data_dir: str, dataset: str) -> dict:
-    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--data-dir", str(data_dir),
-           "--numpy-worker", str(dataset), str(NUMPY_SAMPLES)]
-    try:
-        res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300, check=True)
-        return json.loads(res.stdout.strip().splitlines()[-1])
-    except (subprocess.SubprocessError, ValueError, IndexError) as exc:
-        return dict(error=f"{type(exc).__name__}: {exc}")
+    return _worker_json(["--data-dir", str(data_dir), "--numpy-worker", str(dataset), str(NUMPY_SAMPLES)],
+                        {"NUMBA_DISABLE_JIT": "1"}, timeout=300)
 
 
 # ---------------------------------------------------------------------------------------------

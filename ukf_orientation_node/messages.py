@@ -56,6 +56,7 @@ def world_orientation_covariance(q_wxyz: np.ndarray, cov_body: np.ndarray) -> np
 
 
 FilterMessages = tuple[QuaternionStamped, Imu, PoseWithCovarianceStamped]
+_UNKNOWN_COVARIANCE = np.zeros(9)    # sensor_msgs/Imu: all zeros = covariance unknown
 
 
 def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: np.ndarray,
@@ -104,5 +105,3 @@ def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: n
     pose.pose.covariance = cov6.ravel()
     return orientation, imu, pose
 
-
-_UNKNOWN_COVARIANCE = np.zeros(9)

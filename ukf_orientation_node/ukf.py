@@ -876,17 +876,6 @@ class FilterOutput:
     status: FilterStatus = field(default_factory=FilterStatus)
 
 
-def _log_arrays(t, gyro, accel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    t = np.ascontiguousarray(t, dtype=float)
-    gyro = np.ascontiguousarray(gyro, dtype=float)
-    accel = np.ascontiguousarray(accel, dtype=float)
-    n = t.shape[0]
-    if t.ndim != 1 or gyro.shape != (n, 3) or accel.shape != (n, 3):
-        raise ValueError(f"expected t of shape (T,) and gyro and accel of shape (T, 3), got "
-                         f"{t.shape}, {gyro.shape} and {accel.shape}")
-    return t, gyro, accel
-
-
 def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                config: FilterConfig | None = None, smooth: bool = False) -> FilterOutput:
     """Run the filter over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s, ``accel`` (T, 3)
@@ -895,37 +884,29 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     With ``smooth=True`` the result is the unscented Rauch-Tung-Striebel smoother's
     (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only).
     """
-    t, gyro, accel = _log_arrays(t, gyro, accel)
-    config = config or FilterConfig()
-    n = t.shape[0]
-    q, omega, cov = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6))
-    accel_used, gyro_used, accel_d2 = np.empty(n, dtype=bool), np.empty(n, dtype=bool), np.empty(n)
-    m = n if smooth else 1
-    q_p, omega_p, cov_p, cross = np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 6, 6)), np.empty((m, 6, 6))
-    counts, aux = np.zeros(N_COUNTS, dtype=np.int64), np.zeros(N_AUX)
-    aux[A_ACCEL_D2] = math.nan
-    _run_log(t, gyro, accel, _pack_config(config), max(config.frozen_gyro_samples, 1), smooth, q, omega, cov,
-             accel_used, gyro_used, accel_d2, q_p, omega_p, cov_p, cross, counts, aux)
-    if smooth and n > 1:
-        q, omega, cov = rts_smooth(q, omega, cov, q_p, omega_p, cov_p, cross)
-    return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used, gyro_used=gyro_used,
-                        accel_mahalanobis2=accel_d2, status=FilterStatus._from_state(counts, aux))
+    return run_filters(t, gyro, accel, [config or FilterConfig()], smooth)[0]
 
 
 def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                 configs: Iterable[FilterConfig], smooth: bool = False) -> list[FilterOutput]:
     """:func:`run_filter` for several configurations of one log in one compiled call, the filters
     run in parallel over numba's threads (``NUMBA_NUM_THREADS``); what a tuner needs. Each result
-    equals ``run_filter(t, gyro, accel, config, smooth)``."""
-    t, gyro, accel = _log_arrays(t, gyro, accel)
+    is what that configuration gives alone."""
+    t = np.ascontiguousarray(t, dtype=float)
+    gyro = np.ascontiguousarray(gyro, dtype=float)
+    accel = np.ascontiguousarray(accel, dtype=float)
+    n = t.shape[0]
+    if t.ndim != 1 or gyro.shape != (n, 3) or accel.shape != (n, 3):
+        raise ValueError(f"expected t of shape (T,) and gyro and accel of shape (T, 3), got "
+                         f"{t.shape}, {gyro.shape} and {accel.shape}")
     configs = list(configs)
-    k, n = len(configs), t.shape[0]
+    k = len(configs)
     if k == 0:
         return []
     params = np.stack([_pack_config(c) for c in configs])
     q, omega, cov = np.empty((k, n, 4)), np.empty((k, n, 3)), np.empty((k, n, 6, 6))
     accel_used, gyro_used, accel_d2 = np.empty((k, n), dtype=bool), np.empty((k, n), dtype=bool), np.empty((k, n))
-    m = n if smooth else 1
+    m = n if smooth else 1      # predictions are kept only for the smoother
     q_p, omega_p, cov_p, cross = (np.empty((k, m, 4)), np.empty((k, m, 3)), np.empty((k, m, 6, 6)),
                                   np.empty((k, m, 6, 6)))
     counts, aux = np.zeros((k, N_COUNTS), dtype=np.int64), np.zeros((k, N_AUX))
