@@ -34,7 +34,7 @@ setup(
     entry_points={
         "console_scripts": [
             "imu_replay_node = imu_replay_node.replay_node:main",
-            "calibrate_imu = imu_replay_node.calibrate:main",
+            "calibrate_imu = ukf_orientation_node.calibrate:main",
             "make_demo_log = imu_replay_node.simulator:main",
             "ukf_orientation_node = ukf_orientation_node.node:main",
             "ukf_batch = ukf_orientation_node.batch:main",

@@ -166,7 +166,7 @@ def load_signals(data_dir: str | Path, dataset: int | str):
     """
     from imu_replay_node.logs import load_dataset
     from imu_replay_node.stamps import quantize_to_stamps
-    from ukf_orientation_node.config import load_calibration
+    from imu_replay_node.config import load_calibration
     imu, vicon = load_dataset(data_dir, dataset)
     cal = load_calibration()
     return quantize_to_stamps(imu.t), cal.gyro(imu.counts), cal.accel(imu.counts), imu, vicon

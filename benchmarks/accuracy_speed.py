@@ -60,7 +60,7 @@ from typing import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from ukf_orientation_node import quaternion as quat  # noqa: E402
+from imu_replay_node import quaternion as quat  # noqa: E402
 from ukf_orientation_node.config import default_params_file, load_filter_config  # noqa: E402
 from ukf_orientation_node.evaluation import Accuracy, accuracy  # noqa: E402
 from ukf_orientation_node.ukf import QuaternionUKF, attitude_from_accel, run_filter, warm_up  # noqa: E402

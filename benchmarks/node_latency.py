@@ -140,7 +140,7 @@ class Bench:
         from geometry_msgs.msg import QuaternionStamped
         from sensor_msgs.msg import Imu
 
-        from ukf_orientation_node.messages import raw_imu_message
+        from imu_replay_node.messages import raw_imu_message
 
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
@@ -341,7 +341,8 @@ def callback_breakdown(accel: np.ndarray, gyro: np.ndarray, n: int = 3000) -> di
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import Imu
 
-    from ukf_orientation_node.messages import filter_messages, raw_imu_message
+    from imu_replay_node.messages import raw_imu_message
+    from ukf_orientation_node.messages import filter_messages
     from ukf_orientation_node.node import UkfOrientationNode
     from ukf_orientation_node.ukf import QuaternionUKF
 

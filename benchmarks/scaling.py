@@ -133,7 +133,7 @@ def node_feed(data_dir: str, dataset: str, factor: int) -> dict:
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
 
-    from ukf_orientation_node.messages import raw_imu_message
+    from imu_replay_node.messages import raw_imu_message
     from ukf_orientation_node.node import UkfOrientationNode
 
     _t, gyro, accel, _imu, _vic = _common.load_signals(data_dir, dataset)

@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from imu_replay_node.errors import ParameterError
+from imu_replay_node.parameters import read_node_parameters
 
 #: ADC reference voltage (mV) and full-scale count of the 10-bit converter.
 ADC_REFERENCE_MV = 3300.0
@@ -125,21 +126,3 @@ class ImuCalibration:
     def from_yaml(cls, path: str | Path) -> "ImuCalibration":
         """Read the calibration from a ROS 2 parameters file; raises :class:`ParameterError`."""
         return cls.from_parameters(read_node_parameters(path, CALIBRATION_NODE), source=str(path))
-
-
-def read_node_parameters(path: str | Path, node: str) -> dict:
-    """``ros__parameters`` of ``node`` in a ROS 2 parameters YAML file (also accepts ``/**``)."""
-    path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ParameterError(f"{path}: file not found") from None
-    except (OSError, yaml.YAMLError) as exc:
-        raise ParameterError(f"{path}: not a readable YAML parameters file ({exc})") from None
-    if not isinstance(doc, dict):
-        raise ParameterError(f"{path}: expected a mapping '{node}: {{ros__parameters: ...}}'")
-    for key in (node, "/" + node, "/**"):
-        section = doc.get(key)
-        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
-            return section["ros__parameters"]
-    raise ParameterError(f"{path}: no '{node}: ros__parameters:' section (top-level keys: {sorted(doc)})")

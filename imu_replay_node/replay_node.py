@@ -32,13 +32,14 @@ from geometry_msgs.msg import QuaternionStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu
 
+from imu_replay_node import topics
 from imu_replay_node.calibration import PARAMETER_NAMES, ImuCalibration
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.logs import imu_path, load_imu_log, load_vicon_log, vicon_path
-from ukf_orientation_node.config import load_calibration
-from ukf_orientation_node.messages import raw_imu_message, stamp, vicon_message
-from ukf_orientation_node.node import make_qos
-from ukf_orientation_node.quaternion import from_matrix
+from imu_replay_node.config import load_calibration
+from imu_replay_node.messages import raw_imu_message, stamp, vicon_message
+from imu_replay_node.quaternion import from_matrix
+from imu_replay_node.ros_main import make_qos, run_node
 
 #: Messages published per timer tick at most when replaying as fast as possible.
 BURST = 200
@@ -114,9 +115,9 @@ class ImuReplayNode(Node):
         if p["qos_history"] not in ("keep_all", "keep_last"):
             raise ParameterError(f"parameter 'qos_history': expected 'keep_all' or 'keep_last', got {p['qos_history']!r}")
         qos = make_qos(p["qos_history"], int(p["qos_depth"]))
-        self.pub_imu = self.create_publisher(Imu, "imu/data_raw", qos)
-        self.pub_vicon = self.create_publisher(QuaternionStamped, "vicon/orientation", qos)
-        self.pub_clock = self.create_publisher(Clock, "/clock", 10) if self.publish_clock else None
+        self.pub_imu = self.create_publisher(Imu, topics.IMU_RAW, qos)
+        self.pub_vicon = self.create_publisher(QuaternionStamped, topics.VICON, qos)
+        self.pub_clock = self.create_publisher(Clock, topics.CLOCK, 10) if self.publish_clock else None
         if self.vicon_log is not None:
             ok = self.vicon_log.valid
             self.vicon_t = self.vicon_log.t[ok]
@@ -124,7 +125,7 @@ class ImuReplayNode(Node):
         else:
             self.vicon_t = np.zeros(0)
             self.vicon_q = np.zeros((0, 4))
-        self.published = {"imu/data_raw": 0, "vicon/orientation": 0}
+        self.published = {topics.IMU_RAW: 0, topics.VICON: 0}
         self.loops = 0
         self.done = False
         self._created = time.monotonic()
@@ -197,15 +198,14 @@ class ImuReplayNode(Node):
         if kind == 0:
             self.pub_imu.publish(raw_imu_message(t, self.frame_id, self.accel[i], self.gyro[i],
                                                  self.accel_variance, self.gyro_variance))
-            self.published["imu/data_raw"] += 1
+            self.published[topics.IMU_RAW] += 1
         else:
             self.pub_vicon.publish(vicon_message(t, self.world_frame, self.vicon_q[i]))
-            self.published["vicon/orientation"] += 1
+            self.published[topics.VICON] += 1
 
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``imu_replay_node`` (``ros2 run ukf_orientation imu_replay_node``)."""
-    from ukf_orientation_node.ros_main import run_node
     def finish(node: ImuReplayNode) -> None:
         if node.done and not node.wait_for_delivery():
             node.get_logger().warning("not every subscriber acknowledged the last messages within 10 s")

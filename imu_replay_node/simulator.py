@@ -1,7 +1,7 @@
 """Deterministic simulator of the rig: a hand-held IMU board tracked by Vicon, written as real logs.
 
 Frames and units (REP 103): world ENU (z up), body axes of the board, m/s^2, rad/s, seconds;
-quaternions are Hamilton ``(w, x, y, z)`` body-to-world (:mod:`ukf_orientation_node.quaternion`).
+quaternions are Hamilton ``(w, x, y, z)`` body-to-world (:mod:`imu_replay_node.quaternion`).
 
 Clocks: the *true time* of an event is the IMU clock (``imu_ts = true_time``); Vicon stamps
 its frames with its own clock ``vicon_ts = true_time + vicon_clock_offset``. So a Vicon frame
@@ -46,7 +46,7 @@ from scipy import io
 from imu_replay_node.calibration import ACCEL_COLUMNS, ADC_FULL_SCALE, G_PER_UNIT, GYRO_COLUMNS, ImuCalibration
 from imu_replay_node.errors import ParameterError, one_line_errors
 from imu_replay_node.logs import imu_path, vicon_path
-from ukf_orientation_node import quaternion as quat
+from imu_replay_node import quaternion as quat
 
 #: The simulated board's true sensor constants (body axes x, y, z), plausible for this rig but
 #: deliberately different from ``ImuCalibration()`` so that a calibration step has work to do.

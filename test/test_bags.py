@@ -20,8 +20,9 @@ from sensor_msgs.msg import Imu  # noqa: E402
 from imu_replay_node.logs import load_dataset  # noqa: E402
 from ukf_orientation_node.bags import bag_info, evaluate_bag, write_batch_bag  # noqa: E402
 from ukf_orientation_node.batch import evaluate, run_log  # noqa: E402
-from ukf_orientation_node.config import load_calibration, load_filter_config  # noqa: E402
-from ukf_orientation_node.messages import raw_imu_message  # noqa: E402
+from imu_replay_node.config import load_calibration
+from ukf_orientation_node.config import load_filter_config  # noqa: E402
+from imu_replay_node.messages import raw_imu_message  # noqa: E402
 
 TOPICS = ["/imu/data_raw", "/orientation", "/imu/data", "/pose", "/vicon/orientation"]
 DATA_DIR, DATASET = (REAL_DATA, "1") if REAL_DATA.exists() else (DEMO_DATA, "0")

@@ -14,7 +14,7 @@ from helpers import DEMO_DATA
 from imu_replay_node import simulator as sim
 from imu_replay_node.errors import LogFormatError
 from imu_replay_node.logs import load_imu_log, load_vicon_log
-from ukf_orientation_node import quaternion as quat
+from imu_replay_node import quaternion as quat
 from ukf_orientation_node.batch import CSV_COLUMNS, estimate_rot, main as batch_main
 from ukf_orientation_node.evaluation import accuracy, align_yaw, markdown_table, match_vicon, rotation_errors
 

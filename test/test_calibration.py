@@ -9,13 +9,13 @@ import yaml
 
 from helpers import REAL_DATASETS
 from imu_replay_node import simulator as sim
-from imu_replay_node.calibrate import accel_tilt_errors, calibrate, main as calibrate_main
-from imu_replay_node.calibration import (ACCEL_COLUMNS, GYRO_COLUMNS, PARAMETER_NAMES, ImuCalibration,
-                                         read_node_parameters)
+from ukf_orientation_node.calibrate import accel_tilt_errors, calibrate, main as calibrate_main
+from imu_replay_node.calibration import ACCEL_COLUMNS, GYRO_COLUMNS, PARAMETER_NAMES, ImuCalibration
+from imu_replay_node.parameters import read_node_parameters
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.logs import load_dataset
-from ukf_orientation_node import quaternion as quat
-from ukf_orientation_node.config import default_calibration_file, load_calibration
+from imu_replay_node import quaternion as quat
+from imu_replay_node.config import default_calibration_file, load_calibration
 from ukf_orientation_node.evaluation import match_vicon
 
 #: Real rig logs (datasets 1-3), ../shared/data/hw2_p2 relative to the project root; tests skip without them.

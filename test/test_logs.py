@@ -11,7 +11,7 @@ from scipy import io
 
 from helpers import (DEMO_DATA, REAL_DATASETS, assert_one_line_error, good_imu_fields, good_vicon_fields,
                      run_module, write_imu_mat)
-from imu_replay_node import calibrate as calibrate_cli
+from ukf_orientation_node import calibrate as calibrate_cli
 from imu_replay_node.errors import LogFormatError
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset, load_imu_log, load_vicon_log
 from ukf_orientation_node import batch as batch_cli
@@ -294,7 +294,7 @@ def _bad_data_dir(tmp_path, kind: str):
     raise AssertionError(kind)
 
 
-CLI = {"calibrate_imu": ("imu_replay_node.calibrate", calibrate_cli.main),
+CLI = {"calibrate_imu": ("ukf_orientation_node.calibrate", calibrate_cli.main),
        "ukf_batch": ("ukf_orientation_node.batch", batch_cli.main)}
 
 

@@ -16,12 +16,14 @@ from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import Imu  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
+from imu_replay_node.errors import ParameterError  # noqa: E402
 from imu_replay_node.logs import load_dataset  # noqa: E402
 from imu_replay_node.replay_node import ImuReplayNode  # noqa: E402
-from ukf_orientation_node import quaternion as quat  # noqa: E402
+from imu_replay_node import quaternion as quat  # noqa: E402
 from ukf_orientation_node.batch import run_log  # noqa: E402
-from ukf_orientation_node.config import load_calibration, load_filter_config  # noqa: E402
-from ukf_orientation_node.messages import raw_imu_message  # noqa: E402
+from imu_replay_node.config import load_calibration
+from ukf_orientation_node.config import load_filter_config  # noqa: E402
+from imu_replay_node.messages import raw_imu_message  # noqa: E402
 from ukf_orientation_node.node import UkfOrientationNode  # noqa: E402
 
 DEEP = QoSProfile(depth=10000)
@@ -174,30 +176,43 @@ def test_parameters_validated_runtime_changes_and_read_only(ros_context, executo
     ukf.destroy_node()
 
 
-def test_parameter_ranges_are_the_filter_configs(ros_context):
-    """One table (ukf.FLOAT_RANGES / INT_RANGES): the descriptors show it and both ends hold."""
-    from ukf_orientation_node.ukf import FLOAT_RANGES, INT_RANGES
+def test_parameter_ranges_are_the_tables(ros_context):
+    """One table (parameters.PARAMETERS): the descriptors show it and both ends of each range hold."""
+    from ukf_orientation_node.parameters import PARAMETERS
     ukf = _filter(ros_context)
     try:
-        for name, (low, high, low_inclusive, inf_ok) in FLOAT_RANGES.items():
-            ranges = ukf.describe_parameter(name).floating_point_range
-            if inf_ok:
-                assert not ranges, name
-            else:
-                assert (ranges[0].from_value, ranges[0].to_value) == (low, high), name
+        for name, spec in PARAMETERS.items():
+            desc = ukf.describe_parameter(name)
+            assert spec.description in desc.description and desc.read_only == (not spec.runtime), name
+            if spec.low is None or not spec.runtime:
+                continue
             kept = ukf.get_parameter(name).value
-            for value, ok in ((high, True), (high * 1.5 + 1.0, False), (low, low_inclusive)):
-                res = ukf.set_parameters([Parameter(name, value=float(value))])[0]
+            if spec.kind == "int":
+                assert (desc.integer_range[0].from_value, desc.integer_range[0].to_value) == (spec.low, spec.high)
+                assert not ukf.set_parameters([Parameter(name, value=int(spec.high) + 1)])[0].successful
+                continue
+            for value, ok in ((spec.high, True), (spec.high * 1.5 + 1.0, False), (spec.low, spec.low_inclusive),
+                              (math.inf, spec.inf_allowed)):
+                value = [float(value)] * 6 if spec.kind == "diagonal" else float(value)
+                res = ukf.set_parameters([Parameter(name, value=value)])[0]
                 assert res.successful == ok, (name, value, res.reason)
                 if not ok:
-                    assert ukf.get_parameter(name).value == kept
+                    assert name in res.reason and list(np.atleast_1d(ukf.get_parameter(name).value)) == \
+                        list(np.atleast_1d(kept))
                 ukf.set_parameters([Parameter(name, value=kept)])
-        for name, (low, high) in INT_RANGES.items():
-            ranges = ukf.describe_parameter(name).integer_range
-            assert (ranges[0].from_value, ranges[0].to_value) == (low, high), name
-            assert not ukf.set_parameters([Parameter(name, value=high + 1)])[0].successful
     finally:
         ukf.destroy_node()
+
+
+def test_integers_are_accepted_for_floats_and_unknown_overrides_refused(ros_context):
+    ukf = _filter(ros_context, gravity=10, measurement_noise=[5, 5, 5, 1, 1, 1])
+    try:
+        assert ukf.ukf.config.gravity == 10.0 and ukf.ukf.config.measurement_noise == (5.0, 5.0, 5.0, 1.0, 1.0, 1.0)
+        assert ukf.set_parameters([Parameter("max_dt", value=1)])[0].successful and ukf.ukf.config.max_dt == 1.0
+    finally:
+        ukf.destroy_node()
+    with pytest.raises(ParameterError, match="proces_noise"):
+        _filter(ros_context, proces_noise=[1.0] * 6)
 
 
 @pytest.mark.timeout(60)

@@ -20,7 +20,7 @@ from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import Imu  # noqa: E402
 
 from imu_replay_node.logs import load_imu_log  # noqa: E402
-from ukf_orientation_node.messages import raw_imu_message  # noqa: E402
+from imu_replay_node.messages import raw_imu_message  # noqa: E402
 
 CONFIG = REPO / "config"
 

@@ -1,4 +1,4 @@
-"""ukf_orientation_node.quaternion against scipy.spatial.transform.Rotation.
+"""imu_replay_node.quaternion against scipy.spatial.transform.Rotation.
 
 Layouts: ours (w, x, y, z), scipy (x, y, z, w). Euler: ours (roll, pitch, yaw) with
 R = Rz(yaw) Ry(pitch) Rx(roll), which is scipy's intrinsic "ZYX" returning [yaw, pitch, roll].
@@ -13,7 +13,7 @@ from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation, Slerp
 
 from helpers import assert_same_rotation, from_scipy, random_quaternions, to_scipy
-from ukf_orientation_node import quaternion as quat
+from imu_replay_node import quaternion as quat
 
 N = 500
 HYPOTHESIS = settings(derandomize=True, database=None, deadline=None, max_examples=200)

@@ -20,7 +20,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
 
 from imu_replay_node.simulator import TRUE_CALIBRATION, simulate  # noqa: E402
-from ukf_orientation_node.messages import raw_imu_message  # noqa: E402
+from imu_replay_node.messages import raw_imu_message  # noqa: E402
 from ukf_orientation_node.node import UkfOrientationNode  # noqa: E402
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF  # noqa: E402
 

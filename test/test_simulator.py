@@ -10,7 +10,7 @@ from scipy import io
 from imu_replay_node import simulator as sim
 from imu_replay_node.calibration import GYRO_COLUMNS, ImuCalibration
 from imu_replay_node.logs import imu_path, load_imu_log, load_vicon_log, vicon_path
-from ukf_orientation_node import quaternion as quat
+from imu_replay_node import quaternion as quat
 
 G = np.array([0.0, 0.0, 9.81])
 

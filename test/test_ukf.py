@@ -9,12 +9,12 @@ import pytest
 
 from helpers import si_signals
 from imu_replay_node import simulator as sim
-from imu_replay_node.calibration import read_node_parameters
+from imu_replay_node.parameters import read_node_parameters
 from imu_replay_node.errors import ParameterError
-from ukf_orientation_node import quaternion as quat
+from imu_replay_node import quaternion as quat
 from ukf_orientation_node.config import default_params_file, load_filter_config
 from ukf_orientation_node.evaluation import align_yaw, rotation_errors
-from ukf_orientation_node import ukf as ukf_mod
+from ukf_orientation_node import kernels, ukf as ukf_mod
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter, run_filters
 
 G = 9.81
@@ -249,8 +249,8 @@ def test_compiled_quaternion_helpers_match_the_quaternion_module():
     qs = quat.normalize(rng.normal(size=(200, 4)))
     locked = quat.from_euler_zyx(np.array([[0.3, np.pi / 2, 1.0], [0.0, -np.pi / 2, -2.0]]))
     for q in np.vstack([qs, locked]):
-        np.testing.assert_allclose(ukf_mod.rotation_matrix(q), quat.to_matrix(q), atol=1e-15)
-        assert ukf_mod._yaw(q) == pytest.approx(quat.to_euler_zyx(q)[2], abs=1e-12)
+        np.testing.assert_allclose(kernels.rotation_matrix(q), quat.to_matrix(q), atol=1e-15)
+        assert kernels._yaw(q) == pytest.approx(quat.to_euler_zyx(q)[2], abs=1e-12)
     for a in rng.normal(size=(50, 3)) * 9.81:
         yaw = float(rng.uniform(-3, 3))
         rpy = np.array([math.atan2(a[1], a[2]), math.atan2(-a[0], math.hypot(a[1], a[2])), yaw])

@@ -33,7 +33,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from imu_replay_node.calibrate import align_log, fit_calibration  # noqa: E402
+from ukf_orientation_node.calibrate import align_log, fit_calibration  # noqa: E402
 from imu_replay_node.calibration import ImuCalibration  # noqa: E402
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
 from ukf_orientation_node.batch import self_calibrate_gyro_scale  # noqa: E402

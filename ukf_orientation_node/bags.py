@@ -14,10 +14,15 @@ from typing import Sequence
 
 import numpy as np
 
+from imu_replay_node import topics
 from imu_replay_node.errors import LogFormatError, one_line_errors
 from imu_replay_node.logs import ViconLog
 from imu_replay_node.stamps import seconds_from_stamp
-from ukf_orientation_node.quaternion import to_matrix
+from imu_replay_node.quaternion import to_matrix
+
+#: Absolute topic names as a bag stores them.
+RAW, FILTERED, ORIENTATION, POSE, VICON = ("/" + t for t in (topics.IMU_RAW, topics.IMU_FILTERED, topics.ORIENTATION,
+                                                          topics.POSE, topics.VICON))
 
 
 def _typestore():
@@ -35,8 +40,9 @@ def write_batch_bag(path: Path, result, config_world_frame: str = "world", posit
     from rclpy.serialization import serialize_message
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from ukf_orientation_node.messages import filter_messages, raw_imu_message, vicon_message
-    from ukf_orientation_node.quaternion import from_matrix
+    from imu_replay_node.messages import raw_imu_message, vicon_message
+    from ukf_orientation_node.messages import filter_messages
+    from imu_replay_node.quaternion import from_matrix
     from ukf_orientation_node.recorder import qos_from_rclpy
 
     if Path(path).exists():
@@ -48,11 +54,11 @@ def write_batch_bag(path: Path, result, config_world_frame: str = "world", posit
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer(Path(path), version=9, storage_plugin=plugin) as w:
         conns = {name: w.add_connection(name, msgtype, typestore=ts, offered_qos_profiles=qos) for name, msgtype in (
-            ("/imu/data_raw", "sensor_msgs/msg/Imu"), ("/orientation", "geometry_msgs/msg/QuaternionStamped"),
-            ("/imu/data", "sensor_msgs/msg/Imu"), ("/pose", "geometry_msgs/msg/PoseWithCovarianceStamped"))}
+            (RAW, "sensor_msgs/msg/Imu"), (ORIENTATION, "geometry_msgs/msg/QuaternionStamped"),
+            (FILTERED, "sensor_msgs/msg/Imu"), (POSE, "geometry_msgs/msg/PoseWithCovarianceStamped"))}
         if vicon is not None:
-            conns["/vicon/orientation"] = w.add_connection("/vicon/orientation", "geometry_msgs/msg/QuaternionStamped",
-                                                           typestore=ts, offered_qos_profiles=qos)
+            conns[VICON] = w.add_connection(VICON, "geometry_msgs/msg/QuaternionStamped", typestore=ts,
+                                            offered_qos_profiles=qos)
         counts = {name: 0 for name in conns}
         events = [(float(t), 0, k) for k, t in enumerate(out.t)]
         if vicon is not None:
@@ -64,12 +70,12 @@ def write_batch_bag(path: Path, result, config_world_frame: str = "world", posit
             if kind == 0:
                 raw = raw_imu_message(t, frame_id, result.accel[k], result.gyro[k],
                                       np.asarray(accel_variance), np.asarray(gyro_variance))
-                msgs = (("/imu/data_raw", raw),) + tuple(zip(
-                    ("/orientation", "/imu/data", "/pose"),
+                msgs = ((RAW, raw),) + tuple(zip(
+                    (ORIENTATION, FILTERED, POSE),
                     filter_messages(raw.header, out.q[k], out.omega[k], out.covariance[k], raw,
                                     config_world_frame, position_variance)))
             else:
-                msgs = (("/vicon/orientation", vicon_message(t, config_world_frame, vq[k])),)
+                msgs = ((VICON, vicon_message(t, config_world_frame, vq[k])),)
             for name, msg in msgs:
                 w.write(conns[name], ns, serialize_message(msg))
                 counts[name] += 1
@@ -109,7 +115,7 @@ def read_quaternions(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(t)[order], np.asarray(q, dtype=float).reshape(-1, 4)[order]
 
 
-def evaluate_bag(path: Path, estimate_topic: str = "/orientation", truth_topic: str = "/vicon/orientation"):
+def evaluate_bag(path: Path, estimate_topic: str = ORIENTATION, truth_topic: str = VICON):
     """(yaw aligned, raw) accuracy of the estimate topic against the truth topic of a bag."""
     from ukf_orientation_node.evaluation import accuracy
     t_est, q_est = read_quaternions(path, estimate_topic)
@@ -130,8 +136,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_info.add_argument("bag", type=Path)
     p_eval = sub.add_parser("evaluate", help="RMSE of an orientation topic against Vicon")
     p_eval.add_argument("bag", type=Path)
-    p_eval.add_argument("--estimate-topic", default="/orientation")
-    p_eval.add_argument("--truth-topic", default="/vicon/orientation")
+    p_eval.add_argument("--estimate-topic", default=ORIENTATION)
+    p_eval.add_argument("--truth-topic", default=VICON)
     args = parser.parse_args(argv)
     if args.command == "info":
         print(bag_info(args.bag))

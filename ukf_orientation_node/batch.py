@@ -20,8 +20,9 @@ from imu_replay_node.calibration import ImuCalibration
 from imu_replay_node.errors import one_line_errors
 from imu_replay_node.stamps import quantize_to_stamps
 from imu_replay_node.logs import ImuLog, ViconLog, imu_path, load_imu_log, load_vicon_log, vicon_path
-from ukf_orientation_node import quaternion as quat
-from ukf_orientation_node.config import load_calibration, load_filter_config
+from imu_replay_node import quaternion as quat
+from imu_replay_node.config import load_calibration
+from ukf_orientation_node.config import load_filter_config
 from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency, markdown_table
 from ukf_orientation_node.ukf import FilterConfig, FilterOutput, run_filter
 

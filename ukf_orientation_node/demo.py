@@ -20,19 +20,19 @@ from pathlib import Path
 from shutil import which
 from typing import Sequence
 
-from imu_replay_node.calibrate import calibrate
+from ukf_orientation_node.calibrate import calibrate
+from imu_replay_node import topics
 from imu_replay_node.errors import one_line_errors
 from ukf_orientation_node.bags import bag_info, evaluate_bag
 from ukf_orientation_node.config import default_params_file
 from ukf_orientation_node.evaluation import markdown_table
 
-RECORDED_TOPICS = ["/imu/data_raw", "/orientation", "/imu/data", "/pose", "/vicon/orientation"]
 
 
 #: Console scripts and the modules behind them (the fallback when no script is installed).
 CONSOLE_SCRIPTS = {"imu_replay_node": "imu_replay_node.replay_node", "ukf_orientation_node": "ukf_orientation_node.node",
                    "orientation_recorder": "ukf_orientation_node.recorder", "ukf_batch": "ukf_orientation_node.batch",
-                   "calibrate_imu": "imu_replay_node.calibrate", "ukf_bag": "ukf_orientation_node.bags"}
+                   "calibrate_imu": "ukf_orientation_node.calibrate", "ukf_bag": "ukf_orientation_node.bags"}
 
 
 def executable(name: str) -> list[str]:
@@ -55,8 +55,8 @@ def wait_for_graph(timeout: float) -> bool:
     try:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            subs = {t: node.count_subscribers(t) for t in RECORDED_TOPICS}
-            if all(subs[t] >= 1 for t in ("/orientation", "/imu/data", "/pose")):
+            subs = {t: node.count_subscribers(t) for t in topics.RECORDED}
+            if all(subs["/" + t] >= 1 for t in (topics.ORIENTATION, topics.IMU_FILTERED, topics.POSE)):
                 return True
             time.sleep(0.1)
         return False

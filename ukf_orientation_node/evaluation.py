@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from imu_replay_node.calibrate import MAX_VICON_GAP, vicon_motion
+from ukf_orientation_node.calibrate import MAX_VICON_GAP, vicon_motion
 from imu_replay_node.errors import LogFormatError
 from imu_replay_node.logs import ViconLog
-from ukf_orientation_node import quaternion as quat
+from imu_replay_node import quaternion as quat
 
 ALIGN_SECONDS = 1.0
 

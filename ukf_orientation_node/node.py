@@ -24,52 +24,49 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import fields
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
+from imu_replay_node import topics
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.stamps import seconds_from_stamp
 from ukf_orientation_node.config import load_filter_config
-from ukf_orientation_node.ros_main import run_node
+from imu_replay_node.ros_main import make_qos, run_node
 from ukf_orientation_node.messages import filter_messages
-from ukf_orientation_node.ukf import FLOAT_RANGES, INT_RANGES, FilterConfig, QuaternionUKF, warm_up
+from ukf_orientation_node.parameters import FILTER_PARAMETER_NAMES, PARAMETERS, ParameterSpec, check_known
+from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, warm_up
 
-_DESCRIPTIONS = {
-    "initial_covariance": "diagonal of the initial covariance: rad^2 (rot x y z), (rad/s)^2 (omega x y z)",
-    "process_noise": "diagonal of the continuous-time process noise R (times dt): rad^2/s, (rad/s)^2/s",
-    "measurement_noise": "diagonal of the measurement noise Q: (m/s^2)^2 accel x y z, (rad/s)^2 gyro x y z",
-    "gravity": "gravity magnitude of the accelerometer model, m/s^2",
-    "mean_tolerance": "gradient-descent quaternion mean: stop when the mean error is below this, rad",
-    "mean_max_iterations": "gradient-descent quaternion mean: iteration cap",
-    "accel_norm_gate": "skip the accelerometer update when ||a| - gravity| exceeds this, m/s^2 (.inf: off)",
-    "accel_mahalanobis_gate": "skip it when the innovation's squared Mahalanobis distance exceeds this (.inf: off)",
-    "frozen_gyro_samples": "consecutive identical gyro readings that mark it frozen and unused (0: off)",
-    "startup_bias_seconds": "initial stretch over which a static board's gyro bias is averaged, s (0: off)",
-    "static_gyro_threshold": "static if |gyro| below this, rad/s (start-up bias)",
-    "static_accel_threshold": "static if ||a| - gravity| below this, m/s^2 (start-up bias)",
-    "max_dt": "longer time steps are clamped to this, s",
-    "frozen_gyro_tolerance": "peak-to-peak gyro spread that counts as stuck, rad/s",
-    "frozen_accel_motion": "peak-to-peak accelerometer change that shows motion (frozen-gyro detector), m/s^2",
-    "frozen_gyro_pseudo_std": "std of the zero-rate pseudo measurement replacing a frozen gyro, rad/s (.inf: skip)",
-    "gyro_saturation": "gyro samples with a component this large are saturated and not used, rad/s (.inf: off)",
-}
+def _ros_value(value):
+    """A table value as rclpy declares it (lists for diagonals, floats for inf)."""
+    return list(value) if isinstance(value, tuple) else value
 
 
-def make_qos(history: str, depth: int, reliability: str = "reliable") -> QoSProfile:
-    """QoS of the data topics. ``keep_all`` + ``reliable`` gives back-pressure instead of loss: a
-    publisher waits for a slow subscriber rather than overwriting unread messages."""
-    qos = QoSProfile(depth=depth)
-    qos.history = HistoryPolicy.KEEP_ALL if history == "keep_all" else HistoryPolicy.KEEP_LAST
-    qos.reliability = ReliabilityPolicy.BEST_EFFORT if reliability == "best_effort" else ReliabilityPolicy.RELIABLE
-    return qos
+def _python_value(value):
+    """A ROS parameter value as the table validates it (diagonals as tuples)."""
+    return tuple(value) if isinstance(value, (list, tuple, np.ndarray)) else value
+
+
+def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
+    """The ROS descriptor of a table row: description with unit and valid range, read-only flag,
+    and the range where a descriptor can hold it (it cannot also allow inf, nor exclude its lower
+    end: those stay with :meth:`ParameterSpec.validate`, which the set-parameters callback runs)."""
+    text = spec.description + (f" [{spec.unit}]" if spec.unit else "") + (
+        f"; valid: {spec.range_text()}" if spec.range_text() else "")
+    # float parameters accept integers too (``gravity:=10``): dynamic typing lets them through to
+    # the callback, which validates and converts
+    desc = ParameterDescriptor(description=text, read_only=not spec.runtime,
+                               dynamic_typing=spec.kind in ("float", "diagonal"))
+    if spec.kind == "int" and spec.low is not None:
+        desc.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+    elif spec.kind == "float" and spec.low is not None and not spec.inf_allowed and spec.low_inclusive:
+        desc.floating_point_range = [FloatingPointRange(from_value=spec.low, to_value=spec.high)]
+    return desc
 
 
 class Diagnostics:
@@ -80,7 +77,7 @@ class Diagnostics:
 
     def __init__(self, node: "UkfOrientationNode", period: float):
         self.node = node
-        self.pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
         self.timer = node.create_timer(period, self.publish)
         self._window_start = time.monotonic()
         self._inputs = 0
@@ -138,63 +135,28 @@ class UkfOrientationNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__("ukf_orientation_node", **kwargs)
-        defaults = load_filter_config()
+        defaults = {**{name: spec.default for name, spec in PARAMETERS.items()},
+                    **load_filter_config().as_parameters()}
         # Registered before the declarations so that overrides from files and -p are validated too.
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._config = defaults
-        for f in fields(FilterConfig):
-            value = getattr(defaults, f.name)
-            value = list(value) if isinstance(value, tuple) else value
-            desc = ParameterDescriptor(description=_DESCRIPTIONS.get(f.name, f.name))
-            # the ranges FilterConfig checks; a descriptor range cannot also allow inf, so the
-            # gates that may be inf, and the exclusive lower ends, are left to FilterConfig
-            if f.name in FLOAT_RANGES and not FLOAT_RANGES[f.name][3]:
-                lo, hi, _, _ = FLOAT_RANGES[f.name]
-                desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
-            if f.name in INT_RANGES:
-                lo, hi = INT_RANGES[f.name]
-                desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
-            self.declare_parameter(f.name, value, desc)
-        ro = dict(read_only=True)
-        self.declare_parameter("world_frame", "world", ParameterDescriptor(
-            description="frame_id of orientation and pose (the fixed ENU world)", **ro))
-        self.declare_parameter("qos_depth", 1000, ParameterDescriptor(
-            description="history depth of the subscription and publishers", **ro,
-            integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
-        self.declare_parameter("qos_reliability", "reliable", ParameterDescriptor(
-            description="'reliable' or 'best_effort'", **ro))
-        self.declare_parameter("qos_history", "keep_all", ParameterDescriptor(
-            description="'keep_all' (reliable back-pressure: nothing dropped) or 'keep_last' (qos_depth)", **ro))
-        self.declare_parameter("position_variance", 1.0e6, ParameterDescriptor(
-            description="variance of the (unknown, zero) position in pose, m^2", **ro,
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e12)]))
-        self.declare_parameter("reset_on_time_jump", True, ParameterDescriptor(
-            description="reset the filter when a stamp goes backwards (looped replay)"))
-        self.declare_parameter("max_angular_rate", 20.0, ParameterDescriptor(
-            description="messages with a |gyro| component above this are rejected, rad/s (sensor range ~11)",
-            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=1000.0)]))
-        self.declare_parameter("max_acceleration", 80.0, ParameterDescriptor(
-            description="messages with an |accel| component above this are rejected, m/s^2 (sensor range ~50)",
-            floating_point_range=[FloatingPointRange(from_value=1.0, to_value=10000.0)]))
-        self.declare_parameter("diagnostics_period", 1.0, ParameterDescriptor(
-            description="period of /diagnostics, s", floating_point_range=[FloatingPointRange(
-                from_value=0.05, to_value=3600.0)], **ro))
-        self.declare_parameter("stale_timeout", 1.0, ParameterDescriptor(
-            description="input older than this is reported stale on /diagnostics, s",
-            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=3600.0)]))
-
+        self._config: FilterConfig | None = None
+        for name, spec in PARAMETERS.items():
+            self.declare_parameter(name, _ros_value(defaults[name]), _descriptor(spec))
+        # a typo in a parameters file or -p (``proces_noise``) must not leave the default in place
+        check_known([n for n in self._parameter_overrides
+                     if n != "use_sim_time" and not n.startswith("qos_overrides.")], "ukf_orientation_node")
         self._config = FilterConfig.from_parameters(
-            {f.name: self.get_parameter(f.name).value for f in fields(FilterConfig)})
+            {name: self.get_parameter(name).value for name in FILTER_PARAMETER_NAMES})
         self.ukf = QuaternionUKF(self._config)
         warm_up()   # compile before subscribing, so that no early message waits for numba
         self.world_frame = self.get_parameter("world_frame").value
         self.position_variance = float(self.get_parameter("position_variance").value)
         qos = make_qos(self.get_parameter("qos_history").value, int(self.get_parameter("qos_depth").value),
                        self.get_parameter("qos_reliability").value)
-        self.pub_orientation = self.create_publisher(QuaternionStamped, "orientation", qos)
-        self.pub_imu = self.create_publisher(Imu, "imu/data", qos)
-        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "pose", qos)
-        self.sub = self.create_subscription(Imu, "imu/data_raw", self._on_imu, qos)
+        self.pub_orientation = self.create_publisher(QuaternionStamped, topics.ORIENTATION, qos)
+        self.pub_imu = self.create_publisher(Imu, topics.IMU_FILTERED, qos)
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.POSE, qos)
+        self.sub = self.create_subscription(Imu, topics.IMU_RAW, self._on_imu, qos)
         self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_out_of_range": 0,
                          "dropped_duplicate_stamp": 0, "dropped_old_stamp": 0, "resets": 0, "time_jump_resets": 0}
@@ -204,25 +166,20 @@ class UkfOrientationNode(Node):
 
     # -- parameters -------------------------------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
-        names = {f.name for f in fields(FilterConfig)}
         changes = {}
-        for p in params:
-            for name, allowed in (("qos_reliability", ("reliable", "best_effort")),
-                                  ("qos_history", ("keep_all", "keep_last"))):
-                if p.name == name and p.value not in allowed:
-                    return SetParametersResult(successful=False,
-                                               reason=f"{name}: expected one of {allowed}, got {p.value!r}")
-            if p.name in names:
-                value = p.value
-                changes[p.name] = tuple(value) if isinstance(value, (list, tuple, np.ndarray)) else value
-        if not changes:
-            return SetParametersResult(successful=True)
         try:
-            new = self._config.replace(**changes)
+            for p in params:
+                spec = PARAMETERS.get(p.name)
+                if spec is None:
+                    continue
+                value = spec.validate(_python_value(p.value))
+                if spec.in_filter:
+                    changes[p.name] = value
+            new = self._config.replace(**changes) if (changes and self._config is not None) else None
         except ParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        self._config = new
-        if hasattr(self, "ukf"):
+        if new is not None:
+            self._config = new
             self.ukf.set_config(new)   # applies from the next sample
         return SetParametersResult(successful=True)
 

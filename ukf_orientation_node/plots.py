@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from imu_replay_node.logs import ViconLog
-from ukf_orientation_node import quaternion as quat
+from imu_replay_node import quaternion as quat
 from ukf_orientation_node.evaluation import align_yaw, match_vicon
 
 if TYPE_CHECKING:

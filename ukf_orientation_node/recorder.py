@@ -20,10 +20,11 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from imu_replay_node import topics
 from imu_replay_node.errors import ParameterError
-from ukf_orientation_node.ros_main import run_node
+from imu_replay_node.ros_main import run_node
 
-DEFAULT_TOPICS = ["imu/data_raw", "orientation", "imu/data", "pose", "vicon/orientation"]
+DEFAULT_TOPICS = list(topics.RECORDED)
 
 
 def qos_from_rclpy(p):

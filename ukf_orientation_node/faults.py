@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ukf_orientation_node.ukf import DET_EPISODES, DET_FROZEN, DET_SIZE, frozen_gyro_update
+from ukf_orientation_node.kernels import DET_EPISODES, DET_FROZEN, DET_SIZE, frozen_gyro_update
 
 
 class FrozenGyroDetector:

@@ -1,4 +1,5 @@
-"""The one ``main`` of the package's ROS console scripts: init, spin, clean shutdown, one-line errors.
+"""ROS plumbing both nodes use: the data topics' QoS and the one ``main`` of the package's console
+scripts (init, spin, clean shutdown, one-line errors).
 
 Every node script accepts, before ``--ros-args``, ``--executor {events,single_threaded}``:
 ``events`` (the default) is rclpy's C++ ``EventsExecutor`` (``rclpy.experimental``, Jazzy since
@@ -21,6 +22,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
@@ -28,6 +30,15 @@ from imu_replay_node.errors import USER_ERRORS
 
 
 EXECUTORS = ("events", "single_threaded")
+
+
+def make_qos(history: str, depth: int, reliability: str = "reliable") -> QoSProfile:
+    """QoS of the data topics. ``keep_all`` + ``reliable`` gives back-pressure instead of loss: a
+    publisher waits for a slow subscriber rather than overwriting unread messages."""
+    qos = QoSProfile(depth=depth)
+    qos.history = HistoryPolicy.KEEP_ALL if history == "keep_all" else HistoryPolicy.KEEP_LAST
+    qos.reliability = ReliabilityPolicy.BEST_EFFORT if reliability == "best_effort" else ReliabilityPolicy.RELIABLE
+    return qos
 
 
 def make_executor(kind: str, prog: str = "node"):

@@ -13,7 +13,7 @@ Method, per log and then pooled over the logs given:
    sampled at ``t_imu + c`` (coarse grid, then a parabola through the best three points).
    Correlation is invariant to bias and sensitivity, so no calibration is needed for this.
 4. **Frozen samples.** Stretches where the gyro is stuck (within one count on every channel
-   while the accelerometer shows motion, :class:`~imu_replay_node.faults.FrozenGyroDetector`)
+   while the accelerometer shows motion, :class:`~ukf_orientation_node.faults.FrozenGyroDetector`)
    are excluded, as are saturated counts.
 5. **Gyroscope.** Per body axis, a robust (Huber IRLS) straight-line fit
    ``omega_vicon = (raw - bias) / k`` gives the bias (counts) and ``sensitivity = k * 3300/1023``
@@ -44,9 +44,9 @@ import numpy as np
 from imu_replay_node.calibration import (ACCEL_COLUMNS, ADC_FULL_SCALE, ADC_REFERENCE_MV, G_PER_UNIT,
                                          GYRO_COLUMNS, ImuCalibration)
 from imu_replay_node.errors import LogFormatError, one_line_errors
-from imu_replay_node.faults import FrozenGyroDetector
+from ukf_orientation_node.faults import FrozenGyroDetector
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset
-from ukf_orientation_node import quaternion as quat
+from imu_replay_node import quaternion as quat
 
 MAX_BODY_RATE = 20.0          # rad/s: faster Vicon steps are glitches
 MAX_GLITCH_SECONDS = 0.5      # a jump and its return within this span bracket a glitch
@@ -54,7 +54,7 @@ GLITCH_MARGIN_FRAMES = 2
 MAX_VICON_GAP = 0.05          # s: no interpolation across longer gaps
 DIFF_HALF_WIDTH = 2           # frames each side of the central difference (Vicon stamps jitter)
 INTEGRATION_STEPS = 30        # IMU samples per gyro-integration window (about 0.3 s)
-FROZEN_WINDOW = 10           # samples, see imu_replay_node.faults
+FROZEN_WINDOW = 10           # samples, see ukf_orientation_node.faults
 STATIC_RATE = 0.6             # rad/s
 STATIC_ANGULAR_ACCEL = 6.0    # rad/s^2
 OFFSET_SEARCH = 0.5           # s, +- range of the clock-offset search

@@ -1,0 +1,23 @@
+"""The package's topic names, one table (relative names resolve in the node's namespace).
+
+REP 145 names: ``imu/data_raw`` (calibrated, no orientation) and ``imu/data`` (with orientation).
+"""
+from __future__ import annotations
+
+#: Calibrated IMU samples: replay -> filter (sensor_msgs/Imu).
+IMU_RAW = "imu/data_raw"
+#: The filter's IMU output: the input plus orientation (sensor_msgs/Imu).
+IMU_FILTERED = "imu/data"
+#: The filter's orientation (geometry_msgs/QuaternionStamped).
+ORIENTATION = "orientation"
+#: The filter's orientation as a pose with unknown position (geometry_msgs/PoseWithCovarianceStamped).
+POSE = "pose"
+#: Vicon ground truth (geometry_msgs/QuaternionStamped).
+VICON = "vicon/orientation"
+#: Simulated time from the replay (rosgraph_msgs/Clock).
+CLOCK = "/clock"
+#: Node health (diagnostic_msgs/DiagnosticArray).
+DIAGNOSTICS = "/diagnostics"
+
+#: Topics the recorder and the demo record by default (absolute, in the root namespace).
+RECORDED = ["/" + IMU_RAW, "/" + ORIENTATION, "/" + IMU_FILTERED, "/" + POSE, "/" + VICON]

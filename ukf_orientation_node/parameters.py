@@ -1,0 +1,268 @@
+"""The parameter table of ``ukf_orientation_node`` and :class:`FilterConfig` (no rclpy needed).
+
+One table, :data:`PARAMETERS`, holds each parameter's name, default, unit, valid range,
+description and whether it may change while the node runs. It is read by :class:`FilterConfig`
+(validation), by the node (its ``ParameterDescriptor``\\ s), by the parameter-file reader (unknown
+keys are errors) and by the README's parameter table (:func:`markdown_table`, checked by a test).
+
+Diagonals (6 values) are ordered (rot x, y, z, omega x, y, z) or (accel x, y, z, gyro x, y, z),
+body frame (REP 103: x forward, y left, z up).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
+
+import numpy as np
+
+from imu_replay_node.errors import ParameterError
+
+Value = Any
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One ROS parameter of ``ukf_orientation_node``.
+
+    Attributes:
+        name: parameter name (also the :class:`FilterConfig` field for filter parameters).
+        default: default value; its type is the parameter's type (a 6-tuple is a diagonal of
+            6 floats, each element checked against the range).
+        unit: SI unit of the value (of each element for a diagonal), "" for none.
+        description: one line for the descriptor and the README.
+        low, high: valid range (numbers only; ``high`` always included).
+        low_inclusive: whether ``low`` itself is valid.
+        inf_allowed: ``inf`` (``.inf`` in YAML) is also valid: it switches the check off.
+        runtime: may change while the node runs (applies from the next sample); else read-only.
+        in_filter: a :class:`FilterConfig` field (else a node-only parameter).
+        choices: valid strings of a string parameter.
+    """
+
+    name: str
+    default: Value
+    unit: str
+    description: str
+    low: float | None = None
+    high: float | None = None
+    low_inclusive: bool = True
+    inf_allowed: bool = False
+    runtime: bool = True
+    in_filter: bool = True
+    choices: tuple[str, ...] = ()
+
+    @property
+    def kind(self) -> str:
+        """``'diagonal'``, ``'float'``, ``'int'``, ``'bool'`` or ``'str'``."""
+        d = self.default
+        if isinstance(d, tuple):
+            return "diagonal"
+        if isinstance(d, bool):
+            return "bool"
+        if isinstance(d, int):
+            return "int"
+        return "float" if isinstance(d, float) else "str"
+
+    def range_text(self) -> str:
+        """The valid values as text, e.g. ``(0, 100]`` or ``[1, 1000] or inf``."""
+        if self.choices:
+            return " / ".join(self.choices)
+        if self.low is None or self.high is None:
+            return ""
+        text = f"{'[' if self.low_inclusive else '('}{self.low:g}, {self.high:g}]"
+        return text + (" or inf" if self.inf_allowed else "")
+
+    def _check_number(self, value: Value, where: str) -> float:
+        is_number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+        if not is_number:
+            raise ParameterError(f"{where}expected a number in {self.range_text()} {self.unit}".rstrip()
+                                 + f", got {value!r}")
+        v = float(value)
+        if self.inf_allowed and v == math.inf:
+            return v
+        assert self.low is not None and self.high is not None
+        inside = math.isfinite(v) and (self.low <= v if self.low_inclusive else self.low < v) and v <= self.high
+        if not inside:
+            raise ParameterError(f"{where}expected a number in {self.range_text()} {self.unit}".rstrip()
+                                 + f", got {value!r}")
+        return v
+
+    def validate(self, value: Value) -> Value:
+        """``value`` converted to the parameter's type; raises :class:`ParameterError` naming the
+        parameter, the expected values and what was given."""
+        where = f"parameter '{self.name}': "
+        kind = self.kind
+        if kind == "diagonal":
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != len(self.default):
+                raise ParameterError(f"{where}expected {len(self.default)} numbers in {self.range_text()} "
+                                     f"{self.unit} (a diagonal), got {value!r}")
+            return tuple(self._check_number(v, f"{where}element {i}: ") for i, v in enumerate(value))
+        if kind == "float":
+            return self._check_number(value, where)
+        if kind == "int":
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+                raise ParameterError(f"{where}expected an integer in {self.range_text()}, got {value!r}")
+            self._check_number(value, where)
+            return int(value)
+        if kind == "bool":
+            if not isinstance(value, (bool, np.bool_)):
+                raise ParameterError(f"{where}expected true or false, got {value!r}")
+            return bool(value)
+        if not isinstance(value, str) or (self.choices and value not in self.choices):
+            expected = f"one of {list(self.choices)}" if self.choices else "a string"
+            raise ParameterError(f"{where}expected {expected}, got {value!r}")
+        return value
+
+
+def _diag(rot: float, rate: float) -> tuple[float, ...]:
+    return (rot,) * 3 + (rate,) * 3
+
+
+_FILTER = (
+    ParameterSpec("initial_covariance", (0.05, 0.05, 1e-6, 0.1, 0.1, 0.1), "rad^2, (rad/s)^2",
+                  "diagonal of P0: orientation about the world x, y (tilt), z (heading) axes; body rate",
+                  1e-12, 100.0),
+    ParameterSpec("process_noise", _diag(1e-5, 10.0), "rad^2/s, (rad/s)^2/s",
+                  "diagonal of the continuous-time process noise R (times each step's dt)", 1e-12, 1e4),
+    ParameterSpec("measurement_noise", _diag(5.0, 0.01), "(m/s^2)^2, (rad/s)^2",
+                  "diagonal of the measurement noise Q: accelerometer x y z, gyroscope x y z", 1e-8, 1e4),
+    ParameterSpec("gravity", 9.81, "m/s^2", "gravity magnitude of the accelerometer model R^T [0, 0, g]",
+                  9.0, 10.5),
+    ParameterSpec("mean_tolerance", 1e-6, "rad", "gradient-descent quaternion mean: stop below this mean error",
+                  1e-12, 0.1),
+    ParameterSpec("mean_max_iterations", 20, "", "gradient-descent quaternion mean: iteration cap", 1, 1000),
+    ParameterSpec("accel_norm_gate", math.inf, "m/s^2",
+                  "skip the accelerometer update when | |a| - gravity | exceeds this (inf: off)",
+                  0.0, 1000.0, low_inclusive=False, inf_allowed=True),
+    ParameterSpec("accel_mahalanobis_gate", math.inf, "",
+                  "skip it when the innovation's squared Mahalanobis distance exceeds this (chi^2, 3 dof; inf: off)",
+                  0.1, 1e6, inf_allowed=True),
+    ParameterSpec("frozen_gyro_samples", 10, "samples",
+                  "window of the frozen-gyro detector (0: off)", 0, 100000),
+    ParameterSpec("frozen_gyro_tolerance", 0.025, "rad/s",
+                  "peak-to-peak gyro spread that counts as stuck (about one ADC count)", 0.0, 10.0),
+    ParameterSpec("frozen_accel_motion", 0.3, "m/s^2",
+                  "peak-to-peak accelerometer change that shows the board moves (frozen-gyro detector)", 0.0, 100.0),
+    ParameterSpec("frozen_gyro_pseudo_std", 0.3, "rad/s",
+                  "std of the zero-rate pseudo measurement replacing a frozen gyro (inf: drop the gyro update)",
+                  1e-4, 100.0, inf_allowed=True),
+    ParameterSpec("gyro_saturation", 5.5, "rad/s",
+                  "a gyro sample with a component this large is saturated and not used (inf: off)",
+                  0.1, 1000.0, inf_allowed=True),
+    ParameterSpec("startup_bias_seconds", 1.0, "s",
+                  "initial stretch over which a static board's gyro bias is averaged (0: off)", 0.0, 600.0),
+    ParameterSpec("static_gyro_threshold", 0.1, "rad/s", "static (start-up bias) if |gyro| is below this",
+                  1e-4, 100.0),
+    ParameterSpec("static_accel_threshold", 0.5, "m/s^2",
+                  "static (start-up bias) if | |a| - gravity | is below this", 1e-3, 100.0),
+    ParameterSpec("max_dt", 0.1, "s", "a longer time step (a gap in the input) is clamped to this", 1e-4, 10.0),
+)
+
+_NODE = (
+    ParameterSpec("world_frame", "world", "", "frame_id of orientation and pose (the fixed ENU world)",
+                  runtime=False, in_filter=False),
+    ParameterSpec("qos_depth", 1000, "messages", "history depth of the subscription and publishers", 1, 100000,
+                  runtime=False, in_filter=False),
+    ParameterSpec("qos_reliability", "reliable", "", "reliability of the data topics",
+                  runtime=False, in_filter=False, choices=("reliable", "best_effort")),
+    ParameterSpec("qos_history", "keep_all", "",
+                  "keep_all (reliable back-pressure: nothing dropped) or keep_last (qos_depth)",
+                  runtime=False, in_filter=False, choices=("keep_all", "keep_last")),
+    ParameterSpec("position_variance", 1.0e6, "m^2", "variance of the (unknown, zero) position in pose",
+                  0.0, 1e12, runtime=False, in_filter=False),
+    ParameterSpec("reset_on_time_jump", True, "", "reset the filter when a stamp goes backwards (looped replay)",
+                  in_filter=False),
+    ParameterSpec("max_angular_rate", 20.0, "rad/s", "messages with a |gyro| component above this are dropped",
+                  0.1, 1000.0, in_filter=False),
+    ParameterSpec("max_acceleration", 80.0, "m/s^2", "messages with an |accel| component above this are dropped",
+                  1.0, 10000.0, in_filter=False),
+    ParameterSpec("diagnostics_period", 1.0, "s", "period of /diagnostics", 0.05, 3600.0,
+                  runtime=False, in_filter=False),
+    ParameterSpec("stale_timeout", 1.0, "s", "input older than this is reported stale on /diagnostics",
+                  0.01, 3600.0, in_filter=False),
+)
+
+#: Every parameter of ``ukf_orientation_node``, by name (filter parameters first).
+PARAMETERS: dict[str, ParameterSpec] = {p.name: p for p in _FILTER + _NODE}
+#: The names of the :class:`FilterConfig` fields.
+FILTER_PARAMETER_NAMES: tuple[str, ...] = tuple(p.name for p in _FILTER)
+
+
+def check_known(names: Mapping[str, Value] | list[str], source: str) -> None:
+    """Raise :class:`ParameterError` naming the first unknown parameter in ``names`` (a typo such
+    as ``proces_noise`` must not silently leave the default in place)."""
+    for name in names:
+        if name not in PARAMETERS:
+            raise ParameterError(f"{source}: unknown parameter '{name}' of ukf_orientation_node; "
+                                 f"known: {', '.join(PARAMETERS)}")
+
+
+def markdown_table() -> str:
+    """The README's parameter table, generated from :data:`PARAMETERS`."""
+    rows = ["| parameter | default | unit | valid | runtime | meaning |", "|---|---|---|---|---|---|"]
+    for p in PARAMETERS.values():
+        d = p.default
+        default = ("[" + ", ".join(f"{x:g}" for x in d) + "]" if isinstance(d, tuple)
+                   else str(d).lower() if isinstance(d, bool) else f"{d:g}" if isinstance(d, float) else str(d))
+        rows.append(f"| `{p.name}` | {default} | {p.unit} | {p.range_text()} | {'yes' if p.runtime else 'no'} "
+                    f"| {p.description} |")
+    return "\n".join(rows)
+
+
+_D = {p.name: p.default for p in _FILTER}
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Tuning and switches of the filter: the filter rows of :data:`PARAMETERS` (units, ranges and
+    meaning there). Every field is a ROS parameter of ``ukf_orientation_node`` (``config/ukf.yaml``);
+    construction validates every field against the table and raises :class:`ParameterError`.
+
+    The defaults are the physically motivated starting point of ``tools/tune.py``: a tilt known to a
+    few degrees and the heading pinned (it defines the world yaw); orientation process noise for
+    unmodelled gyro errors (1e-5 rad^2/s, 0.2 deg/sqrt(s)); rate process noise for a hand's angular
+    accelerations (10 (rad/s)^2/s); accelerometer noise dominated by the hand's linear acceleration
+    (5 (m/s^2)^2, about 0.2 g); gyro noise a little above the calibration residual (0.1 rad/s).
+    """
+
+    initial_covariance: tuple[float, ...] = _D["initial_covariance"]
+    process_noise: tuple[float, ...] = _D["process_noise"]
+    measurement_noise: tuple[float, ...] = _D["measurement_noise"]
+    gravity: float = _D["gravity"]
+    mean_tolerance: float = _D["mean_tolerance"]
+    mean_max_iterations: int = _D["mean_max_iterations"]
+    accel_norm_gate: float = _D["accel_norm_gate"]
+    accel_mahalanobis_gate: float = _D["accel_mahalanobis_gate"]
+    frozen_gyro_samples: int = _D["frozen_gyro_samples"]
+    frozen_gyro_tolerance: float = _D["frozen_gyro_tolerance"]
+    frozen_accel_motion: float = _D["frozen_accel_motion"]
+    frozen_gyro_pseudo_std: float = _D["frozen_gyro_pseudo_std"]
+    gyro_saturation: float = _D["gyro_saturation"]
+    startup_bias_seconds: float = _D["startup_bias_seconds"]
+    static_gyro_threshold: float = _D["static_gyro_threshold"]
+    static_accel_threshold: float = _D["static_accel_threshold"]
+    max_dt: float = _D["max_dt"]
+
+    def __post_init__(self) -> None:
+        for name in FILTER_PARAMETER_NAMES:
+            object.__setattr__(self, name, PARAMETERS[name].validate(getattr(self, name)))
+
+    @classmethod
+    def from_parameters(cls, params: Mapping[str, Value], source: str = "") -> "FilterConfig":
+        """Build from a mapping of parameter names: the filter's are used, the node's ignored, and
+        an unknown name is an error (naming ``source``, e.g. the parameters file)."""
+        check_known(params, source or "parameters")
+        kwargs = {k: v for k, v in params.items() if k in FILTER_PARAMETER_NAMES}
+        try:
+            return cls(**kwargs)
+        except ParameterError as exc:
+            raise ParameterError(f"{source}: {exc}" if source else str(exc)) from None
+
+    def as_parameters(self) -> dict[str, Value]:
+        """Plain ``{name: value}`` mapping (lists for diagonals), the inverse of :meth:`from_parameters`."""
+        return {f.name: (list(getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
+                         else getattr(self, f.name)) for f in fields(self)}
+
+    def replace(self, **changes: Value) -> "FilterConfig":
+        """A copy with some fields changed (validated)."""
+        return FilterConfig(**{**{f.name: getattr(self, f.name) for f in fields(self)}, **changes})
