@@ -31,12 +31,20 @@ estimated from the initial static stretch.
 
 One compiled function, :func:`_step`, processes a sample (all of the above, predict, update);
 ``NUMBA_DISABLE_JIT=1`` runs the very same code as plain numpy, for debugging. The ROS node calls
-it once per message through :meth:`QuaternionUKF.step`; :func:`run_filter` (the batch mode) loops
+it once per message through ``QuaternionUKF.step``; ``run_filter`` (the batch mode) loops it over a
+log in compiled code (:func:`_run_log`), so their outputs agree sample for sample.
 
 Every ``@njit`` function of the filter lives in this one module: numba's cache keys a compiled
 kernel on its own file only, so a kernel calling into another file could run stale code after an
 edit there. The Python API (:class:`~ukf_orientation_node.ukf.QuaternionUKF`, ``run_filter``) is in
 :mod:`ukf_orientation_node.ukf`, the parameters in :mod:`ukf_orientation_node.parameters`.
+
+How the code is written, and why: every kernel is scalar loops over rows and explicit sums, with
+no numpy array expressions, no ``@`` (BLAS) and no ``parallel=True``. At 6 x 6 and 12 sigma points
+the loops are as fast as the array forms, and they compile several times faster: each array
+expression or numpy call is a function numba must type and compile too (the first version, with
+them, took 65 s to compile cold; this one about a sixth of that, ``benchmarks/startup.py``).
+Kernels release the GIL (``nogil``), so ``run_filters`` runs filters on Python threads.
 
 Array layouts: sigma points are (12, 4) quaternions (w, x, y, z) and (12, 3) vectors; the filter's
 configuration, scalar state and counters are packed into flat arrays (``P_*``, ``A_*``, ``C_*``
@@ -48,18 +56,20 @@ import math
 
 import numpy as np
 
-from ukf_orientation_node._jit import njit, prange
+from ukf_orientation_node._jit import njit
 
 N_STATE = 6
 N_SIGMA = 2 * N_STATE
 SIGMA_SCALE = math.sqrt(N_STATE)
 
+#: Options of every kernel: cached on disk (numba's cache, keyed on this file), GIL released.
+JIT = dict(cache=True, nogil=True)
+
+
 # ---------------------------------------------------------------------------------------------
-# Compiled kernels: arrays of sigma points are (12, 4) quaternions and (12, 3) vectors.
-# Small loops over rows and explicit sums instead of array expressions: at these sizes numba's
-# temporaries and BLAS calls cost more than the arithmetic. The same code runs under plain numpy.
+# Quaternions (w, x, y, z) and rotation vectors, row-wise over (n, 4) and (n, 3) arrays
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(**JIT)
 def _qmul(a, b):
     """Row-wise Hamilton product of (n, 4) arrays (either may have one row)."""
     n = max(a.shape[0], b.shape[0])
@@ -76,7 +86,7 @@ def _qmul(a, b):
     return out
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _qexp(v):
     """Rotation vectors (n, 3), rad -> unit quaternions (n, 4)."""
     out = np.empty((v.shape[0], 4))
@@ -91,7 +101,7 @@ def _qexp(v):
     return out
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _qlog(q):
     """Unit quaternions (n, 4) -> shortest rotation vectors (n, 3) (q and -q give the same)."""
     out = np.empty((q.shape[0], 3))
@@ -106,32 +116,182 @@ def _qlog(q):
     return out
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _qconj(q):
-    out = -q
-    out[:, 0] = q[:, 0]
+    """Conjugates (inverse rotations) of unit quaternions (n, 4)."""
+    out = np.empty((q.shape[0], 4))
+    for i in range(q.shape[0]):
+        out[i, 0] = q[i, 0]
+        out[i, 1] = -q[i, 1]
+        out[i, 2] = -q[i, 2]
+        out[i, 3] = -q[i, 3]
     return out
 
 
-@njit(cache=True)
+@njit(**JIT)
+def _row(v):
+    """A 1-D array as a one-row 2-D array (a copy)."""
+    out = np.empty((1, v.shape[0]))
+    for k in range(v.shape[0]):
+        out[0, k] = v[k]
+    return out
+
+
+@njit(**JIT)
+def _set1(dst, src):
+    """``dst[:] = src`` for 1-D arrays (a loop: cheaper to compile than numpy's slice assignment)."""
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]
+
+
+@njit(**JIT)
+def _set2(dst, src):
+    """``dst[:, :] = src`` for 2-D arrays."""
+    for i in range(dst.shape[0]):
+        for j in range(dst.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@njit(**JIT)
+def _normalized(q):
+    """One quaternion (4,) scaled to unit norm."""
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    out = np.empty(4)
+    for k in range(4):
+        out[k] = q[k] / norm
+    return out
+
+
+@njit(**JIT)
 def _gravity_in_body(q, gravity):
     """R(q)^T [0, 0, gravity] for quaternions (n, 4): the accelerometer model (specific force)."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     out = np.empty((q.shape[0], 3))
-    out[:, 0] = 2.0 * (x * z - w * y) * gravity
-    out[:, 1] = 2.0 * (y * z + w * x) * gravity
-    out[:, 2] = (1.0 - 2.0 * (x * x + y * y)) * gravity
+    for i in range(q.shape[0]):
+        w, x, y, z = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
+        out[i, 0] = 2.0 * (x * z - w * y) * gravity
+        out[i, 1] = 2.0 * (y * z + w * x) * gravity
+        out[i, 2] = (1.0 - 2.0 * (x * x + y * y)) * gravity
     return out
 
 
-@njit(cache=True)
+@njit(**JIT)
+def rotation_matrix(q):
+    """Body-to-world rotation matrix of one unit quaternion (w, x, y, z): the compiled twin of
+    ``quaternion.to_matrix`` for a single quaternion (1 us instead of 18 us per call)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    r = np.empty((3, 3))
+    r[0, 0] = 1 - 2 * (y * y + z * z)
+    r[0, 1] = 2 * (x * y - w * z)
+    r[0, 2] = 2 * (x * z + w * y)
+    r[1, 0] = 2 * (x * y + w * z)
+    r[1, 1] = 1 - 2 * (x * x + z * z)
+    r[1, 2] = 2 * (y * z - w * x)
+    r[2, 0] = 2 * (x * z - w * y)
+    r[2, 1] = 2 * (y * z + w * x)
+    r[2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+@njit(**JIT)
+def _yaw(q):
+    """ZYX yaw of one unit quaternion, rad (``quaternion.to_euler_zyx(q)[2]``, gimbal lock included)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    if abs(2 * (w * y - z * x)) >= 1.0 - 1e-14:
+        return math.atan2(-2 * (x * y - w * z), 1 - 2 * (x * x + z * z))
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+@njit(**JIT)
+def _attitude_from_accel(accel, yaw):
+    """Quaternion whose gravity matches ``accel`` (roll, pitch) with the given yaw
+    (``quaternion.from_euler_zyx``)."""
+    roll = math.atan2(accel[1], accel[2])
+    pitch = math.atan2(-accel[0], math.hypot(accel[1], accel[2]))
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    out = np.empty(4)
+    out[0] = cr * cp * cy + sr * sp * sy
+    out[1] = sr * cp * cy - cr * sp * sy
+    out[2] = cr * sp * cy + sr * cp * sy
+    out[3] = cr * cp * sy - sr * sp * cy
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Small dense linear algebra (explicit sums: a BLAS call costs more than the product at 6 x 6)
+# ---------------------------------------------------------------------------------------------
+@njit(**JIT)
+def _mm(a, b):
+    """``a @ b`` of two C-contiguous matrices."""
+    n, k = a.shape
+    m = b.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for r in range(k):
+                acc += a[i, r] * b[r, j]
+            out[i, j] = acc
+    return out
+
+
+@njit(**JIT)
+def _transpose(a):
+    """``a.T`` as a C-contiguous copy."""
+    out = np.empty((a.shape[1], a.shape[0]))
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[j, i] = a[i, j]
+    return out
+
+
+@njit(**JIT)
+def _mean_outer(a, b):
+    """``a.T @ b / n`` for deviations ``a`` (n, p) and ``b`` (n, m): a sample (cross-)covariance."""
+    n, p = a.shape
+    m = b.shape[1]
+    out = np.empty((p, m))
+    for i in range(p):
+        for j in range(m):
+            acc = 0.0
+            for r in range(n):
+                acc += a[r, i] * b[r, j]
+            out[i, j] = acc / n
+    return out
+
+
+@njit(**JIT)
+def _column_means(a):
+    """Mean of each column of (n, m) ``a``."""
+    out = np.empty(a.shape[1])
+    for j in range(a.shape[1]):
+        acc = 0.0
+        for i in range(a.shape[0]):
+            acc += a[i, j]
+        out[j] = acc / a.shape[0]
+    return out
+
+
+@njit(**JIT)
+def _symmetrized(a):
+    """``(a + a^T) / 2``."""
+    n = a.shape[0]
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.5 * (a[i, j] + a[j, i])
+    return out
+
+
+@njit(**JIT)
 def _cholesky(a):
     """Lower Cholesky factor of a symmetric matrix; returns (L, ok) with ok False if not PD."""
     n = a.shape[0]
     low = np.zeros((n, n))
     for j in range(n):
         s = a[j, j]
-        for k in range(j):          # explicit sums: a BLAS call per dot costs more than the dot
+        for k in range(j):
             s -= low[j, k] * low[j, k]
         if not s > 0.0:
             return low, False
@@ -145,25 +305,34 @@ def _cholesky(a):
     return low, True
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _make_pd(a):
-    """Symmetrise ``a`` and return (a, L): a jitter is added until the Cholesky factor exists."""
-    a = 0.5 * (a + a.T)
+    """Symmetrise ``a`` and return (a, L): a jitter is added to the diagonal until the Cholesky
+    factor exists (a non-finite matrix becomes the identity rather than loop forever)."""
+    n = a.shape[0]
+    a = _symmetrized(a)
     low, ok = _cholesky(a)
-    jitter = 1e-12 * max(np.trace(a) / a.shape[0], 1e-12)
+    trace = 0.0
+    for i in range(n):
+        trace += a[i, i]
+    jitter = 1e-12 * max(trace / n, 1e-12)
     tries = 0
     while not ok and tries < 40:
-        a = a + jitter * np.eye(a.shape[0])
+        for i in range(n):
+            a[i, i] += jitter
         jitter *= 10.0
         tries += 1
         low, ok = _cholesky(a)
-    if not ok:  # non-finite input: fall back to the identity rather than loop forever
-        a = np.eye(a.shape[0])
-        low = np.eye(a.shape[0])
+    if not ok:
+        for i in range(n):
+            for j in range(n):
+                a[i, j] = 1.0 if i == j else 0.0
+        low = np.empty((n, n))
+        _set2(low, a)
     return a, low
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _chol_solve(low, b):
     """Solve (L L^T) x = b for x, b of shape (n, m)."""
     n = low.shape[0]
@@ -185,148 +354,182 @@ def _chol_solve(low, b):
     return x
 
 
-@njit(cache=True)
-def _mm(a, b):
-    """``a @ b`` for the filter's small matrices by explicit sums (a BLAS call costs more than the
-    product at these sizes); either operand may be a transposed view."""
-    n, k = a.shape
-    m = b.shape[1]
-    out = np.zeros((n, m))
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for r in range(k):
-                acc += a[i, r] * b[r, j]
-            out[i, j] = acc
-    return out
+@njit(**JIT)
+def _gain(cross, low_s):
+    """Kalman gain ``K = C S^-1`` from the cross-covariance ``C`` (p, m) and ``S = L L^T`` (m, m)."""
+    return _transpose(_chol_solve(low_s, _transpose(cross)))
 
 
-@njit(cache=True)
+# ---------------------------------------------------------------------------------------------
+# The unscented transform on the manifold
+# ---------------------------------------------------------------------------------------------
+@njit(**JIT)
 def _sigma_points(q, omega, low):
-    """Sigma points of N((q, omega), L L^T): (12, 4) quaternions, (12, 3) rates, (12, 6) deviations."""
+    """Sigma points of N((q, omega), L L^T), W = sqrt(n) [L, -L]: (12, 4) quaternions
+    ``q * exp(W_i[:3])``, (12, 3) rates ``omega + W_i[3:]`` and the (12, 6) deviations W_i."""
     dev = np.empty((N_SIGMA, N_STATE))
-    dev[:N_STATE] = SIGMA_SCALE * low.T
-    dev[N_STATE:] = -SIGMA_SCALE * low.T
-    xq = _qmul(q.reshape(1, 4), _qexp(dev[:, :3]))
-    xw = omega.reshape(1, 3) + dev[:, 3:]
-    return xq, xw, dev
+    for i in range(N_STATE):
+        for j in range(N_STATE):
+            dev[i, j] = SIGMA_SCALE * low[j, i]
+            dev[N_STATE + i, j] = -SIGMA_SCALE * low[j, i]
+    rot = np.empty((N_SIGMA, 3))
+    xw = np.empty((N_SIGMA, 3))
+    for i in range(N_SIGMA):
+        for k in range(3):
+            rot[i, k] = dev[i, k]
+            xw[i, k] = omega[k] + dev[i, 3 + k]
+    return _qmul(_row(q), _qexp(rot)), xw, dev
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _quaternion_mean(quats, q_init, tol, max_iter):
-    """Gradient-descent mean of unit quaternions (EK sec. 3.4) with body-frame errors.
+    """Gradient-descent mean of unit quaternions (EK sec. 3.4) with body-frame errors::
+
+        e_i = log(qbar^-1 q_i),  qbar <- qbar exp(mean_i e_i)   until |mean e| < tol
 
     Returns (mean, errors (n, 3) relative to the mean, iterations used).
     """
-    qbar = q_init.reshape(1, 4).copy()
-    errors = np.empty((quats.shape[0], 3))
+    n = quats.shape[0]
+    qbar = _row(q_init)
+    errors = np.empty((n, 3))
     it = 0
     while it < max_iter:
         it += 1
         errors = _qlog(_qmul(_qconj(qbar), quats))
-        mean_err = np.empty((1, 3))
-        mean_err[0, 0] = errors[:, 0].mean()
-        mean_err[0, 1] = errors[:, 1].mean()
-        mean_err[0, 2] = errors[:, 2].mean()
+        mean_err = _row(_column_means(errors))
         qbar = _qmul(qbar, _qexp(mean_err))
-        errors = errors - mean_err
+        for i in range(n):
+            for k in range(3):
+                errors[i, k] -= mean_err[0, k]
         if math.sqrt(mean_err[0, 0] ** 2 + mean_err[0, 1] ** 2 + mean_err[0, 2] ** 2) < tol:
             break
-    return qbar[0] / np.sqrt(np.sum(qbar[0] ** 2)), errors, it
+    return _normalized(qbar[0]), errors, it
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _predict(q, omega, cov, process_diag, dt, tol, max_iter):
-    """Time update: returns (q-, omega-, P-, C, gradient-descent iterations).
+    """Time update: returns (q-, omega-, P-, C, gradient-descent iterations)::
+
+        S = P + R dt;  X_i = sigma points of (q, omega, S);  Y_i = (X_i.q exp(X_i.omega dt), X_i.omega)
+        q- = quaternion mean of Y_i.q;  omega- = mean Y_i.omega;  P- = mean [e_i; dw_i][e_i; dw_i]^T
 
     ``C = Cov(x_k, x_k+1)`` (6x6, body-frame errors at the two means) is what the RTS smoother
     needs. The sigma points sample ``x_k + w`` (noise added before them), so their cross-covariance
     ``C_s`` is mapped back with the Gaussian regression ``C = P S^-1 C_s``.
     """
-    s = cov.copy()
+    s = np.empty((N_STATE, N_STATE))
+    _set2(s, cov)
     for i in range(N_STATE):
         s[i, i] += process_diag[i] * dt
     s, low = _make_pd(s)
     xq, xw, sig_dev = _sigma_points(q, omega, low)
-    yq = _qmul(xq, _qexp(xw * dt))
-    q_init = _qmul(q.reshape(1, 4), _qexp(omega.reshape(1, 3) * dt))[0]
-    q_pred, errors, iters = _quaternion_mean(yq, q_init, tol, max_iter)
-    omega_pred = np.empty(3)
+    step = np.empty((N_SIGMA, 3))
+    for i in range(N_SIGMA):
+        for k in range(3):
+            step[i, k] = xw[i, k] * dt
+    yq = _qmul(xq, _qexp(step))
+    omega_dt = np.empty((1, 3))
     for k in range(3):
-        omega_pred[k] = xw[:, k].mean()
+        omega_dt[0, k] = omega[k] * dt
+    q_init = _qmul(_row(q), _qexp(omega_dt))[0]
+    q_pred, errors, iters = _quaternion_mean(yq, q_init, tol, max_iter)
+    omega_pred = _column_means(xw)
     dev = np.empty((N_SIGMA, N_STATE))
-    dev[:, :3] = errors
-    dev[:, 3:] = xw - omega_pred.reshape(1, 3)
-    cov_pred = _mm(dev.T, dev) / N_SIGMA
-    cross = _mm(cov, _chol_solve(low, _mm(sig_dev.T, dev) / N_SIGMA))
-    return q_pred, omega_pred, 0.5 * (cov_pred + cov_pred.T), cross, iters
+    for i in range(N_SIGMA):
+        for k in range(3):
+            dev[i, k] = errors[i, k]
+            dev[i, 3 + k] = xw[i, k] - omega_pred[k]
+    cov_pred = _mean_outer(dev, dev)
+    cross = _mm(cov, _chol_solve(low, _mean_outer(sig_dev, dev)))
+    return q_pred, omega_pred, _symmetrized(cov_pred), cross, iters
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanobis_gate):
-    """Measurement update with the rows of z that are in use.
+    """Measurement update with the rows of z = (accel, gyro) that are in use::
 
-    Returns (q+, omega+, P+, accel_used, accel_d2): accel_d2 is the squared Mahalanobis distance
-    of the accelerometer innovation (NaN when the accelerometer was not offered).
+        Z_i = (R(X_i.q)^T [0, 0, g], X_i.omega);  Szz = cov(Z) + Q;  Sxz = mean W_i (Z_i - zbar)^T
+        K = Sxz Szz^-1;  d = K (z - zbar);  q+ = q- exp(d[:3]);  omega+ = omega- + d[3:];  P+ = P- - K Szz K^T
+
+    The accelerometer rows are dropped when the squared Mahalanobis distance of their innovation
+    exceeds ``mahalanobis_gate``. Returns (q+, omega+, P+, accel_used, accel_d2): accel_d2 is that
+    distance (NaN when the accelerometer was not offered).
     """
     cov, low = _make_pd(cov)
     xq, xw, dev = _sigma_points(q, omega, low)
     zs = np.empty((N_SIGMA, 6))
-    zs[:, :3] = _gravity_in_body(xq, gravity)
-    zs[:, 3:] = xw
-    zbar = np.empty(6)
-    for k in range(6):
-        zbar[k] = zs[:, k].mean()
-    zc = zs - zbar.reshape(1, 6)
+    gb = _gravity_in_body(xq, gravity)
+    for i in range(N_SIGMA):
+        for k in range(3):
+            zs[i, k] = gb[i, k]
+            zs[i, 3 + k] = xw[i, k]
+    zbar = _column_means(zs)
+    zc = np.empty((N_SIGMA, 6))
+    for i in range(N_SIGMA):
+        for k in range(6):
+            zc[i, k] = zs[i, k] - zbar[k]
     accel_d2 = np.nan
     if use_accel:
-        za = np.ascontiguousarray(zc[:, :3])
-        saa = _mm(za.T, za) / N_SIGMA
+        za = np.empty((N_SIGMA, 3))
+        for i in range(N_SIGMA):
+            for k in range(3):
+                za[i, k] = zc[i, k]
+        saa = _mean_outer(za, za)
         for k in range(3):
             saa[k, k] += meas_diag[k]
         saa, lowa = _make_pd(saa)
-        nu_a = (z[:3] - zbar[:3]).reshape(3, 1)
-        accel_d2 = _mm(nu_a.T, _chol_solve(lowa, nu_a))[0, 0]
+        nu_a = np.empty((3, 1))
+        for k in range(3):
+            nu_a[k, 0] = z[k] - zbar[k]
+        solved = _chol_solve(lowa, nu_a)
+        accel_d2 = 0.0
+        for k in range(3):
+            accel_d2 += nu_a[k, 0] * solved[k, 0]
         if accel_d2 > mahalanobis_gate:
             use_accel = False
     m = (3 if use_accel else 0) + (3 if use_gyro else 0)
     if m == 0:
         return q, omega, cov, use_accel, accel_d2
-    rows = np.empty(m, dtype=np.int64)
-    j = 0
-    for k in range(6):
-        if (k < 3 and use_accel) or (k >= 3 and use_gyro):
-            rows[j] = k
-            j += 1
+    first = 0 if use_accel else 3
     zc_used = np.empty((N_SIGMA, m))
     nu = np.empty((m, 1))
     for j in range(m):
-        zc_used[:, j] = zc[:, rows[j]]
-        nu[j, 0] = z[rows[j]] - zbar[rows[j]]
-    szz = _mm(zc_used.T, zc_used) / N_SIGMA
+        row = first + j
+        for i in range(N_SIGMA):
+            zc_used[i, j] = zc[i, row]
+        nu[j, 0] = z[row] - zbar[row]
+    szz = _mean_outer(zc_used, zc_used)
     for j in range(m):
-        szz[j, j] += meas_diag[rows[j]]
-    sxz = _mm(dev.T, zc_used) / N_SIGMA
+        szz[j, j] += meas_diag[first + j]
+    sxz = _mean_outer(dev, zc_used)
     szz, lowz = _make_pd(szz)
-    gain = _chol_solve(lowz, np.ascontiguousarray(sxz.T)).T         # K = Sxz Szz^-1 (Szz symmetric)
-    d = _mm(gain, nu)[:, 0]
-    q_new = _qmul(q.reshape(1, 4), _qexp(d[:3].copy().reshape(1, 3)))[0]
-    q_new = q_new / np.sqrt(np.sum(q_new ** 2))
-    omega_new = omega + d[3:]
-    cov_new = cov - _mm(_mm(gain, szz), gain.T)
+    gain = _gain(sxz, lowz)
+    d = _mm(gain, nu)
+    rot = np.empty((1, 3))
+    for k in range(3):
+        rot[0, k] = d[k, 0]
+    q_new = _normalized(_qmul(_row(q), _qexp(rot))[0])
+    omega_new = np.empty(3)
+    for k in range(3):
+        omega_new[k] = omega[k] + d[3 + k, 0]
+    correction = _mm(_mm(gain, szz), _transpose(gain))
+    cov_new = np.empty((N_STATE, N_STATE))
+    for i in range(N_STATE):
+        for j in range(N_STATE):
+            cov_new[i, j] = cov[i, j] - correction[i, j]
     cov_new, _ = _make_pd(cov_new)
     return q_new, omega_new, cov_new, use_accel, accel_d2
 
 
 # ---------------------------------------------------------------------------------------------
-# Frozen-gyro detector, compiled (the filter step below and ukf_orientation_node.faults use it)
+# Frozen-gyro detector (ukf_orientation_node.faults.FrozenGyroDetector wraps it; the step uses it)
 # ---------------------------------------------------------------------------------------------
 # Layout of the detector's scalar state (one float array, so the compiled filter step can own it):
 DET_COUNT, DET_FROZEN, DET_EPISODES, DET_STUCK = 0, 1, 2, 3     # DET_STUCK: 3 values (x, y, z)
 DET_SIZE = 6
 
 
-@njit(cache=True)
+@njit(**JIT)
 def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tolerance, accel_motion):
     """One step of the frozen-gyro detector (``ukf_orientation_node.faults.FrozenGyroDetector``), in place.
 
@@ -348,29 +551,34 @@ def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tole
             if abs(gyro[k] - det[DET_STUCK + k]) > tolerance:
                 det[DET_FROZEN] = 0.0
     elif n >= window:
-        g_hi, g_lo = np.empty(3), np.empty(3)
+        gyro_spread = 0.0
         accel_spread = 0.0
         for k in range(3):
-            g_hi[k] = g_lo[k] = gyro_window[0, k]
+            g_hi = g_lo = gyro_window[0, k]
             a_hi = a_lo = accel_window[0, k]
             for j in range(1, window):
-                g_hi[k] = max(g_hi[k], gyro_window[j, k])
-                g_lo[k] = min(g_lo[k], gyro_window[j, k])
+                g_hi = max(g_hi, gyro_window[j, k])
+                g_lo = min(g_lo, gyro_window[j, k])
                 a_hi = max(a_hi, accel_window[j, k])
                 a_lo = min(a_lo, accel_window[j, k])
+            gyro_spread = max(gyro_spread, g_hi - g_lo)
             accel_spread = max(accel_spread, a_hi - a_lo)
-        if np.max(g_hi - g_lo) <= tolerance and accel_spread >= accel_motion:
+        if gyro_spread <= tolerance and accel_spread >= accel_motion:
             det[DET_FROZEN] = 1.0
             det[DET_EPISODES] += 1.0
             for k in range(3):
-                det[DET_STUCK + k] = 0.5 * (g_hi[k] + g_lo[k])
+                g_hi = g_lo = gyro_window[0, k]
+                for j in range(1, window):
+                    g_hi = max(g_hi, gyro_window[j, k])
+                    g_lo = min(g_lo, gyro_window[j, k])
+                det[DET_STUCK + k] = 0.5 * (g_hi + g_lo)
     return det[DET_FROZEN] != 0.0
 
 
 # ---------------------------------------------------------------------------------------------
-# One filter step, compiled: input conditioning (dt clamp, frozen and saturated gyro, start-up
-# bias, norm gate) + predict + update. The node's per-sample calls and the batch's whole-log loop
-# run this one function, so they agree sample for sample.
+# One filter step: input conditioning (dt clamp, frozen and saturated gyro, start-up bias, norm
+# gate) + predict + update. The node's per-sample calls and the batch's whole-log loop run this
+# one function, so they agree sample for sample.
 # ---------------------------------------------------------------------------------------------
 # Layout of the packed configuration (FilterConfig -> float array, see _pack_config):
 (P_GRAVITY, P_MEAN_TOL, P_MEAN_ITER, P_NORM_GATE, P_MAHALANOBIS_GATE, P_FROZEN_WINDOW, P_FROZEN_TOL,
@@ -403,114 +611,86 @@ def _pack_config(cfg) -> np.ndarray:
     return p
 
 
-@njit(cache=True)
-def rotation_matrix(q):
-    """Body-to-world rotation matrix of one unit quaternion (w, x, y, z): the compiled twin of
-    ``quaternion.to_matrix`` for a single quaternion (1 us instead of 18 us per call)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    r = np.empty((3, 3))
-    r[0, 0] = 1 - 2 * (y * y + z * z)
-    r[0, 1] = 2 * (x * y - w * z)
-    r[0, 2] = 2 * (x * z + w * y)
-    r[1, 0] = 2 * (x * y + w * z)
-    r[1, 1] = 1 - 2 * (x * x + z * z)
-    r[1, 2] = 2 * (y * z - w * x)
-    r[2, 0] = 2 * (x * z - w * y)
-    r[2, 1] = 2 * (y * z + w * x)
-    r[2, 2] = 1 - 2 * (x * x + y * y)
-    return r
-
-
-@njit(cache=True)
-def _yaw(q):
-    """ZYX yaw of one unit quaternion, rad (``quaternion.to_euler_zyx(q)[2]``, gimbal lock included)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    if abs(2 * (w * y - z * x)) >= 1.0 - 1e-14:
-        return math.atan2(-2 * (x * y - w * z), 1 - 2 * (x * x + z * z))
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-@njit(cache=True)
-def _attitude_from_accel(accel, yaw):
-    """Quaternion whose gravity matches ``accel`` (roll, pitch) with the given yaw
-    (``quaternion.from_euler_zyx``)."""
-    roll = math.atan2(accel[1], accel[2])
-    pitch = math.atan2(-accel[0], math.hypot(accel[1], accel[2]))
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
-
-
-@njit(cache=True)
+@njit(**JIT)
 def _initial_covariance(q, diagonal):
+    """P_0 (6x6, body-frame errors) from a diagonal whose orientation part is about the **world**
+    axes: ``R^T diag(d[:3]) R`` at ``q``; the rate part as given."""
     r = rotation_matrix(q)
-    cov = np.diag(diagonal.copy())
-    cov[:3, :3] = r.T @ np.diag(diagonal[:3].copy()) @ r
+    cov = np.zeros((N_STATE, N_STATE))
+    for i in range(N_STATE):
+        cov[i, i] = diagonal[i]
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += r[k, i] * diagonal[k] * r[k, j]
+            cov[i, j] = acc
     return cov
 
 
-@njit(cache=True)
+@njit(**JIT)
 def _norm3(v):
     return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
-@njit(cache=True)
-def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_omega, pred_cov, cross,
-          params, t, gyro, accel):
-    """Process one IMU sample in place (see :meth:`QuaternionUKF.step`).
+@njit(**JIT)
+def _initialise(q, omega, cov, aux, params, t, accel):
+    """First sample: attitude from the accelerometer (heading 0: it defines the world yaw), zero
+    rate, P_0 from ``initial_covariance``; the start-up stretch begins."""
+    _set1(q, _attitude_from_accel(accel, 0.0))
+    for k in range(3):
+        omega[k] = 0.0
+    _set2(cov, _initial_covariance(q, params[P_INITIAL_COV:P_PROCESS]))
+    aux[A_T] = t
+    aux[A_T0] = t
+    aux[A_INITIALIZED] = 1.0
+    aux[A_STARTUP_DONE] = 1.0 if params[P_STARTUP_SECONDS] <= 0.0 else 0.0
 
-    State: ``q`` (4,), ``omega`` (3,), ``cov`` (6, 6), ``aux`` (N_AUX), ``counts`` (N_COUNTS), the
-    detector's ``det``/``det_gyro``/``det_accel``; written for the smoother: the prediction into
-    this sample ``pred_*`` and ``cross`` = Cov(x_k-1, x_k). ``params``: :func:`_pack_config`.
-    """
-    gravity = params[P_GRAVITY]
-    if aux[A_INITIALIZED] == 0.0:
-        q[:] = _attitude_from_accel(accel, 0.0)
-        omega[:] = 0.0
-        cov[:, :] = _initial_covariance(q, params[P_INITIAL_COV:P_PROCESS])
-        aux[A_T] = t
-        aux[A_T0] = t
-        aux[A_INITIALIZED] = 1.0
-        aux[A_STARTUP_DONE] = 1.0 if params[P_STARTUP_SECONDS] <= 0.0 else 0.0
+
+@njit(**JIT)
+def _time_step(aux, counts, t, max_dt):
+    """Seconds since the last sample; a gap longer than ``max_dt`` is bridged with ``max_dt``."""
     dt = t - aux[A_T]
-    if dt > params[P_MAX_DT]:
-        dt = params[P_MAX_DT]
+    if dt > max_dt:
+        dt = max_dt
         counts[C_CLAMPED] += 1
     aux[A_T] = t
+    return dt
 
-    frozen = frozen_gyro_update(det, det_gyro, det_accel, gyro, accel, int(params[P_FROZEN_WINDOW]),
-                                params[P_FROZEN_TOL], params[P_FROZEN_MOTION])
-    if frozen:
-        counts[C_FROZEN_SAMPLES] += 1
-    counts[C_FROZEN_EPISODES] = int(det[DET_EPISODES])
 
-    accel_norm = _norm3(accel)
-    if aux[A_STARTUP_DONE] == 0.0:
-        # average gyro and accelerometer over the initial static stretch; at its end take the mean
-        # gyro as bias and re-level the attitude (heading kept) from the mean accelerometer
-        static = _norm3(gyro) < params[P_STATIC_GYRO] and abs(accel_norm - gravity) < params[P_STATIC_ACCEL]
-        if static:
+@njit(**JIT)
+def _startup_stretch(q, omega, aux, params, t, gyro, accel, accel_norm):
+    """Average gyro and accelerometer over the initial static stretch (``startup_bias_seconds``);
+    when it ends (time up or motion), take the mean gyro as bias and re-level the attitude from the
+    mean accelerometer, heading kept."""
+    static = (_norm3(gyro) < params[P_STATIC_GYRO]
+              and abs(accel_norm - params[P_GRAVITY]) < params[P_STATIC_ACCEL])
+    if static:
+        for k in range(3):
+            aux[A_SUM_GYRO + k] += gyro[k]
+            aux[A_SUM_ACCEL + k] += accel[k]
+        aux[A_STATIC_N] += 1.0
+    if not static or t - aux[A_T0] >= params[P_STARTUP_SECONDS]:
+        aux[A_STARTUP_DONE] = 1.0
+        n_static = aux[A_STATIC_N]
+        if n_static >= 10:
+            mean_accel = np.empty(3)
             for k in range(3):
-                aux[A_SUM_GYRO + k] += gyro[k]
-                aux[A_SUM_ACCEL + k] += accel[k]
-            aux[A_STATIC_N] += 1.0
-        if not static or t - aux[A_T0] >= params[P_STARTUP_SECONDS]:
-            aux[A_STARTUP_DONE] = 1.0
-            n_static = aux[A_STATIC_N]
-            if n_static >= 10:
-                mean_accel = np.empty(3)
-                for k in range(3):
-                    aux[A_GYRO_BIAS + k] = aux[A_SUM_GYRO + k] / n_static
-                    mean_accel[k] = aux[A_SUM_ACCEL + k] / n_static
-                q[:] = _attitude_from_accel(mean_accel, _yaw(q))
-                for k in range(3):
-                    omega[k] -= aux[A_GYRO_BIAS + k]
+                aux[A_GYRO_BIAS + k] = aux[A_SUM_GYRO + k] / n_static
+                mean_accel[k] = aux[A_SUM_ACCEL + k] / n_static
+            _set1(q, _attitude_from_accel(mean_accel, _yaw(q)))
+            for k in range(3):
+                omega[k] -= aux[A_GYRO_BIAS + k]
 
-    use_accel = abs(accel_norm - gravity) <= params[P_NORM_GATE]
+
+@njit(**JIT)
+def _measurement(aux, counts, params, gyro, accel, frozen):
+    """The measurement ``z = (accel, gyro - bias)``, its noise diagonal Q and whether the gyro rows
+    are used: not when saturated; a frozen gyro becomes a zero-rate pseudo measurement of std
+    ``frozen_gyro_pseudo_std`` (or unused with inf). Returns (z, q_diag, use_gyro, gyro_measured)."""
     z = np.empty(6)
-    meas_diag = params[P_MEASUREMENT:].copy()
+    meas_diag = np.empty(6)
+    _set1(meas_diag, params[P_MEASUREMENT:])
     saturated = False
     for k in range(3):
         z[k] = accel[k]
@@ -519,119 +699,140 @@ def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_ome
             saturated = True
     if saturated:
         counts[C_SATURATED] += 1
-    use_gyro = not (frozen or saturated)
+    gyro_measured = not (frozen or saturated)
+    use_gyro = gyro_measured
     pseudo_std = params[P_PSEUDO_STD]
     if frozen and not saturated and math.isfinite(pseudo_std):
         for k in range(3):
             z[3 + k] = 0.0
             meas_diag[3 + k] = pseudo_std * pseudo_std
         use_gyro = True
+    return z, meas_diag, use_gyro, gyro_measured
+
+
+@njit(**JIT)
+def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_omega, pred_cov, cross,
+          params, t, gyro, accel):
+    """Process one IMU sample in place (see ``QuaternionUKF.step``).
+
+    State: ``q`` (4,), ``omega`` (3,), ``cov`` (6, 6), ``aux`` (N_AUX), ``counts`` (N_COUNTS), the
+    detector's ``det``/``det_gyro``/``det_accel``; written for the smoother: the prediction into
+    this sample ``pred_*`` and ``cross`` = Cov(x_k-1, x_k). ``params``: :func:`_pack_config`.
+    """
+    if aux[A_INITIALIZED] == 0.0:
+        _initialise(q, omega, cov, aux, params, t, accel)
+    dt = _time_step(aux, counts, t, params[P_MAX_DT])
+    frozen = frozen_gyro_update(det, det_gyro, det_accel, gyro, accel, int(params[P_FROZEN_WINDOW]),
+                                params[P_FROZEN_TOL], params[P_FROZEN_MOTION])
+    if frozen:
+        counts[C_FROZEN_SAMPLES] += 1
+    counts[C_FROZEN_EPISODES] = int(det[DET_EPISODES])
+    accel_norm = _norm3(accel)
+    if aux[A_STARTUP_DONE] == 0.0:
+        _startup_stretch(q, omega, aux, params, t, gyro, accel, accel_norm)
+    use_accel = abs(accel_norm - params[P_GRAVITY]) <= params[P_NORM_GATE]
+    z, meas_diag, use_gyro, gyro_measured = _measurement(aux, counts, params, gyro, accel, frozen)
 
     if dt > 0.0:
         q_p, omega_p, cov_p, c, iters = _predict(q, omega, cov, params[P_PROCESS:P_MEASUREMENT], dt,
                                                  params[P_MEAN_TOL], int(params[P_MEAN_ITER]))
-        q[:] = q_p
-        omega[:] = omega_p
-        cov[:, :] = cov_p
-        cross[:, :] = c
+        _set1(q, q_p)
+        _set1(omega, omega_p)
+        _set2(cov, cov_p)
+        _set2(cross, c)
         counts[C_MEAN_ITERATIONS] = iters
     else:  # first sample: the identity transition
-        cross[:, :] = cov
-    pred_q[:] = q
-    pred_omega[:] = omega
-    pred_cov[:, :] = cov
+        _set2(cross, cov)
+    _set1(pred_q, q)
+    _set1(pred_omega, omega)
+    _set2(pred_cov, cov)
     q_u, omega_u, cov_u, accel_used, d2 = _update(q, omega, cov, z, meas_diag, use_accel, use_gyro,
-                                                  gravity, params[P_MAHALANOBIS_GATE])
-    q[:] = q_u
-    omega[:] = omega_u
-    cov[:, :] = cov_u
+                                                  params[P_GRAVITY], params[P_MAHALANOBIS_GATE])
+    _set1(q, q_u)
+    _set1(omega, omega_u)
+    _set2(cov, cov_u)
     aux[A_ACCEL_D2] = d2
     counts[C_ACCEL_USED] = 1 if accel_used else 0
-    counts[C_GYRO_USED] = 1 if (use_gyro and not frozen) else 0
+    counts[C_GYRO_USED] = 1 if gyro_measured else 0
     if not accel_used:
         counts[C_ACCEL_REJECTED] += 1
     counts[C_SAMPLES] += 1
 
 
-@njit(cache=True)
-def _run_log(t, gyro, accel, params, window_rows, keep_predictions, q_out, omega_out, cov_out, accel_used,
+@njit(**JIT)
+def _run_log(t, gyro, accel, params, window_rows, smooth, q_out, omega_out, cov_out, accel_used,
              gyro_used, accel_d2, q_pred, omega_pred, cov_pred, cross, counts, aux):
     """:func:`_step` over a whole log from a fresh filter, writing each sample's results
-    (``counts`` and ``aux``, zero on entry, hold the filter's counters and scalar state at the end).
+    (``counts`` and ``aux``, zero on entry, hold the filter's counters and scalar state at the end);
+    with ``smooth``, the predictions and cross-covariances are kept and :func:`rts_smooth`'s
+    backward pass then replaces the outputs.
 
-    ``window_rows``: rows of the detector's buffers (>= the configured window). With
-    ``keep_predictions`` the predictions and cross-covariances are written too (for the smoother).
+    ``window_rows``: rows of the detector's buffers (>= the configured window).
     """
-    q = np.array([1.0, 0.0, 0.0, 0.0])
+    q = np.zeros(4)
+    q[0] = 1.0
     omega = np.zeros(3)
-    cov = np.diag(params[P_INITIAL_COV:P_PROCESS].copy())
+    cov = np.zeros((N_STATE, N_STATE))
+    for i in range(N_STATE):
+        cov[i, i] = params[P_INITIAL_COV + i]
     det = np.zeros(DET_SIZE)
     det_gyro = np.zeros((window_rows, 3))
     det_accel = np.zeros((window_rows, 3))
     pq, pw, pc, cr = np.empty(4), np.empty(3), np.empty((6, 6)), np.empty((6, 6))
     for k in range(t.shape[0]):
         _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pq, pw, pc, cr, params, t[k], gyro[k], accel[k])
-        q_out[k] = q
-        omega_out[k] = omega
-        cov_out[k] = cov
+        _set1(q_out[k], q)
+        _set1(omega_out[k], omega)
+        _set2(cov_out[k], cov)
         accel_used[k] = counts[C_ACCEL_USED] != 0
         gyro_used[k] = counts[C_GYRO_USED] != 0
         accel_d2[k] = aux[A_ACCEL_D2]
-        if keep_predictions:
-            q_pred[k] = pq
-            omega_pred[k] = pw
-            cov_pred[k] = pc
-            cross[k] = cr
+        if smooth:
+            _set1(q_pred[k], pq)
+            _set1(omega_pred[k], pw)
+            _set2(cov_pred[k], pc)
+            _set2(cross[k], cr)
+    if smooth and t.shape[0] > 1:
+        rts_smooth(q_out, omega_out, cov_out, q_pred, omega_pred, cov_pred, cross)
 
 
-@njit(cache=True, parallel=True)
-def _run_logs(t, gyro, accel, params, window_rows, smooth, q_out, omega_out, cov_out, accel_used, gyro_used,
-              accel_d2, q_pred, omega_pred, cov_pred, cross, counts, aux):
-    """:func:`_run_log` (then, with ``smooth``, :func:`rts_smooth`) for K filters at once:
-    ``params`` (K, N_PARAMS), arrays with a leading K (the prediction arrays may have one row per
-    filter when not smoothing), the filters spread over numba's threads (``NUMBA_NUM_THREADS``)."""
-    for j in prange(params.shape[0]):
-        _run_log(t, gyro, accel, params[j], window_rows, smooth, q_out[j], omega_out[j], cov_out[j],
-                 accel_used[j], gyro_used[j], accel_d2[j], q_pred[j], omega_pred[j], cov_pred[j], cross[j],
-                 counts[j], aux[j])
-        if smooth and t.shape[0] > 1:
-            q_s, omega_s, cov_s = rts_smooth(q_out[j], omega_out[j], cov_out[j], q_pred[j], omega_pred[j],
-                                             cov_pred[j], cross[j])
-            q_out[j][:] = q_s
-            omega_out[j][:] = omega_s
-            cov_out[j][:] = cov_s
+@njit(**JIT)
+def rts_smooth(q, omega, cov, q_p, omega_p, cov_p, cross):
+    """Unscented RTS smoother on the manifold: the backward pass over a filtered run, **in place**.
 
-
-@njit(cache=True)
-def rts_smooth(q_f, omega_f, cov_f, q_p, omega_p, cov_p, cross):
-    """Unscented RTS smoother on the manifold (backward pass over a filtered run).
-
-    Inputs per sample ``k`` (T of each): the filtered estimate ``(q_f, omega_f, cov_f)[k]``, the
-    prediction into ``k`` ``(q_p, omega_p, cov_p)[k]`` and ``cross[k] = Cov(x_k-1, x_k)``. For
-    ``k = T-2 .. 0``::
+    Inputs per sample ``k`` (T of each): the filtered estimate ``(q, omega, cov)[k]`` (overwritten
+    with the smoothed one), the prediction into ``k`` ``(q_p, omega_p, cov_p)[k]`` and
+    ``cross[k] = Cov(x_k-1, x_k)``. For ``k = T-2 .. 0``::
 
         G_k   = C_k+1 P-_k+1^-1
         d     = ( log(q-_k+1^-1 q^s_k+1),  omega^s_k+1 - omega-_k+1 )
         q^s_k = q_k * exp((G_k d)[:3]),  omega^s_k = omega_k + (G_k d)[3:]
         P^s_k = P_k + G_k (P^s_k+1 - P-_k+1) G_k^T
-
-    Returns the smoothed ``(q, omega, covariance)``.
     """
-    n = q_f.shape[0]
-    q_s = q_f.copy()
-    omega_s = omega_f.copy()
-    cov_s = cov_f.copy()
+    n = q.shape[0]
+    d = np.empty((N_STATE, 1))
     for k in range(n - 2, -1, -1):
         pp, low = _make_pd(cov_p[k + 1])
-        gain = _chol_solve(low, np.ascontiguousarray(cross[k + 1].T)).T
-        d = np.empty(6)
-        d[:3] = _qlog(_qmul(_qconj(q_p[k + 1].copy().reshape(1, 4)), q_s[k + 1].copy().reshape(1, 4)))[0]
-        d[3:] = omega_s[k + 1] - omega_p[k + 1]
-        dx = gain @ d
-        qk = _qmul(q_f[k].copy().reshape(1, 4), _qexp(dx[:3].copy().reshape(1, 3)))[0]
-        q_s[k] = qk / np.sqrt(np.sum(qk ** 2))
-        omega_s[k] = omega_f[k] + dx[3:]
-        c = cov_f[k] + gain @ (cov_s[k + 1] - pp) @ gain.T
+        gain = _gain(cross[k + 1], low)
+        rot = _qlog(_qmul(_qconj(_row(q_p[k + 1])), _row(q[k + 1])))
+        for i in range(3):
+            d[i, 0] = rot[0, i]
+            d[3 + i, 0] = omega[k + 1, i] - omega_p[k + 1, i]
+        dx = _mm(gain, d)
+        step = np.empty((1, 3))
+        for i in range(3):
+            step[0, i] = dx[i, 0]
+        _set1(q[k], _normalized(_qmul(_row(q[k]), _qexp(step))[0]))
+        for i in range(3):
+            omega[k, i] += dx[3 + i, 0]
+        diff = np.empty((N_STATE, N_STATE))
+        for i in range(N_STATE):
+            for j in range(N_STATE):
+                diff[i, j] = cov[k + 1, i, j] - pp[i, j]
+        correction = _mm(_mm(gain, diff), _transpose(gain))
+        c = np.empty((N_STATE, N_STATE))
+        for i in range(N_STATE):
+            for j in range(N_STATE):
+                c[i, j] = cov[k, i, j] + correction[i, j]
         c, _ = _make_pd(c)
-        cov_s[k] = c
-    return q_s, omega_s, cov_s
+        _set2(cov[k], c)

@@ -15,6 +15,8 @@ so their outputs agree sample for sample; :func:`run_filters` runs many configur
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Iterable
 
@@ -23,7 +25,7 @@ import numpy as np
 from ukf_orientation_node.kernels import (
     A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_CLAMPED,
     C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MEAN_ITERATIONS, C_SAMPLES, C_SATURATED, DET_EPISODES,
-    DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config, _run_logs, _step,
+    DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config, _run_log, _step,
     rotation_matrix, rts_smooth)
 from ukf_orientation_node.parameters import FilterConfig
 
@@ -184,10 +186,11 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
 
 
 def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-                configs: Iterable[FilterConfig], smooth: bool = False) -> list[FilterOutput]:
-    """:func:`run_filter` for several configurations of one log in one compiled call, the filters
-    run in parallel over numba's threads (``NUMBA_NUM_THREADS``); what a tuner needs. Each result
-    is what that configuration gives alone."""
+                configs: Iterable[FilterConfig], smooth: bool = False,
+                threads: int | None = None) -> list[FilterOutput]:
+    """:func:`run_filter` for several configurations of one log, the filters run in parallel on
+    ``threads`` Python threads (default: one per CPU; the compiled loop releases the GIL); what a
+    tuner needs. Each result is what that configuration gives alone."""
     t = np.ascontiguousarray(t, dtype=float)
     gyro = np.ascontiguousarray(gyro, dtype=float)
     accel = np.ascontiguousarray(accel, dtype=float)
@@ -196,29 +199,38 @@ def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
         raise ValueError(f"expected t of shape (T,) and gyro and accel of shape (T, 3), got "
                          f"{t.shape}, {gyro.shape} and {accel.shape}")
     configs = list(configs)
-    k = len(configs)
-    if k == 0:
+    if not configs:
         return []
-    params = np.stack([_pack_config(c) for c in configs])
-    q, omega, cov = np.empty((k, n, 4)), np.empty((k, n, 3)), np.empty((k, n, 6, 6))
-    accel_used, gyro_used, accel_d2 = np.empty((k, n), dtype=bool), np.empty((k, n), dtype=bool), np.empty((k, n))
-    m = n if smooth else 1      # predictions are kept only for the smoother
-    q_p, omega_p, cov_p, cross = (np.empty((k, m, 4)), np.empty((k, m, 3)), np.empty((k, m, 6, 6)),
-                                  np.empty((k, m, 6, 6)))
-    counts, aux = np.zeros((k, N_COUNTS), dtype=np.int64), np.zeros((k, N_AUX))
-    aux[:, A_ACCEL_D2] = math.nan
-    _run_logs(t, gyro, accel, params, max(max(c.frozen_gyro_samples for c in configs), 1), smooth, q, omega, cov,
-              accel_used, gyro_used, accel_d2, q_p, omega_p, cov_p, cross, counts, aux)
-    return [FilterOutput(t=t, q=q[j], omega=omega[j], covariance=cov[j], accel_used=accel_used[j],
-                         gyro_used=gyro_used[j], accel_mahalanobis2=accel_d2[j],
-                         status=FilterStatus._from_state(counts[j], aux[j])) for j in range(k)]
+    rows = max(max(c.frozen_gyro_samples for c in configs), 1)
+
+    def one(config: FilterConfig) -> FilterOutput:
+        q, omega, cov = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6))
+        accel_used, gyro_used, accel_d2 = np.empty(n, dtype=bool), np.empty(n, dtype=bool), np.empty(n)
+        m = n if smooth else 1      # predictions are kept only for the smoother
+        q_p, omega_p, cov_p, cross = np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 6, 6)), np.empty((m, 6, 6))
+        counts, aux = np.zeros(N_COUNTS, dtype=np.int64), np.zeros(N_AUX)
+        aux[A_ACCEL_D2] = math.nan
+        _run_log(t, gyro, accel, _pack_config(config), rows, smooth, q, omega, cov, accel_used, gyro_used,
+                 accel_d2, q_p, omega_p, cov_p, cross, counts, aux)
+        return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used, gyro_used=gyro_used,
+                            accel_mahalanobis2=accel_d2, status=FilterStatus._from_state(counts, aux))
+
+    workers = min(len(configs), threads or os.cpu_count() or 1)
+    if workers <= 1:
+        return [one(c) for c in configs]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(one, configs))
 
 
-def warm_up() -> None:
-    """Compile (or load from numba's cache) every kernel variant before real data arrives, so that
-    a node's first messages do not wait for the compiler."""
-    ukf = QuaternionUKF(FilterConfig(frozen_gyro_samples=2, frozen_accel_motion=1.0, accel_norm_gate=1.0,
-                                     accel_mahalanobis_gate=5.0))
+def warm_up(batch: bool = True) -> None:
+    """Compile (or load from numba's cache) every kernel signature before real data arrives: the
+    per-sample step (what the node runs) and, with ``batch``, the whole-log loop and smoother."""
+    config = FilterConfig(frozen_gyro_samples=2, frozen_accel_motion=1.0, accel_norm_gate=1.0,
+                          accel_mahalanobis_gate=5.0)
     level = np.array([0.0, 0.0, 9.81])
-    for k, accel in enumerate((level, level, level * 2.0, level)):
-        ukf.step(0.01 * k, np.zeros(3), accel)
+    accel = np.array([level, level, level * 2.0, level])
+    ukf = QuaternionUKF(config)
+    for k in range(accel.shape[0]):
+        ukf.step(0.01 * k, np.zeros(3), accel[k])
+    if batch:
+        run_filter(0.01 * np.arange(accel.shape[0]), np.zeros((accel.shape[0], 3)), accel, config, smooth=True)
