@@ -40,7 +40,7 @@ setup(
             "ukf_batch = ukf_orientation_node.batch:main",
             "orientation_recorder = ukf_orientation_node.recorder:main",
             "ukf_bag = ukf_orientation_node.bags:main",
-            "ekf_parameter_estimation = ukf_orientation_node.ekf_parameter:main",
+            "ekf_parameter_estimation = ukf_orientation_node.problem1.cli:main",
         ],
     },
 )

@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from ukf_orientation_node import ekf_parameter as ep
+from ukf_orientation_node import problem1 as ep
+from ukf_orientation_node.problem1.posterior import _single_threaded_blas
+from ukf_orientation_node.problem1.report import format_table
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -227,7 +229,7 @@ def test_monte_carlo_matches_single_runs_and_table_is_sane():
     # the information about |a| grows with k: the median std of |a| shrinks
     assert rows[-1]["exact_abs_std"] < 0.5 * rows[0]["exact_abs_std"]
     assert rows[-1]["ekf_sigma"] < 0.25 * rows[0]["ekf_sigma"]
-    text = ep.format_table(rows).splitlines()
+    text = format_table(rows).splitlines()
     assert text[0] == "EKF:" and "sign_ok" in text[1] and "exact posterior:" in text
     assert len(text) == 2 * (2 + len(rows))
 
@@ -278,26 +280,32 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys, bad):
 
 
 def test_module_runs_as_script(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "ukf_orientation_node.ekf_parameter",
+    proc = subprocess.run([sys.executable, "-m", "ukf_orientation_node.problem1",
                            "--steps", "5", "--out", str(tmp_path)],
                           cwd=REPO, capture_output=True, text=True, timeout=60,
                           env={**os.environ, "MPLBACKEND": "Agg"})
     assert proc.returncode == 0, proc.stderr
     assert len(_read_csv(tmp_path / "ekf.csv")) == 6
-    bad = subprocess.run([sys.executable, "-m", "ukf_orientation_node.ekf_parameter",
+    bad = subprocess.run([sys.executable, "-m", "ukf_orientation_node.problem1",
                           "--steps", "0"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "error:" in bad.stderr.splitlines()[-1]
 
 
-def test_module_does_not_import_ros():
-    tree = ast.parse(Path(ep.__file__).read_text())
-    names = {alias.name.split(".")[0] for node in ast.walk(tree)
-             if isinstance(node, ast.Import) for alias in node.names}
-    names |= {node.module.split(".")[0] for node in ast.walk(tree)
-              if isinstance(node, ast.ImportFrom) and node.module}
+def test_package_does_not_import_ros():
+    files = sorted(Path(ep.__file__).parent.glob("*.py"))
+    assert {f.name for f in files} >= {"__init__.py", "__main__.py", "model.py", "ekf.py", "posterior.py",
+                                       "report.py", "cli.py"}
+    names = set()
+    for path in files:
+        tree = ast.parse(path.read_text())
+        names |= {alias.name.split(".")[0] for node in ast.walk(tree)
+                  if isinstance(node, ast.Import) for alias in node.names}
+        names |= {node.module.split(".")[0] for node in ast.walk(tree)   # level > 0: this package
+                  if isinstance(node, ast.ImportFrom) and node.module and node.level == 0}
     assert names and not names & {"rclpy", "rosidl_runtime_py", "std_msgs", "sensor_msgs"}
-    assert names <= {"__future__", "argparse", "contextlib", "csv", "ctypes", "sys", "time",
-                     "dataclasses", "pathlib", "typing", "numpy", "scipy", "matplotlib"}
+    assert names <= {"__future__", "argparse", "collections", "contextlib", "csv", "ctypes", "sys", "time",
+                     "dataclasses", "pathlib", "numpy", "scipy", "matplotlib"}
+    assert all(hasattr(ep, name) for name in ep.__all__)
 
 
 def test_blas_thread_limit_is_restored():
@@ -309,7 +317,7 @@ def test_blas_thread_limit_is_restored():
         pytest.skip("numpy is not linked against scipy-openblas64")
     getter.restype = ctypes.c_int
     before = getter()
-    with ep._single_threaded_blas():
+    with _single_threaded_blas():
         assert getter() == 1
     assert getter() == before
 
