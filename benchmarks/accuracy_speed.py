@@ -218,15 +218,15 @@ def run_ours_no_gravity_axis(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                              config: FilterConfig) -> np.ndarray:
     """Diagnostic: ours with the component of every measurement update's orientation correction
     about the gravity axis (world z, i.e. pure heading) removed; what an accelerometer cannot
-    observe directly. Wraps ``ukf._update`` (first argument and first result: the quaternion),
+    observe directly. Wraps ``kernels._update`` (first argument and first result: the quaternion),
     which only takes effect with numba off (compiled code calls the compiled kernel): run it via
     :func:`no_heading_in_subprocess`."""
     import numba
 
-    from ukf_orientation_node import ukf as ukf_mod
+    from ukf_orientation_node import kernels
     if not numba.config.DISABLE_JIT:
         raise RuntimeError("the _update wrapper needs NUMBA_DISABLE_JIT=1")
-    original = ukf_mod._update
+    original = kernels._update
     calls = [0]
 
     def update(q, *args):
@@ -237,11 +237,11 @@ def run_ours_no_gravity_axis(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
         dq = dq - np.dot(dq, up) * up
         return (quat.multiply(q, quat.exp(dq)),) + tuple(res[1:])
 
-    ukf_mod._update = update
+    kernels._update = update
     try:
         q = run_filter(t, gyro, accel, config).q
     finally:
-        ukf_mod._update = original
+        kernels._update = original
     if calls[0] != len(t):
         raise RuntimeError(f"the _update wrapper ran {calls[0]} times for {len(t)} samples")
     return q
@@ -880,7 +880,7 @@ refuses 0), Fusion `imufusion` 1.3.3 convention NWU, `skip_startup()` after `set
 
 {speed_table}
 
-Ours: `ukf.run_filter` loops the compiled filter step (`ukf._step`: input checks, predict,
+Ours: `ukf.run_filter` loops the compiled filter step (`kernels._step`: input checks, predict,
 update) over the log in compiled code; "QuaternionUKF.step per sample" calls that same step once
 per sample from Python, as the ROS node does. Kernels compiled/loaded from cache before timing.
 Baselines: a per-sample Python loop over the libraries' update methods (`ahrs` is pure numpy;
@@ -903,7 +903,7 @@ from the threads (this machine: {os.cpu_count()} cores), not from sharing work b
 Rows: ours with one feature of the shipped configuration switched off at a time
 (`FilterConfig.replace`); ours with the component of every measurement update's correction about
 the gravity axis removed (the heading part, which an accelerometer cannot observe directly; a
-wrapper around `ukf._update`, run with `NUMBA_DISABLE_JIT=1` in a subprocess so that the wrapper
+wrapper around `kernels._update`, run with `NUMBA_DISABLE_JIT=1` in a subprocess so that the wrapper
 is what the step calls); plain integration of the calibrated gyro from the start attitude.
 The baselines have none of ours' input checks: a frozen gyro (see `shared/data/README.md`) is
 integrated as if it were real. Frozen-gyro detections by ours with the shipped configuration:
