@@ -38,6 +38,7 @@ setup(
             "make_demo_log = imu_replay_node.simulator:main",
             "ukf_orientation_node = ukf_orientation_node.node:main",
             "ukf_batch = ukf_orientation_node.batch:main",
+            "ukf_compile = ukf_orientation_node.compile:main",
             "orientation_recorder = ukf_orientation_node.recorder:main",
             "ukf_bag = ukf_orientation_node.bags:main",
             "ekf_parameter_estimation = ukf_orientation_node.problem1.cli:main",

@@ -105,7 +105,7 @@ class ImuCalibration:
         return {name: [float(x) for x in getattr(self, name)] for name in PARAMETER_NAMES}
 
     @classmethod
-    def from_parameters(cls, params: dict, source: str = "") -> "ImuCalibration":
+    def from_parameters(cls, params: dict, source: str = "") -> ImuCalibration:
         """From a mapping holding the four parameter names; raises :class:`ParameterError`."""
         missing = [n for n in PARAMETER_NAMES if n not in params]
         if missing:
@@ -123,6 +123,6 @@ class ImuCalibration:
         Path(path).write_text(header + text)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "ImuCalibration":
+    def from_yaml(cls, path: str | Path) -> ImuCalibration:
         """Read the calibration from a ROS 2 parameters file; raises :class:`ParameterError`."""
         return cls.from_parameters(read_node_parameters(path, CALIBRATION_NODE), source=str(path))

@@ -113,7 +113,8 @@ class ImuReplayNode(Node):
         self._matched_at: float | None = None
 
         if p["qos_history"] not in ("keep_all", "keep_last"):
-            raise ParameterError(f"parameter 'qos_history': expected 'keep_all' or 'keep_last', got {p['qos_history']!r}")
+            raise ParameterError(f"parameter 'qos_history': expected 'keep_all' or 'keep_last', "
+                                 f"got {p['qos_history']!r}")
         qos = make_qos(p["qos_history"], int(p["qos_depth"]))
         self.pub_imu = self.create_publisher(Imu, topics.IMU_RAW, qos)
         self.pub_vicon = self.create_publisher(QuaternionStamped, topics.VICON, qos)

@@ -38,7 +38,7 @@ import argparse
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from scipy import io
@@ -146,7 +146,7 @@ class _Sines:
 
     @classmethod
     def random(cls, rng: np.random.Generator, n: int, k: int, f_lo: float, f_hi: float,
-               rms: float) -> "_Sines":
+               rms: float) -> _Sines:
         """``n`` random sinusoids for each of ``k`` columns, scaled to ``rms`` per column."""
         freq = np.exp(rng.uniform(np.log(f_lo), np.log(f_hi), (n, k)))
         amp = rng.uniform(0.5, 1.0, (n, k))

@@ -45,8 +45,8 @@ def test_every_compiled_kernel_lives_in_the_kernels_module():
 
 def test_filter_config_fields_are_the_filter_rows_of_the_table():
     assert tuple(f.name for f in fields(FilterConfig)) == FILTER_PARAMETER_NAMES
-    assert FilterConfig().as_parameters() == {n: (list(PARAMETERS[n].default) if isinstance(PARAMETERS[n].default, tuple)
-                                                  else PARAMETERS[n].default) for n in FILTER_PARAMETER_NAMES}
+    defaults = {n: PARAMETERS[n].default for n in FILTER_PARAMETER_NAMES}
+    assert FilterConfig().as_parameters() == {n: list(v) if isinstance(v, tuple) else v for n, v in defaults.items()}
 
 
 def test_readme_parameter_table_is_the_generated_one():

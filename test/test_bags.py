@@ -113,7 +113,8 @@ def test_bag_values_equal_batch_with_rosbags_and_mcap_readers(pipeline_bag, tmp_
     imu, vicon = load_dataset(DATA_DIR, DATASET)
     batch = run_log(imu, load_calibration(), load_filter_config())
     msgs = _read(bag)
-    q_bag = np.array([[m.quaternion.w, m.quaternion.x, m.quaternion.y, m.quaternion.z] for _, m in msgs["/orientation"]])
+    q_bag = np.array([[m.quaternion.w, m.quaternion.x, m.quaternion.y, m.quaternion.z]
+                      for _, m in msgs["/orientation"]])
     assert np.abs(q_bag - batch.output.q).max() < 1e-9
     # the independent reader (mcap + mcap-ros2-support) decodes the same values
     from mcap.reader import make_reader

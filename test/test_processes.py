@@ -213,6 +213,7 @@ def test_colcon_build_gives_ros2_run_layout_and_executables_start(tmp_path):
     finally:
         out = _stop(node)
     assert node.returncode == 0, out
-    installed = subprocess.run([sys.executable, "-c", "import ukf_orientation_node; print(ukf_orientation_node.__file__)"],
+    code = "import ukf_orientation_node; print(ukf_orientation_node.__file__)"
+    installed = subprocess.run([sys.executable, "-c", code],
                                env=env, cwd=tmp_path, capture_output=True, text=True, timeout=30)
     assert str(site) in installed.stdout

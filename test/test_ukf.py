@@ -14,7 +14,7 @@ from imu_replay_node.errors import ParameterError
 from imu_replay_node import quaternion as quat
 from ukf_orientation_node.config import default_params_file, load_filter_config
 from ukf_orientation_node.evaluation import align_yaw, rotation_errors
-from ukf_orientation_node import kernels, ukf as ukf_mod
+from ukf_orientation_node import kernels
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter, run_filters
 
 G = 9.81

@@ -37,7 +37,7 @@ import argparse
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -45,7 +45,7 @@ from imu_replay_node.calibration import (ACCEL_COLUMNS, ADC_FULL_SCALE, ADC_REFE
                                          GYRO_COLUMNS, ImuCalibration)
 from imu_replay_node.errors import LogFormatError, one_line_errors
 from ukf_orientation_node.faults import FrozenGyroDetector
-from imu_replay_node.logs import ImuLog, ViconLog, load_dataset
+from imu_replay_node.logs import ImuLog, ViconLog, load_dataset, vicon_path
 from imu_replay_node import quaternion as quat
 
 MAX_BODY_RATE = 20.0          # rad/s: faster Vicon steps are glitches
@@ -230,9 +230,9 @@ class AxisFit:
 @dataclass(frozen=True)
 class CalibrationResult:
     calibration: ImuCalibration
-    accel: tuple[AxisFit, AxisFit, AxisFit]
-    gyro_rate: tuple[AxisFit, AxisFit, AxisFit]   # step 5, the starting point
-    gyro: tuple[AxisFit, AxisFit, AxisFit]        # step 7, what is shipped
+    accel: tuple[AxisFit, ...]                    # x, y, z
+    gyro_rate: tuple[AxisFit, ...]     # step 5, the starting point
+    gyro: tuple[AxisFit, ...]          # step 7, what is shipped
     logs: tuple[AlignedLog, ...]
 
     def report(self) -> str:
@@ -280,8 +280,8 @@ def fit_calibration(logs: Sequence[AlignedLog]) -> CalibrationResult:
     bias, sens, resid, windows = refine_gyro_by_integration(
         logs, np.array([f.value_bias for f in gyro_fits]), np.array([f.value_sensitivity for f in gyro_fits]))
     integrated = tuple(AxisFit(float(b), float(k), resid, windows) for b, k in zip(bias, sens))
-    cal = ImuCalibration(accel_bias=[f.value_bias for f in accel_fits],
-                         accel_sensitivity=[f.value_sensitivity for f in accel_fits],
+    cal = ImuCalibration(accel_bias=np.array([f.value_bias for f in accel_fits]),
+                         accel_sensitivity=np.array([f.value_sensitivity for f in accel_fits]),
                          gyro_bias=bias, gyro_sensitivity=sens)
     return CalibrationResult(calibration=cal, accel=tuple(accel_fits), gyro_rate=tuple(gyro_fits), gyro=integrated,
                              logs=tuple(logs))
@@ -331,7 +331,8 @@ def refine_gyro_by_integration(logs: Sequence[AlignedLog], bias: np.ndarray, sen
             q = quat.multiply(q, quat.exp(omega[:, k] * dt[:, k, None]))
         return quat.log(quat.multiply(quat.conjugate(rel), q)).ravel()
 
-    sol = least_squares(residual, np.r_[bias, sensitivity], loss="soft_l1", f_scale=0.01, x_scale=np.r_[[1.0] * 3, [10.0] * 3])
+    sol = least_squares(residual, np.r_[bias, sensitivity], loss="soft_l1", f_scale=0.01,
+                        x_scale=np.r_[[1.0] * 3, [10.0] * 3])
     r = residual(sol.x)
     return sol.x[:3], sol.x[3:], float(1.4826 * np.median(np.abs(r))), len(raw)
 
@@ -374,6 +375,8 @@ def leave_one_out(data_dir: str | Path, datasets: Sequence[int | str]) -> list[d
     aligned = {}
     for n in datasets:
         imu, vicon = load_dataset(data_dir, n)
+        if vicon is None:
+            raise LogFormatError(vicon_path(data_dir, n), None, "file not found; leave-one-out needs Vicon")
         aligned[n] = align_log(imu, vicon, name=f"dataset {n}")
     rows = []
     for held in datasets:

@@ -18,7 +18,7 @@ import sysconfig
 import time
 from pathlib import Path
 from shutil import which
-from typing import Sequence
+from collections.abc import Sequence
 
 from ukf_orientation_node.calibrate import calibrate
 from imu_replay_node import topics
@@ -30,9 +30,11 @@ from ukf_orientation_node.evaluation import markdown_table
 
 
 #: Console scripts and the modules behind them (the fallback when no script is installed).
-CONSOLE_SCRIPTS = {"imu_replay_node": "imu_replay_node.replay_node", "ukf_orientation_node": "ukf_orientation_node.node",
+CONSOLE_SCRIPTS = {"imu_replay_node": "imu_replay_node.replay_node",
+                   "ukf_orientation_node": "ukf_orientation_node.node",
                    "orientation_recorder": "ukf_orientation_node.recorder", "ukf_batch": "ukf_orientation_node.batch",
-                   "calibrate_imu": "ukf_orientation_node.calibrate", "ukf_bag": "ukf_orientation_node.bags"}
+                   "calibrate_imu": "ukf_orientation_node.calibrate", "ukf_bag": "ukf_orientation_node.bags",
+                   "ukf_compile": "ukf_orientation_node.compile"}
 
 
 def executable(name: str) -> list[str]:

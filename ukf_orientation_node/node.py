@@ -75,7 +75,7 @@ class Diagnostics:
     time per sample (mean and max since the last report); WARN when no input arrived for
     ``stale_timeout`` s (stale), ERROR when the filter state is not finite."""
 
-    def __init__(self, node: "UkfOrientationNode", period: float):
+    def __init__(self, node: UkfOrientationNode, period: float):
         self.node = node
         self.pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
         self.timer = node.create_timer(period, self.publish)

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -248,7 +249,7 @@ class FilterConfig:
             object.__setattr__(self, name, PARAMETERS[name].validate(getattr(self, name)))
 
     @classmethod
-    def from_parameters(cls, params: Mapping[str, Value], source: str = "") -> "FilterConfig":
+    def from_parameters(cls, params: Mapping[str, Value], source: str = "") -> FilterConfig:
         """Build from a mapping of parameter names: the filter's are used, the node's ignored, and
         an unknown name is an error (naming ``source``, e.g. the parameters file)."""
         check_known(params, source or "parameters")
@@ -263,6 +264,6 @@ class FilterConfig:
         return {f.name: (list(getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
                          else getattr(self, f.name)) for f in fields(self)}
 
-    def replace(self, **changes: Value) -> "FilterConfig":
+    def replace(self, **changes: Value) -> FilterConfig:
         """A copy with some fields changed (validated)."""
         return FilterConfig(**{**{f.name: getattr(self, f.name) for f in fields(self)}, **changes})

@@ -21,7 +21,7 @@ def _pyplot():
     return plt
 
 
-def plot_result(result: "BatchResult", vicon: ViconLog | None, out_dir: Path, name: str) -> list[Path]:
+def plot_result(result: BatchResult, vicon: ViconLog | None, out_dir: Path, name: str) -> list[Path]:
     """Write ``<name>_filter.png`` (q, omega, their covariance diagonals, gyro, Vicon quaternion)
     and, with Vicon, ``<name>_euler.png`` (roll, pitch, yaw against Vicon, initial yaw aligned)."""
     plt = _pyplot()

@@ -18,7 +18,7 @@ import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -65,7 +65,7 @@ class FilterStatus:
     startup_done: bool = False
 
     @classmethod
-    def _from_state(cls, counts: np.ndarray, aux: np.ndarray) -> "FilterStatus":
+    def _from_state(cls, counts: np.ndarray, aux: np.ndarray) -> FilterStatus:
         c = [int(v) for v in counts]
         return cls(accel_used=bool(c[C_ACCEL_USED]), gyro_used=bool(c[C_GYRO_USED]),
                    accel_mahalanobis2=float(aux[A_ACCEL_D2]), mean_iterations=c[C_MEAN_ITERATIONS],
