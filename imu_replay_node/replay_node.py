@@ -77,7 +77,8 @@ class ImuReplayNode(Node):
         self.declare_parameter("publish_clock", False, ParameterDescriptor(description="publish /clock", **ro))
         self.declare_parameter("wait_for_subscribers", 0, ParameterDescriptor(
             description="subscribers on imu/data_raw to wait for before the first message", **ro))
-        self.declare_parameter("wait_timeout", 10.0, ParameterDescriptor(description="s", **ro))
+        self.declare_parameter("wait_timeout", 300.0, ParameterDescriptor(
+            description="longest wait for wait_for_subscribers, s (a cold filter compiles its kernels first)", **ro))
         self.declare_parameter("start_delay", 1.0, ParameterDescriptor(
             description="s to wait after the subscribers appeared: discovery completes on the subscriber's "
                         "side a little later, and a volatile reader misses what was sent before", **ro))

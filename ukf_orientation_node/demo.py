@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -44,9 +45,16 @@ def executable(name: str) -> list[str]:
     return [found] if found else [sys.executable, "-m", CONSOLE_SCRIPTS[name]]
 
 
-def wait_for_graph(timeout: float) -> bool:
-    """Wait until the recorder subscribes to every output of the filter (the replay node itself
-    waits for its two subscribers on /imu/data_raw, the filter and the recorder)."""
+class NotReady(RuntimeError):
+    """A process of the demo did not become ready (or died first); the message says which."""
+
+
+def wait_for_graph(procs: dict[str, subprocess.Popen], timeout: float, log_dir: Path) -> None:
+    """Wait until the filter subscribes to the replay's topic and the recorder to the filter's
+    outputs (each node creates its subscriptions once it is ready), printing progress every 10 s.
+
+    Raises :class:`NotReady` naming what is missing when ``timeout`` s pass or a process exits.
+    """
     import rclpy
     from rclpy.context import Context
     from rclpy.node import Node
@@ -54,17 +62,40 @@ def wait_for_graph(timeout: float) -> bool:
     ctx = Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     node = Node("demo_graph_probe", context=ctx)
+    needed = {"/" + topics.IMU_RAW: "ukf_orientation_node"}
+    needed.update({"/" + t: "orientation_recorder" for t in (topics.ORIENTATION, topics.IMU_FILTERED, topics.POSE)})
+    started = time.monotonic()
+    next_note = started + 10.0
     try:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            subs = {t: node.count_subscribers(t) for t in topics.RECORDED}
-            if all(subs["/" + t] >= 1 for t in (topics.ORIENTATION, topics.IMU_FILTERED, topics.POSE)):
-                return True
+        while True:
+            missing = sorted({who for topic, who in needed.items() if node.count_subscribers(topic) < 1})
+            if not missing:
+                return
+            for name, proc in procs.items():
+                if proc.poll() is not None:
+                    raise NotReady(f"{name} exited with status {proc.returncode} before it was ready; "
+                                   f"see {log_dir / (name + '.log')}")
+            now = time.monotonic()
+            if now - started > timeout:
+                raise NotReady(f"{', '.join(missing)} not ready after {timeout:.0f} s; see {log_dir}")
+            if now >= next_note:
+                print(f"   waiting for {', '.join(missing)} ({now - started:.0f} s; a first start compiles "
+                      f"the filter kernels)", flush=True)
+                next_note = now + 10.0
             time.sleep(0.1)
-        return False
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
+
+
+def _recorded_messages(bag: Path) -> int:
+    """Messages a closed bag's ``metadata.yaml`` counts (0 when the recorder wrote none or no metadata)."""
+    import yaml
+    try:
+        info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        return int(info["message_count"])
+    except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+        return 0
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
@@ -84,7 +115,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--dataset", default="0")
     parser.add_argument("--out", type=Path, default=Path("out/demo"))
     parser.add_argument("--rate", type=float, default=10.0, help="replay speed factor (default 10x real time)")
-    parser.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
+    parser.add_argument("--timeout", type=float, default=300.0, help="longest replay and recording, s")
+    parser.add_argument("--ready-timeout", type=float, default=600.0,
+                        help="longest wait for the filter and recorder to be ready, s (a cold start compiles)")
     args = parser.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 60))
@@ -112,19 +145,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         recorder = start("orientation_recorder", "-p", f"output:={bag}", "-p", "stop_after_idle:=2.0")
         filt = start("ukf_orientation_node", "--params-file", str(default_params_file()))
-        if not wait_for_graph(timeout=60.0):
-            raise RuntimeError("recorder and filter did not connect within 60 s; see " + str(log_dir))
+        wait_for_graph({"orientation_recorder": recorder, "ukf_orientation_node": filt}, args.ready_timeout, log_dir)
+        print("   filter and recorder ready; starting the replay", flush=True)
         replay = start("imu_replay_node", "--params-file", str(cal_file), "-p", f"data_dir:={args.data_dir}",
                        "-p", f"dataset:={args.dataset}", "-p", f"rate:={args.rate}", "-p", "wait_for_subscribers:=2")
         if replay.wait(args.timeout) != 0:
-            raise RuntimeError(f"imu_replay_node exited with {replay.returncode}; see {log_dir}")
+            raise NotReady(f"imu_replay_node exited with {replay.returncode}; see {log_dir}")
         recorder.wait(args.timeout)
         if recorder.returncode != 0:
-            raise RuntimeError(f"orientation_recorder exited with {recorder.returncode}; see {log_dir}")
+            raise NotReady(f"orientation_recorder exited with {recorder.returncode}; see {log_dir}")
         _stop(filt)
+    except (NotReady, subprocess.TimeoutExpired) as exc:
+        for proc in procs:
+            _stop(proc)
+        if bag.exists() and _recorded_messages(bag) == 0:
+            shutil.rmtree(bag, ignore_errors=True)      # no empty output left behind
+        print(f"ukf_demo: error: {exc}", file=sys.stderr)
+        return 1
     finally:
-        for p in procs:
-            _stop(p)
+        for proc in procs:
+            _stop(proc)
     replay_log = (log_dir / "imu_replay_node.log").read_text()
     print("   " + next((line for line in replay_log.splitlines() if "log finished" in line), "replay finished"))
 

@@ -36,6 +36,7 @@ from std_srvs.srv import Trigger
 from imu_replay_node import topics
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.stamps import seconds_from_stamp
+from ukf_orientation_node.compile import TYPICAL_COMPILE_SECONDS, kernels_cached
 from ukf_orientation_node.config import load_filter_config
 from imu_replay_node.ros_main import make_qos, run_node
 from ukf_orientation_node.messages import filter_messages
@@ -135,6 +136,7 @@ class UkfOrientationNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__("ukf_orientation_node", **kwargs)
+        self._started = time.monotonic()
         defaults = {**{name: spec.default for name, spec in PARAMETERS.items()},
                     **load_filter_config().as_parameters()}
         # Registered before the declarations so that overrides from files and -p are validated too.
@@ -148,7 +150,14 @@ class UkfOrientationNode(Node):
         self._config = FilterConfig.from_parameters(
             {name: self.get_parameter(name).value for name in FILTER_PARAMETER_NAMES})
         self.ukf = QuaternionUKF(self._config)
-        warm_up()   # compile before subscribing, so that no early message waits for numba
+        # Ready before subscribing: the subscription (and so this node, for the replay and any
+        # driver waiting for subscribers) appears only once the filter can take messages at full
+        # speed, so nothing published to it waits for the compiler.
+        if not kernels_cached(batch=False):
+            self.get_logger().warning(
+                "filter kernels are not compiled on this machine yet: compiling them now (about "
+                f"{TYPICAL_COMPILE_SECONDS} s on 2 cores; `ukf_compile` does it once at set-up)")
+        warm_up(batch=False)
         self.world_frame = self.get_parameter("world_frame").value
         self.position_variance = float(self.get_parameter("position_variance").value)
         qos = make_qos(self.get_parameter("qos_history").value, int(self.get_parameter("qos_depth").value),
@@ -163,6 +172,9 @@ class UkfOrientationNode(Node):
         self._last_t: float | None = None
         self._out = None      # the three output messages, filled in again for every input
         self.diagnostics = Diagnostics(self, float(self.get_parameter("diagnostics_period").value))
+        self.get_logger().info(f"ready: {self.sub.topic_name} -> {self.pub_orientation.topic_name}, "
+                               f"{self.pub_imu.topic_name}, {self.pub_pose.topic_name} "
+                               f"({time.monotonic() - self._started:.1f} s after start)")
 
     # -- parameters -------------------------------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:

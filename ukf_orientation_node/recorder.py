@@ -75,7 +75,7 @@ class OrientationRecorder(Node):
         self.last_message = None
         self.done = False
         self.discovery_timer = self.create_timer(0.05, self._discover)
-        self.get_logger().info(f"recording {self.topics} to {self.output} ({storage})")
+        self.get_logger().info(f"ready: recording {self.topics} to {self.output} ({storage})")
 
     def _discover(self) -> None:
         types = dict(self.get_topic_names_and_types())
