@@ -24,6 +24,7 @@ import yaml
 
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.parameters import read_node_parameters
+from imu_replay_node.stamps import quantize_to_stamps
 
 #: ADC reference voltage (mV) and full-scale count of the 10-bit converter.
 ADC_REFERENCE_MV = 3300.0
@@ -126,3 +127,25 @@ class ImuCalibration:
     def from_yaml(cls, path: str | Path) -> ImuCalibration:
         """Read the calibration from a ROS 2 parameters file; raises :class:`ParameterError`."""
         return cls.from_parameters(read_node_parameters(path, CALIBRATION_NODE), source=str(path))
+
+
+@dataclass(frozen=True)
+class ImuSamples:
+    """Calibrated IMU samples, SI units, body frame (REP 103/145).
+
+    Attributes:
+        t: (T,) sample times, s, rounded through ROS stamps (ns) exactly as a node reads them from
+            the replayed messages, so batch and node compute the same dt to the last bit.
+        gyro: (T, 3) angular velocity, rad/s, body x, y, z.
+        accel: (T, 3) specific force, m/s^2 (+9.81 on z when level).
+    """
+
+    t: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+
+
+def calibrated_samples(t: np.ndarray, counts: np.ndarray, calibration: ImuCalibration) -> ImuSamples:
+    """The one raw-log-to-SI conversion: times ``t`` (T,) s and raw counts (T, 6) through
+    ``calibration`` (for every user: batch, tuner, benchmarks, tests)."""
+    return ImuSamples(t=quantize_to_stamps(t), gyro=calibration.gyro(counts), accel=calibration.accel(counts))

@@ -184,6 +184,16 @@ def from_euler_zyx(rpy: ArrayLike) -> np.ndarray:
                      cr * cp * sy - sr * sp * cy], axis=-1)
 
 
+def roll_pitch_from_accel(accel: ArrayLike) -> np.ndarray:
+    """(..., 2) ZYX roll and pitch, rad, of a body whose accelerometer reads the specific force
+    ``accel`` (..., 3), m/s^2 (+z up when level): gravity alone, no heading. The compiled filter's
+    twin is ``kernels._attitude_from_accel`` (tested against this)."""
+    a = np.asarray(accel, dtype=float)
+    roll = np.arctan2(a[..., 1], a[..., 2])
+    pitch = np.arctan2(-a[..., 0], np.hypot(a[..., 1], a[..., 2]))
+    return np.stack([roll, pitch], axis=-1)
+
+
 def interpolate(t_src: ArrayLike, q_src: ArrayLike, t_query: ArrayLike, valid: ArrayLike | None = None,
                 max_gap: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Slerp a quaternion time series ``q_src`` (N, 4) at ``t_src`` (N,) to times ``t_query`` (M,).

@@ -5,14 +5,10 @@ from __future__ import annotations
 import gc
 import os
 import tempfile
-import time
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-REAL_DATA = REPO.parent / "shared" / "data" / "hw2_p2"
-DEMO_DATA = REPO / "data"
+from helpers import console_script, spin_until  # noqa: F401 - fixtures' helpers, one home: helpers.py
 
 # Before any rclpy.init: localhost discovery, a domain per run/worker, logs out of ~/.ros.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -22,14 +18,6 @@ if "UKF_TEST_DOMAIN_BASE" not in os.environ:
 os.environ["ROS_DOMAIN_ID"] = str(int(os.environ["UKF_TEST_DOMAIN_BASE"]) + _worker)
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="ukf_ros_log_"))
 os.environ.setdefault("MPLBACKEND", "Agg")
-
-
-def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
-    """Spin ``executor`` until ``predicate()`` or ``timeout`` seconds; never hangs."""
-    deadline = time.monotonic() + timeout
-    while not predicate() and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.02)
-    return bool(predicate())
 
 
 @pytest.fixture
@@ -69,9 +57,3 @@ def executor_with(ros_context):
         ex.shutdown()
         for n in nodes:
             n.destroy_node()
-
-
-def console_script(name: str) -> list[str]:
-    """Command of a console script (the package's own resolver, as the demo uses it)."""
-    from ukf_orientation_node.demo import executable
-    return executable(name)

@@ -8,16 +8,25 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from scipy import io
 from scipy.spatial.transform import Rotation
 
+from imu_replay_node.calibration import calibrated_samples
+
 #: The project root (``/work/main``).
 REPO = Path(__file__).resolve().parents[1]
-#: The real rig logs' dataset numbers (the folder itself is REAL_DATA in each test module).
+#: The real rig logs (outside the repo; tests that need them skip when absent) and their dataset numbers.
+REAL_DATA = REPO.parent / "shared" / "data" / "hw2_p2"
 REAL_DATASETS = (1, 2, 3)
+#: Marks tests that need the real logs (skipped with a reason where ../shared is absent).
+needs_real_data = pytest.mark.skipif(
+    not all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file() and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file()
+            for n in REAL_DATASETS), reason=f"real logs not found in {REAL_DATA}")
 #: Demo data shipped with the package (simulated log 0).
 DEMO_DATA = REPO / "data"
 
@@ -68,9 +77,8 @@ def good_vicon_fields(n: int = 20, t0: float = 1.3e9) -> dict:
 # -- simulated logs in SI units ---------------------------------------------------------------------------
 def si_signals(log, calibration=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(t, gyro rad/s, accel m/s^2)`` of a :class:`SimulatedLog` through its (or a given) calibration."""
-    cal = log.calibration if calibration is None else calibration
-    counts = np.asarray(log.counts, dtype=float)
-    return np.asarray(log.t_imu, dtype=float), cal.gyro(counts), cal.accel(counts)
+    s = calibrated_samples(log.t_imu, log.counts, log.calibration if calibration is None else calibration)
+    return s.t, s.gyro, s.accel
 
 
 # -- command-line tools -----------------------------------------------------------------------------------
@@ -92,3 +100,18 @@ def assert_one_line_error(stderr: str, *must_contain: str) -> str:
     for s in must_contain:
         assert s in line, (s, line)
     return line
+
+
+# -- ROS ------------------------------------------------------------------------------------------------
+def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
+    """Spin ``executor`` until ``predicate()`` or ``timeout`` seconds; never hangs."""
+    deadline = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.02)
+    return bool(predicate())
+
+
+def console_script(name: str) -> list[str]:
+    """Command of a console script (the package's own resolver, as the demo uses it)."""
+    from ukf_orientation_node.demo import executable
+    return executable(name)

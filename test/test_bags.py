@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DEMO_DATA, REAL_DATA, REPO, console_script, spin_until
+from helpers import DEMO_DATA, REAL_DATA, REPO, console_script, spin_until
 
 rclpy = pytest.importorskip("rclpy")
 from rclpy.node import Node  # noqa: E402

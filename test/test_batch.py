@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import DEMO_DATA
+from helpers import DEMO_DATA, REAL_DATA, needs_real_data
 from imu_replay_node import simulator as sim
 from imu_replay_node.errors import LogFormatError
 from imu_replay_node.logs import load_imu_log, load_vicon_log
@@ -18,11 +18,6 @@ from imu_replay_node import quaternion as quat
 from ukf_orientation_node.batch import CSV_COLUMNS, estimate_rot, main as batch_main
 from ukf_orientation_node.evaluation import accuracy, align_yaw, markdown_table, match_vicon, rotation_errors
 
-#: Real rig logs (datasets 1-3), ../shared/data/hw2_p2 relative to the project root; tests skip without them.
-REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared/data/hw2_p2"
-needs_real_data = pytest.mark.skipif(
-    not all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file() and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file()
-            for n in (1, 2, 3)), reason=f"real logs not found in {REAL_DATA}")
 
 
 def _check_rpy(result, n_samples):

@@ -1,13 +1,12 @@
 """Sensor model (ImuCalibration), its parameter files, and the Vicon auto-calibration (calibrate_imu)."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from helpers import REAL_DATASETS
+from helpers import REAL_DATA, REAL_DATASETS, needs_real_data
 from imu_replay_node import simulator as sim
 from ukf_orientation_node.calibrate import accel_tilt_errors, calibrate, main as calibrate_main
 from imu_replay_node.calibration import ACCEL_COLUMNS, GYRO_COLUMNS, PARAMETER_NAMES, ImuCalibration
@@ -18,11 +17,6 @@ from imu_replay_node import quaternion as quat
 from imu_replay_node.config import default_calibration_file, load_calibration
 from ukf_orientation_node.evaluation import match_vicon
 
-#: Real rig logs (datasets 1-3), ../shared/data/hw2_p2 relative to the project root; tests skip without them.
-REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared/data/hw2_p2"
-needs_real_data = pytest.mark.skipif(
-    not all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file() and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file()
-            for n in REAL_DATASETS), reason=f"real logs not found in {REAL_DATA}")
 
 TRUE = sim.TRUE_CALIBRATION
 G = 9.81

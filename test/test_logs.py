@@ -3,24 +3,19 @@ field and what was expected; and the one-line error contract of the command-line
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import io
 
-from helpers import (DEMO_DATA, REAL_DATASETS, assert_one_line_error, good_imu_fields, good_vicon_fields,
+from helpers import (DEMO_DATA, REAL_DATA, REAL_DATASETS, assert_one_line_error, good_imu_fields, good_vicon_fields,
+                     needs_real_data,
                      run_module, write_imu_mat)
 from ukf_orientation_node import calibrate as calibrate_cli
 from imu_replay_node.errors import LogFormatError
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset, load_imu_log, load_vicon_log
 from ukf_orientation_node import batch as batch_cli
 
-#: Real rig logs (datasets 1-3), ../shared/data/hw2_p2 relative to the project root; tests skip without them.
-REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared/data/hw2_p2"
-needs_real_data = pytest.mark.skipif(
-    not all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file() and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file()
-            for n in REAL_DATASETS), reason=f"real logs not found in {REAL_DATA}")
 
 
 def _load(kind: str):

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import DEMO_DATA, spin_until
+from helpers import DEMO_DATA, spin_until
 
 rclpy = pytest.importorskip("rclpy")
 from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped  # noqa: E402

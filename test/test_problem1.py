@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO
 from scipy import integrate
 
 from ukf_orientation_node import problem1 as ep
 from ukf_orientation_node.problem1.posterior import _single_threaded_blas
 from ukf_orientation_node.problem1.report import format_table
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DEMO_DATA, REPO, console_script, spin_until
+from helpers import DEMO_DATA, REPO, console_script, spin_until
 
 rclpy = pytest.importorskip("rclpy")
 from geometry_msgs.msg import QuaternionStamped  # noqa: E402

@@ -8,7 +8,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import DEMO_DATA, REPO, console_script, spin_until
+from helpers import DEMO_DATA, REPO, console_script, spin_until
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

@@ -14,7 +14,6 @@ from imu_replay_node.errors import ParameterError
 from imu_replay_node import quaternion as quat
 from ukf_orientation_node.config import default_params_file, load_filter_config
 from ukf_orientation_node.evaluation import align_yaw, rotation_errors
-from ukf_orientation_node import kernels
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter, run_filters
 
 G = 9.81
@@ -242,19 +241,6 @@ def test_run_filters_equals_run_filter_for_each_configuration(shipped):
         one = run_filter(t, gyro, accel, cfg, smooth=True)
         for name in ("q", "omega", "covariance"):
             np.testing.assert_array_equal(getattr(got, name), getattr(one, name), err_msg=f"smoothed {name}")
-
-
-def test_compiled_quaternion_helpers_match_the_quaternion_module():
-    rng = np.random.default_rng(3)
-    qs = quat.normalize(rng.normal(size=(200, 4)))
-    locked = quat.from_euler_zyx(np.array([[0.3, np.pi / 2, 1.0], [0.0, -np.pi / 2, -2.0]]))
-    for q in np.vstack([qs, locked]):
-        np.testing.assert_allclose(kernels.rotation_matrix(q), quat.to_matrix(q), atol=1e-15)
-        assert kernels._yaw(q) == pytest.approx(quat.to_euler_zyx(q)[2], abs=1e-12)
-    for a in rng.normal(size=(50, 3)) * 9.81:
-        yaw = float(rng.uniform(-3, 3))
-        rpy = np.array([math.atan2(a[1], a[2]), math.atan2(-a[0], math.hypot(a[1], a[2])), yaw])
-        np.testing.assert_allclose(attitude_from_accel(a, yaw), quat.from_euler_zyx(rpy), atol=1e-15)
 
 
 def test_plain_numpy_mode_runs_the_same_code(tmp_path, shipped):

@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from ukf_orientation_node.calibrate import align_log, fit_calibration  # noqa: E402
-from imu_replay_node.calibration import ImuCalibration  # noqa: E402
+from imu_replay_node.calibration import ImuCalibration, calibrated_samples  # noqa: E402
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
 from ukf_orientation_node.batch import self_calibrate_gyro_scale  # noqa: E402
 from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency  # noqa: E402
@@ -77,7 +77,8 @@ class Log:
 
 
 def run(cfg: FilterConfig, cal: ImuCalibration, log: Log, smooth: bool):
-    return run_filter(log.imu.t, cal.gyro(log.imu.counts), cal.accel(log.imu.counts), cfg, smooth=smooth)
+    s = calibrated_samples(log.imu.t, log.imu.counts, cal)
+    return run_filter(s.t, s.gyro, s.accel, cfg, smooth=smooth)
 
 
 def objectives(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence[Log], smooth: bool) -> list[float]:
@@ -85,7 +86,8 @@ def objectives(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence
     ``run_filters`` call per log, in parallel over numba's threads)."""
     scores = np.zeros(len(cfgs))
     for log in logs:
-        outs = run_filters(log.imu.t, cal.gyro(log.imu.counts), cal.accel(log.imu.counts), cfgs, smooth=smooth)
+        s = calibrated_samples(log.imu.t, log.imu.counts, cal)
+        outs = run_filters(s.t, s.gyro, s.accel, cfgs, smooth=smooth)
         scores += [accuracy(out.q, log.imu.t, log.vicon).rotation_rmse for out in outs]
     return list(scores / len(logs))
 

@@ -16,9 +16,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from imu_replay_node.calibration import ImuCalibration
+from imu_replay_node.calibration import ImuCalibration, calibrated_samples
 from imu_replay_node.errors import one_line_errors
-from imu_replay_node.stamps import quantize_to_stamps
 from imu_replay_node.logs import ImuLog, ViconLog, imu_path, load_imu_log, load_vicon_log, vicon_path
 from imu_replay_node import quaternion as quat
 from imu_replay_node.config import load_calibration
@@ -49,11 +48,9 @@ def run_log(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig, smoo
     :func:`self_calibrate_gyro_scale`)."""
     if self_calibrate:
         calibration = self_calibrate_gyro_scale(imu, calibration, config)
-    accel = calibration.accel(imu.counts)
-    gyro = calibration.gyro(imu.counts)
-    # the times the node reads from replayed message stamps (ns resolution), for identical output
-    t = quantize_to_stamps(imu.t)
-    return BatchResult(imu=imu, accel=accel, gyro=gyro, output=run_filter(t, gyro, accel, config, smooth=smooth))
+    s = calibrated_samples(imu.t, imu.counts, calibration)
+    return BatchResult(imu=imu, accel=s.accel, gyro=s.gyro,
+                       output=run_filter(s.t, s.gyro, s.accel, config, smooth=smooth))
 
 
 #: Relative gyro sensitivity factors tried per axis by :func:`self_calibrate_gyro_scale`.
@@ -76,10 +73,9 @@ def self_calibrate_gyro_scale(imu: ImuLog, calibration: ImuCalibration, config: 
     parabola through its neighbours. On an axis the log hardly turns about, the cost is flat and
     the calibration is kept.
     """
-    accel = calibration.accel(imu.counts)
-    t = quantize_to_stamps(imu.t)
+    samples = calibrated_samples(imu.t, imu.counts, calibration)
+    t, gyro_base, accel = samples.t, samples.gyro, samples.accel
     base = np.array(calibration.gyro_sensitivity)
-    gyro_base = calibration.gyro(imu.counts)
     sens = base.copy()
 
     def cost(s: np.ndarray) -> float:

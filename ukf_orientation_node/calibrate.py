@@ -361,8 +361,7 @@ def accel_tilt_errors(cal: ImuCalibration, log: AlignedLog) -> dict[str, np.ndar
     a = cal.accel(log.counts[log.static])
     u = quat.rotate(quat.conjugate(log.q_vicon[log.static]), np.array([0.0, 0.0, 1.0]))
     cosang = np.sum(a * u, axis=1) / np.linalg.norm(a, axis=1)
-    roll = np.arctan2(a[:, 1], a[:, 2])
-    pitch = np.arctan2(-a[:, 0], np.hypot(a[:, 1], a[:, 2]))
+    roll, pitch = quat.roll_pitch_from_accel(a).T
     rpy = quat.to_euler_zyx(log.q_vicon[log.static])
     away = np.abs(rpy[:, 1]) < MAX_TILT_PITCH
     wrap = lambda x: (x + np.pi) % (2 * np.pi) - np.pi  # noqa: E731

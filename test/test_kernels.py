@@ -1,0 +1,162 @@
+"""The compiled kernels against their numpy counterparts, the update against a closed-form Kalman
+update, and the smoother (what ``estimate_rot`` returns) on the real logs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers import REAL_DATA, REAL_DATASETS, assert_same_rotation, needs_real_data, random_quaternions
+
+from imu_replay_node import quaternion as quat
+from imu_replay_node.config import load_calibration
+from imu_replay_node.logs import load_dataset
+from ukf_orientation_node import kernels as k
+from ukf_orientation_node.batch import run_log
+from ukf_orientation_node.config import load_filter_config
+from ukf_orientation_node.evaluation import accuracy, consistency
+
+RNG = np.random.default_rng(11)
+
+
+def _spd(n: int, rng: np.random.Generator = RNG) -> np.ndarray:
+    a = rng.normal(size=(n, n))
+    return a @ a.T + 0.1 * np.eye(n)
+
+
+# -- quaternion kernels --------------------------------------------------------------------------------
+def test_quaternion_kernels_match_the_quaternion_module():
+    a, b = random_quaternions(RNG, (50,)), random_quaternions(RNG, (50,))
+    v = RNG.normal(size=(50, 3)) * np.r_[np.full(25, 1e-9), np.full(25, 2.0)][:, None]
+    np.testing.assert_allclose(k._qmul(a, b), quat.multiply(a, b), atol=1e-15)
+    np.testing.assert_allclose(k._qmul(a[:1], b), quat.multiply(a[:1], b), atol=1e-15)   # broadcast one row
+    np.testing.assert_allclose(k._qconj(a), quat.conjugate(a), atol=0)
+    np.testing.assert_allclose(k._qexp(v), quat.exp(v), atol=1e-15)
+    np.testing.assert_allclose(k._qlog(k._qexp(v)), quat.log(quat.exp(v)), atol=1e-12)
+    np.testing.assert_allclose(k._qlog(a), quat.log(a), atol=1e-12)       # both signs of w: shortest vector
+    np.testing.assert_allclose(k._gravity_in_body(a, 9.81), quat.rotate(quat.conjugate(a), [0.0, 0.0, 9.81]),
+                               atol=1e-13)
+    for q in a[:10]:
+        np.testing.assert_allclose(k.rotation_matrix(q), quat.to_matrix(q), atol=1e-15)
+        np.testing.assert_allclose(k._normalized(3.0 * q), q, atol=1e-15)
+        np.testing.assert_array_equal(k._row(q), q[None, :])
+    locked = quat.from_euler_zyx(np.array([[0.3, np.pi / 2, 1.0], [0.0, -np.pi / 2, -2.0]]))
+    for q in np.vstack([a, locked]):                              # gimbal lock included
+        assert k._yaw(q) == pytest.approx(quat.to_euler_zyx(q)[2], abs=1e-12)
+
+
+def test_attitude_from_accel_matches_roll_pitch_from_accel():
+    accel = RNG.normal(size=(30, 3)) * 5.0 + [0.0, 0.0, 9.81]
+    for a, yaw in zip(accel, RNG.uniform(-3, 3, 30)):
+        roll, pitch = quat.roll_pitch_from_accel(a)
+        assert_same_rotation(k._attitude_from_accel(a, yaw), quat.from_euler_zyx([roll, pitch, yaw]), atol=1e-12)
+        g = quat.rotate(quat.conjugate(k._attitude_from_accel(a, yaw)), [0.0, 0.0, 1.0])
+        np.testing.assert_allclose(g, a / np.linalg.norm(a), atol=1e-12)    # gravity matches the reading
+
+
+def test_quaternion_mean_is_the_point_of_zero_mean_error():
+    center = random_quaternions(RNG, (1,))
+    cloud = quat.multiply(center, quat.exp(RNG.normal(scale=0.3, size=(12, 3))))
+    mean, errors, iterations = k._quaternion_mean(cloud, cloud[0], 1e-12, 100)
+    np.testing.assert_allclose(errors.mean(axis=0), 0.0, atol=1e-10)
+    np.testing.assert_allclose(quat.log(quat.multiply(quat.conjugate(mean), cloud)), errors, atol=1e-9)
+    assert iterations < 100 and abs(np.linalg.norm(mean) - 1.0) < 1e-15
+
+
+# -- linear algebra ------------------------------------------------------------------------------------
+def test_linear_algebra_kernels_match_numpy():
+    a, b = RNG.normal(size=(6, 4)), RNG.normal(size=(4, 3))
+    np.testing.assert_allclose(k._mm(a, b), a @ b, atol=1e-14)
+    np.testing.assert_array_equal(k._transpose(a), a.T)
+    dev, other = RNG.normal(size=(12, 6)), RNG.normal(size=(12, 3))
+    np.testing.assert_allclose(k._mean_outer(dev, other), dev.T @ other / 12, atol=1e-14)
+    np.testing.assert_allclose(k._column_means(dev), dev.mean(axis=0), atol=1e-15)
+    m = RNG.normal(size=(6, 6))
+    np.testing.assert_allclose(k._symmetrized(m), 0.5 * (m + m.T), atol=0)
+    s = _spd(6)
+    low, ok = k._cholesky(s)
+    assert ok
+    np.testing.assert_allclose(low, np.linalg.cholesky(s), atol=1e-12)
+    rhs = RNG.normal(size=(6, 2))
+    np.testing.assert_allclose(k._chol_solve(low, rhs), np.linalg.solve(s, rhs), atol=1e-10)
+    cross = RNG.normal(size=(4, 6))
+    np.testing.assert_allclose(k._gain(cross, low), cross @ np.linalg.inv(s), atol=1e-10)
+    dst1, dst2 = np.empty(6), np.empty((6, 6))
+    k._set1(dst1, s[0])
+    k._set2(dst2, s)
+    np.testing.assert_array_equal(dst1, s[0])
+    np.testing.assert_array_equal(dst2, s)
+
+
+def test_make_pd_repairs_a_matrix_that_is_not_positive_definite():
+    s = _spd(6)
+    fixed, low = k._make_pd(s)
+    np.testing.assert_allclose(fixed, s, atol=1e-15)          # already PD: unchanged (symmetrised)
+    w, v = np.linalg.eigh(s)
+    w[0] = -1e-9                                              # slightly indefinite, as rounding makes it
+    bad = (v * w) @ v.T
+    fixed, low = k._make_pd(bad)
+    np.testing.assert_allclose(low @ low.T, fixed, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(fixed) > 0) and np.abs(fixed - bad).max() < 1e-6
+    fixed, low = k._make_pd(np.full((6, 6), np.nan))          # non-finite: identity, never a loop
+    np.testing.assert_array_equal(fixed, np.eye(6))
+
+
+def test_initial_covariance_rotates_the_world_axes_into_the_body():
+    q = random_quaternions(RNG, (1,))[0]
+    d = np.array([0.05, 0.02, 1e-6, 0.1, 0.2, 0.3])
+    r = quat.to_matrix(q)
+    expected = np.diag(d)
+    expected[:3, :3] = r.T @ np.diag(d[:3]) @ r
+    np.testing.assert_allclose(k._initial_covariance(q, d), expected, atol=1e-15)
+
+
+# -- the update against a closed-form Kalman update -----------------------------------------------------
+def test_gyro_update_equals_the_closed_form_kalman_update():
+    """A gyro measurement is linear in the state (h(x) = omega): the unscented update must be the
+    Kalman update K = P H^T (H P H^T + R)^-1, H = [0 I], on the manifold's error coordinates."""
+    q = random_quaternions(RNG, (1,))[0]
+    omega = RNG.normal(size=3)
+    cov = _spd(6) * 0.01
+    z = np.r_[0.0, 0.0, 9.81, omega + RNG.normal(scale=0.05, size=3)]
+    r_diag = np.r_[1.0, 1.0, 1.0, 0.004, 0.006, 0.005]
+    q_new, omega_new, cov_new, accel_used, d2 = k._update(q, omega, cov, z, r_diag, False, True, 9.81, np.inf)
+    h = np.hstack([np.zeros((3, 3)), np.eye(3)])
+    s = h @ cov @ h.T + np.diag(r_diag[3:])
+    gain = cov @ h.T @ np.linalg.inv(s)
+    dx = gain @ (z[3:] - omega)
+    np.testing.assert_allclose(omega_new, omega + dx[3:], atol=1e-12)
+    assert_same_rotation(q_new, quat.multiply(q, quat.exp(dx[:3])), atol=1e-12)
+    np.testing.assert_allclose(cov_new, cov - gain @ s @ gain.T, atol=1e-12)
+    assert not accel_used and np.isnan(d2)
+
+
+def test_update_with_nothing_to_use_changes_nothing():
+    q, omega, cov = random_quaternions(RNG, (1,))[0], RNG.normal(size=3), _spd(6) * 0.01
+    q_new, omega_new, cov_new, _, _ = k._update(q, omega, cov, np.zeros(6), np.ones(6), False, False, 9.81, np.inf)
+    np.testing.assert_array_equal(q_new, q)
+    np.testing.assert_array_equal(omega_new, omega)
+
+
+# -- the smoother: what estimate_rot returns ------------------------------------------------------------
+@pytest.fixture(scope="module")
+def real_runs():
+    cal, cfg = load_calibration(), load_filter_config()
+    runs = {}
+    for n in REAL_DATASETS:
+        imu, vicon = load_dataset(REAL_DATA, n)
+        runs[n] = vicon, run_log(imu, cal, cfg), run_log(imu, cal, cfg, smooth=True)
+    return runs
+
+
+@needs_real_data
+@pytest.mark.parametrize("n", REAL_DATASETS)
+def test_smoother_is_accurate_and_honest_on_the_real_logs(real_runs, n):
+    """Shipped configuration, in-sample: measured 1.94/1.70/1.89 deg (filter 2.02/1.86/1.88) and
+    96.5/98.8/98.5 % of samples inside the 3-sigma bound, mean NEES 2.4-2.8."""
+    vicon, filtered, smoothed = real_runs[n]
+    out = smoothed.output
+    acc = accuracy(out.q, out.t, vicon)
+    inside, nees = consistency(out.q, out.covariance, out.t, vicon)
+    assert acc.rotation_rmse < 2.5
+    assert acc.rotation_rmse <= accuracy(filtered.output.q, out.t, vicon).rotation_rmse + 0.05
+    assert inside >= 0.95 and 1.5 < nees < 4.5
+    assert np.all(np.abs(np.linalg.norm(out.q, axis=1) - 1.0) < 1e-12)
