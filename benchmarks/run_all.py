@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Run the whole benchmark suite: accuracy/speed, node latency, scaling (``make bench``).
+"""Run the whole benchmark suite: start-up, accuracy/speed, node latency, scaling (``make bench``).
 
 Command (from the project root)::
 
@@ -26,7 +26,7 @@ import time  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 #: Per-benchmark wall-clock limits, s (every wait inside the scripts has its own timeout too).
-TIMEOUTS = {"accuracy_speed.py": 900, "node_latency.py": 600, "scaling.py": 900}
+TIMEOUTS = {"startup.py": 900, "accuracy_speed.py": 900, "node_latency.py": 600, "scaling.py": 900}
 
 
 def main(argv=None) -> int:
@@ -46,6 +46,7 @@ def main(argv=None) -> int:
                                                                                       _common.REPO))
     common = ["--data-dir", str(data_dir), "--out", out_arg]
     jobs = [
+        ("startup.py", ["--out", out_arg]),
         ("accuracy_speed.py", common + ["--datasets", *args.datasets]),
         ("node_latency.py", common),
         ("scaling.py", common + ["--node-factor", str(args.node_factor)]),

@@ -13,7 +13,7 @@ from helpers import DEMO_DATA, REAL_DATA, REPO, console_script, spin_until
 
 rclpy = pytest.importorskip("rclpy")
 from rclpy.node import Node  # noqa: E402
-from rclpy.qos import QoSProfile  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile  # noqa: E402
 from rclpy.serialization import deserialize_message  # noqa: E402
 from sensor_msgs.msg import Imu  # noqa: E402
 
@@ -70,16 +70,21 @@ def pipeline_bag(tmp_path_factory):
         ctx = Context()
         r.init(context=ctx)
         probe = Node("graph_probe", context=ctx)
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600       # a safety net: the nodes log 'ready' long before
         while time.monotonic() < deadline and min(probe.count_subscribers(t) for t in TOPICS[1:4]) < 1:
+            if filt.poll() is not None or recorder.poll() is not None:
+                break
             time.sleep(0.1)
+        ready = min(probe.count_subscribers(t) for t in TOPICS[1:4]) >= 1
         probe.destroy_node()
         r.try_shutdown(context=ctx)
+        if not ready:
+            pytest.fail("filter and recorder did not become ready: " + _finish(filt) + _finish(recorder))
         replay = _proc("imu_replay_node", "--params-file", str(REPO / "config/calibration.yaml"),
                        "-p", f"data_dir:={DATA_DIR}", "-p", f"dataset:={DATASET}", "-p", "rate:=20.0",
                        "-p", "wait_for_subscribers:=2")
-        replay_out = replay.communicate(timeout=120)[0]
-        recorder_out = recorder.communicate(timeout=60)[0]
+        replay_out = replay.communicate(timeout=600)[0]
+        recorder_out = recorder.communicate(timeout=300)[0]
     finally:
         filt_out = _finish(filt)
         for p in (recorder, filt):
@@ -88,7 +93,7 @@ def pipeline_bag(tmp_path_factory):
     return bag, replay_out, recorder_out, filt_out, recorder.returncode
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(900)
 def test_pipeline_bag_is_lossless_and_in_order(pipeline_bag):
     bag, replay_out, recorder_out, filt_out, code = pipeline_bag
     assert code == 0, recorder_out
@@ -107,7 +112,7 @@ def test_pipeline_bag_is_lossless_and_in_order(pipeline_bag):
     assert f"/orientation {n_imu}" in recorder_out
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(900)
 def test_bag_values_equal_batch_with_rosbags_and_mcap_readers(pipeline_bag, tmp_path):
     bag = pipeline_bag[0]
     imu, vicon = load_dataset(DATA_DIR, DATASET)
@@ -117,8 +122,8 @@ def test_bag_values_equal_batch_with_rosbags_and_mcap_readers(pipeline_bag, tmp_
                       for _, m in msgs["/orientation"]])
     assert np.abs(q_bag - batch.output.q).max() < 1e-9
     # the independent reader (mcap + mcap-ros2-support) decodes the same values
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
+    make_reader = pytest.importorskip("mcap.reader", reason="the mcap package (pip) is not installed").make_reader
+    DecoderFactory = pytest.importorskip("mcap_ros2.decoder", reason="no mcap-ros2-support").DecoderFactory
     mcap_files = list(bag.glob("*.mcap"))
     assert len(mcap_files) == 1
     with mcap_files[0].open("rb") as f:
@@ -157,26 +162,33 @@ def _recorder_with_feed(ros_context, executor_with, bag: Path, n: int, storage: 
     rec = _proc("orientation_recorder", "-p", f"output:={bag}", "-p", "topics:=['imu/data_raw']",
                 "-p", f"storage:={storage}")
     probe = Node("feeder", context=ros_context)
-    pub = probe.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=n))
+    # transient_local: the recorder (which copies the offered durability) also gets what was sent
+    # before its side of discovery completed, so no wait for that is needed
+    pub = probe.create_publisher(Imu, "imu/data_raw", QoSProfile(depth=n, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     ex = executor_with(probe)
-    assert spin_until(ex, lambda: pub.get_subscription_count() >= 1, timeout=30), "recorder did not subscribe"
-    spin_until(ex, lambda: False, timeout=1.0)   # the recorder's side of discovery completes a little later
+    assert spin_until(ex, lambda: pub.get_subscription_count() >= 1, timeout=300), "recorder did not subscribe"
     sent = []
     for k in range(n):
         msg = raw_imu_message(1000.0 + 0.001 * k, "imu_link", np.array([0.0, 0.0, 9.81]),
                               np.array([k * 1e-3, 0.0, 0.0]), np.ones(3), np.ones(3))
         pub.publish(msg)
         sent.append(msg)
-    return rec, ex, sent
+    return rec, ex, sent, pub
 
 
-@pytest.mark.timeout(120)
+def _delivered(pub) -> bool:
+    """True once every subscriber acknowledged everything published (reliable QoS), within minutes."""
+    from rclpy.duration import Duration
+    return pub.wait_for_all_acked(Duration(seconds=300))
+
+
+@pytest.mark.timeout(360)
 @pytest.mark.parametrize("sig,storage", [(signal.SIGINT, "mcap"), (signal.SIGTERM, "mcap"),
                                          (signal.SIGTERM, "sqlite3")])
 def test_recorder_closes_bag_cleanly_on_signals(ros_context, executor_with, tmp_path, sig, storage):
     bag = tmp_path / "bag"
-    rec, ex, sent = _recorder_with_feed(ros_context, executor_with, bag, 500, storage)
-    spin_until(ex, lambda: False, timeout=3.0)           # let the reliable transport deliver
+    rec, ex, sent, pub = _recorder_with_feed(ros_context, executor_with, bag, 500, storage)
+    assert _delivered(pub)
     out = _finish(rec, sig)
     assert rec.returncode == 0, out
     assert (bag / "metadata.yaml").is_file()
@@ -190,19 +202,19 @@ def test_recorder_closes_bag_cleanly_on_signals(ros_context, executor_with, tmp_
     assert qos and qos[0]["reliability"] == "reliable"
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(360)
 def test_sigkill_with_mcap_keeps_the_completed_chunks(ros_context, executor_with, tmp_path):
     """Documented behaviour: SIGKILL leaves no metadata.yaml; the .mcap is truncated and its
     completed chunks (a prefix of the recording) are readable with mcap's StreamReader."""
     bag = tmp_path / "bag"
     n = 20000
-    rec, ex, sent = _recorder_with_feed(ros_context, executor_with, bag, n)
-    spin_until(ex, lambda: False, timeout=4.0)
+    rec, ex, sent, pub = _recorder_with_feed(ros_context, executor_with, bag, n)
+    assert _delivered(pub)
     rec.kill()
-    rec.communicate(timeout=10)
+    rec.communicate(timeout=120)
     assert not (bag / "metadata.yaml").exists()
-    from mcap.records import Message
-    from mcap.stream_reader import StreamReader
+    Message = pytest.importorskip("mcap.records", reason="the mcap package (pip) is not installed").Message
+    StreamReader = pytest.importorskip("mcap.stream_reader").StreamReader
     (mcap_file,) = bag.glob("*.mcap")
     recovered = []
     try:
@@ -216,7 +228,7 @@ def test_sigkill_with_mcap_keeps_the_completed_chunks(ros_context, executor_with
     assert [m.angular_velocity.x for m in recovered] == [s.angular_velocity.x for s in sent[:len(recovered)]]
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_recorder_never_overwrites(tmp_path):
     bag = tmp_path / "bag"
     bag.mkdir()
@@ -227,7 +239,7 @@ def test_recorder_never_overwrites(tmp_path):
     assert (bag / "keep.txt").read_text() == "recorded earlier" and len(list(bag.iterdir())) == 1
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(360)
 def test_ukf_batch_bag_and_ukf_bag_cli(tmp_path):
     bag = tmp_path / "bag"
     run = subprocess.run(console_script("ukf_batch") + ["--data-dir", str(DEMO_DATA), "--dataset", "0", "--out",

@@ -58,12 +58,12 @@ def _t(header) -> float:
     return header.stamp.sec + header.stamp.nanosec * 1e-9
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(360)
 def test_replay_through_filter_equals_batch_sample_for_sample(ros_context, executor_with):
     replay, ukf, probe = _replay(ros_context), _filter(ros_context), Probe(ros_context)
     ex = executor_with(replay, ukf, probe)
     n = len(replay.imu_log)
-    assert spin_until(ex, lambda: replay.done and len(probe.got["orientation"]) == n, timeout=90)
+    assert spin_until(ex, lambda: replay.done and len(probe.got["orientation"]) == n, timeout=120)
     imu, vicon = load_dataset(DEMO_DATA, 0)
     batch = run_log(imu, load_calibration(), load_filter_config())
     q_node = np.array([_q(m.quaternion) for m in probe.got["orientation"]])
@@ -78,7 +78,7 @@ def test_replay_through_filter_equals_batch_sample_for_sample(ros_context, execu
     assert replay.published["imu/data_raw"] == n and ukf.counters["published"] == n
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_message_contents_frames_and_conventions(ros_context, executor_with):
     replay, ukf, probe = _replay(ros_context, frame_id="imu_test"), _filter(ros_context, position_variance=42.0), \
         Probe(ros_context)
@@ -117,43 +117,43 @@ def _feed(probe, ex, samples, wait_for: int):
     for t, gyro, accel in samples:
         probe.raw_pub.publish(raw_imu_message(t, "imu_link", np.asarray(accel, float), np.asarray(gyro, float),
                                               np.ones(3), np.ones(3)))
-    return spin_until(ex, lambda: len(probe.got["orientation"]) >= wait_for, timeout=20)
+    return spin_until(ex, lambda: len(probe.got["orientation"]) >= wait_for, timeout=120)
 
 
 def _level(n: int, t0: float = 100.0, dt: float = 0.01):
     return [(t0 + k * dt, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)) for k in range(n)]
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_bad_messages_are_dropped_counted_and_publishing_goes_on(ros_context, executor_with):
     ukf, probe = _filter(ros_context), Probe(ros_context)
     ex = executor_with(ukf, probe)
-    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=10)
+    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=120)
     good = _level(5)
     bad = [(100.05, (math.nan, 0.0, 0.0), (0.0, 0.0, 9.81)), (100.06, (0.0, 0.0, 0.0), (0.0, math.inf, 9.81)),
            (100.04, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81))]          # the last repeats the previous stamp
     assert _feed(probe, ex, good + bad + _level(5, t0=100.07), wait_for=10)
-    assert spin_until(ex, lambda: ukf.counters["received"] == 13, timeout=10)
+    assert spin_until(ex, lambda: ukf.counters["received"] == 13, timeout=120)
     assert ukf.counters["dropped_nonfinite"] == 2 and ukf.counters["dropped_duplicate_stamp"] == 1
     assert ukf.counters["published"] == 10 and len(probe.got["orientation"]) == 10
     assert np.all(np.isfinite(ukf.ukf.q)) and np.all(np.linalg.eigvalsh(ukf.ukf.covariance) > 0)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_backwards_stamp_resets_the_filter(ros_context, executor_with):
     ukf, probe = _filter(ros_context), Probe(ros_context)
     ex = executor_with(ukf, probe)
-    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=10)
+    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=120)
     assert _feed(probe, ex, _level(10, t0=200.0) + _level(3, t0=100.0), wait_for=13)
     assert ukf.counters["time_jump_resets"] == 1 and ukf.counters["resets"] == 1
     assert ukf.ukf.t == pytest.approx(100.02)
     assert ukf.set_parameters([Parameter("reset_on_time_jump", value=False)])[0].successful
     assert _feed(probe, ex, _level(2, t0=50.0), wait_for=13)
-    assert spin_until(ex, lambda: ukf.counters["received"] == 15, timeout=10)
+    assert spin_until(ex, lambda: ukf.counters["received"] == 15, timeout=120)
     assert ukf.counters["dropped_old_stamp"] == 2 and ukf.counters["time_jump_resets"] == 1
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_parameters_validated_runtime_changes_and_read_only(ros_context, executor_with):
     ukf = _filter(ros_context)
     old = ukf.get_parameter("measurement_noise").value
@@ -215,25 +215,25 @@ def test_integers_are_accepted_for_floats_and_unknown_overrides_refused(ros_cont
         _filter(ros_context, proces_noise=[1.0] * 6)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_reset_service(ros_context, executor_with):
     ukf, probe = _filter(ros_context), Probe(ros_context)
     client = probe.create_client(Trigger, "/ukf_orientation_node/reset")
     ex = executor_with(ukf, probe)
-    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=10)
+    assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=120)
     tilted = [(10.0 + 0.01 * k, (0.5, 0.0, 0.0), (0.0, 4.0, 9.0)) for k in range(20)]
     assert _feed(probe, ex, tilted, wait_for=20)
     assert ukf.ukf.initialized
-    assert client.wait_for_service(timeout_sec=10)
+    assert client.wait_for_service(timeout_sec=120)
     future = client.call_async(Trigger.Request())
-    assert spin_until(ex, future.done, timeout=10)
+    assert spin_until(ex, future.done, timeout=120)
     assert future.result().success and ukf.counters["resets"] == 1 and not ukf.ukf.initialized
     assert _feed(probe, ex, _level(1, t0=11.0), wait_for=21)
     # re-initialised from the (level) accelerometer of the next message
     assert quat.angle(ukf.ukf.q) < 1e-6
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_replay_rejects_bad_inputs(ros_context, tmp_path):
     from imu_replay_node.errors import LogFormatError, ParameterError
     with pytest.raises(LogFormatError, match="imuRaw7.mat"):
@@ -244,7 +244,7 @@ def test_replay_rejects_bad_inputs(ros_context, tmp_path):
         _replay(ros_context, gyro_sensitivity=[1.0, 0.0, 1.0])
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_replay_loop_stamp_now_and_clock(ros_context, executor_with, tmp_path):
     import time as _time
 
@@ -262,7 +262,7 @@ def test_replay_loop_stamp_now_and_clock(ros_context, executor_with, tmp_path):
     clock = []
     probe.create_subscription(Clock, "/clock", clock.append, DEEP)
     ex = executor_with(replay, probe)
-    assert spin_until(ex, lambda: len(probe.got["imu/data_raw"]) >= 120 and replay.loops >= 2, timeout=30)
+    assert spin_until(ex, lambda: len(probe.got["imu/data_raw"]) >= 120 and replay.loops >= 2, timeout=120)
     assert not replay.done and replay.published["vicon/orientation"] == 0
     t = np.array([_t(m.header) for m in probe.got["imu/data_raw"]])
     # stamped from "now" on, and each loop starts the log again (stamps go back once per loop)

@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,24 @@ def _start(cmd: list[str], **kw) -> subprocess.Popen:
                             text=True, **kw)
 
 
-def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout=15.0) -> str:
+def _wait_for_line(proc: subprocess.Popen, text: str, timeout: float) -> bool:
+    """Read ``proc``'s output until a line contains ``text`` (True), it exits or ``timeout`` s pass.
+    The lines read are kept in ``proc.lines_read`` for the failure message."""
+    import threading
+    found = threading.Event()
+    proc.lines_read = []
+
+    def reader() -> None:
+        for line in proc.stdout:
+            proc.lines_read.append(line)
+            if text in line:
+                found.set()
+                return
+    threading.Thread(target=reader, daemon=True).start()
+    return found.wait(timeout)
+
+
+def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout=60.0) -> str:
     if proc.poll() is None:
         proc.send_signal(sig)
     try:
@@ -41,7 +57,7 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout=15.0) -> str:
     return out
 
 
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(300)
 @pytest.mark.parametrize("executor", ["events", "single_threaded"])
 def test_filter_node_process_params_file_and_cli_override(ros_context, executor_with, executor):
     proc = _start(console_script("ukf_orientation_node") + [
@@ -58,21 +74,21 @@ def test_filter_node_process_params_file_and_cli_override(ros_context, executor_
         # Discovery finishes on the node's side a little after ours: knock until the node answers
         # (a volatile reader misses what was sent before it matched), then send the real messages.
         level = (np.array([0, 0, 9.81]), np.zeros(3), np.ones(3), np.ones(3))
-        for k in range(100):
-            pub.publish(raw_imu_message(4.0 + 0.001 * k, "imu_link", *level))
+        for k in range(1500):           # up to 300 s: a safety net, it answers within a second or two
+            pub.publish(raw_imu_message(4.0 + 0.0001 * k, "imu_link", *level))
             if spin_until(ex, lambda: len(got) > 0, timeout=0.2):
                 break
         assert got, "filter node never answered"
         for k in range(20):
             pub.publish(raw_imu_message(5.0 + 0.01 * k, "imu_link", *level))
         mine = lambda: [m for m in got if m.header.stamp.sec == 5]  # noqa: E731 - only the stamps sent here
-        assert spin_until(ex, lambda: len(mine()) == 20, timeout=30)
+        assert spin_until(ex, lambda: len(mine()) == 20, timeout=120)
         assert mine()[0].header.frame_id == "odom_test"
         assert mine()[-1].header.stamp.nanosec == 190_000_000
         client = AsyncParameterClient(probe, "ukf_orientation_node")
-        assert client.wait_for_services(timeout_sec=10)
+        assert client.wait_for_services(timeout_sec=120)
         fut = client.get_parameters(["measurement_noise", "gravity"])
-        assert spin_until(ex, fut.done, timeout=10)
+        assert spin_until(ex, fut.done, timeout=120)
         noise, gravity = fut.result().values
         assert list(noise.double_array_value) == [3.0, 3.0, 3.0, 0.02, 0.02, 0.02]
         assert gravity.double_value == 9.81     # from the params file
@@ -83,7 +99,7 @@ def test_filter_node_process_params_file_and_cli_override(ros_context, executor_
     assert f"'published': {len(got)}" in out            # everything it published arrived here
 
 
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(300)
 def test_replay_process_publishes_the_whole_log_and_exits_0(ros_context, executor_with):
     # a topic of its own: no node of another test can be the subscriber the replay waits for
     proc = _start(console_script("imu_replay_node") + [
@@ -95,7 +111,7 @@ def test_replay_process_publishes_the_whole_log_and_exits_0(ros_context, executo
         got = []
         probe.create_subscription(Imu, "replay_test/imu", got.append, QoSProfile(depth=10000))
         ex = executor_with(probe)
-        ok = spin_until(ex, lambda: proc.poll() is not None and len(got) >= 4023, timeout=60)
+        ok = spin_until(ex, lambda: proc.poll() is not None and len(got) >= 4023, timeout=300)
         out = _stop(proc)
         stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in got])
         log_t = load_imu_log(DEMO_DATA / "imu" / "imuRaw0.mat").t
@@ -110,7 +126,7 @@ def test_replay_process_publishes_the_whole_log_and_exits_0(ros_context, executo
     assert np.all(np.diff(t) > 0)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 @pytest.mark.parametrize("script,args,needle", [
     ("imu_replay_node", ["-p", "imu_file:=/nonexistent/imuRaw9.mat"], "imuRaw9.mat: file not found"),
     ("imu_replay_node", ["-p", "data_dir:=data", "-p", "dataset:=0", "-p", "rate:=-1.0"], "rate"),
@@ -126,7 +142,7 @@ def test_nodes_exit_2_with_one_clear_line_on_bad_start(script, args, needle):
     assert "Traceback" not in proc.stderr
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_bad_executor_option_exits_2_naming_the_choices():
     proc = subprocess.run(console_script("ukf_orientation_node") + ["--executor", "multi"], env=os.environ.copy(),
                           cwd=REPO, capture_output=True, text=True, timeout=45)
@@ -135,7 +151,7 @@ def test_bad_executor_option_exits_2_naming_the_choices():
     assert len(errors) == 1 and "--executor" in errors[0] and "single_threaded" in errors[0], proc.stderr
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(360)
 def test_filter_node_on_sim_time_follows_the_replayed_clock(ros_context, executor_with):
     """use_sim_time with the (default) events executor: the node's timer runs on /clock from the
     replay, so /diagnostics comes every diagnostics_period of *log* time, stamped with log time."""
@@ -149,11 +165,11 @@ def test_filter_node_on_sim_time_follows_the_replayed_clock(ros_context, executo
         diags = []
         probe.create_subscription(DiagnosticArray, "/diagnostics", diags.append, QoSProfile(depth=100))
         ex = executor_with(probe)
-        assert spin_until(ex, lambda: probe.count_publishers("/diagnostics") >= 1, timeout=30)
+        assert spin_until(ex, lambda: probe.count_publishers("/diagnostics") >= 1, timeout=120)
         replay = _start(console_script("imu_replay_node") + [
             "--ros-args", "-p", f"data_dir:={DEMO_DATA}", "-p", "dataset:=0", "-p", "rate:=4.0",
             "-p", "publish_clock:=true", "-p", "wait_for_subscribers:=1"])
-        assert spin_until(ex, lambda: sum(d.status[0].message == "ok" for d in diags) >= 8, timeout=60), \
+        assert spin_until(ex, lambda: sum(d.status[0].message == "ok" for d in diags) >= 8, timeout=120), \
             [d.status[0].message for d in diags]
     finally:
         if replay is not None:
@@ -169,7 +185,7 @@ def test_filter_node_on_sim_time_follows_the_replayed_clock(ros_context, executo
     assert np.all(np.diff(stamps) >= 0.0) and abs(np.median(np.diff(stamps)) - 0.5) < 0.05, np.diff(stamps)
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(720)
 def test_colcon_build_gives_ros2_run_layout_and_executables_start(tmp_path):
     colcon = Path(sys.executable).with_name("colcon")
     if not colcon.exists():
@@ -189,6 +205,11 @@ def test_colcon_build_gives_ros2_run_layout_and_executables_start(tmp_path):
     site = next(prefix.glob("lib/python3*/site-packages"))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]),
                AMENT_PREFIX_PATH=os.pathsep.join([str(prefix), os.environ.get("AMENT_PREFIX_PATH", sys.prefix)]))
+    # the documented one-time step of a colcon install: compile the kernels (a fresh install space
+    # has no cache; minutes are a safety net on a busy machine, it takes about 20 s idle)
+    compiled = subprocess.run([str(lib / "ukf_compile")], env=env, cwd=tmp_path, capture_output=True, text=True,
+                              timeout=900)
+    assert compiled.returncode == 0 and "compiled" in compiled.stdout, compiled.stdout + compiled.stderr
     # ukf_batch from the install space answers (reads the installed share/config) ...
     run = subprocess.run([str(lib / "ukf_batch"), "--data-dir", str(DEMO_DATA), "--dataset", "0", "--out",
                           str(tmp_path / "out")], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
@@ -197,18 +218,14 @@ def test_colcon_build_gives_ros2_run_layout_and_executables_start(tmp_path):
     # ... and the node starts, answers and shuts down cleanly on SIGINT
     node = subprocess.Popen([str(lib / "ukf_orientation_node")], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    time.sleep(0.5)
     try:
-        deadline = time.monotonic() + 30
-        found = False
+        assert _wait_for_line(node, "ready:", timeout=600), "colcon-installed ukf_orientation_node never got ready"
         probe_code = ("import rclpy,sys,time; from rclpy.node import Node; rclpy.init(); n=Node('p'); t=time.time()\n"
-                      "while time.time()-t<20:\n"
+                      "while time.time()-t<300:\n"
                       "    rclpy.spin_once(n, timeout_sec=0.1)\n"
                       "    if ('ukf_orientation_node','/') in n.get_node_names_and_namespaces(): sys.exit(0)\n"
                       "sys.exit(1)")
-        while not found and time.monotonic() < deadline:
-            found = subprocess.run([sys.executable, "-c", probe_code], env=os.environ.copy(),
-                                   timeout=30).returncode == 0
+        found = subprocess.run([sys.executable, "-c", probe_code], env=os.environ.copy(), timeout=400).returncode == 0
         assert found, "colcon-installed ukf_orientation_node not visible on the graph"
     finally:
         out = _stop(node)

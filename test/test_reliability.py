@@ -93,7 +93,7 @@ def test_diagnostics_report_counters_and_stale_input(ros_context, executor_with)
     for k in range(20):
         node._on_imu(_msg(1.0 + 0.01 * k, (0, 0, 0), (0, 0, 9.81)))
     node._on_imu(_msg(2.0, (math.nan, 0, 0), (0, 0, 9.81)))
-    assert spin_until(ex, lambda: any(s.level == DiagnosticStatus.OK for m in got for s in m.status), timeout=10)
+    assert spin_until(ex, lambda: any(s.level == DiagnosticStatus.OK for m in got for s in m.status), timeout=120)
     ok = next(s for m in got for s in m.status if s.level == DiagnosticStatus.OK)
     values = {kv.key: kv.value for kv in ok.values}
     for key in ("input_rate_hz", "dropped_nonfinite", "frozen_gyro_episodes", "resets", "covariance_trace",
@@ -101,7 +101,7 @@ def test_diagnostics_report_counters_and_stale_input(ros_context, executor_with)
         assert key in values, key
     assert values["dropped_nonfinite"] == "1" and values["published"] == "20"
     assert float(values["processing_time_max_ms"]) > 0 and float(values["covariance_trace"]) > 0
-    assert spin_until(ex, lambda: any("stale" in s.message for m in got for s in m.status), timeout=10)
+    assert spin_until(ex, lambda: any("stale" in s.message for m in got for s in m.status), timeout=120)
     stale = next(s for m in got for s in m.status if "stale" in s.message)
     assert stale.level == DiagnosticStatus.WARN
 
@@ -115,13 +115,13 @@ def _end(proc, sig=signal.SIGINT):
     if proc.poll() is None:
         proc.send_signal(sig)
     try:
-        return proc.communicate(timeout=20)[0]
+        return proc.communicate(timeout=120)[0]
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.communicate()[0]
 
 
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(540)
 def test_filter_killed_and_restarted_mid_replay_initialises_and_publishes(ros_context, executor_with):
     probe = Node("probe", context=ros_context)
     got = []
@@ -131,13 +131,13 @@ def test_filter_killed_and_restarted_mid_replay_initialises_and_publishes(ros_co
     replay = _proc("imu_replay_node", "-p", f"data_dir:={DEMO_DATA}", "-p", "dataset:=0", "-p", "rate:=2.0",
                    "-p", "wait_for_subscribers:=1", "-p", "wait_timeout:=60.0")
     try:
-        assert spin_until(ex, lambda: len(got) > 200, timeout=60), "no output before the kill"
+        assert spin_until(ex, lambda: len(got) > 200, timeout=120), "no output before the kill"
         filt.kill()
-        filt.communicate(timeout=10)
+        filt.communicate(timeout=120)
         n_before = len(got)
         stamps_before = got[-1].header.stamp.sec + 1e-9 * got[-1].header.stamp.nanosec
         filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"))
-        assert spin_until(ex, lambda: len(got) > n_before + 200, timeout=60), "restarted filter did not publish"
+        assert spin_until(ex, lambda: len(got) > n_before + 200, timeout=120), "restarted filter did not publish"
         after = got[n_before:]
         t_after = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in after])
         assert t_after[0] > stamps_before and np.all(np.diff(t_after) > 0)
@@ -149,7 +149,7 @@ def test_filter_killed_and_restarted_mid_replay_initialises_and_publishes(ros_co
         _end(filt)
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(360)
 def test_replay_killed_filter_keeps_running_and_reports_stale(ros_context, executor_with):
     node = UkfOrientationNode(context=ros_context, parameter_overrides=[
         Parameter("diagnostics_period", value=0.2), Parameter("stale_timeout", value=0.5)])
@@ -161,12 +161,12 @@ def test_replay_killed_filter_keeps_running_and_reports_stale(ros_context, execu
     replay = _proc("imu_replay_node", "-p", f"data_dir:={DEMO_DATA}", "-p", "dataset:=0", "-p", "rate:=1.0",
                    "-p", "wait_for_subscribers:=1")
     try:
-        assert spin_until(ex, lambda: len(out) > 100, timeout=60)
+        assert spin_until(ex, lambda: len(out) > 100, timeout=120)
         replay.kill()
-        replay.communicate(timeout=10)
+        replay.communicate(timeout=120)
         n = len(out)
         diags.clear()
-        assert spin_until(ex, lambda: any("stale" in s.message for m in diags for s in m.status), timeout=20)
+        assert spin_until(ex, lambda: any("stale" in s.message for m in diags for s in m.status), timeout=120)
         assert node.context.ok() and len(out) >= n
         assert _state_ok(node)
     finally:
@@ -178,7 +178,7 @@ def _rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(900)
 def test_soak_one_hour_at_100hz_memory_flat_and_unit_quaternion():
     log = simulate(seed=3, duration=60.0, frozen_gyro_episodes=1)
     gyro, accel = TRUE_CALIBRATION.gyro(log.counts), TRUE_CALIBRATION.accel(log.counts)
