@@ -127,15 +127,78 @@ class ImuCalibration:
         return cls.from_parameters(read_node_parameters(path, CALIBRATION_NODE), source=str(path))
 
 
+#: Largest parameters file read (bytes); the shipped ones are ~2 KB.
+MAX_PARAMETERS_FILE_BYTES = 1 << 20
+
+
+class _NoAliasSafeLoader(yaml.SafeLoader):
+    """SafeLoader that refuses YAML aliases (``*name``): a parameters file never needs them, and
+    nested aliases ("billion laughs") expand to gigabytes from a few hundred bytes."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise yaml.YAMLError(f"YAML aliases ('*name') are not allowed in parameters files "
+                                 f"(line {mark.line + 1}, column {mark.column + 1})")
+        return super().compose_node(parent, index)
+
+
+def read_parameters_document(path: str | Path) -> dict:
+    """The top-level mapping of a ROS 2 parameters YAML file; raises :class:`ParameterError` with
+    one line naming the file and the problem: missing, a directory, not a regular file (FIFO,
+    device), a symlink loop, unreadable, larger than :data:`MAX_PARAMETERS_FILE_BYTES`, not UTF-8
+    text, not YAML, YAML aliases, or not a mapping. Never blocks on a FIFO or device."""
+    import errno
+    import os
+    import stat
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ParameterError(f"{path}: file not found") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ParameterError(f"{path}: symlink loop (too many levels of symbolic links); expected a "
+                                 f"YAML parameters file") from None
+        if exc.errno == errno.ENOTDIR:
+            raise ParameterError(f"{path}: a parent of the path is not a directory; expected a YAML "
+                                 f"parameters file") from None
+        raise ParameterError(f"{path}: cannot read ({exc.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ParameterError(f"{path}: is a directory; expected a YAML parameters file")
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode)
+                or stat.S_ISBLK(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode) else "special")
+        raise ParameterError(f"{path}: is not a regular file ({kind}); expected a YAML parameters file")
+    if st.st_size > MAX_PARAMETERS_FILE_BYTES:
+        raise ParameterError(f"{path}: {st.st_size} bytes; expected a YAML parameters file of at most "
+                             f"{MAX_PARAMETERS_FILE_BYTES} bytes")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_PARAMETERS_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ParameterError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ParameterError(f"{path}: not UTF-8 text (byte {exc.start}); expected a YAML parameters file") from None
+    if "\x00" in text:
+        raise ParameterError(f"{path}: contains NUL bytes; expected a YAML parameters file (text)")
+    try:
+        doc = yaml.load(text, Loader=_NoAliasSafeLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        detail = " ".join(str(exc).split())
+        raise ParameterError(f"{path}: not a readable YAML parameters file ({detail})") from None
+    if not isinstance(doc, dict):
+        raise ParameterError(f"{path}: expected a mapping '<node>: {{ros__parameters: ...}}', "
+                             f"got {type(doc).__name__}")
+    return doc
+
+
 def read_node_parameters(path: str | Path, node: str) -> dict:
     """``ros__parameters`` of ``node`` in a ROS 2 parameters YAML file (also accepts ``/**``)."""
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ParameterError(f"{path}: file not found") from None
-    except (OSError, yaml.YAMLError) as exc:
-        raise ParameterError(f"{path}: not a readable YAML parameters file ({exc})") from None
+    doc = read_parameters_document(path)
     if not isinstance(doc, dict):
         raise ParameterError(f"{path}: expected a mapping '{node}: {{ros__parameters: ...}}'")
     for key in (node, "/" + node, "/**"):

@@ -10,6 +10,7 @@ stderr and use the classic one.
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import threading
@@ -52,6 +53,27 @@ def parse_script_args(prog: str, args: list[str]) -> argparse.Namespace:
     return parser.parse_args(remove_ros_args(args)[1:])
 
 
+def _one_line(exc: BaseException) -> str:
+    """An rcl error as one line: its first line without rcl's ``, at /project/src/...`` source locations."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return re.sub(r"(, at /[^,]*:\d+)+$", "", text)
+
+
+def _check_params_files(args: list[str]) -> None:
+    """Every ``--params-file F`` after ``--ros-args`` is read first with the package's checks (not a
+    directory, FIFO or device, UTF-8 text, no YAML aliases): rcl's own parser would block on a FIFO
+    and reports the rest as an unreadable file."""
+    from imu_replay_node.calibration import read_parameters_document
+    in_ros = False
+    for i, a in enumerate(args):
+        if a == "--ros-args":
+            in_ros = True
+        elif a == "--":
+            in_ros = False
+        elif in_ros and a == "--params-file" and i + 1 < len(args):
+            read_parameters_document(args[i + 1])
+
+
 def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = None, *,
              done: Callable[[Node], bool] = lambda node: False, drain_seconds: float = 0.0,
              finish: Callable[[Node], None] | None = None) -> int:
@@ -67,13 +89,19 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
     (default ``sys.argv``): ``--executor`` (:func:`parse_script_args`) before ``--ros-args``.
     """
     args = list(args if args is not None else sys.argv)
-    options = parse_script_args(prog, args)
+    try:
+        # remove_ros_args parses the ROS arguments (params files, -p rules) and raises on bad ones
+        _check_params_files(args)      # before rcl reads them (it would block on a FIFO)
+        options = parse_script_args(prog, args)
+    except (RCLError, *USER_ERRORS) as exc:
+        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except RCLError as exc:
-        print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     node = None
     code = 0
@@ -82,6 +110,7 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
     executor = make_executor(options.executor, prog)
     try:
         node = make_node()
+        node.stop_requested = stop.is_set    # long waits inside callbacks (publish retries) poll it
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok() and not done(node):
             executor.spin_once(timeout_sec=0.05)
