@@ -21,6 +21,7 @@ import numpy as np
 from scipy import io
 
 from imu_replay_node.errors import LogFormatError
+from imu_replay_node.stamps import STAMP_MAX_SECONDS, STAMP_MIN_SECONDS
 
 #: Row order of ``vals`` in the raw IMU log.
 IMU_ROWS = ("Ax", "Ay", "Az", "Wz", "Wx", "Wy")
@@ -97,6 +98,12 @@ def _timestamps(path: Path, raw: np.ndarray, name: str = "ts") -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
         raise LogFormatError(path, name, f"expected finite times, got {t[bad[0]]} at index {bad[0]}")
+    # ROS stamps are int32 sec + uint32 nanosec: beyond that a stamp would wrap (2100 -> 1963)
+    out = np.flatnonzero((t < STAMP_MIN_SECONDS) | (t >= STAMP_MAX_SECONDS))
+    if out.size:
+        raise LogFormatError(path, name, f"expected unix seconds a ROS stamp can hold (int32 sec: 0 to "
+                                         f"{STAMP_MAX_SECONDS - 1:.0f}, i.e. before 2038-01-19T03:14:08Z), "
+                                         f"got {t[out[0]]!r} at index {out[0]}")
     back = np.flatnonzero(np.diff(t) <= 0.0)
     if back.size:
         i = back[0]

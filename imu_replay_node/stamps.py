@@ -8,10 +8,25 @@ from __future__ import annotations
 import numpy as np
 
 
+#: Range of times (s) a ``builtin_interfaces/Time`` holds: ``sec`` is int32, so 2^31 s
+#: (2038-01-19T03:14:08Z) would silently wrap to 1901 (rclpy does not check field ranges by
+#: default); negative times are refused as rclpy.time.Time does.
+STAMP_MIN_SECONDS = 0.0
+STAMP_MAX_SECONDS = float(2 ** 31)
+
+
 def stamp_from_seconds(t: float) -> tuple[int, int]:
-    """(sec, nanosec) nearest to ``t`` seconds; nanosec in [0, 1e9)."""
-    ns = int(round(float(t) * 1e9))
-    return ns // 1_000_000_000, ns % 1_000_000_000
+    """(sec, nanosec) nearest to ``t`` seconds; nanosec in [0, 1e9). Raises ``ValueError`` for a
+    time a ROS stamp cannot hold (see :data:`STAMP_MAX_SECONDS`) instead of wrapping."""
+    t = float(t)
+    if not STAMP_MIN_SECONDS <= t < STAMP_MAX_SECONDS:
+        raise ValueError(f"time {t!r} s is outside what a ROS stamp (int32 sec) holds: "
+                         f"[0, {STAMP_MAX_SECONDS:.0f}) s, i.e. before 2038-01-19T03:14:08Z")
+    ns = int(round(t * 1e9))
+    sec, nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+    if sec >= 2 ** 31:      # t just below 2^31 rounding up to it
+        raise ValueError(f"time {t!r} s is outside what a ROS stamp (int32 sec) holds")
+    return sec, nanosec
 
 
 def seconds_from_stamp(sec: int, nanosec: int) -> float:
