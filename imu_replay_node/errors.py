@@ -33,11 +33,21 @@ def one_line_errors(main: Callable[..., int | None]) -> Callable[..., int]:
 
     @functools.wraps(main)
     def wrapper(*args, **kwargs) -> int:
+        prog = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else main.__module__
         try:
             return main(*args, **kwargs) or 0
         except USER_ERRORS as exc:
-            prog = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else main.__module__
             print(f"{prog}: error: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
+        except KeyboardInterrupt:
+            # Ctrl-C: one line and the shell's status for SIGINT (128 + 2); outputs are written under
+            # temporary names and renamed when complete, so nothing half-written is left behind
+            print(f"{prog}: interrupted", file=sys.stderr)
+            raise SystemExit(130) from None
+        except OSError as exc:
+            # an output the early checks could not foresee (disk full, file system gone read-only)
+            where = f"{exc.filename}: " if exc.filename else ""
+            print(f"{prog}: error: {where}{exc.strerror or exc}", file=sys.stderr)
             raise SystemExit(2) from None
 
     return wrapper

@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from imu_replay_node.calibration import ImuCalibration
-from imu_replay_node.errors import one_line_errors
+from imu_replay_node.errors import LogFormatError, ParameterError, one_line_errors
 from imu_replay_node.stamps import quantize_to_stamps
 from imu_replay_node.logs import ImuLog, ViconLog, imu_path, load_imu_log, load_vicon_log, vicon_path
 from ukf_orientation_node import quaternion as quat
@@ -131,11 +131,70 @@ def write_csv(path: Path, result: BatchResult) -> None:
     out = result.output
     diag = np.diagonal(out.covariance, axis1=1, axis2=2)
     table = np.column_stack([out.t, out.q, out.omega, diag, result.rpy])
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(CSV_COLUMNS)
-        for row, a_used, g_used in zip(table, out.accel_used, out.gyro_used):
-            w.writerow([repr(float(x)) for x in row] + [int(a_used), int(g_used)])
+    # written under a temporary name in the same folder and renamed when complete: an interrupted
+    # or failed write (Ctrl-C, full disk) never leaves a truncated CSV under the final name
+    import os
+    import tempfile
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(CSV_COLUMNS)
+            for row, a_used, g_used in zip(table, out.accel_used, out.gyro_used):
+                w.writerow([repr(float(x)) for x in row] + [int(a_used), int(g_used)])
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def check_output_dir(path: Path, what: str = "--out") -> None:
+    """Fail early, with one line, if ``path`` cannot be (or be made) a writable folder: an existing
+    file, a path under a file, a read-only file system or no permission. Creates the folder."""
+    import errno
+    import os
+    import tempfile
+    path = Path(path)
+    for parent in [path, *path.parents]:
+        if parent.exists() and not parent.is_dir():
+            where = "is an existing file" if parent == path else f"lies under {parent}, which is a file"
+            raise ParameterError(f"{what} {path}: {where}; expected a folder (existing or to be created)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        reason = "read-only file system" if exc.errno == errno.EROFS else (exc.strerror or str(exc))
+        raise ParameterError(f"{what} {path}: cannot write there ({reason}); expected a writable folder") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ParameterError(f"{what} {path}: cannot write there (permission denied); expected a writable folder")
+
+
+def check_bag_path(path: Path, what: str = "--bag") -> None:
+    """Fail early if a bag cannot be created at ``path`` (exists, or its folder is not writable);
+    creates nothing."""
+    import errno
+    import os
+    path = Path(path)
+    if path.exists() or path.is_symlink():
+        raise ParameterError(f"{what} {path}: already exists; refusing to overwrite it (expected a new path)")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ParameterError(f"{what} {path}: lies under {parent}, which is a file; expected a new "
+                                     f"folder path")
+            try:
+                read_only = bool(os.statvfs(parent).f_flag & os.ST_RDONLY)
+            except OSError:
+                read_only = False
+            if read_only:
+                raise ParameterError(f"{what} {path}: cannot create it in {parent} "
+                                     f"({os.strerror(errno.EROFS).lower()})")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise ParameterError(f"{what} {path}: cannot create it in {parent} (permission denied)")
+            break
 
 
 def evaluate(result: BatchResult, vicon: ViconLog) -> tuple[Accuracy, Accuracy]:
@@ -164,12 +223,22 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     calibration = load_calibration(args.calibration)
     config = load_filter_config(args.params)
-    args.out.mkdir(parents=True, exist_ok=True)
+    # every output path is checked before anything is written (no half-done result)
+    if args.bag:
+        bags = [args.bag] if len(args.dataset) == 1 else [args.bag / f"dataset{n}" for n in args.dataset]
+        if len(args.dataset) > 1 and args.bag.exists() and not args.bag.is_dir():
+            raise ParameterError(f"--bag {args.bag}: is an existing file; expected a folder for one bag per dataset")
+        for bag in bags:
+            check_bag_path(bag)
+    check_output_dir(args.out)
     rows: list[tuple[str, Accuracy]] = []
     honesty: list[str] = []
     for n in args.dataset:
-        result = run_log(load_imu_log(imu_path(args.data_dir, n)), calibration, config, smooth=args.smooth,
-                         self_calibrate=args.self_calibrate)
+        imu = load_imu_log(imu_path(args.data_dir, n))
+        if len(imu) < 2:
+            raise LogFormatError(imu.path, "ts", f"expected at least 2 samples to filter (the first one only "
+                                                 f"initialises the filter), got {len(imu)}")
+        result = run_log(imu, calibration, config, smooth=args.smooth, self_calibrate=args.self_calibrate)
         csv_path = args.out / f"estimate{n}.csv"
         write_csv(csv_path, result)
         print(f"dataset {n}: {len(result.imu)} samples -> {csv_path}")
@@ -198,7 +267,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "removes the initial yaw offset (mean over the first second) by a fixed rotation about world z.\n\n"
                 + table + f"\n\nmean rotation-angle RMSE (yaw aligned): {mean:.2f} deg\n\n"
                 + "\n".join(honesty) + "\n")
-        (args.out / "evaluation.md").write_text(text)
+        tmp = args.out / ".evaluation.md.partial"
+        tmp.write_text(text)
+        tmp.replace(args.out / "evaluation.md")
         print(text)
     return 0
 
