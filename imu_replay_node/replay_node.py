@@ -21,6 +21,7 @@ At the end of the log (unless ``loop``) it logs a summary and the process exits 
 from __future__ import annotations
 
 import heapq
+import math
 import sys
 import time
 from pathlib import Path
@@ -34,6 +35,8 @@ from sensor_msgs.msg import Imu
 
 from imu_replay_node.calibration import PARAMETER_NAMES, ImuCalibration
 from imu_replay_node.errors import ParameterError
+from imu_replay_node.publishing import (DEFAULT_PUBLISH_TIMEOUT, PublishAborted, PublishTimeoutError,
+                                        publish_with_retry)
 from imu_replay_node.logs import imu_path, load_imu_log, load_vicon_log, vicon_path
 from ukf_orientation_node.config import load_calibration
 from ukf_orientation_node.messages import raw_imu_message, stamp, vicon_message
@@ -63,30 +66,53 @@ class ImuReplayNode(Node):
         for name in PARAMETER_NAMES:
             self.declare_parameter(name, shipped[name], ParameterDescriptor(
                 description=f"calibration: {name} (body x y z)", **ro))
+        # dynamic typing: "2" for a float and [1, 2, 3] for a float list are accepted (checked below)
+        num = dict(dynamic_typing=True, **ro)
         self.declare_parameter("accel_variance", [0.01, 0.01, 0.01], ParameterDescriptor(
-            description="published linear_acceleration_covariance diagonal, (m/s^2)^2", **ro))
+            description="published linear_acceleration_covariance diagonal, (m/s^2)^2, 3 numbers >= 0", **num))
         self.declare_parameter("gyro_variance", [1e-4, 1e-4, 1e-4], ParameterDescriptor(
-            description="published angular_velocity_covariance diagonal, (rad/s)^2", **ro))
+            description="published angular_velocity_covariance diagonal, (rad/s)^2, 3 numbers >= 0", **num))
         self.declare_parameter("frame_id", "imu_link", ParameterDescriptor(description="IMU frame", **ro))
         self.declare_parameter("world_frame", "world", ParameterDescriptor(description="Vicon frame", **ro))
-        self.declare_parameter("rate", 1.0, ParameterDescriptor(description="speed factor, 0 = fast as possible", **ro))
+        self.declare_parameter("rate", 1.0, ParameterDescriptor(description="speed factor, 0 = fast as possible",
+                                                                **num))
         self.declare_parameter("loop", False, ParameterDescriptor(description="start over at the end", **ro))
         self.declare_parameter("stamp_now", False, ParameterDescriptor(
             description="shift stamps so that the first sample is stamped now", **ro))
         self.declare_parameter("publish_clock", False, ParameterDescriptor(description="publish /clock", **ro))
         self.declare_parameter("wait_for_subscribers", 0, ParameterDescriptor(
             description="subscribers on imu/data_raw to wait for before the first message", **ro))
-        self.declare_parameter("wait_timeout", 10.0, ParameterDescriptor(description="s", **ro))
+        self.declare_parameter("wait_timeout", 10.0, ParameterDescriptor(description="s", **num))
         self.declare_parameter("start_delay", 1.0, ParameterDescriptor(
             description="s to wait after the subscribers appeared: discovery completes on the subscriber's "
-                        "side a little later, and a volatile reader misses what was sent before", **ro))
-        self.declare_parameter("qos_depth", 1000, ParameterDescriptor(description="publisher history depth", **ro))
+                        "side a little later, and a volatile reader misses what was sent before", **num))
+        self.declare_parameter("qos_depth", 1000, ParameterDescriptor(description="publisher history depth, >= 1",
+                                                                      **ro))
+        self.declare_parameter("publish_timeout", DEFAULT_PUBLISH_TIMEOUT, ParameterDescriptor(
+            description="s a message is retried while a reliable subscriber back-pressures (history full) "
+                        "before the replay gives up and exits 1", **num))
         self.declare_parameter("qos_history", "keep_all", ParameterDescriptor(
             description="'keep_all' (reliable back-pressure, lossless) or 'keep_last' (qos_depth)", **ro))
 
         p = {name: self.get_parameter(name).value for name in self._parameters}
-        if float(p["rate"]) < 0:
-            raise ParameterError(f"parameter 'rate': expected >= 0, got {p['rate']}")
+        for name in ("rate", "wait_timeout", "start_delay", "publish_timeout"):
+            v = p[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ParameterError(f"parameter '{name}': expected a finite number >= 0, got {v!r}")
+        if p["publish_timeout"] <= 0:
+            raise ParameterError(f"parameter 'publish_timeout': expected > 0 s, got {p['publish_timeout']!r}")
+        for name in ("accel_variance", "gyro_variance"):
+            v = p[name]
+            if (isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != 3
+                    or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)
+                    or not all(math.isfinite(x) and x >= 0 for x in v)):
+                raise ParameterError(f"parameter '{name}': expected 3 finite numbers >= 0 (x, y, z variances), "
+                                     f"got {v!r}")
+        for name in ("qos_depth", "wait_for_subscribers"):
+            v = p[name]
+            low = 1 if name == "qos_depth" else 0
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ParameterError(f"parameter '{name}': expected an integer >= {low}, got {v!r}")
         self.calibration = ImuCalibration.from_parameters({n: p[n] for n in PARAMETER_NAMES},
                                                           source="imu_replay_node parameters")
         if p["imu_file"]:
@@ -109,6 +135,10 @@ class ImuReplayNode(Node):
         self.stamp_now, self.publish_clock = bool(p["stamp_now"]), bool(p["publish_clock"])
         self.wait_for, self.wait_timeout = int(p["wait_for_subscribers"]), float(p["wait_timeout"])
         self.start_delay = float(p["start_delay"])
+        self.publish_timeout = float(p["publish_timeout"])
+        self.publish_waits = 0          # failed publish attempts under back-pressure (retried)
+        self.failed: str | None = None  # why the replay gave up, if it did
+        self.stop_requested = lambda: False   # run_node sets this to its signal flag
         self._matched_at: float | None = None
 
         if p["qos_history"] not in ("keep_all", "keep_last"):
@@ -172,7 +202,14 @@ class ImuReplayNode(Node):
             t, kind, i = self._pending
             if self.rate > 0 and (t - self._t0()) / self.rate > time.monotonic() - self._start_wall:
                 return
-            self._publish(t + self._shift, kind, i)
+            try:
+                self._publish(t + self._shift, kind, i)
+            except PublishAborted:
+                return
+            except PublishTimeoutError as exc:
+                self.failed = f"{exc}; published {self.published} before that"
+                self.done = True
+                return
             sent += 1
             self._pending = next(self._events, None)
         if self._pending is None:
@@ -183,7 +220,8 @@ class ImuReplayNode(Node):
                 self._pending = next(self._events, None)
             else:
                 self.done = True
-                self.get_logger().info(f"log finished: published {self.published}")
+                self.get_logger().info(f"log finished: published {self.published}; waited "
+                                       f"{self.publish_waits} times for slow subscribers (back-pressure)")
 
     def wait_for_delivery(self, timeout: float = 10.0) -> bool:
         """Block until every subscriber acknowledged everything published (reliable QoS), so the
@@ -191,26 +229,47 @@ class ImuReplayNode(Node):
         from rclpy.duration import Duration
         return all(pub.wait_for_all_acked(Duration(seconds=timeout)) for pub in (self.pub_imu, self.pub_vicon))
 
+    def _on_wait(self, attempt: int, waited: float) -> None:
+        self.publish_waits += 1
+        if attempt == 1 or attempt % 50 == 0:
+            self.get_logger().info(f"subscriber back-pressure: waiting to publish ({waited:.1f} s, "
+                                   f"{self.publish_waits} waits so far; gives up after {self.publish_timeout:g} s)")
+
+    def _send(self, publisher, msg) -> None:
+        publish_with_retry(publisher, msg, timeout=self.publish_timeout, on_wait=self._on_wait,
+                           should_stop=self.stop_requested)
+
     def _publish(self, t: float, kind: int, i: int) -> None:
         if self.pub_clock is not None:
-            self.pub_clock.publish(Clock(clock=stamp(t)))
+            self._send(self.pub_clock, Clock(clock=stamp(t)))
         if kind == 0:
-            self.pub_imu.publish(raw_imu_message(t, self.frame_id, self.accel[i], self.gyro[i],
-                                                 self.accel_variance, self.gyro_variance))
+            self._send(self.pub_imu, raw_imu_message(t, self.frame_id, self.accel[i], self.gyro[i],
+                                                     self.accel_variance, self.gyro_variance))
             self.published["imu/data_raw"] += 1
         else:
-            self.pub_vicon.publish(vicon_message(t, self.world_frame, self.vicon_q[i]))
+            self._send(self.pub_vicon, vicon_message(t, self.world_frame, self.vicon_q[i]))
             self.published["vicon/orientation"] += 1
 
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``imu_replay_node`` (``ros2 run ukf_orientation imu_replay_node``)."""
     from ukf_orientation_node.ros_main import run_node
+    failed = []
+
     def finish(node: ImuReplayNode) -> None:
-        if node.done and not node.wait_for_delivery():
-            node.get_logger().warning("not every subscriber acknowledged the last messages within 10 s")
-    return run_node("imu_replay_node", ImuReplayNode, args, done=lambda node: node.done, drain_seconds=0.2,
+        if node.failed:
+            failed.append(node.failed)
+            return
+        # a slow subscriber may still hold back thousands of messages: wait as long as for one publish
+        if node.done and not node.wait_for_delivery(timeout=node.publish_timeout):
+            node.get_logger().warning(f"not every subscriber acknowledged the last messages within "
+                                      f"{node.publish_timeout:g} s (publish_timeout)")
+    code = run_node("imu_replay_node", ImuReplayNode, args, done=lambda node: node.done, drain_seconds=0.2,
                     finish=finish)
+    if failed and code == 0:
+        print(f"imu_replay_node: error: {failed[0]}", file=sys.stderr)
+        return 1
+    return code
 
 if __name__ == "__main__":
     sys.exit(main())
