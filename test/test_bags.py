@@ -210,7 +210,7 @@ def test_sigkill_with_mcap_keeps_the_completed_chunks(ros_context, executor_with
                     recovered.append(deserialize_message(record.data, Imu))
     except Exception:  # noqa: BLE001 - the truncated tail ends the stream
         pass
-    assert 0 < len(recovered) < n
+    assert 0 < len(recovered) <= n      # the recorder flushes its open chunk every 0.5 s: usually all of them
     assert [m.angular_velocity.x for m in recovered] == [s.angular_velocity.x for s in sent[:len(recovered)]]
 
 

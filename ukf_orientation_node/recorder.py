@@ -12,6 +12,9 @@
 """
 from __future__ import annotations
 
+import contextlib
+import math
+import sqlite3
 import sys
 import time
 from pathlib import Path
@@ -22,6 +25,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from imu_replay_node.errors import ParameterError
 from ukf_orientation_node.ros_main import run_node
+
+#: Seconds between flushes of the open mcap chunk / sqlite3 transaction: a SIGKILL loses at most
+#: the messages received in the last FLUSH_PERIOD s (plus the time one flush takes).
+FLUSH_PERIOD = 0.5
 
 DEFAULT_TOPICS = ["imu/data_raw", "orientation", "imu/data", "pose", "vicon/orientation"]
 
@@ -47,8 +54,10 @@ class OrientationRecorder(Node):
         self.declare_parameter("topics", DEFAULT_TOPICS, ParameterDescriptor(description="topics to record", **ro))
         self.declare_parameter("storage", "mcap", ParameterDescriptor(description="'mcap' or 'sqlite3'", **ro))
         self.declare_parameter("stop_after_idle", 0.0, ParameterDescriptor(
-            description="stop after this many seconds without messages, once one arrived (0: never)", **ro))
-        self.declare_parameter("queue_depth", 10000, ParameterDescriptor(description="subscription depth", **ro))
+            description="stop after this many seconds without messages, once one arrived (0: never)",
+            dynamic_typing=True, **ro))
+        self.declare_parameter("queue_depth", 10000, ParameterDescriptor(description="subscription depth, >= 1",
+                                                                         **ro))
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.typesys import Stores, get_typestore
 
@@ -58,13 +67,26 @@ class OrientationRecorder(Node):
             raise ParameterError("parameter 'output': expected a bag directory path, got ''")
         if storage not in ("mcap", "sqlite3"):
             raise ParameterError(f"parameter 'storage': expected 'mcap' or 'sqlite3', got {storage!r}")
+        idle, depth = self.get_parameter("stop_after_idle").value, self.get_parameter("queue_depth").value
+        if isinstance(idle, bool) or not isinstance(idle, (int, float)) or not math.isfinite(idle) or idle < 0:
+            raise ParameterError(f"parameter 'stop_after_idle': expected a finite number >= 0 (s), got {idle!r}")
+        if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
+            raise ParameterError(f"parameter 'queue_depth': expected an integer >= 1, got {depth!r}")
         self.output = Path(output)
         if self.output.exists():
             raise ParameterError(f"parameter 'output': {self.output} already exists; refusing to overwrite it")
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self.writer = Writer(self.output, version=9,
                              storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3)
-        self.writer.open()
+        try:
+            self.writer.open()
+        except (OSError, sqlite3.Error) as exc:
+            raise ParameterError(f"parameter 'output': cannot create the bag {self.output} "
+                                 f"({getattr(exc, 'strerror', None) or exc})") from None
+        self.failed: str | None = None     # why writing stopped (disk full, ...), if it did
+        self._flushed_at = time.monotonic()
+        # bound what a SIGKILL loses: the open chunk is written out at least every FLUSH_PERIOD s
+        self.flush_timer = self.create_timer(FLUSH_PERIOD, self.flush)
         self.topics = [self.resolve_topic_name(t) for t in self.get_parameter("topics").value]
         self.idle = float(self.get_parameter("stop_after_idle").value)
         self.depth = int(self.get_parameter("queue_depth").value)
@@ -103,16 +125,59 @@ class OrientationRecorder(Node):
         conn = self._connections[topic]
 
         def on_message(raw: bytes) -> None:
-            self.writer.write(conn, time.time_ns(), raw)
+            if self.writer is None or self.failed:
+                return
+            try:
+                self.writer.write(conn, time.time_ns(), raw)
+            except (OSError, sqlite3.Error) as exc:
+                self._fail(exc)
+                return
             self.counts[topic] += 1
             self.last_message = time.monotonic()
+            if self.last_message - self._flushed_at >= FLUSH_PERIOD:
+                self.flush()
         return on_message
+
+    def flush(self) -> None:
+        """Put everything written so far on disk: mcap closes the open chunk (completed chunks are
+        what a reader recovers from a file without summary), sqlite3 commits its transaction."""
+        self._flushed_at = time.monotonic()
+        storage = getattr(self.writer, "storage", None)
+        if storage is None or self.failed:
+            return
+        try:
+            if hasattr(storage, "close_chunk"):           # rosbags McapWriter
+                if storage.chunk.msgs:
+                    storage.close_chunk()
+                storage.bio.flush()
+            elif hasattr(storage, "conn"):                # rosbags Sqlite3Writer
+                storage.conn.commit()
+        except (OSError, sqlite3.Error) as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        """Writing failed (disk full, file system gone): stop recording, abort the bag (no
+        metadata.yaml claiming messages that never reached the disk) and end the node."""
+        reason = getattr(exc, "strerror", None) or str(exc)
+        self.failed = (f"writing {self.output} failed ({reason}); recording stopped, the bag has no "
+                       f"metadata.yaml; recover what reached the disk with: ukf_bag reindex {self.output}")
+        self.done = True
+        writer, self.writer = self.writer, None
+        if writer is not None:
+            with contextlib.suppress(Exception):
+                writer.abort()
 
     def close(self) -> None:
         """Finish the bag (metadata written); idempotent."""
         if self.writer is not None:
-            self.writer.close()
-            self.writer = None
+            writer, self.writer = self.writer, None
+            try:
+                writer.close()
+            except (OSError, sqlite3.Error) as exc:
+                self.writer = writer
+                self._fail(exc)
+                for stray in (self.output / "metadata.yaml", self.output / "metadata.yaml.tmp"):
+                    stray.unlink(missing_ok=True)
 
     def summary(self) -> str:
         return f"bag {self.output}: " + ", ".join(f"{t} {n}" for t, n in self.counts.items())
@@ -120,10 +185,18 @@ class OrientationRecorder(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``orientation_recorder`` (``ros2 run ukf_orientation orientation_recorder``)."""
+    failed = []
+
     def finish(node: OrientationRecorder) -> None:
         node.close()
         print(node.summary(), flush=True)
-    return run_node("orientation_recorder", OrientationRecorder, args, done=lambda node: node.done, finish=finish)
+        if node.failed:
+            failed.append(node.failed)
+    code = run_node("orientation_recorder", OrientationRecorder, args, done=lambda node: node.done, finish=finish)
+    if failed and code == 0:
+        print(f"orientation_recorder: error: {failed[0]}", file=sys.stderr)
+        return 1
+    return code
 
 if __name__ == "__main__":
     sys.exit(main())
