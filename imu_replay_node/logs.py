@@ -179,3 +179,90 @@ def load_dataset(data_dir: str | Path, dataset: int | str) -> tuple[ImuLog, Vico
     imu = load_imu_log(imu_path(data_dir, dataset))
     vp = vicon_path(data_dir, dataset)
     return imu, (load_vicon_log(vp) if vp.exists() else None)
+
+
+@dataclass(frozen=True)
+class SiLog:
+    """An IMU log already in SI units (a foreign sensor: BROAD-layout ``.mat`` or a rosbag2 bag).
+
+    Attributes:
+        path: file or bag the log was read from.
+        t: (T,) sample times, s, strictly increasing.
+        gyro: (T, 3) angular velocity, rad/s, body x, y, z.
+        accel: (T, 3) specific force, m/s^2, body x, y, z (+9.81 on z when level).
+        truth: (T, 4) body-to-world truth quaternions (w, x, y, z), world ENU, NaN where lost, or None.
+        movement: (T,) bool, the samples a benchmark scores (BROAD's ``movement``), or None.
+        mag: (T, 3) magnetic field, uT, body frame, or None.
+    """
+
+    path: Path
+    t: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    truth: np.ndarray | None = None
+    movement: np.ndarray | None = None
+    mag: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return self.t.shape[0]
+
+
+#: Fields of a BROAD-layout file (Laidig et al., BROAD benchmark): required, then optional.
+BROAD_FIELDS = ("imu_gyr", "imu_acc", "sampling_rate")
+BROAD_OPTIONAL = ("imu_mag", "opt_quat", "movement")
+
+
+def is_broad_layout(data: dict) -> bool:
+    """True when a loaded ``.mat`` has the BROAD fields."""
+    return all(name in data for name in BROAD_FIELDS)
+
+
+def _columns3(path: Path, data: dict, name: str, n: int | None) -> np.ndarray:
+    value = _field(path, data, name).astype(np.float64)
+    if value.ndim != 2 or value.shape[1] != 3 or (n is not None and value.shape[0] != n):
+        expected = f"({n if n is not None else 'T'}, 3)"
+        raise LogFormatError(path, name, f"expected shape {expected}, got {value.shape}")
+    return np.ascontiguousarray(value)
+
+
+def load_broad_log(path: str | Path, data: dict | None = None) -> SiLog:
+    """Read and validate a BROAD-layout ``.mat`` (``imu_gyr`` rad/s, ``imu_acc`` m/s^2 (T, 3),
+    ``sampling_rate`` Hz; optional ``imu_mag`` uT, ``opt_quat`` (T, 4) w-first, ``movement`` (T, 1));
+    sample k is at ``k / sampling_rate``. Raises :class:`LogFormatError`."""
+    path = Path(path)
+    data = _load_mat(path) if data is None else data
+    missing = [name for name in BROAD_FIELDS if name not in data]
+    if missing:
+        keys = sorted(k for k in data if not k.startswith("__"))
+        raise LogFormatError(path, missing[0], f"missing: expected a BROAD-layout file with {list(BROAD_FIELDS)} "
+                                               f"(file has keys {keys})")
+    gyro = _columns3(path, data, "imu_gyr", None)
+    n = gyro.shape[0]
+    accel = _columns3(path, data, "imu_acc", n)
+    rate = _field(path, data, "sampling_rate").astype(np.float64).ravel()
+    if rate.size != 1 or not np.isfinite(rate[0]) or not 0.1 <= rate[0] <= 1e5:
+        raise LogFormatError(path, "sampling_rate", f"expected one rate in [0.1, 1e5] Hz, got {rate.tolist()}")
+    if n < 2:
+        raise LogFormatError(path, "imu_gyr", f"expected at least 2 samples, got {n}")
+    for name, arr in (("imu_gyr", gyro), ("imu_acc", accel)):
+        bad = np.flatnonzero(~np.all(np.isfinite(arr), axis=1))
+        if bad.size:
+            raise LogFormatError(path, name, f"expected finite values, got {arr[bad[0]].tolist()} at row {bad[0]}")
+    mag = _columns3(path, data, "imu_mag", n) if "imu_mag" in data else None
+    truth = movement = None
+    if "opt_quat" in data:
+        truth = _field(path, data, "opt_quat").astype(np.float64)
+        if truth.shape != (n, 4):
+            raise LogFormatError(path, "opt_quat", f"expected shape ({n}, 4) quaternions (w, x, y, z), "
+                                                   f"got {truth.shape}")
+    if "movement" in data:
+        movement = _field(path, data, "movement").ravel() != 0
+        if movement.shape != (n,):
+            raise LogFormatError(path, "movement", f"expected {n} flags, got {movement.shape}")
+    t = np.arange(n, dtype=np.float64) / rate[0]
+    return SiLog(path=path, t=t, gyro=gyro, accel=accel, truth=truth, movement=movement, mag=mag)
+
+
+def load_mat(path: str | Path) -> dict:
+    """The variables of a ``.mat`` file; raises :class:`LogFormatError` when it is not one."""
+    return _load_mat(Path(path))

@@ -1,4 +1,6 @@
-"""``imu_replay_node``: replays an ``imuRaw*.mat`` log (and its Vicon file) as ROS 2 topics.
+"""``imu_replay_node``: replays an ``imuRaw*.mat`` log (and its Vicon file) as ROS 2 topics, or
+a foreign IMU's BROAD-layout ``.mat`` (``imu_file:=``; SI units already, its ``opt_quat`` truth on
+``vicon/orientation`` at the IMU's stamps, sample k at k / sampling_rate s).
 
 Publishes
 
@@ -38,7 +40,8 @@ from imu_replay_node.calibration import PARAMETER_NAMES, ImuCalibration
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.publishing import (DEFAULT_PUBLISH_TIMEOUT, PublishAborted, PublishTimeoutError,
                                         publish_with_retry)
-from imu_replay_node.logs import imu_path, load_imu_log, load_vicon_log, vicon_path
+from imu_replay_node.logs import (imu_path, is_broad_layout, load_broad_log, load_imu_log, load_mat, load_vicon_log,
+                                  vicon_path)
 from imu_replay_node.config import load_calibration
 from imu_replay_node.messages import raw_imu_message, stamp, vicon_message
 from imu_replay_node.quaternion import from_matrix
@@ -126,10 +129,21 @@ class ImuReplayNode(Node):
             vicon_file = vp if vp.exists() else None
         else:
             raise ParameterError("parameters: expected 'imu_file', or 'data_dir' and 'dataset'")
-        self.imu_log = load_imu_log(imu_file)
-        self.vicon_log = load_vicon_log(vicon_file) if vicon_file else None
-        self.accel = self.calibration.accel(self.imu_log.counts)
-        self.gyro = self.calibration.gyro(self.imu_log.counts)
+        data = load_mat(imu_file)
+        truth_t = truth_q = None
+        if is_broad_layout(data):       # a foreign IMU already in SI units (BROAD layout), truth inside
+            log = load_broad_log(imu_file, data)
+            self.imu_t, self.accel, self.gyro = log.t, log.accel, log.gyro
+            if log.truth is not None:
+                ok = np.all(np.isfinite(log.truth), axis=1)
+                truth_t, truth_q = log.t[ok], log.truth[ok] / np.linalg.norm(log.truth[ok], axis=1, keepdims=True)
+            self.vicon_log = None
+        else:                           # the course rig: raw counts through the calibration, Vicon apart
+            imu_log = load_imu_log(imu_file)
+            self.imu_t = imu_log.t
+            self.accel = self.calibration.accel(imu_log.counts)
+            self.gyro = self.calibration.gyro(imu_log.counts)
+            self.vicon_log = load_vicon_log(vicon_file) if vicon_file else None
         self.accel_variance = np.asarray(p["accel_variance"], float)
         self.gyro_variance = np.asarray(p["gyro_variance"], float)
         self.frame_id, self.world_frame = p["frame_id"], p["world_frame"]
@@ -150,7 +164,9 @@ class ImuReplayNode(Node):
         self.pub_imu = self.create_publisher(Imu, topics.IMU_RAW, qos)
         self.pub_vicon = self.create_publisher(QuaternionStamped, topics.VICON, qos)
         self.pub_clock = self.create_publisher(Clock, topics.CLOCK, 10) if self.publish_clock else None
-        if self.vicon_log is not None:
+        if truth_t is not None:
+            self.vicon_t, self.vicon_q = truth_t, truth_q
+        elif self.vicon_log is not None:
             ok = self.vicon_log.valid
             self.vicon_t = self.vicon_log.t[ok]
             self.vicon_q = from_matrix(self.vicon_log.rotations[ok])
@@ -164,18 +180,18 @@ class ImuReplayNode(Node):
         self._start_wall: float | None = None
         self._events = self._schedule()
         self.timer = self.create_timer(0.001, self._tick)
-        self.get_logger().info(f"replaying {imu_file} ({len(self.imu_log)} IMU samples"
-                               + (f", {len(self.vicon_t)} Vicon frames" if self.vicon_log else ", no Vicon")
+        self.get_logger().info(f"replaying {imu_file} ({len(self.imu_t)} IMU samples"
+                               + (f", {len(self.vicon_t)} truth frames" if len(self.vicon_t) else ", no truth")
                                + f") at rate {self.rate:g}")
 
     def _schedule(self):
         """Merged, time-ordered (t, kind, index) events of one pass over the log."""
-        imu = ((float(t), 0, i) for i, t in enumerate(self.imu_log.t))
+        imu = ((float(t), 0, i) for i, t in enumerate(self.imu_t))
         vic = ((float(t), 1, i) for i, t in enumerate(self.vicon_t))
         return iter(heapq.merge(imu, vic))
 
     def _t0(self) -> float:
-        return float(self.imu_log.t[0] if not len(self.vicon_t) else min(self.imu_log.t[0], self.vicon_t[0]))
+        return float(self.imu_t[0] if not len(self.vicon_t) else min(self.imu_t[0], self.vicon_t[0]))
 
     def _tick(self) -> None:
         if self.done:

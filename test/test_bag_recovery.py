@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import console_script, spin_until
+from helpers import console_script, spin_until
 
 from helpers import good_imu_fields, write_imu_mat
 

@@ -236,9 +236,9 @@ def test_shipped_parameter_files_hold_numbers_not_strings():
     numeric parameter the batch mode reads must come out as a float (or an int where declared)."""
     from dataclasses import fields
 
-    from ukf_orientation_node.config import load_filter_parameters
+    from ukf_orientation_node.config import load_filter_parameters, rig_params_file
     from ukf_orientation_node.ukf import FilterConfig
-    params = load_filter_parameters()
+    params = load_filter_parameters(rig_params_file())
     for f in fields(FilterConfig):
         value = params[f.name]
         items = value if isinstance(value, list) else [value]

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import DEMO_DATA, REPO, console_script
+from helpers import DEMO_DATA, REPO, console_script
 from helpers import assert_one_line_error, good_imu_fields, write_imu_mat
 from test_logs import _imu_case
 

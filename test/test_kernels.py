@@ -11,7 +11,7 @@ from imu_replay_node.config import load_calibration
 from imu_replay_node.logs import load_dataset
 from ukf_orientation_node import kernels as k
 from ukf_orientation_node.batch import run_log
-from ukf_orientation_node.config import load_filter_config
+from ukf_orientation_node.config import load_filter_config, rig_params_file
 from ukf_orientation_node.evaluation import accuracy, consistency
 
 RNG = np.random.default_rng(11)
@@ -139,7 +139,7 @@ def test_update_with_nothing_to_use_changes_nothing():
 # -- the smoother: what estimate_rot returns ------------------------------------------------------------
 @pytest.fixture(scope="module")
 def real_runs():
-    cal, cfg = load_calibration(), load_filter_config()
+    cal, cfg = load_calibration(), load_filter_config(rig_params_file())
     runs = {}
     for n in REAL_DATASETS:
         imu, vicon = load_dataset(REAL_DATA, n)

@@ -62,7 +62,7 @@ def _t(header) -> float:
 def test_replay_through_filter_equals_batch_sample_for_sample(ros_context, executor_with):
     replay, ukf, probe = _replay(ros_context), _filter(ros_context), Probe(ros_context)
     ex = executor_with(replay, ukf, probe)
-    n = len(replay.imu_log)
+    n = len(replay.imu_t)
     assert spin_until(ex, lambda: replay.done and len(probe.got["orientation"]) == n, timeout=120)
     imu, vicon = load_dataset(DEMO_DATA, 0)
     batch = run_log(imu, load_calibration(), load_filter_config())
@@ -83,7 +83,7 @@ def test_message_contents_frames_and_conventions(ros_context, executor_with):
     replay, ukf, probe = _replay(ros_context, frame_id="imu_test"), _filter(ros_context, position_variance=42.0), \
         Probe(ros_context)
     ex = executor_with(replay, ukf, probe)
-    n = len(replay.imu_log)
+    n = len(replay.imu_t)
     assert spin_until(ex, lambda: replay.done and min(len(probe.got[k]) for k in ("pose", "imu/data")) == n,
                       timeout=60)
     raw = probe.got["imu/data_raw"][0]

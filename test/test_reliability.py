@@ -37,7 +37,9 @@ def _state_ok(node: UkfOrientationNode) -> bool:
 
 
 def test_out_of_range_and_gaps_are_counted_and_filtering_goes_on(ros_context):
-    node = UkfOrientationNode(context=ros_context, parameter_overrides=[Parameter("max_dt", value=0.05)])
+    node = UkfOrientationNode(context=ros_context, parameter_overrides=[
+        Parameter("max_dt", value=0.05), Parameter("max_angular_rate", value=20.0),
+        Parameter("max_acceleration", value=80.0)])          # the rig profile's gates
     try:
         node._on_imu(_msg(1.0, (0, 0, 0), (0, 0, 9.81)))
         node._on_imu(_msg(1.01, (50.0, 0, 0), (0, 0, 9.81)))        # beyond max_angular_rate (20 rad/s)

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import DEMO_DATA, REPO, console_script
+from helpers import DEMO_DATA, REPO, console_script
 
 from helpers import good_imu_fields, write_imu_mat
 from imu_replay_node.errors import LogFormatError, ParameterError
@@ -30,7 +30,8 @@ from imu_replay_node.publishing import PublishTimeoutError, publish_with_retry  
 # -- 1. ukf_batch outputs -----------------------------------------------------------------------------
 def test_csv_interrupted_mid_write_leaves_no_file(tmp_path, monkeypatch):
     from ukf_orientation_node import batch
-    from ukf_orientation_node.config import load_calibration, load_filter_config
+    from imu_replay_node.config import load_calibration
+    from ukf_orientation_node.config import load_filter_config
     imu = load_imu_log(write_imu_mat(tmp_path / "imuRaw1.mat", **good_imu_fields(50)))
     result = batch.run_log(imu, load_calibration(), load_filter_config())
     target = tmp_path / "estimate1.csv"

@@ -12,7 +12,7 @@ from imu_replay_node import simulator as sim
 from imu_replay_node.parameters import read_node_parameters
 from imu_replay_node.errors import ParameterError
 from imu_replay_node import quaternion as quat
-from ukf_orientation_node.config import default_params_file, load_filter_config
+from ukf_orientation_node.config import load_filter_config, rig_params_file
 from ukf_orientation_node.evaluation import align_yaw, rotation_errors
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter, run_filters
 
@@ -21,7 +21,7 @@ G = 9.81
 
 @pytest.fixture(scope="module")
 def shipped() -> FilterConfig:
-    return load_filter_config()
+    return load_filter_config(rig_params_file())
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +98,7 @@ def test_good_config_values_and_round_trip(shipped):
     assert FilterConfig.from_parameters({**params, "world_frame": "ignored"}) == cfg
     assert FilterConfig.from_parameters(shipped.as_parameters()) == shipped
     # the shipped file's values arrive unchanged
-    raw = read_node_parameters(default_params_file(), "ukf_orientation_node")
+    raw = read_node_parameters(rig_params_file(), "ukf_orientation_node")
     assert list(shipped.measurement_noise) == [float(x) for x in raw["measurement_noise"]]
     assert shipped.frozen_gyro_samples == raw["frozen_gyro_samples"]
 
@@ -252,8 +252,8 @@ def test_plain_numpy_mode_runs_the_same_code(tmp_path, shipped):
     t, gyro, accel = si_signals(log)
     np.savez(tmp_path / "in.npz", t=t[:150], gyro=gyro[:150], accel=accel[:150])
     code = ("import sys, numpy as np; from ukf_orientation_node.ukf import run_filter; "
-            "from ukf_orientation_node.config import load_filter_config; d = np.load(sys.argv[1]); "
-            "np.save(sys.argv[2], run_filter(d['t'], d['gyro'], d['accel'], load_filter_config()).q)")
+            "from ukf_orientation_node.config import load_filter_config, rig_params_file; d = np.load(sys.argv[1]); "
+            "np.save(sys.argv[2], run_filter(d['t'], d['gyro'], d['accel'], load_filter_config(rig_params_file())).q)")
     subprocess.run([sys.executable, "-c", code, str(tmp_path / "in.npz"), str(tmp_path / "q.npy")], check=True,
                    env=dict(os.environ, NUMBA_DISABLE_JIT="1"), timeout=120)
     np.testing.assert_allclose(np.load(tmp_path / "q.npy"), run_filter(t[:150], gyro[:150], accel[:150], shipped).q,

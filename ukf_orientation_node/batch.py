@@ -2,8 +2,9 @@
 
 ``estimate_rot(data_num, data_dir)`` is the seed's autograder contract: it reads only
 ``<data_dir>/imu/imuRaw<data_num>.mat`` (no Vicon needed), applies the shipped calibration
-(``config/calibration.yaml``) and tuning (``config/ukf.yaml``), runs the same
-:class:`~ukf_orientation_node.ukf.QuaternionUKF` as the ROS node and returns roll, pitch, yaw.
+(``config/calibration.yaml``) and the rig profile (``config/penn_rig.yaml``), runs the same
+:class:`~ukf_orientation_node.ukf.QuaternionUKF` as the ROS node, RTS-smooths it and returns roll,
+pitch, yaw.
 """
 from __future__ import annotations
 
@@ -16,13 +17,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from imu_replay_node import topics
 from imu_replay_node.calibration import ImuCalibration, calibrated_samples
 from imu_replay_node.errors import LogFormatError, ParameterError, one_line_errors
-from imu_replay_node.logs import ImuLog, ViconLog, imu_path, load_imu_log, load_vicon_log, vicon_path
+from imu_replay_node.stamps import quantize_to_stamps
+from imu_replay_node.logs import (ImuLog, SiLog, ViconLog, imu_path, is_broad_layout, load_broad_log, load_imu_log,
+                                  load_mat, load_vicon_log, vicon_path)
 from imu_replay_node import quaternion as quat
 from imu_replay_node.config import load_calibration
-from ukf_orientation_node.config import load_filter_config
-from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency, markdown_table
+from ukf_orientation_node.config import default_params_file, load_filter_config, rig_params_file
+from ukf_orientation_node.evaluation import Accuracy, accuracy, benchmark_errors, consistency, markdown_table
 from ukf_orientation_node.ukf import FilterConfig, FilterOutput, run_filter
 
 
@@ -30,7 +34,7 @@ from ukf_orientation_node.ukf import FilterConfig, FilterOutput, run_filter
 class BatchResult:
     """One log through the filter: the input log, the calibrated signals and the estimate."""
 
-    imu: ImuLog
+    imu: ImuLog | SiLog
     accel: np.ndarray    # (T, 3) m/s^2 body
     gyro: np.ndarray     # (T, 3) rad/s body
     output: FilterOutput
@@ -104,16 +108,18 @@ def self_calibrate_gyro_scale(imu: ImuLog, calibration: ImuCalibration, config: 
                           gyro_bias=calibration.gyro_bias, gyro_sensitivity=sens)
 
 
-#: Grading is offline, so ``estimate_rot`` self-calibrates the gyro scale on the log and returns
-#: the RTS smoother's estimate (README: why).
+#: Grading is offline, so ``estimate_rot`` returns the RTS smoother's estimate. It does not
+#: self-calibrate the gyro scale: that won on three logs in leave-one-out but lost on unseen logs
+#: of the rig (5.59 vs 4.67 deg mean) and is 20-50x slower (README: why).
 ESTIMATE_ROT_SMOOTHS = True
-ESTIMATE_ROT_SELF_CALIBRATES = True
+ESTIMATE_ROT_SELF_CALIBRATES = False
 
 
 def estimate_rot(data_num: int | str, data_dir: str | Path = ".") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Roll, pitch, yaw (rad, ZYX: R = Rz(yaw) Ry(pitch) Rx(roll)), each a (T,) array, one per IMU sample
-    of ``<data_dir>/imu/imuRaw<data_num>.mat``, with the shipped calibration and parameters."""
-    result = run_log(load_imu_log(imu_path(data_dir, data_num)), load_calibration(), load_filter_config(),
+    of ``<data_dir>/imu/imuRaw<data_num>.mat``, with the shipped calibration and rig profile."""
+    result = run_log(load_imu_log(imu_path(data_dir, data_num)), load_calibration(),
+                     load_filter_config(rig_params_file()),
                      smooth=ESTIMATE_ROT_SMOOTHS, self_calibrate=ESTIMATE_ROT_SELF_CALIBRATES)
     rpy = result.rpy
     return rpy[:, 0].copy(), rpy[:, 1].copy(), rpy[:, 2].copy()
@@ -194,6 +200,36 @@ def check_bag_path(path: Path, what: str = "--bag") -> None:
             break
 
 
+def load_input(path: Path, imu_topic: str) -> SiLog:
+    """A foreign log for ``ukf_batch --input``: a BROAD-layout ``.mat`` (SI units, ``imu_gyr``,
+    ``imu_acc``, ``sampling_rate``) or a rosbag2 bag (folder or ``.mcap``) with ``sensor_msgs/Imu``
+    on ``imu_topic``. Times go through ROS stamps as the node would read them. Raises
+    :class:`LogFormatError` naming the file for anything else."""
+    path = Path(path)
+    if path.is_dir() or path.suffix in (".mcap", ".db3"):
+        from ukf_orientation_node.bags import read_imu
+        log = read_imu(path, imu_topic)
+    elif path.suffix == ".mat" or path.is_file():
+        data = load_mat(path)
+        if not is_broad_layout(data):
+            keys = sorted(k for k in data if not k.startswith("__"))
+            hint = ("; it looks like the course rig's raw-count log: use --data-dir/--dataset"
+                    if "vals" in keys and "ts" in keys else "")
+            raise LogFormatError(path, None, f"unknown layout: expected a BROAD-layout .mat (imu_gyr, imu_acc, "
+                                             f"sampling_rate) or a rosbag2 bag, found keys {keys}{hint}")
+        log = load_broad_log(path, data)
+    else:
+        raise LogFormatError(path, None, "not found: expected a BROAD-layout .mat file or a rosbag2 bag")
+    return SiLog(path=log.path, t=quantize_to_stamps(log.t), gyro=log.gyro, accel=log.accel, truth=log.truth,
+                 movement=log.movement, mag=log.mag)
+
+
+def run_input(log: SiLog, config: FilterConfig, smooth: bool = False) -> BatchResult:
+    """Filter (and with ``smooth`` RTS-smooth) a foreign log already in SI units."""
+    return BatchResult(imu=log, accel=log.accel, gyro=log.gyro,
+                       output=run_filter(log.t, log.gyro, log.accel, config, smooth=smooth))
+
+
 def evaluate(result: BatchResult, vicon: ViconLog) -> tuple[Accuracy, Accuracy]:
     """(yaw aligned, raw) accuracy of a batch result against Vicon."""
     return (accuracy(result.output.q, result.output.t, vicon, yaw_aligned=True),
@@ -204,10 +240,15 @@ def evaluate(result: BatchResult, vicon: ViconLog) -> tuple[Accuracy, Accuracy]:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ukf_batch", description="Run the quaternion UKF over logged IMU data "
                                      "and grade it against Vicon where available.")
-    parser.add_argument("--data-dir", type=Path, required=True, help="folder with imu/ (and optionally vicon/)")
-    parser.add_argument("--dataset", action="append", required=True, help="dataset number (repeatable)")
+    parser.add_argument("--data-dir", type=Path, help="the course rig's logs: folder with imu/ (and optionally vicon/)")
+    parser.add_argument("--dataset", action="append", default=[], help="rig dataset number (repeatable)")
+    parser.add_argument("--input", action="append", type=Path, default=[], help="a foreign log (repeatable): a "
+                        "BROAD-layout .mat or a rosbag2 bag (folder or .mcap); writes <out>/<stem>.csv")
+    parser.add_argument("--imu-topic", default="/" + topics.IMU_RAW, help="sensor_msgs/Imu topic of --input bags "
+                        "(default: the filter node's input, /imu/data_raw)")
     parser.add_argument("--calibration", type=Path, help="calibration parameters file (default: shipped)")
-    parser.add_argument("--params", type=Path, help="filter parameters file (default: shipped config/ukf.yaml)")
+    parser.add_argument("--params", type=Path, help="filter parameters file (default: the generic "
+                        "config/ukf.yaml for --input, the rig profile config/penn_rig.yaml for --data-dir)")
     parser.add_argument("--out", type=Path, default=Path("out/batch"), help="output folder (default: out/batch)")
     parser.add_argument("--plots", action="store_true", help="write the analysis plots (PNG)")
     parser.add_argument("--smooth", action="store_true", help="offline: RTS-smooth the filter's estimate "
@@ -217,9 +258,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--bag", type=Path, help="also write the nodes' topics to this rosbag2 bag (mcap); "
                         "with several datasets, one bag per dataset under PATH/datasetN")
     args = parser.parse_args(argv)
+    if not args.input and not (args.data_dir and args.dataset):
+        parser.error("give --input FILE, or --data-dir DIR with --dataset N")
+    if bool(args.data_dir) != bool(args.dataset):
+        parser.error("--data-dir and --dataset go together")
 
     calibration = load_calibration(args.calibration)
-    config = load_filter_config(args.params)
+    config = load_filter_config(args.params or rig_params_file())
+    generic = load_filter_config(args.params or default_params_file())
     # every output path is checked before anything is written (no half-done result)
     if args.bag:
         bags = [args.bag] if len(args.dataset) == 1 else [args.bag / f"dataset{n}" for n in args.dataset]
@@ -230,6 +276,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     check_output_dir(args.out)
     rows: list[tuple[str, Accuracy]] = []
     honesty: list[str] = []
+    bench_lines: list[str] = []
+    for path in args.input:
+        log = load_input(path, args.imu_topic)
+        result = run_input(log, generic, smooth=args.smooth)
+        csv_path = args.out / f"{Path(path).stem or Path(path).name}.csv"
+        write_csv(csv_path, result)
+        print(f"{path}: {len(log)} samples -> {csv_path}")
+        if log.truth is not None:
+            e = benchmark_errors(result.output.q, log.truth, log.movement)
+            line = (f"{Path(path).name}: inclination {e.inclination_rmse:.2f} deg, heading {e.heading_rmse:.2f} deg, "
+                    f"total {e.total_rmse:.2f} deg RMSE over {e.samples} samples (BROAD metric; 6-D: heading "
+                    f"is not observable)")
+            bench_lines.append(line)
+            print("  " + line)
     for n in args.dataset:
         imu = load_imu_log(imu_path(args.data_dir, n))
         if len(imu) < 2:
@@ -256,6 +316,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from ukf_orientation_node.plots import plot_result
             for png in plot_result(result, vicon, args.out, name=f"dataset{n}"):
                 print(f"  plot {png}")
+    if bench_lines:
+        tmp = args.out / ".benchmark.md.partial"
+        tmp.write_text("\n".join(bench_lines) + "\n")
+        tmp.replace(args.out / "benchmark.md")
     if rows:
         table = markdown_table(rows)
         aligned_rows = [acc for _, acc in rows if acc.yaw_aligned]

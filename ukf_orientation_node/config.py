@@ -1,8 +1,10 @@
-"""The filter's shipped parameter file and how it is read (no rclpy needed).
+"""The filter's shipped parameter files and how they are read (no rclpy needed).
 
-``config/ukf.yaml`` holds the ROS parameters of ``ukf_orientation_node``; the batch mode reads the
-very same file as the node. Where ``config/`` is and how files are parsed:
-:mod:`imu_replay_node.config`.
+``config/ukf.yaml``: the generic defaults of ``ukf_orientation_node`` for any MEMS IMU at any
+rate (the parameter table's defaults). ``config/penn_rig.yaml``: the rig profile of the course
+board (its noise, frozen-gyro and saturation checks, range gates), what the demo, ``estimate_rot``
+and ``ukf_batch --data-dir`` on the rig's logs load. The batch mode reads the very same files as the
+node. Where ``config/`` is and how files are parsed: :mod:`imu_replay_node.config`.
 """
 from __future__ import annotations
 
@@ -16,8 +18,13 @@ FILTER_NODE = "ukf_orientation_node"
 
 
 def default_params_file() -> Path:
-    """``config/ukf.yaml``."""
+    """``config/ukf.yaml``: the generic defaults."""
     return config_dir() / "ukf.yaml"
+
+
+def rig_params_file() -> Path:
+    """``config/penn_rig.yaml``: the course board's rig profile."""
+    return config_dir() / "penn_rig.yaml"
 
 
 def load_filter_parameters(path: str | Path | None = None) -> dict:

@@ -1,7 +1,7 @@
 """The main job (``make demo``): calibrate, replay -> filter -> bag, grade from the bag.
 
 1. ``calibrate_imu`` on the log's Vicon -> ``<out>/calibration.yaml``;
-2. starts ``orientation_recorder``, ``ukf_orientation_node`` (``config/ukf.yaml``) and, once both
+2. starts ``orientation_recorder``, ``ukf_orientation_node`` (the rig profile ``config/penn_rig.yaml``) and, once both
    are connected, ``imu_replay_node`` with that calibration, as separate processes over DDS
    (localhost only, this run's ``ROS_DOMAIN_ID``);
 3. when the replay ends the recorder closes the bag; prints the bag summary and the accuracy of
@@ -25,7 +25,7 @@ from ukf_orientation_node.calibrate import calibrate
 from imu_replay_node import topics
 from imu_replay_node.errors import one_line_errors
 from ukf_orientation_node.bags import bag_info, evaluate_bag
-from ukf_orientation_node.config import default_params_file
+from ukf_orientation_node.config import rig_params_file
 from ukf_orientation_node.evaluation import markdown_table
 
 
@@ -144,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         recorder = start("orientation_recorder", "-p", f"output:={bag}", "-p", "stop_after_idle:=2.0")
-        filt = start("ukf_orientation_node", "--params-file", str(default_params_file()))
+        filt = start("ukf_orientation_node", "--params-file", str(rig_params_file()))
         wait_for_graph({"orientation_recorder": recorder, "ukf_orientation_node": filt}, args.ready_timeout, log_dir)
         print("   filter and recorder ready; starting the replay", flush=True)
         replay = start("imu_replay_node", "--params-file", str(cal_file), "-p", f"data_dir:={args.data_dir}",

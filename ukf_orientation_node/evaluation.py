@@ -112,3 +112,33 @@ def markdown_table(rows: list[tuple[str, Accuracy]]) -> str:
     for name, acc in rows:
         lines.append("| " + " | ".join([name, "yes" if acc.yaw_aligned else "no"] + acc.row()) + " |")
     return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class BenchmarkErrors:
+    """The BROAD benchmark's errors of one trial (Laidig et al. 2021), RMSE in degrees over the
+    scored samples (``movement``, truth not NaN): inclination (what a 6-D filter is scored on),
+    heading (needs a magnetometer) and total."""
+
+    inclination_rmse: float
+    heading_rmse: float
+    total_rmse: float
+    samples: int
+
+
+def benchmark_errors(q_est: np.ndarray, q_true: np.ndarray, movement: np.ndarray | None = None) -> BenchmarkErrors:
+    """BROAD's metric, exactly: ``e = q_est * conj(q_true)`` (world frame, normalised); total
+    ``2 acos(|e_w|)``, heading ``2 atan(|e_z / e_w|)``, inclination ``2 acos(sqrt(e_w^2 + e_z^2))``
+    (arguments clipped to [0, 1]); RMSE over ``movement`` samples, NaN truth ignored; no alignment."""
+    e = quat.multiply(np.asarray(q_est, float), quat.conjugate(np.asarray(q_true, float)))
+    e = e / np.linalg.norm(e, axis=1, keepdims=True)
+    w, z = np.abs(e[:, 0]), e[:, 3]
+    total = 2.0 * np.arccos(np.clip(w, 0.0, 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        heading = 2.0 * np.arctan(np.abs(z / w))
+    inclination = 2.0 * np.arccos(np.clip(np.sqrt(w ** 2 + z ** 2), 0.0, 1.0))
+    ok = np.all(np.isfinite(e), axis=1)
+    if movement is not None:
+        ok &= np.asarray(movement, bool)
+    rms = lambda x: float(np.degrees(np.sqrt(np.mean(x[ok] ** 2)))) if ok.any() else float("nan")  # noqa: E731
+    return BenchmarkErrors(rms(inclination), rms(heading), rms(total), int(ok.sum()))

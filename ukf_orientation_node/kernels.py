@@ -595,6 +595,8 @@ N_AUX = 15
 (C_SAMPLES, C_ACCEL_REJECTED, C_FROZEN_SAMPLES, C_FROZEN_EPISODES, C_SATURATED, C_CLAMPED,
  C_MEAN_ITERATIONS, C_ACCEL_USED, C_GYRO_USED) = range(9)
 N_COUNTS = 9
+#: Shortest dt used to turn noise densities into a sample's variance, s (the first sample has dt 0).
+NOISE_MIN_DT = 1e-5
 
 
 def _pack_config(cfg) -> np.ndarray:
@@ -684,13 +686,18 @@ def _startup_stretch(q, omega, aux, params, t, gyro, accel, accel_norm):
 
 
 @njit(**JIT)
-def _measurement(aux, counts, params, gyro, accel, frozen):
+def _measurement(aux, counts, params, gyro, accel, frozen, dt):
     """The measurement ``z = (accel, gyro - bias)``, its noise diagonal Q and whether the gyro rows
     are used: not when saturated; a frozen gyro becomes a zero-rate pseudo measurement of std
-    ``frozen_gyro_pseudo_std`` (or unused with inf). Returns (z, q_diag, use_gyro, gyro_measured)."""
+    ``frozen_gyro_pseudo_std`` (or unused with inf). Returns (z, q_diag, use_gyro, gyro_measured).
+
+    ``measurement_noise`` holds noise *densities* (variance times seconds): the sample's variance is
+    density / dt, so a sensor at any rate gets the same weight per second of data."""
     z = np.empty(6)
     meas_diag = np.empty(6)
-    _set1(meas_diag, params[P_MEASUREMENT:])
+    dt_noise = max(dt, NOISE_MIN_DT)
+    for k in range(6):
+        meas_diag[k] = params[P_MEASUREMENT + k] / dt_noise
     saturated = False
     for k in range(3):
         z[k] = accel[k]
@@ -731,7 +738,7 @@ def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_ome
     if aux[A_STARTUP_DONE] == 0.0:
         _startup_stretch(q, omega, aux, params, t, gyro, accel, accel_norm)
     use_accel = abs(accel_norm - params[P_GRAVITY]) <= params[P_NORM_GATE]
-    z, meas_diag, use_gyro, gyro_measured = _measurement(aux, counts, params, gyro, accel, frozen)
+    z, meas_diag, use_gyro, gyro_measured = _measurement(aux, counts, params, gyro, accel, frozen, dt)
 
     if dt > 0.0:
         q_p, omega_p, cov_p, c, iters = _predict(q, omega, cov, params[P_PROCESS:P_MEASUREMENT], dt,
@@ -760,24 +767,18 @@ def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_ome
 
 
 @njit(**JIT)
-def _run_log(t, gyro, accel, params, window_rows, smooth, q_out, omega_out, cov_out, accel_used,
-             gyro_used, accel_d2, q_pred, omega_pred, cov_pred, cross, counts, aux):
-    """:func:`_step` over a whole log from a fresh filter, writing each sample's results
-    (``counts`` and ``aux``, zero on entry, hold the filter's counters and scalar state at the end);
-    with ``smooth``, the predictions and cross-covariances are kept and :func:`rts_smooth`'s
-    backward pass then replaces the outputs.
+def _run_log(state, params, t, gyro, accel, out, pred, smooth):
+    """:func:`_step` over a stretch of samples, continuing from ``state``, writing each sample's
+    results; with ``smooth``, the predictions and cross-covariances are kept in ``pred`` and
+    :func:`rts_smooth`'s backward pass then replaces the outputs (a whole log only).
 
-    ``window_rows``: rows of the detector's buffers (>= the configured window).
+    ``state`` = (q, omega, cov, aux, counts, det, det_gyro, det_accel), updated in place (what
+    ``QuaternionUKF`` holds); ``out`` = (q, omega, cov, accel_used, gyro_used, accel_d2) with T
+    rows; ``pred`` = (q, omega, cov, cross) with T rows when smoothing (else any).
     """
-    q = np.zeros(4)
-    q[0] = 1.0
-    omega = np.zeros(3)
-    cov = np.zeros((N_STATE, N_STATE))
-    for i in range(N_STATE):
-        cov[i, i] = params[P_INITIAL_COV + i]
-    det = np.zeros(DET_SIZE)
-    det_gyro = np.zeros((window_rows, 3))
-    det_accel = np.zeros((window_rows, 3))
+    q, omega, cov, aux, counts, det, det_gyro, det_accel = state
+    q_out, omega_out, cov_out, accel_used, gyro_used, accel_d2 = out
+    q_pred, omega_pred, cov_pred, cross = pred
     pq, pw, pc, cr = np.empty(4), np.empty(3), np.empty((6, 6)), np.empty((6, 6))
     for k in range(t.shape[0]):
         _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pq, pw, pc, cr, params, t[k], gyro[k], accel[k])

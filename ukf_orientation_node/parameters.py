@@ -125,8 +125,9 @@ _FILTER = (
                   1e-12, 100.0),
     ParameterSpec("process_noise", _diag(1e-5, 10.0), "rad^2/s, (rad/s)^2/s",
                   "diagonal of the continuous-time process noise R (times each step's dt)", 1e-12, 1e4),
-    ParameterSpec("measurement_noise", _diag(5.0, 0.01), "(m/s^2)^2, (rad/s)^2",
-                  "diagonal of the measurement noise Q: accelerometer x y z, gyroscope x y z", 1e-8, 1e4),
+    ParameterSpec("measurement_noise", _diag(0.1, 2e-5), "(m/s^2)^2 s, (rad/s)^2 s",
+                  "noise densities of accelerometer x y z, gyroscope x y z: a sample's variance is this / dt, "
+                  "so any rate gets the same weight per second", 1e-10, 1e3),
     ParameterSpec("gravity", 9.81, "m/s^2", "gravity magnitude of the accelerometer model R^T [0, 0, g]",
                   9.0, 10.5),
     ParameterSpec("mean_tolerance", 1e-6, "rad", "gradient-descent quaternion mean: stop below this mean error",
@@ -138,8 +139,8 @@ _FILTER = (
     ParameterSpec("accel_mahalanobis_gate", math.inf, "",
                   "skip it when the innovation's squared Mahalanobis distance exceeds this (chi^2, 3 dof; inf: off)",
                   0.1, 1e6, inf_allowed=True),
-    ParameterSpec("frozen_gyro_samples", 10, "samples",
-                  "window of the frozen-gyro detector (0: off)", 0, 100000),
+    ParameterSpec("frozen_gyro_samples", 0, "samples",
+                  "window of the frozen-gyro detector (0: off; sensor-specific, see config/penn_rig.yaml)", 0, 100000),
     ParameterSpec("frozen_gyro_tolerance", 0.025, "rad/s",
                   "peak-to-peak gyro spread that counts as stuck (about one ADC count)", 0.0, 10.0),
     ParameterSpec("frozen_accel_motion", 0.3, "m/s^2",
@@ -147,8 +148,8 @@ _FILTER = (
     ParameterSpec("frozen_gyro_pseudo_std", 0.3, "rad/s",
                   "std of the zero-rate pseudo measurement replacing a frozen gyro (inf: drop the gyro update)",
                   1e-4, 100.0, inf_allowed=True),
-    ParameterSpec("gyro_saturation", 5.5, "rad/s",
-                  "a gyro sample with a component this large is saturated and not used (inf: off)",
+    ParameterSpec("gyro_saturation", math.inf, "rad/s",
+                  "a gyro sample with a component this large is saturated and not used (inf: off; the sensor's range)",
                   0.1, 1000.0, inf_allowed=True),
     ParameterSpec("startup_bias_seconds", 1.0, "s",
                   "initial stretch over which a static board's gyro bias is averaged (0: off)", 0.0, 600.0),
@@ -173,10 +174,14 @@ _NODE = (
                   0.0, 1e12, runtime=False, in_filter=False),
     ParameterSpec("reset_on_time_jump", True, "", "reset the filter when a stamp goes backwards (looped replay)",
                   in_filter=False),
-    ParameterSpec("max_angular_rate", 20.0, "rad/s", "messages with a |gyro| component above this are dropped",
-                  0.1, 1000.0, in_filter=False),
-    ParameterSpec("max_acceleration", 80.0, "m/s^2", "messages with an |accel| component above this are dropped",
-                  1.0, 10000.0, in_filter=False),
+    ParameterSpec("max_angular_rate", 100.0, "rad/s",
+                  "messages with a |gyro| component above this are dropped (default: beyond any MEMS gyro's "
+                  "range, 2000-4000 deg/s; set your sensor's; inf: off)",
+                  0.1, 1000.0, inf_allowed=True, in_filter=False),
+    ParameterSpec("max_acceleration", 2000.0, "m/s^2",
+                  "messages with an |accel| component above this are dropped (default: beyond any MEMS "
+                  "accelerometer's range, 16-200 g; set your sensor's; inf: off)",
+                  1.0, 10000.0, inf_allowed=True, in_filter=False),
     ParameterSpec("diagnostics_period", 1.0, "s", "period of /diagnostics", 0.05, 3600.0,
                   runtime=False, in_filter=False),
     ParameterSpec("stale_timeout", 1.0, "s", "input older than this is reported stale on /diagnostics",
@@ -219,11 +224,13 @@ class FilterConfig:
     meaning there). Every field is a ROS parameter of ``ukf_orientation_node`` (``config/ukf.yaml``);
     construction validates every field against the table and raises :class:`ParameterError`.
 
-    The defaults are the physically motivated starting point of ``tools/tune.py``: a tilt known to a
-    few degrees and the heading pinned (it defines the world yaw); orientation process noise for
+    The defaults serve any MEMS IMU at any rate (``config/ukf.yaml`` holds the same values; the
+    course board's settings are the rig profile ``config/penn_rig.yaml``): a tilt known to a few
+    degrees and the heading pinned (it defines the world yaw); orientation process noise for
     unmodelled gyro errors (1e-5 rad^2/s, 0.2 deg/sqrt(s)); rate process noise for a hand's angular
-    accelerations (10 (rad/s)^2/s); accelerometer noise dominated by the hand's linear acceleration
-    (5 (m/s^2)^2, about 0.2 g); gyro noise a little above the calibration residual (0.1 rad/s).
+    accelerations (10 (rad/s)^2/s); noise densities 0.1 (m/s^2)^2 s for the accelerometer (mostly the
+    body's own linear acceleration) and 2e-5 (rad/s)^2 s for the gyroscope, chosen on held-out folds
+    of the BROAD trials (README, "Any IMU"); no sensor-specific checks (saturation, frozen readings).
     """
 
     initial_covariance: tuple[float, ...] = _D["initial_covariance"]

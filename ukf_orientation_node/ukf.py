@@ -80,6 +80,31 @@ def _vector3(v) -> np.ndarray:
     return np.ascontiguousarray(v, dtype=float)
 
 
+@dataclass(frozen=True)
+class FilterOutput:
+    """Result of :func:`run_filter` over a whole log (T samples).
+
+    Attributes:
+        t: (T,) sample times, s.
+        q: (T, 4) body-to-world quaternions (w, x, y, z).
+        omega: (T, 3) body angular velocity estimates, rad/s.
+        covariance: (T, 6, 6) body-frame error covariances.
+        accel_used, gyro_used: (T,) bool, which measurements each step used.
+        accel_mahalanobis2: (T,) squared Mahalanobis distance of each accelerometer innovation
+            (NaN where the accelerometer was gated by its norm).
+        status: the filter's counters at the end.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    omega: np.ndarray
+    covariance: np.ndarray
+    accel_used: np.ndarray
+    gyro_used: np.ndarray
+    accel_mahalanobis2: np.ndarray
+    status: FilterStatus = field(default_factory=FilterStatus)
+
+
 class QuaternionUKF:
     """Quaternion UKF over (q, omega), one sample at a time.
 
@@ -134,6 +159,22 @@ class QuaternionUKF:
                 (old.frozen_gyro_samples, old.frozen_gyro_tolerance, old.frozen_accel_motion):
             self._new_detector(episodes=int(self._det[DET_EPISODES]))
 
+    def run(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, smooth: bool = False) -> FilterOutput:
+        """Process a stretch of samples in compiled code, continuing from the current state (call it
+        again with the next stretch to stream a long log in bounded memory): ``t`` (T,) s, ``gyro``
+        (T, 3) rad/s, ``accel`` (T, 3) m/s^2. Exactly :meth:`step` per sample. ``smooth``: RTS-smooth
+        the stretch afterwards (meaningful for a whole log from a fresh filter)."""
+        t, gyro, accel = _log_arrays(t, gyro, accel)
+        n = t.shape[0]
+        m = n if smooth else 1      # predictions are kept only for the smoother
+        out = (np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty(n, dtype=bool),
+               np.empty(n, dtype=bool), np.empty(n))
+        pred = (np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 6, 6)), np.empty((m, 6, 6)))
+        state = (self._q, self._omega, self._cov, self._aux, self._counts, self._det, self._det_gyro, self._det_accel)
+        _run_log(state, self._params, t, gyro, accel, out, pred, smooth)
+        return FilterOutput(t=t, q=out[0], omega=out[1], covariance=out[2], accel_used=out[3], gyro_used=out[4],
+                            accel_mahalanobis2=out[5], status=self.status)
+
     def step(self, t: float, gyro: Iterable[float], accel: Iterable[float]) -> FilterStatus:
         """Process one IMU sample.
 
@@ -149,31 +190,6 @@ class QuaternionUKF:
         return self.status
 
 
-@dataclass(frozen=True)
-class FilterOutput:
-    """Result of :func:`run_filter` over a whole log (T samples).
-
-    Attributes:
-        t: (T,) sample times, s.
-        q: (T, 4) body-to-world quaternions (w, x, y, z).
-        omega: (T, 3) body angular velocity estimates, rad/s.
-        covariance: (T, 6, 6) body-frame error covariances.
-        accel_used, gyro_used: (T,) bool, which measurements each step used.
-        accel_mahalanobis2: (T,) squared Mahalanobis distance of each accelerometer innovation
-            (NaN where the accelerometer was gated by its norm).
-        status: the filter's counters at the end.
-    """
-
-    t: np.ndarray
-    q: np.ndarray
-    omega: np.ndarray
-    covariance: np.ndarray
-    accel_used: np.ndarray
-    gyro_used: np.ndarray
-    accel_mahalanobis2: np.ndarray
-    status: FilterStatus = field(default_factory=FilterStatus)
-
-
 def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                config: FilterConfig | None = None, smooth: bool = False) -> FilterOutput:
     """Run the filter over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s, ``accel`` (T, 3)
@@ -182,7 +198,18 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     With ``smooth=True`` the result is the unscented Rauch-Tung-Striebel smoother's
     (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only).
     """
-    return run_filters(t, gyro, accel, [config or FilterConfig()], smooth)[0]
+    return QuaternionUKF(config).run(t, gyro, accel, smooth)
+
+
+def _log_arrays(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = np.ascontiguousarray(t, dtype=float)
+    gyro = np.ascontiguousarray(gyro, dtype=float)
+    accel = np.ascontiguousarray(accel, dtype=float)
+    n = t.shape[0]
+    if t.ndim != 1 or gyro.shape != (n, 3) or accel.shape != (n, 3):
+        raise ValueError(f"expected t of shape (T,) and gyro and accel of shape (T, 3), got "
+                         f"{t.shape}, {gyro.shape} and {accel.shape}")
+    return t, gyro, accel
 
 
 def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
@@ -191,30 +218,9 @@ def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     """:func:`run_filter` for several configurations of one log, the filters run in parallel on
     ``threads`` Python threads (default: one per CPU; the compiled loop releases the GIL); what a
     tuner needs. Each result is what that configuration gives alone."""
-    t = np.ascontiguousarray(t, dtype=float)
-    gyro = np.ascontiguousarray(gyro, dtype=float)
-    accel = np.ascontiguousarray(accel, dtype=float)
-    n = t.shape[0]
-    if t.ndim != 1 or gyro.shape != (n, 3) or accel.shape != (n, 3):
-        raise ValueError(f"expected t of shape (T,) and gyro and accel of shape (T, 3), got "
-                         f"{t.shape}, {gyro.shape} and {accel.shape}")
+    t, gyro, accel = _log_arrays(t, gyro, accel)
     configs = list(configs)
-    if not configs:
-        return []
-    rows = max(max(c.frozen_gyro_samples for c in configs), 1)
-
-    def one(config: FilterConfig) -> FilterOutput:
-        q, omega, cov = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6))
-        accel_used, gyro_used, accel_d2 = np.empty(n, dtype=bool), np.empty(n, dtype=bool), np.empty(n)
-        m = n if smooth else 1      # predictions are kept only for the smoother
-        q_p, omega_p, cov_p, cross = np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 6, 6)), np.empty((m, 6, 6))
-        counts, aux = np.zeros(N_COUNTS, dtype=np.int64), np.zeros(N_AUX)
-        aux[A_ACCEL_D2] = math.nan
-        _run_log(t, gyro, accel, _pack_config(config), rows, smooth, q, omega, cov, accel_used, gyro_used,
-                 accel_d2, q_p, omega_p, cov_p, cross, counts, aux)
-        return FilterOutput(t=t, q=q, omega=omega, covariance=cov, accel_used=accel_used, gyro_used=gyro_used,
-                            accel_mahalanobis2=accel_d2, status=FilterStatus._from_state(counts, aux))
-
+    one = lambda config: QuaternionUKF(config).run(t, gyro, accel, smooth)  # noqa: E731
     workers = min(len(configs), threads or os.cpu_count() or 1)
     if workers <= 1:
         return [one(c) for c in configs]

@@ -1,0 +1,37 @@
+# Rig profile: ukf_orientation_node on the course board (10-bit ADC IMU at ~100 Hz, hand-held, Vicon
+# truth): what the demo, estimate_rot and the rig recipes load. Tuned by tools/tune.py (leave-one-out
+# over datasets 1-3). The generic defaults for any other IMU are ukf.yaml.
+# Diagonals: orientation x y z (body frame) then angular velocity x y z; or accel x y z then gyro x y z.
+ukf_orientation_node:
+  ros__parameters:
+    # initial covariance P0: orientation about the world x, y (tilt) and z (heading) axes, rad^2;
+    # angular velocity (rad/s)^2. The start heading defines the world yaw, hence its tiny variance.
+    initial_covariance: [0.05, 0.05, 1.0e-06, 0.1, 0.1, 0.1]
+    # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
+    process_noise: [1.0e-05, 1.0e-05, 1.0e-05, 160.0, 160.0, 160.0]
+    # measurement noise densities: accelerometer (m/s^2)^2 s, gyroscope (rad/s)^2 s (a sample's
+    # variance is density / dt: 10 (m/s^2)^2 and 0.005 (rad/s)^2 at the rig's 100 Hz)
+    measurement_noise: [0.1, 0.1, 0.1, 5.0e-05, 5.0e-05, 5.0e-05]
+    gravity: 9.81
+    mean_tolerance: 1.0e-06
+    mean_max_iterations: 20
+    accel_norm_gate: 2.0
+    accel_mahalanobis_gate: .inf
+    # the board's gyro sticks for 1-3 s at times (one ADC count of flicker) and clips at 5.75 rad/s
+    frozen_gyro_samples: 10
+    frozen_gyro_tolerance: 0.025
+    frozen_accel_motion: 0.3
+    frozen_gyro_pseudo_std: 0.6
+    gyro_saturation: 5.5
+    startup_bias_seconds: 1.0
+    static_gyro_threshold: 0.1
+    static_accel_threshold: 0.5
+    max_dt: 0.1
+    # node only
+    world_frame: world
+    qos_depth: 1000
+    qos_reliability: reliable
+    qos_history: keep_all
+    # the board's ranges (gyro about 11 rad/s, accelerometer about 50 m/s^2)
+    max_angular_rate: 20.0
+    max_acceleration: 80.0
