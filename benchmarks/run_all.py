@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Run the whole benchmark suite: start-up, accuracy/speed, node latency, scaling (``make bench``).
+"""Run the whole benchmark suite: start-up, accuracy/speed, BROAD, node latency, scaling (``make bench``).
 
 Command (from the project root)::
 
@@ -26,12 +26,14 @@ import time  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 #: Per-benchmark wall-clock limits, s (every wait inside the scripts has its own timeout too).
-TIMEOUTS = {"startup.py": 900, "accuracy_speed.py": 900, "node_latency.py": 600, "scaling.py": 900}
+TIMEOUTS = {"startup.py": 900, "accuracy_speed.py": 900, "broad.py": 1800, "node_latency.py": 600, "scaling.py": 900}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data-dir", type=Path, required=True, help="folder with imu/ and vicon/ (hw2_p2)")
+    ap.add_argument("--broad-dir", type=Path, default=_common.REPO.parent / "shared" / "data" / "broad",
+                    help="folder with BROAD trials (*.mat) for broad.py")
     ap.add_argument("--datasets", nargs="+", default=["1", "2", "3"], help="datasets of the accuracy benchmark")
     ap.add_argument("--out", type=Path, default=HERE, help="output folder (default benchmarks/)")
     ap.add_argument("--node-factor", type=int, default=100, help="length of scaling.py's node feed (x dataset 1)")
@@ -48,6 +50,8 @@ def main(argv=None) -> int:
     jobs = [
         ("startup.py", ["--out", out_arg]),
         ("accuracy_speed.py", common + ["--datasets", *args.datasets]),
+        ("broad.py", ["--data-dir", str(Path(os.path.relpath(args.broad_dir.resolve(), _common.REPO))), "--cv",
+                      "--out", out_arg]),
         ("node_latency.py", common),
         ("scaling.py", common + ["--node-factor", str(args.node_factor)]),
     ]

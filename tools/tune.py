@@ -3,15 +3,15 @@
 Usage::
 
     python tools/tune.py --data-dir ../shared/data/hw2_p2 --dataset 1 --dataset 2 --dataset 3 \\
-        [--target filter|smoother] [--write config/ukf.yaml] [--report tools/tuning.md]
+        [--target filter|smoother] [--write config/penn_rig.yaml] [--report tools/tuning.md]
 
 Procedure (all of it deterministic):
 
 1. **Leave-one-out.** For each log L: calibrate with ``calibrate_imu``'s method on the *other*
    logs only, tune on the other logs only (step 2), then run on L with that calibration and that
    tuning and measure. These held-out numbers are the honest estimate for unseen logs.
-2. **Tuning** = starting from the ``FilterConfig`` defaults (physically motivated, see its
-   docstring), coordinate descent in log space over the noise parameters (R, Q, the frozen-gyro
+2. **Tuning** = starting from :data:`RIG_START` (the generic defaults plus the board's known
+   faults, physically motivated noise), coordinate descent in log space over the noise parameters (R, Q, the frozen-gyro
    pseudo-measurement and the accelerometer gates): each round tries every parameter at
    x/4, x/2, 2x, 4x (gates: a few fixed values) and keeps any change that lowers the objective,
    the mean rotation-angle RMSE (initial yaw aligned) over the training logs; three rounds.
@@ -50,6 +50,14 @@ VECTOR_KNOBS = {
 SCALAR_KNOBS = ("frozen_gyro_pseudo_std",)
 GATE_VALUES = {"accel_norm_gate": (math.inf, 4.0, 2.0, 1.0), "accel_mahalanobis_gate": (math.inf, 50.0, 20.0, 10.0)}
 FACTORS = (0.25, 0.5, 2.0, 4.0)
+#: The starting point on the course rig: the generic defaults plus what is known of the board
+#: itself (its gyro sticks for seconds with one count of flicker, clips at 5.75 rad/s), noise
+#: densities from first principles at its 100 Hz (accelerometer 5 (m/s^2)^2 per sample, about
+#: 0.2 g of hand acceleration; gyroscope 0.01 (rad/s)^2 per sample, a little above the calibration
+#: residual), and the frozen-gyro pseudo measurement's std for a hand's mean rate (0.3 rad/s).
+RIG_START = FilterConfig(measurement_noise=(0.05,) * 3 + (1e-4,) * 3, frozen_gyro_samples=10,
+                         frozen_gyro_tolerance=0.025, frozen_accel_motion=0.3, frozen_gyro_pseudo_std=0.3,
+                         gyro_saturation=5.5)
 ROUNDS = 3
 
 
@@ -170,7 +178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         imu, vicon = load_dataset(args.data_dir, n)
         logs[n] = Log(f"dataset {n}", imu, vicon)
         aligned[n] = align_log(imu, vicon, name=f"dataset {n}")
-    start = FilterConfig()      # the documented starting point; never the shipped (all-log) tuning
+    start = RIG_START           # the documented starting point; never the shipped (all-log) tuning
     rows = []
     print(f"leave-one-out ({args.target}):", flush=True)
     for held in args.dataset:
