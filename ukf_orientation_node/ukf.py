@@ -148,6 +148,17 @@ class QuaternionUKF:
               self._det_accel, *self._pred, self._params, float(t), _vector3(gyro), _vector3(accel))
         return self.status
 
+    def advance(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path):
+        ``gyro`` and ``accel`` must be contiguous float64 arrays of 3 (the caller may reuse them)."""
+        _step(self._q, self._omega, self._cov, self._aux, self._counts, self._det, self._det_gyro,
+              self._det_accel, *self._pred, self._params, t, gyro, accel)
+
+    def views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q, omega, covariance)``: the state arrays themselves, not copies (read them before
+        the next :meth:`step`, :meth:`advance` or :meth:`reset`, and do not write them)."""
+        return self._q, self._omega, self._cov
+
 
 @dataclass(frozen=True)
 class FilterOutput:

@@ -1,0 +1,106 @@
+"""The filter node's hot path in serialized form: read ``sensor_msgs/Imu`` CDR bytes, write the
+three outputs' CDR bytes (no rclpy context needed).
+
+Why: turning a CDR sample into a Python ``Imu`` (the subscription's take) and the three output
+messages back into C structs (each ``publish``) cost more than the filter step itself
+(``benchmarks/results.md``, node_latency). The node subscribes with ``raw=True`` and publishes
+``bytes``; this module reads the handful of fields the filter needs with ``struct`` and writes
+the outputs with precompiled ``struct.Struct``\\ s. The values are the very floats
+:func:`ukf_orientation_node.messages.filter_messages` puts into the message objects
+(``test/test_overload.py`` checks that both decode to equal messages).
+
+Layout (plain CDR, XCDR1, what Fast DDS sends for ROS 2 Jazzy): a 4-byte encapsulation header
+(``00 01 00 00`` little-endian, ``00 00 ..`` big-endian), then the fields in order, each aligned
+to its size counted from the end of that header. ``std_msgs/Header`` is ``int32 sec, uint32
+nanosec, uint32 n, n bytes of frame_id including its NUL``; every later field of the three types
+here is a float64, so after the header comes one run of doubles starting at the next multiple of 8.
+"""
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+#: Encapsulation header of plain little-endian CDR (what ``serialize_message`` writes on x86).
+CDR_LE = b"\x00\x01\x00\x00"
+_HEAD = {b"\x00\x01": struct.Struct("<iII"), b"\x00\x00": struct.Struct(">iII")}
+# angular_velocity (3 doubles at +104 from orientation), its covariance (9), linear_acceleration (3)
+_GYRO_ACCEL = {b"\x00\x01": struct.Struct("<3d72x3d"), b"\x00\x00": struct.Struct(">3d72x3d")}
+_QUAT = {b"\x00\x01": struct.Struct("<4d"), b"\x00\x00": struct.Struct(">4d")}
+_VEC3 = {b"\x00\x01": struct.Struct("<3d"), b"\x00\x00": struct.Struct(">3d")}
+_F8 = {b"\x00\x01": np.dtype("<f8"), b"\x00\x00": np.dtype(">f8")}
+#: Bytes of an Imu from the start of ``orientation`` to its end (4 + 9 + 3 + 9 + 3 + 9 doubles).
+IMU_BODY = 296
+_ORI_TO_ACCEL = 200    # orientation .. angular_velocity_covariance: the part the filter node writes
+
+
+def _align8(n: int) -> int:
+    return (n + 7) & ~7
+
+
+class ImuSample:
+    """What the filter reads from one serialized ``sensor_msgs/Imu`` (see :func:`parse_imu`)."""
+
+    __slots__ = ("raw", "sec", "nanosec", "body", "gyro", "accel", "endian")
+
+    def __init__(self, raw: bytes, sec: int, nanosec: int, body: int, gyro: tuple, accel: tuple, endian: bytes):
+        self.raw, self.sec, self.nanosec, self.body = raw, sec, nanosec, body
+        self.gyro, self.accel, self.endian = gyro, accel, endian
+
+
+def parse_imu(raw: bytes) -> ImuSample:
+    """Stamp, body rate and specific force of a serialized ``sensor_msgs/Imu``; raises
+    ``ValueError`` for bytes that are not a plain-CDR Imu (the node then uses rclpy's decoder)."""
+    endian = raw[:2]
+    head = _HEAD.get(endian)
+    if head is None or len(raw) < 16:
+        raise ValueError(f"not plain CDR (encapsulation {raw[:4].hex()})")
+    sec, nanosec, n = head.unpack_from(raw, 4)
+    body = 4 + _align8(12 + n)
+    if len(raw) < body + IMU_BODY:
+        raise ValueError(f"{len(raw)} bytes: too short for an Imu with a {n}-byte frame_id")
+    gx, gy, gz, ax, ay, az = _GYRO_ACCEL[endian].unpack_from(raw, body + 104)
+    return ImuSample(raw, sec, nanosec, body, (gx, gy, gz), (ax, ay, az), endian)
+
+
+def _frame_block(frame_id: str) -> bytes:
+    """``uint32 n`` + frame_id + NUL + zero padding up to the 8-byte boundary of the doubles."""
+    name = frame_id.encode() + b"\x00"
+    block = struct.pack("<I", len(name)) + name
+    return block + b"\x00" * (_align8(8 + len(block)) - 8 - len(block))
+
+
+class OutputWriter:
+    """Serialized ``orientation``, ``imu/data`` and ``pose`` of one estimate, as
+    :func:`~ukf_orientation_node.messages.filter_messages` builds them as messages."""
+
+    def __init__(self, world_frame: str, position_variance: float):
+        frame = _frame_block(world_frame)
+        # encapsulation, stamp, frame_id block, then quaternion x y z w
+        self._orientation = struct.Struct(f"<4siI{len(frame)}s4d")
+        # ... then position (0, 0, 0), quaternion x y z w; the 36 covariance doubles follow
+        self._pose = struct.Struct(f"<4siI{len(frame)}s3d4d")
+        self._frame = frame
+        self._cov6 = np.zeros((6, 6))
+        self._cov6[:3, :3] = np.eye(3) * position_variance
+
+    def orientation(self, sec: int, nanosec: int, q_wxyz) -> bytes:
+        w, x, y, z = q_wxyz
+        return self._orientation.pack(CDR_LE, sec, nanosec, self._frame, x, y, z, w)
+
+    def imu(self, sample: ImuSample, q_wxyz, omega, cov_world: np.ndarray, cov_omega: np.ndarray) -> bytes:
+        """The input with orientation, its covariance (world axes), angular velocity and its
+        covariance replaced; header, linear acceleration and its covariance kept, byte for byte."""
+        e = sample.endian
+        w, x, y, z = q_wxyz
+        raw, b = sample.raw, sample.body
+        f8 = _F8[e]
+        return b"".join((raw[:b], _QUAT[e].pack(x, y, z, w), cov_world.astype(f8, copy=False).tobytes(),
+                         _VEC3[e].pack(omega[0], omega[1], omega[2]), cov_omega.astype(f8).tobytes(),
+                         raw[b + _ORI_TO_ACCEL:]))
+
+    def pose(self, sec: int, nanosec: int, q_wxyz, cov_world: np.ndarray) -> bytes:
+        w, x, y, z = q_wxyz
+        cov6 = self._cov6
+        cov6[3:, 3:] = cov_world
+        return self._pose.pack(CDR_LE, sec, nanosec, self._frame, 0.0, 0.0, 0.0, x, y, z, w) + cov6.tobytes()
