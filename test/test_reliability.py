@@ -18,6 +18,8 @@ from geometry_msgs.msg import QuaternionStamped  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
+from rclpy.serialization import deserialize_message  # noqa: E402
+from sensor_msgs.msg import Imu  # noqa: E402
 
 from imu_replay_node.simulator import TRUE_CALIBRATION, simulate  # noqa: E402
 from imu_replay_node.messages import raw_imu_message  # noqa: E402
@@ -67,7 +69,8 @@ def test_no_message_sequence_breaks_the_filter(ros_context, sequence):
     never raises and everything it publishes is finite with a positive definite covariance."""
     node = UkfOrientationNode(context=ros_context)
     published = []
-    node.pub_imu.publish = published.append                       # capture without DDS
+    # capture without DDS (the node publishes serialized messages)
+    node.pub_imu.publish = lambda raw: published.append(deserialize_message(raw, Imu))
     try:
         t = 1000.0
         for dt, gyro, accel in sequence:

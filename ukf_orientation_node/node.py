@@ -10,6 +10,10 @@ the batch mode) with the time of ``header.stamp``. Publishes, with the input's s
 * ``pose`` (geometry_msgs/PoseWithCovarianceStamped): zero position with variance
   ``position_variance`` (unknown position), orientation and its covariance.
 
+``imu_data_every`` / ``pose_every`` publish those two for every N-th input only (0: off);
+``orientation`` is published for every filtered input. The data path works on the serialized
+messages (``raw=True`` subscription, outputs published as bytes: :mod:`ukf_orientation_node.cdr`).
+
 Service ``~/reset`` (std_srvs/Trigger) re-initialises the filter from the next message.
 
 Input handling (every case counted, see ``/diagnostics``): a message with a non-finite field, or
@@ -18,16 +22,25 @@ previous one is dropped; an older stamp (a looped replay, a restarted source) re
 when ``reset_on_time_jump`` is true and is dropped otherwise; a gap longer than ``max_dt`` is
 bridged with a step of ``max_dt`` (counted as ``clamped_steps``). ``/diagnostics`` reports the
 input stale after ``stale_timeout`` s without messages.
+
+Overload: each callback takes every input already waiting and filters them in order (batched). With
+``input_queue_size`` 0 (default) nothing is dropped: the queue is the subscription's, bounded by
+its QoS (Fast DDS keeps at most 5000 samples with keep_all, then the reliable publisher is
+back-pressured; keep_last keeps ``qos_depth``). With ``input_queue_size`` N > 0 the node keeps the
+N newest waiting inputs and drops older ones (``dropped_queue_full``), bounding its lag.
+``/diagnostics`` shows ``input_queue`` (most inputs waiting at once) and ``lag_ms``.
 """
 from __future__ import annotations
 
 import math
 import sys
 import time
+from collections import deque
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message, serialize_message
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
 from sensor_msgs.msg import Imu
@@ -36,12 +49,25 @@ from std_srvs.srv import Trigger
 from imu_replay_node import topics
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.stamps import seconds_from_stamp
+from ukf_orientation_node.cdr import OutputWriter, parse_imu
 from ukf_orientation_node.compile import TYPICAL_COMPILE_SECONDS, kernels_cached
 from ukf_orientation_node.config import load_filter_config
 from imu_replay_node.ros_main import make_qos, run_node
-from ukf_orientation_node.messages import filter_messages
+from ukf_orientation_node.messages import world_orientation_covariance
 from ukf_orientation_node.parameters import FILTER_PARAMETER_NAMES, PARAMETERS, ParameterSpec, check_known
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, warm_up
+
+#: Inputs filtered per callback at most when none are dropped (``input_queue_size`` 0): the rest
+#: wait in the subscription's queue for the next callback, so timers and services run in between.
+MAX_BATCH = 1000
+#: Inputs taken per callback at most when the oldest are dropped (``input_queue_size`` > 0): more
+#: than the subscription's queue can hold (Fast DDS keeps 5000 with keep_all, qos_depth with keep_last).
+MAX_TAKE = 100000
+#: Node parameters the data path reads per message: cached as attributes ``_<name>``, updated by
+#: the set-parameters callback (``get_parameter`` per message costs microseconds each).
+_CACHED = ("max_angular_rate", "max_acceleration", "reset_on_time_jump", "imu_data_every", "pose_every",
+           "input_queue_size")
+
 
 def _ros_value(value):
     """A table value as rclpy declares it (lists for diagonals, floats for inf)."""
@@ -74,7 +100,15 @@ class Diagnostics:
     """``/diagnostics`` (diagnostic_msgs/DiagnosticArray) of the filter node, every ``period`` s:
     input rate, drop and reject counters, frozen-gyro episodes, resets, covariance trace, processing
     time per sample (mean and max since the last report); WARN when no input arrived for
-    ``stale_timeout`` s (stale), ERROR when the filter state is not finite."""
+    ``stale_timeout`` s (stale), ERROR when the filter state is not finite.
+
+    Overload (input faster than the node filters): ``input_queue`` is the most inputs found waiting
+    at once since the last report (each callback takes every waiting input and filters them in
+    order; 1 = no queue), ``input_queue_size`` the bound beyond which the oldest are dropped
+    (``dropped_queue_full``; 0 = no bound in the node: the queue is the subscription's, bounded by
+    its QoS), ``lag_ms`` / ``lag_mean_ms`` the largest / mean time from an input's publication
+    (DDS source timestamp) to the start of its filtering, over the inputs that waited behind another
+    (0: none did; the first input of each batch comes from the executor without that timestamp)."""
 
     def __init__(self, node: UkfOrientationNode, period: float):
         self.node = node
@@ -85,6 +119,10 @@ class Diagnostics:
         self._proc_sum = 0.0
         self._proc_max = 0.0
         self._processed = 0
+        self._queue_max = 0
+        self._lag_sum = 0
+        self._lag_max = 0
+        self._lagged = 0
         self.last_input: float | None = None
         self.last_status: DiagnosticStatus | None = None
 
@@ -95,7 +133,18 @@ class Diagnostics:
     def on_processed(self, seconds: float) -> None:
         self._processed += 1
         self._proc_sum += seconds
-        self._proc_max = max(self._proc_max, seconds)
+        if seconds > self._proc_max:
+            self._proc_max = seconds
+
+    def on_batch(self, waiting: int) -> None:
+        if waiting > self._queue_max:
+            self._queue_max = waiting
+
+    def on_lag(self, lag_ns: int) -> None:
+        self._lagged += 1
+        self._lag_sum += lag_ns
+        if lag_ns > self._lag_max:
+            self._lag_max = lag_ns
 
     def publish(self) -> None:
         node = self.node
@@ -122,13 +171,17 @@ class Diagnostics:
                   "saturated_gyro_samples": str(st.gyro_saturated_samples), "clamped_steps": str(st.clamped_steps),
                   "covariance_trace": f"{float(np.trace(ukf.covariance)):.6g}",
                   "processing_time_mean_ms": f"{1e3 * self._proc_sum / max(self._processed, 1):.4f}",
-                  "processing_time_max_ms": f"{1e3 * self._proc_max:.4f}"}
+                  "processing_time_max_ms": f"{1e3 * self._proc_max:.4f}",
+                  "input_queue": str(self._queue_max), "input_queue_size": str(node._input_queue_size),
+                  "lag_ms": f"{1e-6 * self._lag_max:.3f}",
+                  "lag_mean_ms": f"{1e-6 * self._lag_sum / max(self._lagged, 1):.3f}"}
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = node.get_clock().now().to_msg()
         self.pub.publish(msg)
         self.last_status = status
         self._window_start, self._inputs, self._proc_sum, self._proc_max, self._processed = now, 0, 0.0, 0.0, 0
+        self._queue_max = self._lag_sum = self._lag_max = self._lagged = 0
 
 
 class UkfOrientationNode(Node):
@@ -144,6 +197,8 @@ class UkfOrientationNode(Node):
         self._config: FilterConfig | None = None
         for name, spec in PARAMETERS.items():
             self.declare_parameter(name, _ros_value(defaults[name]), _descriptor(spec))
+        for name in _CACHED:
+            setattr(self, "_" + name, PARAMETERS[name].validate(self.get_parameter(name).value))
         # a typo in a parameters file or -p (``proces_noise``) must not leave the default in place
         check_known([n for n in self._parameter_overrides
                      if n != "use_sim_time" and not n.startswith("qos_overrides.")], "ukf_orientation_node")
@@ -165,12 +220,15 @@ class UkfOrientationNode(Node):
         self.pub_orientation = self.create_publisher(QuaternionStamped, topics.ORIENTATION, qos)
         self.pub_imu = self.create_publisher(Imu, topics.IMU_FILTERED, qos)
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.POSE, qos)
-        self.sub = self.create_subscription(Imu, topics.IMU_RAW, self._on_imu, qos)
+        # raw: the callback gets the CDR bytes and writes the outputs' bytes (ukf_orientation_node.cdr)
+        self.sub = self.create_subscription(Imu, topics.IMU_RAW, self._on_raw, qos, raw=True)
         self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_out_of_range": 0,
-                         "dropped_duplicate_stamp": 0, "dropped_old_stamp": 0, "resets": 0, "time_jump_resets": 0}
+                         "dropped_duplicate_stamp": 0, "dropped_old_stamp": 0, "dropped_queue_full": 0,
+                         "resets": 0, "time_jump_resets": 0}
         self._last_t: float | None = None
-        self._out = None      # the three output messages, filled in again for every input
+        self._writer = OutputWriter(self.world_frame, self.position_variance)
+        self._gyro, self._accel = np.empty(3), np.empty(3)     # the filter's input arrays, reused
         self.diagnostics = Diagnostics(self, float(self.get_parameter("diagnostics_period").value))
         self.get_logger().info(f"ready: {self.sub.topic_name} -> {self.pub_orientation.topic_name}, "
                                f"{self.pub_imu.topic_name}, {self.pub_pose.topic_name} "
@@ -179,6 +237,7 @@ class UkfOrientationNode(Node):
     # -- parameters -------------------------------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {}
+        cached = {}
         try:
             for p in params:
                 spec = PARAMETERS.get(p.name)
@@ -187,12 +246,16 @@ class UkfOrientationNode(Node):
                 value = spec.validate(_python_value(p.value))
                 if spec.in_filter:
                     changes[p.name] = value
+                elif p.name in _CACHED:
+                    cached[p.name] = value
             new = self._config.replace(**changes) if (changes and self._config is not None) else None
         except ParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         if new is not None:
             self._config = new
             self.ukf.set_config(new)   # applies from the next sample
+        for name, value in cached.items():
+            setattr(self, "_" + name, value)     # read by the data path from the next message
         return SetParametersResult(successful=True)
 
     # -- service ------------------------------------------------------------------------------------
@@ -208,27 +271,62 @@ class UkfOrientationNode(Node):
         self.counters["resets"] += 1
 
     # -- data -----------------------------------------------------------------------------------------
+    def _on_raw(self, raw: bytes) -> None:
+        """Subscription callback (a serialized Imu): filters this input and every other one already
+        waiting, in order of arrival (see :class:`Diagnostics`: overload). rclpy's EventsExecutor
+        (7.1.6) cannot pass the DDS message info to a callback, so only the inputs taken here have it."""
+        handle = self.sub.handle
+        limit = self._input_queue_size
+        if limit:
+            batch: deque | list = deque(((raw, None),), maxlen=limit)     # the newest ``limit``
+            cap = MAX_TAKE
+        else:
+            batch = [(raw, None)]
+            cap = MAX_BATCH
+        taken = 1
+        with handle:
+            while taken < cap:
+                item = handle.take_message(Imu, True)
+                if item is None:
+                    break
+                batch.append(item)
+                taken += 1
+        self.diagnostics.on_batch(taken)
+        dropped = taken - len(batch)
+        if dropped:
+            self.counters["received"] += dropped
+            self.counters["dropped_queue_full"] += dropped
+        for raw, info in batch:
+            if info is not None:
+                self.diagnostics.on_lag(time.time_ns() - info["source_timestamp"])
+            self._process(raw)
+
     def _on_imu(self, msg: Imu) -> None:
+        """One input as a message object (in-process callers, tests): the subscription's path."""
+        self._process(serialize_message(msg))
+
+    def _process(self, raw: bytes) -> None:
         self.counters["received"] += 1
-        a = msg.linear_acceleration
-        w = msg.angular_velocity
-        accel = (a.x, a.y, a.z)
-        gyro = (w.x, w.y, w.z)
         self.diagnostics.on_input()
+        try:
+            sample = parse_imu(raw)
+        except ValueError:          # not plain CDR (another encoding): rclpy decodes, we re-encode
+            sample = parse_imu(serialize_message(deserialize_message(raw, Imu)))
+        gyro, accel = sample.gyro, sample.accel
         if not all(math.isfinite(v) for v in accel + gyro):
             self.counters["dropped_nonfinite"] += 1
             return
-        if (max(abs(v) for v in gyro) > self.get_parameter("max_angular_rate").value
-                or max(abs(v) for v in accel) > self.get_parameter("max_acceleration").value):
+        if (max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > self._max_angular_rate
+                or max(abs(accel[0]), abs(accel[1]), abs(accel[2])) > self._max_acceleration):
             self.counters["dropped_out_of_range"] += 1
             return
-        t = seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec)
+        t = seconds_from_stamp(sample.sec, sample.nanosec)
         if self._last_t is not None:
             if t == self._last_t:
                 self.counters["dropped_duplicate_stamp"] += 1
                 return
             if t < self._last_t:
-                if not self.get_parameter("reset_on_time_jump").value:
+                if not self._reset_on_time_jump:
                     self.counters["dropped_old_stamp"] += 1
                     return
                 self.get_logger().warning(f"stamp went back by {self._last_t - t:.3f} s: filter reset")
@@ -236,14 +334,24 @@ class UkfOrientationNode(Node):
                 self.counters["time_jump_resets"] += 1
         self._last_t = t
         started = time.perf_counter()
-        self.ukf.step(t, gyro, accel)
-        self._out = orientation, imu, pose = filter_messages(
-            msg.header, self.ukf.q, self.ukf.omega, self.ukf.covariance, msg, self.world_frame,
-            self.position_variance, out=self._out)
-        self.pub_orientation.publish(orientation)
-        self.pub_imu.publish(imu)
-        self.pub_pose.publish(pose)
-        self.counters["published"] += 1
+        g, a = self._gyro, self._accel
+        g[0], g[1], g[2] = gyro
+        a[0], a[1], a[2] = accel
+        self.ukf.advance(t, g, a)
+        q, omega, cov = self.ukf.views()
+        writer = self._writer
+        self.pub_orientation.publish(writer.orientation(sample.sec, sample.nanosec, q))
+        n = self.counters["published"]
+        imu_every, pose_every = self._imu_data_every, self._pose_every
+        imu = imu_every and n % imu_every == 0
+        pose = pose_every and n % pose_every == 0
+        if imu or pose:
+            cov_world = world_orientation_covariance(q, np.ascontiguousarray(cov[:3, :3]))
+            if imu:
+                self.pub_imu.publish(writer.imu(sample, q, omega, cov_world, cov[3:, 3:]))
+            if pose:
+                self.pub_pose.publish(writer.pose(sample.sec, sample.nanosec, q, cov_world))
+        self.counters["published"] = n + 1
         self.diagnostics.on_processed(time.perf_counter() - started)
 
 
