@@ -313,7 +313,9 @@ class UkfOrientationNode(Node):
         except ValueError:          # not plain CDR (another encoding): rclpy decodes, we re-encode
             sample = parse_imu(serialize_message(deserialize_message(raw, Imu)))
         gyro, accel = sample.gyro, sample.accel
-        if not all(math.isfinite(v) for v in accel + gyro):
+        # one sum is finite iff every component is (or one is beyond any range: checked next)
+        if not math.isfinite(gyro[0] + gyro[1] + gyro[2] + accel[0] + accel[1] + accel[2]) \
+                and not all(math.isfinite(v) for v in accel + gyro):
             self.counters["dropped_nonfinite"] += 1
             return
         if (max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > self._max_angular_rate
