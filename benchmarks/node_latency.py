@@ -81,13 +81,13 @@ STAMP = struct.Struct("<iI")
 class Child:
     """A child process of ours with its output in files; stopped with SIGINT, then harder."""
 
-    def __init__(self, name: str, cmd: list[str], workdir: Path):
+    def __init__(self, name: str, cmd: list[str], workdir: Path, cwd: Path | None = None):
         self.name = name
         self.out_path = workdir / f"{name}.out"
         self.err_path = workdir / f"{name}.err"
         self._out = self.out_path.open("w")
         self._err = self.err_path.open("w")
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._out, stderr=self._err, env=os.environ.copy())
+        self.proc = subprocess.Popen(cmd, cwd=cwd or REPO, stdout=self._out, stderr=self._err, env=os.environ.copy())
         self.ps = psutil.Process(self.proc.pid)
 
     def alive(self) -> bool:
@@ -279,10 +279,11 @@ def summarize(probe: Probe, rate: float, raw: dict) -> dict:
 
 
 def run_configuration(label: str, kind: str, cmd: list[str] | None, rates: list[float], duration: float,
-                      accel: np.ndarray, gyro: np.ndarray, workdir: Path, stress: bool = False) -> dict:
+                      accel: np.ndarray, gyro: np.ndarray, workdir: Path, stress: bool = False,
+                      cwd: Path | None = None) -> dict:
     print(f"== {label}", flush=True)
     info: dict = dict(label=label, kind=kind, command=" ".join(cmd) if cmd else "-", stress=stress)
-    node = Child("node", cmd, workdir) if cmd else None
+    node = Child("node", cmd, workdir, cwd) if cmd else None
     hog = (subprocess.Popen([sys.executable, "-c", "while True: pass"], cwd=REPO) if stress else None)
     probe = None
     phases = []
@@ -567,6 +568,9 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=6.0, help="seconds per rate (default 6)")
     ap.add_argument("--no-stress", action="store_true", help="skip the run beside a CPU-bound process")
     ap.add_argument("--params-file", default="config/ukf.yaml", help="the filter node's parameters file")
+    ap.add_argument("--before-src", type=Path, default=None,
+                    help="a source tree of earlier code (e.g. `git archive <commit> | tar -x -C DIR`): its node "
+                    "(python -m ukf_orientation_node.node, run in DIR) is measured too, for comparison")
     ap.add_argument("--out", type=Path, default=BENCH, help="output folder (default benchmarks/)")
     args = ap.parse_args(argv)
     started = time.monotonic()
@@ -586,13 +590,20 @@ def main(argv=None) -> int:
                 node_cmd + ["-p", "imu_data_every:=0", "-p", "pose_every:=0"], False)]
     if not args.no_stress:
         configs.append(("filter node + 1 CPU-bound process", "node_stress", node_cmd, True))
+    if args.before_src:
+        before = args.before_src.resolve()
+        rev = (before / "REVISION").read_text().strip() if (before / "REVISION").exists() else str(before)
+        configs.append((f"filter node, earlier code ({rev})", "node_before",
+                        [sys.executable, "-m", "ukf_orientation_node.node", "--ros-args", "--params-file",
+                         str(before / args.params_file)], False))
     workroot = Path(tempfile.mkdtemp(prefix="ukf_bench_latency_"))
     results = []
     try:
         for label, kind, cmd, stress in configs:
             wd = workroot / kind
             wd.mkdir(parents=True)
-            results.append(run_configuration(label, kind, cmd, args.rates, args.duration, accel, gyro, wd, stress))
+            results.append(run_configuration(label, kind, cmd, args.rates, args.duration, accel, gyro, wd, stress,
+                                             args.before_src.resolve() if kind == "node_before" else None))
         print("== where an input's CPU goes (in-process)", flush=True)
         try:
             bd = breakdown(accel, gyro)
