@@ -351,7 +351,8 @@ def breakdown(accel: np.ndarray, gyro: np.ndarray, rate: float = 1000.0, seconds
 
     from imu_replay_node.messages import raw_imu_message
     from ukf_orientation_node.cdr import OutputWriter, parse_imu
-    from ukf_orientation_node.messages import filter_messages, world_orientation_covariance
+    from ukf_orientation_node.kernels import world_covariance
+    from ukf_orientation_node.messages import filter_messages
     from ukf_orientation_node.node import UkfOrientationNode
     from ukf_orientation_node.ukf import QuaternionUKF
 
@@ -382,9 +383,9 @@ def breakdown(accel: np.ndarray, gyro: np.ndarray, rate: float = 1000.0, seconds
         q, om, cov = ukf.views()
         sample = parse_imu(raws[0])
         w = OutputWriter("world", 1e6)
-        timed("  out: world covariance (R P R^T)",
-              lambda _: world_orientation_covariance(q, np.ascontiguousarray(cov[:3, :3])), raws)
-        cw = world_orientation_covariance(q, np.ascontiguousarray(cov[:3, :3]))
+        timed("  out: world covariance (R P R^T, kernels.world_covariance)",
+              lambda _: world_covariance(q, cov), raws)
+        cw = world_covariance(q, cov)
         timed("  out: the 3 outputs as bytes (OutputWriter)", lambda s: (
             w.orientation(s.sec, s.nanosec, q), w.imu(s, q, om, cw, cov[3:, 3:]), w.pose(s.sec, s.nanosec, q, cw)),
             [sample] * n)

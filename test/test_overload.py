@@ -22,7 +22,8 @@ from sensor_msgs.msg import Imu  # noqa: E402
 from imu_replay_node.messages import raw_imu_message  # noqa: E402
 from ukf_orientation_node import node as node_module  # noqa: E402
 from ukf_orientation_node.cdr import OutputWriter, parse_imu  # noqa: E402
-from ukf_orientation_node.messages import filter_messages, world_orientation_covariance  # noqa: E402
+from ukf_orientation_node.kernels import world_covariance  # noqa: E402
+from ukf_orientation_node.messages import filter_messages  # noqa: E402
 from ukf_orientation_node.node import UkfOrientationNode  # noqa: E402
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, run_filter  # noqa: E402
 
@@ -174,7 +175,7 @@ def test_serialized_outputs_equal_the_message_objects():
             ukf.advance(t, np.array(sample.gyro), np.array(sample.accel))
             q, omega, cov = ukf.views()
             writer = OutputWriter(world, 17.5)
-            cov_world = world_orientation_covariance(q, np.ascontiguousarray(cov[:3, :3]))
+            cov_world = world_covariance(q, cov)      # as the node: the 6x6 itself
             ori, imu, pose = filter_messages(imu_in.header, ukf.q, ukf.omega, ukf.covariance, imu_in, world, 17.5)
             assert deserialize_message(writer.orientation(sample.sec, sample.nanosec, q), QuaternionStamped) == ori
             assert deserialize_message(writer.imu(sample, q, omega, cov_world, cov[3:, 3:]), Imu) == imu

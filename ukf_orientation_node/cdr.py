@@ -18,6 +18,7 @@ here is a float64, so after the header comes one run of doubles starting at the 
 from __future__ import annotations
 
 import struct
+import sys
 
 import numpy as np
 
@@ -29,6 +30,7 @@ _GYRO_ACCEL = {b"\x00\x01": struct.Struct("<3d72x3d"), b"\x00\x00": struct.Struc
 _QUAT = {b"\x00\x01": struct.Struct("<4d"), b"\x00\x00": struct.Struct(">4d")}
 _VEC3 = {b"\x00\x01": struct.Struct("<3d"), b"\x00\x00": struct.Struct(">3d")}
 _F8 = {b"\x00\x01": np.dtype("<f8"), b"\x00\x00": np.dtype(">f8")}
+_NATIVE = b"\x00\x01" if sys.byteorder == "little" else b"\x00\x00"   # numpy's float64 byte order
 #: Bytes of an Imu from the start of ``orientation`` to its end (4 + 9 + 3 + 9 + 3 + 9 doubles).
 IMU_BODY = 296
 _ORI_TO_ACCEL = 200    # orientation .. angular_velocity_covariance: the part the filter node writes
@@ -94,10 +96,11 @@ class OutputWriter:
         e = sample.endian
         w, x, y, z = q_wxyz
         raw, b = sample.raw, sample.body
-        f8 = _F8[e]
-        return b"".join((raw[:b], _QUAT[e].pack(x, y, z, w), cov_world.astype(f8, copy=False).tobytes(),
-                         _VEC3[e].pack(omega[0], omega[1], omega[2]), cov_omega.astype(f8).tobytes(),
-                         raw[b + _ORI_TO_ACCEL:]))
+        if e != _NATIVE:
+            cov_world, cov_omega = cov_world.astype(_F8[e]), cov_omega.astype(_F8[e])
+        # tobytes() writes C order, also for a strided view such as the 3x3 block of the 6x6
+        return b"".join((raw[:b], _QUAT[e].pack(x, y, z, w), cov_world.tobytes(),
+                         _VEC3[e].pack(omega[0], omega[1], omega[2]), cov_omega.tobytes(), raw[b + _ORI_TO_ACCEL:]))
 
     def pose(self, sec: int, nanosec: int, q_wxyz, cov_world: np.ndarray) -> bytes:
         w, x, y, z = q_wxyz

@@ -193,6 +193,24 @@ def rotation_matrix(q):
 
 
 @njit(**JIT)
+def world_covariance(q, cov):
+    """``R P R^T`` with ``R`` the rotation matrix of ``q`` (w, x, y, z) and ``P`` the upper-left 3x3
+    block of ``cov`` (the filter's 6x6 or that block alone): the body-frame orientation-error
+    covariance about the world axes, as the outputs publish it (one compiled call instead of a
+    rotation matrix and two numpy matrix products)."""
+    r = rotation_matrix(q)
+    t = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            t[i, j] = r[i, 0] * cov[0, j] + r[i, 1] * cov[1, j] + r[i, 2] * cov[2, j]
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = t[i, 0] * r[j, 0] + t[i, 1] * r[j, 1] + t[i, 2] * r[j, 2]
+    return out
+
+
+@njit(**JIT)
 def _yaw(q):
     """ZYX yaw of one unit quaternion, rad (``quaternion.to_euler_zyx(q)[2]``, gimbal lock included)."""
     w, x, y, z = q[0], q[1], q[2], q[3]

@@ -11,13 +11,13 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
 from sensor_msgs.msg import Imu
 
 from imu_replay_node.messages import set_quaternion
-from ukf_orientation_node.ukf import rotation_matrix
+from ukf_orientation_node.kernels import world_covariance
 
 
 def world_orientation_covariance(q_wxyz: np.ndarray, cov_body: np.ndarray) -> np.ndarray:
-    """Body-frame orientation-error covariance (3x3, rad^2) re-expressed about the world axes."""
-    r = rotation_matrix(np.ascontiguousarray(q_wxyz, dtype=float))
-    return r @ cov_body @ r.T
+    """Body-frame orientation-error covariance (3x3, rad^2; or the filter's 6x6, whose upper-left
+    block is used) re-expressed about the world axes: ``R P R^T`` (compiled, ``kernels.world_covariance``)."""
+    return world_covariance(np.ascontiguousarray(q_wxyz, dtype=float), np.ascontiguousarray(cov_body, dtype=float))
 
 
 FilterMessages = tuple[QuaternionStamped, Imu, PoseWithCovarianceStamped]

@@ -53,7 +53,7 @@ from ukf_orientation_node.cdr import OutputWriter, parse_imu
 from ukf_orientation_node.compile import TYPICAL_COMPILE_SECONDS, kernels_cached
 from ukf_orientation_node.config import load_filter_config
 from imu_replay_node.ros_main import make_qos, run_node
-from ukf_orientation_node.messages import world_orientation_covariance
+from ukf_orientation_node.kernels import world_covariance
 from ukf_orientation_node.parameters import FILTER_PARAMETER_NAMES, PARAMETERS, ParameterSpec, check_known
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF, warm_up
 
@@ -348,7 +348,7 @@ class UkfOrientationNode(Node):
         imu = imu_every and n % imu_every == 0
         pose = pose_every and n % pose_every == 0
         if imu or pose:
-            cov_world = world_orientation_covariance(q, np.ascontiguousarray(cov[:3, :3]))
+            cov_world = world_covariance(q, cov)
             if imu:
                 self.pub_imu.publish(writer.imu(sample, q, omega, cov_world, cov[3:, 3:]))
             if pose:

@@ -26,7 +26,7 @@ from ukf_orientation_node.kernels import (
     A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_CLAMPED,
     C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MEAN_ITERATIONS, C_SAMPLES, C_SATURATED, DET_EPISODES,
     DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config, _run_log, _step,
-    rotation_matrix, rts_smooth)
+    rotation_matrix, rts_smooth, world_covariance)
 from ukf_orientation_node.parameters import FilterConfig
 
 __all__ = ["FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "attitude_from_accel",
@@ -243,5 +243,6 @@ def warm_up(batch: bool = True) -> None:
     ukf = QuaternionUKF(config)
     for k in range(accel.shape[0]):
         ukf.step(0.01 * k, np.zeros(3), accel[k])
+    world_covariance(ukf._q, ukf._cov)      # the outputs' world-axes covariance (node and bags)
     if batch:
         run_filter(0.01 * np.arange(accel.shape[0]), np.zeros((accel.shape[0], 3)), accel, config, smooth=True)
