@@ -21,8 +21,9 @@ time - publish time of the same stamp (``perf_counter_ns``, one process). Config
 3. **filter node** as users run it: ``.venv/bin/ukf_orientation_node --ros-args --params-file
    config/ukf.yaml`` (all three outputs);
 4. the same with ``-p imu_data_every:=0 -p pose_every:=0`` (orientation only);
-5. the filter node with one CPU-bound process besides (``python -c 'while True: pass'``) on this
-   2-core machine (``--no-stress`` skips it).
+5. the probe loopback and the filter node each with one CPU-bound process besides (``python -c
+   'while True: pass'``) on this 2-core machine (``--no-stress`` skips them);
+6. with ``--before-src DIR``, the node of an earlier source tree, for comparison.
 
 Per rate and configuration: p50/p99/max latency; backlog = median latency of the last fifth of
 the messages minus that of the first fifth (a queue that grows shows up here, a steady one not);
@@ -480,11 +481,13 @@ def _f(x: float, digits: int = 2) -> str:
 def section(results: list[dict], bd: dict, args, elapsed: float, load_before: tuple, uptime: str) -> str:
     by_kind = {r["kind"]: r for r in results}
     base = {s["rate"]: s for s in by_kind.get("loopback", {}).get("phases", [])}
+    base_stress = {s["rate"]: s for s in by_kind.get("loopback_stress", {}).get("phases", [])}
     echo = {s["rate"]: s for s in by_kind.get("echo", {}).get("phases", [])}
     rows = []
     for cfg in results:
         for s in cfg["phases"]:
-            b, e = base.get(s["rate"]), echo.get(s["rate"])
+            b = (base_stress if cfg["stress"] else base).get(s["rate"])     # the probe under the same load
+            e = None if cfg["stress"] else echo.get(s["rate"])
             node = cfg["kind"].startswith("node")
             rows.append([cfg["label"], f"{s['rate']:.0f}", f"{s['received']}/{s['published']}", _f(s["p50_ms"]),
                          _f(s["p99_ms"]), _f(s["max_ms"]), _f(s["backlog_growth_ms"]),
@@ -526,7 +529,7 @@ thread; latency = receive - publish time of the same stamp. **probe loopback**: 
 receives its own topic - the probe's own cost. **echo node**: `benchmarks/echo_node.py`, a trivial
 rclpy node (same executor, QoS, serialized path) echoing each stamp - probe + DDS hop + the least a
 Python node costs. **filter node**: `.venv/bin/ukf_orientation_node --ros-args --params-file
-config/ukf.yaml` as users run it. "node only" = filter node minus probe loopback, percentile by percentile;
+config/ukf.yaml` as users run it. "node only" = filter node minus probe loopback (beside the CPU hog: minus the loopback beside it), percentile by percentile;
 "over echo" = p99 minus the echo node's. Backlog growth = median latency of the last fifth minus the
 first fifth of a phase (a growing queue shows here). Node CPU per message = the node process's CPU over
 the phase / messages, split into its main thread (executor + callbacks) and other threads (Fast DDS);
@@ -590,7 +593,8 @@ def main(argv=None) -> int:
                ("filter node, orientation only", "node_light",
                 node_cmd + ["-p", "imu_data_every:=0", "-p", "pose_every:=0"], False)]
     if not args.no_stress:
-        configs.append(("filter node + 1 CPU-bound process", "node_stress", node_cmd, True))
+        configs += [("probe loopback + 1 CPU-bound process", "loopback_stress", None, True),
+                    ("filter node + 1 CPU-bound process", "node_stress", node_cmd, True)]
     if args.before_src:
         before = args.before_src.resolve()
         rev = (before / "REVISION").read_text().strip() if (before / "REVISION").exists() else str(before)
