@@ -32,6 +32,7 @@ N newest waiting inputs and drops older ones (``dropped_queue_full``), bounding 
 """
 from __future__ import annotations
 
+import gc
 import math
 import sys
 import time
@@ -361,7 +362,15 @@ def main(args: list[str] | None = None) -> int:
     """Console script ``ukf_orientation_node`` (``ros2 run ukf_orientation ukf_orientation_node``)."""
     def finish(node: UkfOrientationNode) -> None:
         print(f"ukf_orientation_node: shutting down: {node.counters}", file=sys.stderr, flush=True)
-    return run_node("ukf_orientation_node", UkfOrientationNode, args, finish=finish)
+
+    def make() -> UkfOrientationNode:
+        node = UkfOrientationNode()
+        # The ~130,000 objects of start-up (rclpy, numpy, numba) out of the cyclic collector: a full
+        # collection over them stops the node for ~50 ms (a latency spike and a queue at 1 kHz); the
+        # data path itself creates no cycles.
+        gc.freeze()
+        return node
+    return run_node("ukf_orientation_node", make, args, finish=finish)
 
 if __name__ == "__main__":
     sys.exit(main())
