@@ -51,6 +51,7 @@ _common.pin_threads()
 _common.ros_environment()
 
 import argparse  # noqa: E402
+import gc  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import re  # noqa: E402
@@ -219,7 +220,17 @@ class Probe:
         return bool(predicate())
 
     def run_phase(self, rate: float, count: int) -> dict:
-        """Publish ``count`` messages at ``rate`` Hz on a fixed schedule, then drain."""
+        """Publish ``count`` messages at ``rate`` Hz on a fixed schedule, then drain (the probe's
+        cyclic garbage collector off meanwhile: a full pass over this process's objects would stall
+        the probe for tens of ms and be charged to the node)."""
+        gc.collect()
+        gc.disable()
+        try:
+            return self._run_phase(rate, count)
+        finally:
+            gc.enable()
+
+    def _run_phase(self, rate: float, count: int) -> dict:
         first_recv, first_sent = len(self.recv), len(self.sent)
         first_diag = len(self.diagnostics)
         period = 1.0 / rate
@@ -575,6 +586,9 @@ def main(argv=None) -> int:
     ap.add_argument("--before-src", type=Path, default=None,
                     help="a source tree of earlier code (e.g. `git archive <commit> | tar -x -C DIR`): its node "
                     "(python -m ukf_orientation_node.node, run in DIR) is measured too, for comparison")
+    ap.add_argument("--only", nargs="+", default=None, metavar="KIND",
+                    help="run only these configurations: loopback echo node node_light loopback_stress node_stress "
+                    "node_before")
     ap.add_argument("--out", type=Path, default=BENCH, help="output folder (default benchmarks/)")
     args = ap.parse_args(argv)
     started = time.monotonic()
@@ -601,6 +615,8 @@ def main(argv=None) -> int:
         configs.append((f"filter node, earlier code ({rev})", "node_before",
                         [sys.executable, "-m", "ukf_orientation_node.node", "--ros-args", "--params-file",
                          str(before / args.params_file)], False))
+    if args.only:
+        configs = [c for c in configs if c[1] in args.only]
     workroot = Path(tempfile.mkdtemp(prefix="ukf_bench_latency_"))
     results = []
     try:
