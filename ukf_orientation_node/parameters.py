@@ -182,6 +182,15 @@ _NODE = (
                   "messages with an |accel| component above this are dropped (default: beyond any MEMS "
                   "accelerometer's range, 16-200 g; set your sensor's; inf: off)",
                   1.0, 10000.0, inf_allowed=True, in_filter=False),
+    ParameterSpec("imu_data_every", 1, "inputs",
+                  "publish imu/data for every N-th filtered input (1: each, 0: off; orientation: always each)",
+                  0, 1000000, in_filter=False),
+    ParameterSpec("pose_every", 1, "inputs", "publish pose for every N-th filtered input (1: each, 0: off)",
+                  0, 1000000, in_filter=False),
+    ParameterSpec("input_queue_size", 0, "messages",
+                  "inputs kept when more wait than this (node behind): older ones dropped, counted as "
+                  "dropped_queue_full; 0: none dropped (reliable QoS back-pressures the publisher)",
+                  0, 100000, in_filter=False),
     ParameterSpec("diagnostics_period", 1.0, "s", "period of /diagnostics", 0.05, 3600.0,
                   runtime=False, in_filter=False),
     ParameterSpec("stale_timeout", 1.0, "s", "input older than this is reported stale on /diagnostics",
