@@ -30,7 +30,9 @@ ukf_orientation_node:
     # node only
     world_frame: world
     qos_depth: 1000
-    qos_reliability: reliable
+    # the replay pipeline (demo, tests) is lossless: reliable keep_all back-pressures the replay
+    input_reliability: reliable
+    output_reliability: reliable
     qos_history: keep_all
     # the board's ranges (gyro about 11 rad/s, accelerometer about 50 m/s^2)
     max_angular_rate: 20.0

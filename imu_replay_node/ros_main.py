@@ -85,9 +85,27 @@ def _check_params_files(args: list[str]) -> None:
             read_parameters_document(args[i + 1])
 
 
+#: Longest time a node keeps taking its queued messages after a stop signal, s.
+SHUTDOWN_DRAIN_SECONDS = 10.0
+
+
+def _drain(executor, node: Node, progress: Callable[[Node], int]) -> None:
+    """Spin while ``progress(node)`` grows: the messages already delivered to the node's queues get
+    handled before it closes (a reliable publisher saw them acknowledged)."""
+    deadline = time.monotonic() + SHUTDOWN_DRAIN_SECONDS
+    last = progress(node)
+    idle = 0
+    while idle < 3 and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+        now = progress(node)
+        idle = idle + 1 if now == last else 0
+        last = now
+
+
 def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = None, *,
              done: Callable[[Node], bool] = lambda node: False, drain_seconds: float = 0.0,
-             finish: Callable[[Node], None] | None = None) -> int:
+             finish: Callable[[Node], None] | None = None,
+             progress: Callable[[Node], int] | None = None) -> int:
     """Run a node until ``done(node)``, SIGINT or SIGTERM; exit status 0.
 
     SIGINT and SIGTERM only set a flag that the spin loop checks every 50 ms, so the node stops
@@ -96,8 +114,11 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
     params file, bad parameter, bad log) print ``<prog>: error: <message>`` on stderr and give
     status 2. ``drain_seconds`` keeps spinning after ``done`` so reliable transport can deliver
     the tail; ``finish(node)`` runs before the node is destroyed, also after a signal (the
-    recorder closes its bag there). ``args`` is the whole command line, program name first
-    (default ``sys.argv``): ``--executor`` (:func:`parse_script_args`) before ``--ros-args``.
+    recorder closes its bag there). ``progress(node)`` counts the messages the node has handled:
+    after a signal the node keeps taking what is already queued while that count grows (up to
+    :data:`SHUTDOWN_DRAIN_SECONDS`), so nothing delivered is lost at shutdown. ``args`` is the whole
+    command line, program name first (default ``sys.argv``): ``--executor``
+    (:func:`parse_script_args`) before ``--ros-args``.
     """
     args = list(args if args is not None else sys.argv)
     try:
@@ -128,6 +149,8 @@ def run_node(prog: str, make_node: Callable[[], Node], args: list[str] | None = 
         deadline = time.monotonic() + drain_seconds
         while not stop.is_set() and rclpy.ok() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
+        if progress is not None and rclpy.ok():
+            _drain(executor, node, progress)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (*USER_ERRORS, ParameterException) as exc:

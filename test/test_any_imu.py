@@ -124,7 +124,8 @@ def test_broad_file_through_replay_and_node_equals_the_batch(ros_context, execut
     replay = ImuReplayNode(context=ros_context, parameter_overrides=[
         Parameter("imu_file", value=str(f)), Parameter("rate", value=0.0), Parameter("qos_depth", value=10000),
         Parameter("wait_for_subscribers", value=1)])
-    ukf = UkfOrientationNode(context=ros_context, parameter_overrides=[Parameter("qos_depth", value=10000)])
+    ukf = UkfOrientationNode(context=ros_context, parameter_overrides=[Parameter("qos_depth", value=10000),
+                                                                      Parameter("input_reliability", value="reliable")])
     probe = Probe(ros_context)
     ex = executor_with(replay, ukf, probe)
     n = len(replay.imu_t)
@@ -146,3 +147,43 @@ def test_generic_defaults_on_the_broad_trials():
         log = load_input(f, "/imu/data_raw")
         errs.append(benchmark_errors(run_input(log, generic).output.q, log.truth, log.movement).inclination_rmse)
     assert np.mean(errs) < 1.5, errs
+
+
+@pytest.mark.timeout(600)
+def test_default_node_takes_a_best_effort_driver_and_serves_a_default_reliable_subscriber(ros_context, executor_with):
+    """The node with its defaults (no parameters file), as behind a real IMU driver: the driver
+    publishes with the sensor-data QoS (best effort), a subscriber uses the default QoS (reliable)."""
+    import subprocess
+
+    from geometry_msgs.msg import QuaternionStamped
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Imu
+
+    from helpers import console_script
+    from imu_replay_node.messages import raw_imu_message
+    proc = subprocess.Popen(console_script("ukf_orientation_node"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        probe = Node("driver_and_user", context=ros_context)
+        got = []
+        probe.create_subscription(QuaternionStamped, "orientation", got.append, 10)      # default: reliable
+        driver = probe.create_publisher(Imu, "imu/data_raw", qos_profile_sensor_data)    # best effort
+        ex = executor_with(probe)
+        assert spin_until(ex, lambda: driver.get_subscription_count() >= 1
+                          and probe.count_publishers("orientation") >= 1, timeout=300), "node did not come up"
+        level = (np.array([0.0, 0.0, 9.81]), np.zeros(3), np.ones(3), np.ones(3))
+        for k in range(1500):      # knock until the node's side of discovery is complete (best effort: no resend)
+            driver.publish(raw_imu_message(4.0 + 0.0001 * k, "imu_link", *level))
+            if spin_until(ex, lambda: len(got) > 0, timeout=0.2):
+                break
+        assert got, "no orientation from a best-effort driver"
+        for k in range(20):
+            driver.publish(raw_imu_message(5.0 + 0.01 * k, "imu_link", *level))
+            spin_until(ex, lambda k=k: sum(m.header.stamp.sec == 5 for m in got) > k, timeout=10)
+        assert sum(m.header.stamp.sec == 5 for m in got) == 20
+        assert probe.get_publishers_info_by_topic("orientation")[0].qos_profile.reliability.name == "RELIABLE"
+    finally:
+        proc.send_signal(2)
+        out = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 0, out

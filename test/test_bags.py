@@ -62,7 +62,8 @@ def pipeline_bag(tmp_path_factory):
     """A whole log replayed at 20x real time through filter and recorder (separate processes)."""
     bag = tmp_path_factory.mktemp("pipeline") / "bag"
     recorder = _proc("orientation_recorder", "-p", f"output:={bag}", "-p", "stop_after_idle:=3.0")
-    filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"))
+    filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"),
+                 "-p", "input_reliability:=reliable")
     try:
         # wait until the recorder has subscribed to the filter's outputs
         import rclpy as r

@@ -36,7 +36,7 @@ def _replay(ctx, **overrides):
 
 
 def _filter(ctx, **overrides):
-    params = {"qos_depth": 10000, **overrides}
+    params = {"qos_depth": 10000, "input_reliability": "reliable", **overrides}
     return UkfOrientationNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
 
 

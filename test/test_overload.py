@@ -51,7 +51,7 @@ class Probe(Node):
 
 
 def _node(ctx, **params) -> UkfOrientationNode:
-    params = {"qos_depth": 10000, "diagnostics_period": 0.1, **params}
+    params = {"qos_depth": 10000, "diagnostics_period": 0.1, "input_reliability": "reliable", **params}
     return UkfOrientationNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
 
 

@@ -132,7 +132,8 @@ def test_filter_killed_and_restarted_mid_replay_initialises_and_publishes(ros_co
     got = []
     probe.create_subscription(QuaternionStamped, "orientation", got.append, QoSProfile(depth=10000))
     ex = executor_with(probe)
-    filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"))
+    filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"),
+                 "-p", "input_reliability:=reliable")
     replay = _proc("imu_replay_node", "-p", f"data_dir:={DEMO_DATA}", "-p", "dataset:=0", "-p", "rate:=2.0",
                    "-p", "wait_for_subscribers:=1", "-p", "wait_timeout:=60.0")
     try:
@@ -141,7 +142,8 @@ def test_filter_killed_and_restarted_mid_replay_initialises_and_publishes(ros_co
         filt.communicate(timeout=120)
         n_before = len(got)
         stamps_before = got[-1].header.stamp.sec + 1e-9 * got[-1].header.stamp.nanosec
-        filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"))
+        filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"),
+                 "-p", "input_reliability:=reliable")
         assert spin_until(ex, lambda: len(got) > n_before + 200, timeout=120), "restarted filter did not publish"
         after = got[n_before:]
         t_after = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in after])
@@ -216,3 +218,48 @@ def test_saturated_gyro_samples_are_not_used_and_counted():
     assert np.all(np.isfinite(ukf.q)) and abs(ukf.omega[0]) < 1.0    # the clipped value was not taken
     st = ukf.step(0.06, np.array([1.0, 0.0, 0.0]), level)
     assert st.gyro_used and st.gyro_saturated_samples == 1
+
+
+def test_filter_node_retries_a_blocked_output_and_never_dies(ros_context):
+    """A reliable keep_all subscriber that does not keep up makes publish raise after its blocking
+    time: the node publishes the same bytes again (counted), and drops a message only after
+    publish_timeout (one error line), then goes on."""
+    from rclpy._rclpy_pybind11 import RCLError
+    node = UkfOrientationNode(context=ros_context, parameter_overrides=[Parameter("publish_timeout", value=0.2)])
+    sent, fail = [], {"left": 3}
+
+    def flaky(data):
+        if fail["left"]:
+            fail["left"] -= 1
+            raise RCLError("Failed to publish: cannot publish data")
+        sent.append(data)
+    try:
+        node.pub_orientation.publish = flaky
+        node._on_imu(_msg(1.0, (0, 0, 0), (0, 0, 9.81)))
+        assert len(sent) == 1 and node.counters["publish_waits"] == 3 and node.counters["dropped_outputs"] == 0
+        fail["left"] = 10 ** 9                                       # a subscriber that never takes again
+        node._on_imu(_msg(1.01, (0, 0, 0), (0, 0, 9.81)))
+        assert node.counters["dropped_outputs"] == 1 and len(sent) == 1
+        fail["left"] = 0
+        node._on_imu(_msg(1.02, (0, 0, 0), (0, 0, 9.81)))             # and it goes on
+        assert len(sent) == 2 and node.counters["published"] == 3
+    finally:
+        node.destroy_node()
+
+
+def test_non_finite_input_covariance_is_published_as_unknown(ros_context):
+    node = UkfOrientationNode(context=ros_context)
+    out = []
+    node.pub_imu.publish = out.append
+    try:
+        msg = _msg(1.0, (0, 0, 0), (0, 0, 9.81))
+        msg.linear_acceleration_covariance[4] = math.nan
+        node._on_imu(msg)
+        from rclpy.serialization import deserialize_message
+        from sensor_msgs.msg import Imu
+        published = deserialize_message(out[0], Imu)
+        assert list(published.linear_acceleration_covariance) == [0.0] * 9      # unknown (REP 145)
+        assert np.all(np.isfinite(published.orientation_covariance))
+        assert node._writer.unknown_covariances == 1
+    finally:
+        node.destroy_node()

@@ -85,6 +85,8 @@ class OutputWriter:
         self._frame = frame
         self._cov6 = np.zeros((6, 6))
         self._cov6[:3, :3] = np.eye(3) * position_variance
+        #: inputs whose linear_acceleration_covariance was not finite (published as zeros: unknown)
+        self.unknown_covariances = 0
 
     def orientation(self, sec: int, nanosec: int, q_wxyz) -> bytes:
         w, x, y, z = q_wxyz
@@ -98,9 +100,15 @@ class OutputWriter:
         raw, b = sample.raw, sample.body
         if e != _NATIVE:
             cov_world, cov_omega = cov_world.astype(_F8[e]), cov_omega.astype(_F8[e])
+        tail = raw[b + _ORI_TO_ACCEL:b + IMU_BODY]         # linear_acceleration, its covariance
+        if not np.all(np.isfinite(np.frombuffer(tail, dtype=_F8[e], offset=24))):
+            # a non-finite input covariance is published as "unknown" (all zeros, REP 145), counted
+            tail = tail[:24] + bytes(72)
+            self.unknown_covariances += 1
         # tobytes() writes C order, also for a strided view such as the 3x3 block of the 6x6
         return b"".join((raw[:b], _QUAT[e].pack(x, y, z, w), cov_world.tobytes(),
-                         _VEC3[e].pack(omega[0], omega[1], omega[2]), cov_omega.tobytes(), raw[b + _ORI_TO_ACCEL:]))
+                         _VEC3[e].pack(omega[0], omega[1], omega[2]), cov_omega.tobytes(), tail,
+                         raw[b + IMU_BODY:]))
 
     def pose(self, sec: int, nanosec: int, q_wxyz, cov_world: np.ndarray) -> bytes:
         w, x, y, z = q_wxyz

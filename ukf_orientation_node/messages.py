@@ -56,7 +56,9 @@ def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: n
     if imu_in is not None:
         a_in = imu_in.linear_acceleration
         a.x, a.y, a.z = a_in.x, a_in.y, a_in.z
-        imu.linear_acceleration_covariance = imu_in.linear_acceleration_covariance
+        cov_in = np.asarray(imu_in.linear_acceleration_covariance, dtype=float)
+        # a non-finite covariance is published as "unknown" (all zeros, REP 145), as the node does
+        imu.linear_acceleration_covariance = cov_in if np.all(np.isfinite(cov_in)) else _UNKNOWN_COVARIANCE
     else:
         a.x = a.y = a.z = 0.0
         imu.linear_acceleration_covariance = _UNKNOWN_COVARIANCE

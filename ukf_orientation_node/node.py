@@ -40,6 +40,7 @@ from collections import deque
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -53,6 +54,7 @@ from imu_replay_node.stamps import seconds_from_stamp
 from ukf_orientation_node.cdr import OutputWriter, parse_imu
 from ukf_orientation_node.compile import TYPICAL_COMPILE_SECONDS, kernels_cached
 from ukf_orientation_node.config import load_filter_config
+from imu_replay_node.publishing import PublishAborted, PublishTimeoutError, publish_with_retry
 from imu_replay_node.ros_main import make_qos, run_node
 from ukf_orientation_node.kernels import world_covariance
 from ukf_orientation_node.parameters import FILTER_PARAMETER_NAMES, PARAMETERS, ParameterSpec, check_known
@@ -170,6 +172,7 @@ class Diagnostics:
                   "accel_rejected": str(st.accel_rejected), "frozen_gyro_episodes": str(st.frozen_episodes),
                   "frozen_gyro_samples": str(st.gyro_frozen_samples),
                   "saturated_gyro_samples": str(st.gyro_saturated_samples), "clamped_steps": str(st.clamped_steps),
+                  "unknown_accel_covariances": str(node._writer.unknown_covariances),
                   "covariance_trace": f"{float(np.trace(ukf.covariance)):.6g}",
                   "processing_time_mean_ms": f"{1e3 * self._proc_sum / max(self._processed, 1):.4f}",
                   "processing_time_max_ms": f"{1e3 * self._proc_max:.4f}",
@@ -216,17 +219,20 @@ class UkfOrientationNode(Node):
         warm_up(batch=False)
         self.world_frame = self.get_parameter("world_frame").value
         self.position_variance = float(self.get_parameter("position_variance").value)
-        qos = make_qos(self.get_parameter("qos_history").value, int(self.get_parameter("qos_depth").value),
-                       self.get_parameter("qos_reliability").value)
-        self.pub_orientation = self.create_publisher(QuaternionStamped, topics.ORIENTATION, qos)
-        self.pub_imu = self.create_publisher(Imu, topics.IMU_FILTERED, qos)
-        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.POSE, qos)
+        history, depth = self.get_parameter("qos_history").value, int(self.get_parameter("qos_depth").value)
+        out_qos = make_qos(history, depth, self.get_parameter("output_reliability").value)
+        in_qos = make_qos(history, depth, self.get_parameter("input_reliability").value)
+        self.pub_orientation = self.create_publisher(QuaternionStamped, topics.ORIENTATION, out_qos)
+        self.pub_imu = self.create_publisher(Imu, topics.IMU_FILTERED, out_qos)
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.POSE, out_qos)
         # raw: the callback gets the CDR bytes and writes the outputs' bytes (ukf_orientation_node.cdr)
-        self.sub = self.create_subscription(Imu, topics.IMU_RAW, self._on_raw, qos, raw=True)
+        self.sub = self.create_subscription(Imu, topics.IMU_RAW, self._on_raw, in_qos, raw=True)
         self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_out_of_range": 0,
                          "dropped_duplicate_stamp": 0, "dropped_old_stamp": 0, "dropped_queue_full": 0,
-                         "resets": 0, "time_jump_resets": 0}
+                         "resets": 0, "time_jump_resets": 0, "publish_waits": 0, "dropped_outputs": 0}
+        self._publish_timeout = float(self.get_parameter("publish_timeout").value)
+        self.stop_requested = lambda: False   # run_node sets this to its signal flag
         self._last_t: float | None = None
         self._writer = OutputWriter(self.world_frame, self.position_variance)
         self._gyro, self._accel = np.empty(3), np.empty(3)     # the filter's input arrays, reused
@@ -302,6 +308,23 @@ class UkfOrientationNode(Node):
                 self.diagnostics.on_lag(time.time_ns() - info["source_timestamp"])
             self._process(raw)
 
+    def _publish(self, publisher, data: bytes) -> None:
+        """Publish one output; under back-pressure (a reliable keep_all subscriber that does not keep
+        up: the history is full and ``publish`` raises) wait and retry the same message, counting
+        the waits, and drop it with one error line only after ``publish_timeout`` s (that
+        subscriber is gone or stuck). The node never dies of it."""
+        try:
+            publisher.publish(data)
+        except RCLError:
+            try:
+                self.counters["publish_waits"] += 1 + publish_with_retry(
+                    publisher, data, timeout=self._publish_timeout, should_stop=self.stop_requested)
+            except PublishTimeoutError as exc:
+                self.counters["dropped_outputs"] += 1
+                self.get_logger().error(f"{exc}; this output message is dropped, the node goes on")
+            except PublishAborted:
+                self.counters["dropped_outputs"] += 1
+
     def _on_imu(self, msg: Imu) -> None:
         """One input as a message object (in-process callers, tests): the subscription's path."""
         self._process(serialize_message(msg))
@@ -343,7 +366,7 @@ class UkfOrientationNode(Node):
         self.ukf.advance(t, g, a)
         q, omega, cov = self.ukf.views()
         writer = self._writer
-        self.pub_orientation.publish(writer.orientation(sample.sec, sample.nanosec, q))
+        self._publish(self.pub_orientation, writer.orientation(sample.sec, sample.nanosec, q))
         n = self.counters["published"]
         imu_every, pose_every = self._imu_data_every, self._pose_every
         imu = imu_every and n % imu_every == 0
@@ -351,9 +374,9 @@ class UkfOrientationNode(Node):
         if imu or pose:
             cov_world = world_covariance(q, cov)
             if imu:
-                self.pub_imu.publish(writer.imu(sample, q, omega, cov_world, cov[3:, 3:]))
+                self._publish(self.pub_imu, writer.imu(sample, q, omega, cov_world, cov[3:, 3:]))
             if pose:
-                self.pub_pose.publish(writer.pose(sample.sec, sample.nanosec, q, cov_world))
+                self._publish(self.pub_pose, writer.pose(sample.sec, sample.nanosec, q, cov_world))
         self.counters["published"] = n + 1
         self.diagnostics.on_processed(time.perf_counter() - started)
 
@@ -370,7 +393,8 @@ def main(args: list[str] | None = None) -> int:
         # data path itself creates no cycles.
         gc.freeze()
         return node
-    return run_node("ukf_orientation_node", make, args, finish=finish)
+    return run_node("ukf_orientation_node", make, args, finish=finish,
+                    progress=lambda node: node.counters["received"])
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -165,7 +165,14 @@ _NODE = (
                   runtime=False, in_filter=False),
     ParameterSpec("qos_depth", 1000, "messages", "history depth of the subscription and publishers", 1, 100000,
                   runtime=False, in_filter=False),
-    ParameterSpec("qos_reliability", "reliable", "", "reliability of the data topics",
+    ParameterSpec("input_reliability", "best_effort", "",
+                  "reliability of the imu/data_raw subscription: best_effort takes both sensor-data (best-effort) "
+                  "and reliable publishers but may drop under overload; reliable is lossless with reliable "
+                  "publishers (back-pressure) and gets nothing from best-effort ones",
+                  runtime=False, in_filter=False, choices=("reliable", "best_effort")),
+    ParameterSpec("output_reliability", "reliable", "",
+                  "reliability of orientation, imu/data and pose: reliable serves every subscriber "
+                  "(best-effort ones too); best_effort serves only best-effort subscribers",
                   runtime=False, in_filter=False, choices=("reliable", "best_effort")),
     ParameterSpec("qos_history", "keep_all", "",
                   "keep_all (reliable back-pressure: nothing dropped) or keep_last (qos_depth)",
@@ -187,6 +194,9 @@ _NODE = (
                   0, 1000000, in_filter=False),
     ParameterSpec("pose_every", 1, "inputs", "publish pose for every N-th filtered input (1: each, 0: off)",
                   0, 1000000, in_filter=False),
+    ParameterSpec("publish_timeout", 60.0, "s",
+                  "an output blocked by a subscriber that does not keep up is retried this long, then dropped "
+                  "with one error line (counted as dropped_outputs)", 0.1, 3600.0, runtime=False, in_filter=False),
     ParameterSpec("input_queue_size", 0, "messages",
                   "inputs kept when more wait than this (node behind): older ones dropped, counted as "
                   "dropped_queue_full; 0: none dropped (reliable QoS back-pressures the publisher)",

@@ -193,7 +193,8 @@ def main(args: list[str] | None = None) -> int:
         print(node.summary(), flush=True)
         if node.failed:
             failed.append(node.failed)
-    code = run_node("orientation_recorder", OrientationRecorder, args, done=lambda node: node.done, finish=finish)
+    code = run_node("orientation_recorder", OrientationRecorder, args, done=lambda node: node.done, finish=finish,
+                    progress=lambda node: sum(node.counts.values()))
     if failed and code == 0:
         print(f"orientation_recorder: error: {failed[0]}", file=sys.stderr)
         return 1
