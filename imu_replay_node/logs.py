@@ -33,7 +33,8 @@ class ImuLog:
 
     Attributes:
         path: file the log was read from.
-        counts: (T, 6) float64 raw ADC counts, columns [Ax, Ay, Az, Wz, Wx, Wy].
+        counts: (T, 6) raw ADC counts, columns [Ax, Ay, Az, Wz, Wx, Wy]: float64, or the file's
+            own dtype (uint16: 12 B/sample instead of 48) when loaded with ``float_counts=False``.
         t: (T,) float64 sample times, unix seconds, strictly increasing.
     """
 
@@ -112,8 +113,10 @@ def _timestamps(path: Path, raw: np.ndarray, name: str = "ts") -> np.ndarray:
     return t
 
 
-def load_imu_log(path: str | Path) -> ImuLog:
-    """Read and validate an ``imuRaw*.mat`` file; raises :class:`LogFormatError`."""
+def load_imu_log(path: str | Path, float_counts: bool = True) -> ImuLog:
+    """Read and validate an ``imuRaw*.mat`` file; raises :class:`LogFormatError`. ``float_counts``:
+    counts as float64 (T, 6); else in the file's dtype (a view of ``vals``, for long logs converted
+    chunk by chunk)."""
     path = Path(path)
     data = _load_mat(path)
     vals = _field(path, data, "vals")
@@ -124,8 +127,8 @@ def load_imu_log(path: str | Path) -> ImuLog:
     t = _timestamps(path, _field(path, data, "ts"))
     if vals.shape[1] != t.size:
         raise LogFormatError(path, "vals", f"expected {t.size} columns to match 'ts', got {vals.shape[1]}")
-    counts = vals.T.astype(np.float64)
-    if not np.all(np.isfinite(counts)):
+    counts = vals.T.astype(np.float64) if float_counts else vals.T
+    if not np.issubdtype(counts.dtype, np.integer) and not np.all(np.isfinite(counts)):
         raise LogFormatError(path, "vals", "expected finite counts, got NaN or Inf")
     if counts.min() < 0 or counts.max() > 65535:
         raise LogFormatError(path, "vals", f"expected counts in [0, 65535], got [{counts.min()}, {counts.max()}]")
