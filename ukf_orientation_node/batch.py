@@ -25,8 +25,9 @@ from imu_replay_node.logs import (ImuLog, SiLog, ViconLog, imu_path, is_broad_la
                                   load_mat, load_vicon_log, vicon_path)
 from imu_replay_node import quaternion as quat
 from imu_replay_node.config import load_calibration
+from ukf_orientation_node import csvfast
 from ukf_orientation_node.config import default_params_file, load_filter_config, rig_params_file
-from ukf_orientation_node.evaluation import Accuracy, accuracy, benchmark_errors, consistency, markdown_table
+from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency, markdown_table
 from ukf_orientation_node.ukf import FilterConfig, FilterOutput, run_filter
 
 
@@ -130,10 +131,14 @@ CSV_COLUMNS = (["t", "qw", "qx", "qy", "qz", "wx", "wy", "wz"]
 
 
 def write_csv(path: Path, result: BatchResult) -> None:
-    """Per sample: t (s), quaternion (w, x, y, z), omega (rad/s), covariance diagonal, roll/pitch/yaw (rad)."""
+    """Per sample: t (s), quaternion (w, x, y, z), omega (rad/s), covariance diagonal, roll/pitch/yaw (rad).
+
+    Numbers are written with 17 significant digits (``'%.16e'``: they parse back to the very same
+    float64); the same text as the streamed CSV of ``ukf_batch`` (:mod:`~ukf_orientation_node.streaming`)."""
+    from ukf_orientation_node.streaming import csv_rows
     out = result.output
     diag = np.diagonal(out.covariance, axis1=1, axis2=2)
-    table = np.column_stack([out.t, out.q, out.omega, diag, result.rpy])
+    rpy = result.rpy
     # written under a temporary name in the same folder and renamed when complete: an interrupted
     # or failed write (Ctrl-C, full disk) never leaves a truncated CSV under the final name
     import os
@@ -144,8 +149,12 @@ def write_csv(path: Path, result: BatchResult) -> None:
         with os.fdopen(fd, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(CSV_COLUMNS)
-            for row, a_used, g_used in zip(table, out.accel_used, out.gyro_used):
-                w.writerow([repr(float(x)) for x in row] + [int(a_used), int(g_used)])
+            for a in range(0, len(out.t), 65_536):
+                b = a + 65_536
+                text = csv_rows(out.t[a:b], out.q[a:b], out.omega[a:b], diag[a:b], rpy[a:b],
+                                out.accel_used[a:b], out.gyro_used[a:b])
+                for row in csvfast.split_rows(text):
+                    w.writerow(row)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
@@ -277,34 +286,51 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows: list[tuple[str, Accuracy]] = []
     honesty: list[str] = []
     bench_lines: list[str] = []
+    from ukf_orientation_node import streaming
+    # filter, CSV and evaluation in chunks (memory independent of the log's length) unless an
+    # output needs the whole result in memory (--plots, --bag) or --self-calibrate re-runs the log
+    stream = not (args.plots or args.bag or args.self_calibrate)
+    run_stream = streaming.stream_smoother if args.smooth else streaming.stream_filter
     for path in args.input:
         log = load_input(path, args.imu_topic)
-        result = run_input(log, generic, smooth=args.smooth)
         csv_path = args.out / f"{Path(path).stem or Path(path).name}.csv"
-        write_csv(csv_path, result)
+        scorer = streaming.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None
+        run_stream(streaming.si_chunks(log.t, log.gyro, log.accel), generic, csv_path, list(CSV_COLUMNS),
+                   observers=[scorer] if scorer else [])
         print(f"{path}: {len(log)} samples -> {csv_path}")
-        if log.truth is not None:
-            e = benchmark_errors(result.output.q, log.truth, log.movement)
+        if scorer is not None:
+            e = scorer.result()
             line = (f"{Path(path).name}: inclination {e.inclination_rmse:.2f} deg, heading {e.heading_rmse:.2f} deg, "
                     f"total {e.total_rmse:.2f} deg RMSE over {e.samples} samples (BROAD metric; 6-D: heading "
                     f"is not observable)")
             bench_lines.append(line)
             print("  " + line)
     for n in args.dataset:
-        imu = load_imu_log(imu_path(args.data_dir, n))
+        imu = load_imu_log(imu_path(args.data_dir, n), float_counts=not stream)
         if len(imu) < 2:
             raise LogFormatError(imu.path, "ts", f"expected at least 2 samples to filter (the first one only "
                                                  f"initialises the filter), got {len(imu)}")
-        result = run_log(imu, calibration, config, smooth=args.smooth, self_calibrate=args.self_calibrate)
         csv_path = args.out / f"estimate{n}.csv"
-        write_csv(csv_path, result)
-        print(f"dataset {n}: {len(result.imu)} samples -> {csv_path}")
         vp = vicon_path(args.data_dir, n)
         vicon = load_vicon_log(vp) if vp.exists() else None
+        if stream:
+            scores = streaming.StreamingEvaluation(vicon) if vicon is not None else None
+            run_stream(streaming.imu_chunks(imu.t, imu.counts, calibration), config, csv_path, list(CSV_COLUMNS),
+                       observers=[scores] if scores else [])
+            print(f"dataset {n}: {len(imu)} samples -> {csv_path}")
+        else:
+            result = run_log(imu, calibration, config, smooth=args.smooth, self_calibrate=args.self_calibrate)
+            write_csv(csv_path, result)
+            print(f"dataset {n}: {len(result.imu)} samples -> {csv_path}")
         if vicon is not None:
-            aligned, raw = evaluate(result, vicon)
+            if stream:
+                assert scores is not None
+                ev = scores.result()
+                aligned, raw, inside, nees = ev.aligned, ev.raw, ev.inside, ev.nees
+            else:
+                aligned, raw = evaluate(result, vicon)
+                inside, nees = consistency(result.output.q, result.output.covariance, result.output.t, vicon)
             rows += [(f"dataset {n}", aligned), (f"dataset {n}", raw)]
-            inside, nees = consistency(result.output.q, result.output.covariance, result.output.t, vicon)
             honesty.append(f"dataset {n}: {100 * inside:.1f} % of samples inside the 3-sigma orientation bound "
                            f"(chi-square, 3 dof), mean NEES {nees:.2f} (3 = calibrated)")
         if args.bag:

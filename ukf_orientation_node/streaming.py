@@ -1,0 +1,372 @@
+"""``ukf_batch`` over logs of any length: the filter, the CSV and the evaluation in chunks.
+
+Memory is the log's input arrays plus a few chunks, whatever its length:
+
+* the filter runs chunk after chunk through :meth:`QuaternionUKF.run`, which continues from its
+  state, so the estimate equals one :func:`run_filter` over the whole log sample for sample;
+* each chunk's CSV rows are formatted at once (:mod:`ukf_orientation_node.csvfast`) and written
+  under a temporary name that is renamed when the file is complete;
+* the evaluation against Vicon (:class:`StreamingEvaluation`) accumulates sums per chunk instead
+  of keeping every quaternion and covariance;
+* the RTS smoother's backward pass needs, per sample, the filtered state and the prediction
+  into it with its cross-covariance (q, omega, P, q-, omega-, P-, C: 122 float64 = 976 B with t
+  and the two flags 986 B): they go to two binary files in a temporary folder next to the output
+  (9.9 GB at 10 M samples), are read back window by window from the end and the smoothed states
+  written over the filtered ones; the CSV is then written front to back. Float64 all the way, so
+  the smoothed CSV equals the in-memory smoother's.
+
+The filter runs in a worker thread (its compiled loop releases the GIL) while the main thread
+formats and writes the previous chunk.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import shutil
+import tempfile
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from imu_replay_node import quaternion as quat
+from imu_replay_node.calibration import ImuCalibration, calibrated_samples
+from imu_replay_node.errors import LogFormatError
+from imu_replay_node.logs import ViconLog
+from ukf_orientation_node import csvfast, kernels
+from ukf_orientation_node.calibrate import MAX_VICON_GAP, vicon_motion
+from ukf_orientation_node.evaluation import (ALIGN_SECONDS, CHI2_3DOF_3SIGMA, Accuracy, BenchmarkErrors, _wrap,
+                                             rotation_errors)
+from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF
+
+#: Samples per chunk (about 50 MB of working arrays with the CSV text).
+CHUNK = 65_536
+
+#: A chunk of SI input: t (n,) s, gyro (n, 3) rad/s, accel (n, 3) m/s^2.
+Chunk = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def imu_chunks(t: np.ndarray, counts: np.ndarray, calibration: ImuCalibration, chunk: int = CHUNK,
+               start: int = 0, stop: int | None = None) -> Iterator[Chunk]:
+    """Calibrated chunks of a raw log (``counts`` in any numeric dtype) through
+    :func:`calibrated_samples`, the one counts-to-SI conversion."""
+    stop = t.shape[0] if stop is None else stop
+    for a in range(start, stop, chunk):
+        b = min(a + chunk, stop)
+        s = calibrated_samples(t[a:b], counts[a:b], calibration)
+        yield s.t, s.gyro, s.accel
+
+
+def si_chunks(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, chunk: int = CHUNK, start: int = 0,
+              stop: int | None = None) -> Iterator[Chunk]:
+    """Chunks of a log already in SI units."""
+    stop = t.shape[0] if stop is None else stop
+    for a in range(start, stop, chunk):
+        b = min(a + chunk, stop)
+        yield t[a:b], gyro[a:b], accel[a:b]
+
+
+# -- CSV -------------------------------------------------------------------------------------------------
+class CsvStream:
+    """The batch CSV written chunk by chunk under ``.<name>.<random>.partial`` in the same folder and
+    renamed to ``path`` on a clean exit of the ``with`` block (removed on any exception, Ctrl-C)."""
+
+    def __init__(self, path: Path, columns: list[str]):
+        self.path = Path(path)
+        self.columns = columns
+        self.rows = 0
+
+    def __enter__(self) -> CsvStream:
+        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent)
+        self._f = os.fdopen(fd, "wb")
+        self._f.write(csvfast.header(self.columns))
+        return self
+
+    def write(self, t: np.ndarray, q: np.ndarray, omega: np.ndarray, cov_diag: np.ndarray, rpy: np.ndarray,
+              accel_used: np.ndarray, gyro_used: np.ndarray) -> None:
+        self._f.write(csv_rows(t, q, omega, cov_diag, rpy, accel_used, gyro_used))
+        self.rows += t.shape[0]
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self._f.close()
+            if exc_type is None:
+                os.chmod(self._tmp, 0o644)
+                os.replace(self._tmp, self.path)
+        finally:
+            if exc_type is not None:
+                Path(self._tmp).unlink(missing_ok=True)
+
+
+def csv_rows(t, q, omega, cov_diag, rpy, accel_used, gyro_used) -> bytes:
+    """The CSV text of a chunk (columns of ``batch.CSV_COLUMNS``)."""
+    table = np.column_stack([t, q, omega, cov_diag, rpy])
+    return csvfast.format_rows(table, np.column_stack([accel_used, gyro_used]))
+
+
+# -- evaluation ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Evaluation:
+    """What ``ukf_batch`` reports against Vicon: (yaw aligned, raw) accuracy and the consistency of
+    the orientation covariance (fraction inside the 3-sigma bound, mean NEES)."""
+
+    aligned: Accuracy
+    raw: Accuracy
+    inside: float
+    nees: float
+
+
+class StreamingEvaluation:
+    """:func:`~ukf_orientation_node.evaluation.accuracy` (yaw aligned and raw) and
+    :func:`~ukf_orientation_node.evaluation.consistency` over a log fed chunk by chunk: Vicon is
+    slerped at each chunk's stamps, the first matched second (the yaw alignment) is held back until
+    it is complete, then per-chunk sums of squared errors are accumulated. Equal to the whole-log
+    functions up to the summation order (last digits)."""
+
+    def __init__(self, vicon: ViconLog):
+        self.vicon = vicon
+        motion = vicon_motion(vicon)
+        self._src = (motion.t, motion.q, motion.valid)
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._t0: float | None = None
+        self._qz: np.ndarray | None = None
+        self._offset = 0.0
+        self._sums = {key: np.zeros(4) for key in ("aligned", "raw")}
+        self._n = 0
+        self._inside = 0
+        self._d2 = 0.0
+
+    def add(self, start: int, t: np.ndarray, q: np.ndarray, cov: np.ndarray) -> None:
+        """A chunk of the estimate from sample ``start`` on: stamps (n,), quaternions (n, 4),
+        covariances (n, 6, 6)."""
+        q_true, ok = quat.interpolate(*self._src[:2], t, self._src[2], MAX_VICON_GAP)
+        if not ok.any():
+            return
+        rows = (np.asarray(t)[ok], q[ok], q_true[ok], np.ascontiguousarray(cov[ok][:, :3, :3]))
+        if self._qz is not None:
+            self._accumulate(*rows)
+            return
+        if self._t0 is None:
+            self._t0 = float(rows[0][0])
+        self._pending.append(rows)
+        if rows[0][-1] > self._t0 + ALIGN_SECONDS:
+            self._flush()
+
+    def _flush(self) -> None:
+        t, q, q_true, cov = (np.concatenate(parts) for parts in zip(*self._pending))
+        self._pending = []
+        first = t <= t[0] + ALIGN_SECONDS
+        d = _wrap(quat.to_euler_zyx(q_true[first])[:, 2] - quat.to_euler_zyx(q[first])[:, 2])
+        self._offset = float(np.arctan2(np.sin(d).mean(), np.cos(d).mean()))
+        self._qz = np.array([np.cos(self._offset / 2), 0.0, 0.0, np.sin(self._offset / 2)])
+        self._accumulate(t, q, q_true, cov)
+
+    def _accumulate(self, t, q, q_true, cov) -> None:
+        assert self._qz is not None
+        q_aligned = quat.multiply(self._qz, q)
+        euler_true = quat.to_euler_zyx(q_true)
+        for key, qe in (("aligned", q_aligned), ("raw", q)):
+            rot = rotation_errors(qe, q_true)
+            e = _wrap(quat.to_euler_zyx(qe) - euler_true)
+            self._sums[key] += [np.sum(rot ** 2), *np.sum(e ** 2, axis=0)]
+        err = quat.log(quat.multiply(quat.conjugate(q_aligned), q_true))
+        d2 = np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+        self._inside += int(np.count_nonzero(d2 <= CHI2_3DOF_3SIGMA))
+        self._d2 += float(np.sum(d2))
+        self._n += t.shape[0]
+
+    def result(self) -> Evaluation:
+        if self._pending:
+            self._flush()
+        if self._n == 0:
+            raise LogFormatError(self.vicon.path, "ts", "expected Vicon frames overlapping the IMU log in time, "
+                                                        "found none")
+        acc = {}
+        for key, s in self._sums.items():
+            rms = np.degrees(np.sqrt(s / self._n))
+            aligned = key == "aligned"
+            acc[key] = Accuracy(rotation_rmse=float(rms[0]), roll_rmse=float(rms[1]), pitch_rmse=float(rms[2]),
+                                yaw_rmse=float(rms[3]), samples=self._n, yaw_aligned=aligned,
+                                yaw_offset_deg=float(np.degrees(self._offset)) if aligned else 0.0)
+        return Evaluation(acc["aligned"], acc["raw"], self._inside / self._n, self._d2 / self._n)
+
+
+class StreamingBenchmark:
+    """:func:`~ukf_orientation_node.evaluation.benchmark_errors` (the BROAD metric) accumulated
+    chunk by chunk against ``truth`` (T, 4) and ``movement`` (T,) of the whole log."""
+
+    def __init__(self, truth: np.ndarray, movement: np.ndarray | None = None):
+        self.truth, self.movement = truth, movement
+        self._sums = np.zeros(3)
+        self._n = 0
+
+    def add(self, start: int, t: np.ndarray, q: np.ndarray, cov: np.ndarray) -> None:
+        b = start + q.shape[0]
+        e = quat.multiply(np.asarray(q, float), quat.conjugate(np.asarray(self.truth[start:b], float)))
+        e = e / np.linalg.norm(e, axis=1, keepdims=True)
+        w, z = np.abs(e[:, 0]), e[:, 3]
+        total = 2.0 * np.arccos(np.clip(w, 0.0, 1.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            heading = 2.0 * np.arctan(np.abs(z / w))
+        inclination = 2.0 * np.arccos(np.clip(np.sqrt(w ** 2 + z ** 2), 0.0, 1.0))
+        ok = np.all(np.isfinite(e), axis=1)
+        if self.movement is not None:
+            ok &= np.asarray(self.movement[start:b], bool)
+        self._sums += [np.sum(inclination[ok] ** 2), np.sum(heading[ok] ** 2), np.sum(total[ok] ** 2)]
+        self._n += int(ok.sum())
+
+    def result(self) -> BenchmarkErrors:
+        rms = np.degrees(np.sqrt(self._sums / self._n)) if self._n else np.full(3, np.nan)
+        return BenchmarkErrors(float(rms[0]), float(rms[1]), float(rms[2]), self._n)
+
+
+# -- the online filter -----------------------------------------------------------------------------------
+def _threaded(chunks: Iterator[Chunk], work: Callable[[Chunk], tuple], depth: int = 2) -> Iterator[tuple]:
+    """``work(c)`` for each chunk in a worker thread, results yielded in order (at most ``depth``
+    waiting): the filter of chunk k+1 runs while the caller writes chunk k. An exception in the
+    worker is raised here; the worker stops when the caller stops."""
+    results: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def worker() -> None:
+        try:
+            for c in chunks:
+                item = work(c)
+                while not stop.is_set():
+                    try:
+                        results.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            results.put(done)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            results.put(exc)
+
+    thread = threading.Thread(target=worker, name="ukf-stream", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = results.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
+@dataclass(frozen=True)
+class StreamSummary:
+    """What a streamed run reports: samples written."""
+
+    samples: int
+
+
+def stream_filter(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
+                  observers: Sequence = ()) -> StreamSummary:
+    """The online filter over ``chunks`` into the CSV at ``csv_path``; each of ``observers`` (e.g.
+    :class:`StreamingEvaluation`) gets ``add(start, t, q, cov)`` per chunk. Memory independent of
+    the log's length."""
+    ukf = QuaternionUKF(config)
+
+    def work(c: Chunk):
+        out = ukf.run(*c)
+        return out.t, out.q, out.omega, out.covariance, out.accel_used, out.gyro_used
+
+    with CsvStream(csv_path, columns) as w:
+        for t, q, omega, cov, a_used, g_used in _threaded(chunks, work):
+            start = w.rows
+            w.write(t, q, omega, np.diagonal(cov, axis1=1, axis2=2), quat.to_euler_zyx(q), a_used, g_used)
+            for o in observers:
+                o.add(start, t, q, cov)
+    return StreamSummary(w.rows)
+
+
+# -- the smoother ----------------------------------------------------------------------------------------
+#: Per-sample records of the smoother's temporary files.
+FILTERED = np.dtype([("t", "<f8"), ("q", "<f8", (4,)), ("omega", "<f8", (3,)), ("cov", "<f8", (6, 6)),
+                     ("accel_used", "u1"), ("gyro_used", "u1")])
+PREDICTED = np.dtype([("q", "<f8", (4,)), ("omega", "<f8", (3,)), ("cov", "<f8", (6, 6)), ("cross", "<f8", (6, 6))])
+#: Temporary disk per sample of ``--smooth`` (bytes).
+SMOOTH_BYTES_PER_SAMPLE = FILTERED.itemsize + PREDICTED.itemsize
+
+
+def _filter_with_predictions(ukf: QuaternionUKF, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray):
+    """One chunk of the forward pass: the filtered outputs (what :meth:`QuaternionUKF.run` returns)
+    and the predictions and cross-covariances the smoother needs. ``run(smooth=True)`` keeps those
+    only internally and smooths the chunk by itself, so the chunk is run twice from the same state:
+    the public ``run`` for the filtered states, the compiled loop on a copy of the state for the
+    predictions (the same kernel :meth:`QuaternionUKF.run` calls)."""
+    state = tuple(a.copy() for a in (ukf._q, ukf._omega, ukf._cov, ukf._aux, ukf._counts, ukf._det,
+                                     ukf._det_gyro, ukf._det_accel))
+    out = ukf.run(t, gyro, accel)
+    t, gyro, accel = out.t, np.ascontiguousarray(gyro, dtype=float), np.ascontiguousarray(accel, dtype=float)
+    n = t.shape[0]
+    scratch = (np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty(n, dtype=bool),
+               np.empty(n, dtype=bool), np.empty(n))
+    pred = (np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty((n, 6, 6)))
+    kernels._run_log(state, ukf._params, t, gyro, accel, scratch, pred, True)
+    return out, pred
+
+
+def _read(f, dtype: np.dtype, a: int, b: int) -> np.ndarray:
+    f.seek(a * dtype.itemsize)
+    return np.fromfile(f, dtype=dtype, count=b - a)
+
+
+def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
+                    observers: Sequence = (), chunk: int = CHUNK) -> StreamSummary:
+    """The RTS smoother over ``chunks`` (a whole log from a fresh filter) into the CSV, equal to
+    ``run_filter(..., smooth=True)``; temporary disk :data:`SMOOTH_BYTES_PER_SAMPLE` per sample in a
+    hidden folder next to ``csv_path`` (removed at the end, also on errors)."""
+    ukf = QuaternionUKF(config)
+    store = Path(tempfile.mkdtemp(prefix=f".{Path(csv_path).name}.", suffix=".smoother", dir=Path(csv_path).parent))
+    try:
+        n = 0
+        with open(store / "filtered.bin", "wb") as ff, open(store / "predicted.bin", "wb") as fp:
+            for c in chunks:
+                out, pred = _filter_with_predictions(ukf, *c)
+                rec = np.empty(out.t.shape[0], FILTERED)
+                rec["t"], rec["q"], rec["omega"], rec["cov"] = out.t, out.q, out.omega, out.covariance
+                rec["accel_used"], rec["gyro_used"] = out.accel_used, out.gyro_used
+                rec.tofile(ff)
+                prec = np.empty(out.t.shape[0], PREDICTED)
+                prec["q"], prec["omega"], prec["cov"], prec["cross"] = pred
+                prec.tofile(fp)
+                n += out.t.shape[0]
+        # backward: windows [a, b] from the end; row b is the (already smoothed) start of the later window
+        with open(store / "filtered.bin", "r+b") as ff, open(store / "predicted.bin", "rb") as fp:
+            last = None
+            for a in range(((n - 1) // chunk) * chunk, -1, -chunk):
+                b = min(a + chunk, n - 1)
+                rec = _read(ff, FILTERED, a, b + 1)
+                if last is not None:
+                    rec[-1] = last
+                prec = _read(fp, PREDICTED, a, b + 1)
+                q, omega, cov = (np.ascontiguousarray(rec[k]) for k in ("q", "omega", "cov"))
+                if b > a:
+                    kernels.rts_smooth(q, omega, cov, *(np.ascontiguousarray(prec[k])
+                                                        for k in ("q", "omega", "cov", "cross")))
+                rec["q"], rec["omega"], rec["cov"] = q, omega, cov
+                last = rec[0].copy()
+                if b > a:
+                    ff.seek(a * FILTERED.itemsize)
+                    rec[:-1].tofile(ff)
+        with open(store / "filtered.bin", "rb") as ff, CsvStream(csv_path, columns) as w:
+            for a in range(0, n, chunk):
+                rec = _read(ff, FILTERED, a, min(a + chunk, n))
+                q, cov = np.ascontiguousarray(rec["q"]), rec["cov"]
+                w.write(rec["t"], q, rec["omega"], np.diagonal(cov, axis1=1, axis2=2), quat.to_euler_zyx(q),
+                        rec["accel_used"], rec["gyro_used"])
+                for o in observers:
+                    o.add(a, rec["t"], q, cov)
+        return StreamSummary(w.rows)
+    finally:
+        shutil.rmtree(store, ignore_errors=True)
