@@ -126,10 +126,11 @@ class BenchmarkErrors:
     samples: int
 
 
-def benchmark_errors(q_est: np.ndarray, q_true: np.ndarray, movement: np.ndarray | None = None) -> BenchmarkErrors:
-    """BROAD's metric, exactly: ``e = q_est * conj(q_true)`` (world frame, normalised); total
-    ``2 acos(|e_w|)``, heading ``2 atan(|e_z / e_w|)``, inclination ``2 acos(sqrt(e_w^2 + e_z^2))``
-    (arguments clipped to [0, 1]); RMSE over ``movement`` samples, NaN truth ignored; no alignment."""
+def benchmark_error_angles(q_est: np.ndarray,
+                           q_true: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """BROAD's per-sample errors, rad, exactly: ``e = q_est * conj(q_true)`` (world frame,
+    normalised); inclination ``2 acos(sqrt(e_w^2 + e_z^2))``, heading ``2 atan(|e_z / e_w|)``, total
+    ``2 acos(|e_w|)`` (arguments clipped to [0, 1]); and where ``e`` is finite (the truth not NaN)."""
     e = quat.multiply(np.asarray(q_est, float), quat.conjugate(np.asarray(q_true, float)))
     e = e / np.linalg.norm(e, axis=1, keepdims=True)
     w, z = np.abs(e[:, 0]), e[:, 3]
@@ -137,7 +138,13 @@ def benchmark_errors(q_est: np.ndarray, q_true: np.ndarray, movement: np.ndarray
     with np.errstate(divide="ignore", invalid="ignore"):
         heading = 2.0 * np.arctan(np.abs(z / w))
     inclination = 2.0 * np.arccos(np.clip(np.sqrt(w ** 2 + z ** 2), 0.0, 1.0))
-    ok = np.all(np.isfinite(e), axis=1)
+    return inclination, heading, total, np.all(np.isfinite(e), axis=1)
+
+
+def benchmark_errors(q_est: np.ndarray, q_true: np.ndarray, movement: np.ndarray | None = None) -> BenchmarkErrors:
+    """BROAD's metric (:func:`benchmark_error_angles`): RMSE over the ``movement`` samples, NaN
+    truth ignored, no alignment."""
+    inclination, heading, total, ok = benchmark_error_angles(q_est, q_true)
     if movement is not None:
         ok &= np.asarray(movement, bool)
     rms = lambda x: float(np.degrees(np.sqrt(np.mean(x[ok] ** 2)))) if ok.any() else float("nan")  # noqa: E731

@@ -38,6 +38,7 @@ from imu_replay_node.logs import ViconLog
 from ukf_orientation_node import csvfast, kernels
 from ukf_orientation_node.calibrate import MAX_VICON_GAP, vicon_motion
 from ukf_orientation_node.evaluation import (ALIGN_SECONDS, CHI2_3DOF_3SIGMA, Accuracy, BenchmarkErrors, _wrap,
+                                             benchmark_error_angles,
                                              rotation_errors)
 from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF
 
@@ -204,14 +205,7 @@ class StreamingBenchmark:
 
     def add(self, start: int, t: np.ndarray, q: np.ndarray, cov: np.ndarray) -> None:
         b = start + q.shape[0]
-        e = quat.multiply(np.asarray(q, float), quat.conjugate(np.asarray(self.truth[start:b], float)))
-        e = e / np.linalg.norm(e, axis=1, keepdims=True)
-        w, z = np.abs(e[:, 0]), e[:, 3]
-        total = 2.0 * np.arccos(np.clip(w, 0.0, 1.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            heading = 2.0 * np.arctan(np.abs(z / w))
-        inclination = 2.0 * np.arccos(np.clip(np.sqrt(w ** 2 + z ** 2), 0.0, 1.0))
-        ok = np.all(np.isfinite(e), axis=1)
+        inclination, heading, total, ok = benchmark_error_angles(q, self.truth[start:b])
         if self.movement is not None:
             ok &= np.asarray(self.movement[start:b], bool)
         self._sums += [np.sum(inclination[ok] ** 2), np.sum(heading[ok] ** 2), np.sum(total[ok] ** 2)]
