@@ -785,14 +785,15 @@ def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_ome
 
 
 @njit(**JIT)
-def _run_log(state, params, t, gyro, accel, out, pred, smooth):
+def _run_log(state, params, t, gyro, accel, out, pred, keep_predictions, smooth):
     """:func:`_step` over a stretch of samples, continuing from ``state``, writing each sample's
-    results; with ``smooth``, the predictions and cross-covariances are kept in ``pred`` and
-    :func:`rts_smooth`'s backward pass then replaces the outputs (a whole log only).
+    results; with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``,
+    and with ``smooth`` (which needs them) :func:`rts_smooth`'s backward pass then replaces the
+    outputs (a whole log only).
 
     ``state`` = (q, omega, cov, aux, counts, det, det_gyro, det_accel), updated in place (what
     ``QuaternionUKF`` holds); ``out`` = (q, omega, cov, accel_used, gyro_used, accel_d2) with T
-    rows; ``pred`` = (q, omega, cov, cross) with T rows when smoothing (else any).
+    rows; ``pred`` = (q, omega, cov, cross) with T rows when kept (else any).
     """
     q, omega, cov, aux, counts, det, det_gyro, det_accel = state
     q_out, omega_out, cov_out, accel_used, gyro_used, accel_d2 = out
@@ -806,7 +807,7 @@ def _run_log(state, params, t, gyro, accel, out, pred, smooth):
         accel_used[k] = counts[C_ACCEL_USED] != 0
         gyro_used[k] = counts[C_GYRO_USED] != 0
         accel_d2[k] = aux[A_ACCEL_D2]
-        if smooth:
+        if keep_predictions:
             _set1(q_pred[k], pq)
             _set1(omega_pred[k], pw)
             _set2(cov_pred[k], pc)

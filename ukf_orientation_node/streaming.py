@@ -292,24 +292,6 @@ PREDICTED = np.dtype([("q", "<f8", (4,)), ("omega", "<f8", (3,)), ("cov", "<f8",
 SMOOTH_BYTES_PER_SAMPLE = FILTERED.itemsize + PREDICTED.itemsize
 
 
-def _filter_with_predictions(ukf: QuaternionUKF, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray):
-    """One chunk of the forward pass: the filtered outputs (what :meth:`QuaternionUKF.run` returns)
-    and the predictions and cross-covariances the smoother needs. ``run(smooth=True)`` keeps those
-    only internally and smooths the chunk by itself, so the chunk is run twice from the same state:
-    the public ``run`` for the filtered states, the compiled loop on a copy of the state for the
-    predictions (the same kernel :meth:`QuaternionUKF.run` calls)."""
-    state = tuple(a.copy() for a in (ukf._q, ukf._omega, ukf._cov, ukf._aux, ukf._counts, ukf._det,
-                                     ukf._det_gyro, ukf._det_accel))
-    out = ukf.run(t, gyro, accel)
-    t, gyro, accel = out.t, np.ascontiguousarray(gyro, dtype=float), np.ascontiguousarray(accel, dtype=float)
-    n = t.shape[0]
-    scratch = (np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty(n, dtype=bool),
-               np.empty(n, dtype=bool), np.empty(n))
-    pred = (np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty((n, 6, 6)))
-    kernels._run_log(state, ukf._params, t, gyro, accel, scratch, pred, True)
-    return out, pred
-
-
 def _read(f, dtype: np.dtype, a: int, b: int) -> np.ndarray:
     f.seek(a * dtype.itemsize)
     return np.fromfile(f, dtype=dtype, count=b - a)
@@ -326,7 +308,8 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
         n = 0
         with open(store / "filtered.bin", "wb") as ff, open(store / "predicted.bin", "wb") as fp:
             for c in chunks:
-                out, pred = _filter_with_predictions(ukf, *c)
+                out = ukf.run(*c, keep_predictions=True)
+                pred = out.predictions
                 rec = np.empty(out.t.shape[0], FILTERED)
                 rec["t"], rec["q"], rec["omega"], rec["cov"] = out.t, out.q, out.omega, out.covariance
                 rec["accel_used"], rec["gyro_used"] = out.accel_used, out.gyro_used

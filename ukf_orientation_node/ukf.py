@@ -93,6 +93,8 @@ class FilterOutput:
         accel_mahalanobis2: (T,) squared Mahalanobis distance of each accelerometer innovation
             (NaN where the accelerometer was gated by its norm).
         status: the filter's counters at the end.
+        predictions: with ``keep_predictions``, (q (T, 4), omega (T, 3), covariance (T, 6, 6),
+            cross (T, 6, 6)): the prediction into each sample and Cov(x_k-1, x_k); else None.
     """
 
     t: np.ndarray
@@ -103,6 +105,7 @@ class FilterOutput:
     gyro_used: np.ndarray
     accel_mahalanobis2: np.ndarray
     status: FilterStatus = field(default_factory=FilterStatus)
+    predictions: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 class QuaternionUKF:
@@ -159,21 +162,26 @@ class QuaternionUKF:
                 (old.frozen_gyro_samples, old.frozen_gyro_tolerance, old.frozen_accel_motion):
             self._new_detector(episodes=int(self._det[DET_EPISODES]))
 
-    def run(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, smooth: bool = False) -> FilterOutput:
+    def run(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, smooth: bool = False,
+            keep_predictions: bool = False) -> FilterOutput:
         """Process a stretch of samples in compiled code, continuing from the current state (call it
         again with the next stretch to stream a long log in bounded memory): ``t`` (T,) s, ``gyro``
         (T, 3) rad/s, ``accel`` (T, 3) m/s^2. Exactly :meth:`step` per sample. ``smooth``: RTS-smooth
-        the stretch afterwards (meaningful for a whole log from a fresh filter)."""
+        the stretch afterwards (meaningful for a whole log from a fresh filter).
+        ``keep_predictions``: also return, in :attr:`FilterOutput.predictions`, each sample's
+        prediction and cross-covariance (what a smoother run over several stretches needs)."""
         t, gyro, accel = _log_arrays(t, gyro, accel)
         n = t.shape[0]
-        m = n if smooth else 1      # predictions are kept only for the smoother
+        keep = smooth or keep_predictions
+        m = n if keep else 1        # predictions are kept only when asked for or smoothed
         out = (np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty(n, dtype=bool),
                np.empty(n, dtype=bool), np.empty(n))
         pred = (np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 6, 6)), np.empty((m, 6, 6)))
         state = (self._q, self._omega, self._cov, self._aux, self._counts, self._det, self._det_gyro, self._det_accel)
-        _run_log(state, self._params, t, gyro, accel, out, pred, smooth)
+        _run_log(state, self._params, t, gyro, accel, out, pred, keep, smooth)
         return FilterOutput(t=t, q=out[0], omega=out[1], covariance=out[2], accel_used=out[3], gyro_used=out[4],
-                            accel_mahalanobis2=out[5], status=self.status)
+                            accel_mahalanobis2=out[5], status=self.status,
+                            predictions=pred if keep_predictions else None)
 
     def step(self, t: float, gyro: Iterable[float], accel: Iterable[float]) -> FilterStatus:
         """Process one IMU sample.
