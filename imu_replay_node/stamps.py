@@ -35,5 +35,14 @@ def seconds_from_stamp(sec: int, nanosec: int) -> float:
 
 
 def quantize_to_stamps(t: np.ndarray) -> np.ndarray:
-    """``t`` (s) rounded through ROS stamps, element-wise, as the node will see them."""
-    return np.array([seconds_from_stamp(*stamp_from_seconds(x)) for x in np.asarray(t, dtype=float)])
+    """``t`` (s) rounded through ROS stamps, element-wise, as the node will see them: exactly
+    ``seconds_from_stamp(*stamp_from_seconds(x))`` for every element (the same roundings, half to
+    even, and the same float operations), vectorised; raises the same ``ValueError``."""
+    t = np.asarray(t, dtype=float)
+    ns = np.rint(t * 1e9)
+    bad = ~((t >= STAMP_MIN_SECONDS) & (t < STAMP_MAX_SECONDS)) | (ns >= 2 ** 31 * 1e9)
+    if bad.any():
+        stamp_from_seconds(float(t[np.flatnonzero(bad)[0]]))     # raises, naming the time
+    ns_int = ns.astype(np.int64)
+    sec, nanosec = ns_int // 1_000_000_000, ns_int % 1_000_000_000
+    return sec.astype(float) + nanosec.astype(float) * 1e-9

@@ -6,7 +6,7 @@ import csv
 
 import numpy as np
 import pytest
-from helpers import REPO, assert_one_line_error, run_module, spin_until
+from helpers import REPO, assert_one_line_error, knock_until_answered, run_module, spin_until
 from scipy import io
 
 from imu_replay_node import quaternion as quat
@@ -172,12 +172,8 @@ def test_default_node_takes_a_best_effort_driver_and_serves_a_default_reliable_s
         ex = executor_with(probe)
         assert spin_until(ex, lambda: driver.get_subscription_count() >= 1
                           and probe.count_publishers("orientation") >= 1, timeout=300), "node did not come up"
+        assert knock_until_answered(ex, driver, lambda: len(got) > 0), "no orientation from a best-effort driver"
         level = (np.array([0.0, 0.0, 9.81]), np.zeros(3), np.ones(3), np.ones(3))
-        for k in range(1500):      # knock until the node's side of discovery is complete (best effort: no resend)
-            driver.publish(raw_imu_message(4.0 + 0.0001 * k, "imu_link", *level))
-            if spin_until(ex, lambda: len(got) > 0, timeout=0.2):
-                break
-        assert got, "no orientation from a best-effort driver"
         for k in range(20):
             driver.publish(raw_imu_message(5.0 + 0.01 * k, "imu_link", *level))
             spin_until(ex, lambda k=k: sum(m.header.stamp.sec == 5 for m in got) > k, timeout=10)
@@ -187,3 +183,17 @@ def test_default_node_takes_a_best_effort_driver_and_serves_a_default_reliable_s
         proc.send_signal(2)
         out = proc.communicate(timeout=120)[0]
     assert proc.returncode == 0, out
+
+
+
+def test_quantize_to_stamps_equals_the_per_sample_conversion():
+    """The vectorised rounding through ROS stamps is the scalar one, bit for bit, ties included."""
+    from imu_replay_node.stamps import quantize_to_stamps, seconds_from_stamp, stamp_from_seconds
+    rng = np.random.default_rng(5)
+    t = np.concatenate([rng.uniform(0, 2 ** 31 - 1, 2000), 1.3e9 + np.cumsum(rng.uniform(0.005, 0.015, 2000)),
+                        np.arange(2000) / RATE, [0.0, 2.5e-9, 3.5e-9, 1.0000000005, 2 ** 31 - 1.0]])
+    expected = np.array([seconds_from_stamp(*stamp_from_seconds(x)) for x in t])
+    np.testing.assert_array_equal(quantize_to_stamps(t), expected)
+    for bad in (-1.0, 2.0 ** 31, np.inf, np.nan, 2 ** 31 - 1e-10):
+        with pytest.raises(ValueError, match="ROS stamp"):
+            quantize_to_stamps(np.array([1.0, bad]))
