@@ -273,8 +273,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--data-dir and --dataset go together")
 
     calibration = load_calibration(args.calibration)
+    # without --params: the rig profile for the rig's logs, the generic defaults for foreign ones
     config = load_filter_config(args.params or rig_params_file())
-    generic = load_filter_config(args.params or default_params_file())
+    generic = config if args.params else load_filter_config(default_params_file())
     # every output path is checked before anything is written (no half-done result)
     if args.bag:
         bags = [args.bag] if len(args.dataset) == 1 else [args.bag / f"dataset{n}" for n in args.dataset]
