@@ -115,3 +115,17 @@ def console_script(name: str) -> list[str]:
     """Command of a console script (the package's own resolver, as the demo uses it)."""
     from ukf_orientation_node.demo import executable
     return executable(name)
+
+
+def knock_until_answered(executor, publisher, answered, tries: int = 1500) -> bool:
+    """Publish level IMU samples (stamps 4.0 s + 0.1 ms steps) on ``publisher`` until ``answered()``:
+    discovery completes on the node's side a little after ours, and a volatile (or best-effort)
+    reader misses what was sent before it matched. Up to ``tries`` x 0.2 s (a safety net: nodes
+    answer within a second or two)."""
+    from imu_replay_node.messages import raw_imu_message
+    level = (np.array([0.0, 0.0, 9.81]), np.zeros(3), np.ones(3), np.ones(3))
+    for k in range(tries):
+        publisher.publish(raw_imu_message(4.0 + 0.0001 * k, "imu_link", *level))
+        if spin_until(executor, answered, timeout=0.2):
+            return True
+    return False

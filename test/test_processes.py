@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import DEMO_DATA, REPO, console_script, spin_until
+from helpers import DEMO_DATA, REPO, console_script, knock_until_answered, spin_until
 
 rclpy = pytest.importorskip("rclpy")
 from geometry_msgs.msg import QuaternionStamped  # noqa: E402
@@ -71,14 +71,9 @@ def test_filter_node_process_params_file_and_cli_override(ros_context, executor_
         ex = executor_with(probe)
         assert spin_until(ex, lambda: pub.get_subscription_count() >= 1 and probe.count_publishers("orientation"),
                           timeout=30), "filter node did not come up"
-        # Discovery finishes on the node's side a little after ours: knock until the node answers
-        # (a volatile reader misses what was sent before it matched), then send the real messages.
+        # knock until the node answers, then send the real messages
+        assert knock_until_answered(ex, pub, lambda: len(got) > 0), "filter node never answered"
         level = (np.array([0, 0, 9.81]), np.zeros(3), np.ones(3), np.ones(3))
-        for k in range(1500):           # up to 300 s: a safety net, it answers within a second or two
-            pub.publish(raw_imu_message(4.0 + 0.0001 * k, "imu_link", *level))
-            if spin_until(ex, lambda: len(got) > 0, timeout=0.2):
-                break
-        assert got, "filter node never answered"
         for k in range(20):
             pub.publish(raw_imu_message(5.0 + 0.01 * k, "imu_link", *level))
         mine = lambda: [m for m in got if m.header.stamp.sec == 5]  # noqa: E731 - only the stamps sent here
