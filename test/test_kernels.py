@@ -106,7 +106,11 @@ def test_initial_covariance_rotates_the_world_axes_into_the_body():
     r = quat.to_matrix(q)
     expected = np.diag(d)
     expected[:3, :3] = r.T @ np.diag(d[:3]) @ r
-    np.testing.assert_allclose(k._initial_covariance(q, d), expected, atol=1e-15)
+    np.testing.assert_allclose(k._initial_covariance(q, d, 6, 0.0), expected, atol=1e-15)
+    with_bias = k._initial_covariance(q, d, 9, 0.02)
+    np.testing.assert_allclose(with_bias[:6, :6], expected, atol=1e-15)
+    np.testing.assert_array_equal(with_bias[6:, 6:], np.diag([0.02 ** 2] * 3))
+    assert not with_bias[6:, :6].any()
 
 
 # -- the update against a closed-form Kalman update -----------------------------------------------------
@@ -116,22 +120,73 @@ def test_gyro_update_equals_the_closed_form_kalman_update():
     q = random_quaternions(RNG, (1,))[0]
     omega = RNG.normal(size=3)
     cov = _spd(6) * 0.01
-    z = np.r_[0.0, 0.0, 9.81, omega + RNG.normal(scale=0.05, size=3)]
-    r_diag = np.r_[1.0, 1.0, 1.0, 0.004, 0.006, 0.005]
-    q_new, omega_new, cov_new, accel_used, d2 = k._update(q, omega, cov, z, r_diag, False, True, 9.81, np.inf)
+    z = np.r_[0.0, 0.0, 9.81, omega + RNG.normal(scale=0.05, size=3), 0.0, 0.0, 0.0]
+    r_diag = np.r_[1.0, 1.0, 1.0, 0.004, 0.006, 0.005, np.inf, np.inf, np.inf]
+    q_new, omega_new, cov_new, accel_used, d2 = k._update(q, omega, cov, z, r_diag, False, True, False, 9.81, np.inf)
     h = np.hstack([np.zeros((3, 3)), np.eye(3)])
-    s = h @ cov @ h.T + np.diag(r_diag[3:])
+    s = h @ cov @ h.T + np.diag(r_diag[3:6])
     gain = cov @ h.T @ np.linalg.inv(s)
-    dx = gain @ (z[3:] - omega)
+    dx = gain @ (z[3:6] - omega)
     np.testing.assert_allclose(omega_new, omega + dx[3:], atol=1e-12)
     assert_same_rotation(q_new, quat.multiply(q, quat.exp(dx[:3])), atol=1e-12)
     np.testing.assert_allclose(cov_new, cov - gain @ s @ gain.T, atol=1e-12)
     assert not accel_used and np.isnan(d2)
 
 
+@pytest.mark.parametrize("rows", ["gyro", "rate", "both"])
+def test_gyro_and_rate_updates_with_the_bias_state_equal_the_closed_form_kalman_update(rows):
+    """With the bias state (n = 9) the gyro row measures omega + b (H = [0 I I]) and the zero-rate
+    row omega alone (H = [0 I 0]): both linear, so the unscented update is the Kalman update."""
+    q = random_quaternions(RNG, (1,))[0]
+    v = RNG.normal(size=6) * [1.0, 1.0, 1.0, 0.01, 0.01, 0.01]
+    cov = _spd(9) * 0.01
+    gyro = v[:3] + v[3:] + RNG.normal(scale=0.05, size=3)
+    z = np.r_[0.0, 0.0, 9.81, gyro, 0.0, 0.0, 0.0]
+    r_diag = np.r_[1.0, 1.0, 1.0, 0.004, 0.006, 0.005, 0.01, 0.02, 0.03]
+    use_gyro, use_rate = rows in ("gyro", "both"), rows in ("rate", "both")
+    q_new, v_new, cov_new, _, _ = k._update(q, v, cov, z, r_diag, False, use_gyro, use_rate, 9.81, np.inf)
+    blocks, noise, nu = [], [], []
+    if use_gyro:
+        blocks.append(np.hstack([np.zeros((3, 3)), np.eye(3), np.eye(3)]))
+        noise += list(r_diag[3:6])
+        nu += list(gyro - v[:3] - v[3:])
+    if use_rate:
+        blocks.append(np.hstack([np.zeros((3, 3)), np.eye(3), np.zeros((3, 3))]))
+        noise += list(r_diag[6:])
+        nu += list(-v[:3])
+    h = np.vstack(blocks)
+    s = h @ cov @ h.T + np.diag(noise)
+    gain = cov @ h.T @ np.linalg.inv(s)
+    dx = gain @ np.array(nu)
+    np.testing.assert_allclose(v_new, v + dx[3:], atol=1e-12)
+    assert_same_rotation(q_new, quat.multiply(q, quat.exp(dx[:3])), atol=1e-12)
+    np.testing.assert_allclose(cov_new, cov - gain @ s @ gain.T, atol=1e-12)
+
+
+def test_bias_state_prediction_keeps_the_bias_and_adds_its_random_walk():
+    """Predict with n = 9: the bias mean is unchanged, its variance grows by gyro_bias_noise dt,
+    and the 6-state part equals the 6-state prediction when bias and rate are uncorrelated."""
+    q = random_quaternions(RNG, (1,))[0]
+    v = np.r_[RNG.normal(size=3), 0.01, -0.02, 0.03]
+    cov = np.zeros((9, 9))
+    cov[:6, :6] = _spd(6) * 0.01
+    cov[6:, 6:] = np.diag([1e-4, 2e-4, 3e-4])
+    process = np.r_[1e-5, 1e-5, 1e-5, 10.0, 10.0, 10.0, 1e-6, 1e-6, 1e-6]
+    dt = 0.01
+    q9, v9, p9, _, _ = k._predict(q, v, cov, process, dt, 1e-9, 50)
+    np.testing.assert_allclose(v9[3:], v[3:], atol=1e-15)
+    np.testing.assert_allclose(np.diag(p9)[6:], np.diag(cov)[6:] + 1e-6 * dt, rtol=1e-9)
+    q6, v6, p6, _, _ = k._predict(q, v[:3].copy(), cov[:6, :6].copy(), process[:6], dt, 1e-9, 50)
+    # the sigma points differ (sqrt(9) vs sqrt(6) spread), the second-order moments agree closely
+    assert_same_rotation(q9, q6, atol=1e-6)
+    np.testing.assert_allclose(v9[:3], v6, atol=1e-12)
+    np.testing.assert_allclose(p9[:6, :6], p6, rtol=2e-3, atol=1e-6)
+
+
 def test_update_with_nothing_to_use_changes_nothing():
     q, omega, cov = random_quaternions(RNG, (1,))[0], RNG.normal(size=3), _spd(6) * 0.01
-    q_new, omega_new, cov_new, _, _ = k._update(q, omega, cov, np.zeros(6), np.ones(6), False, False, 9.81, np.inf)
+    q_new, omega_new, cov_new, _, _ = k._update(q, omega, cov, np.zeros(9), np.ones(9), False, False, False,
+                                                9.81, np.inf)
     np.testing.assert_array_equal(q_new, q)
     np.testing.assert_array_equal(omega_new, omega)
 

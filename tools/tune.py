@@ -1,9 +1,21 @@
-"""Reproducible tuning of the filter with leave-one-out validation over the Vicon logs.
+"""Reproducible tuning of the filter on both sensors, with held-out validation.
 
 Usage::
 
+    # the course rig's profile: leave-one-out over the Vicon logs
     python tools/tune.py --data-dir ../shared/data/hw2_p2 --dataset 1 --dataset 2 --dataset 3 \\
         [--target filter|smoother] [--write config/penn_rig.yaml] [--report tools/tuning.md]
+    # the generic defaults (any MEMS IMU): folds of BROAD trials, stratified by motion type
+    python tools/tune.py --broad ../shared/data/broad [--folds 3] [--write config/ukf.yaml] \\
+        [--report tools/tuning_broad.md]
+
+**BROAD** (``--broad``): the trials are split into folds by motion type (each type's trials dealt
+round robin, so every fold holds slow and fast rotation, translation and disturbed trials). For each
+fold, :func:`tune` on the other folds (objective: mean inclination RMSE online, the benchmark's
+metric; a configuration with fewer than 95 % of the training samples inside the inclination's
+3-sigma bound is penalised, so the tuning cannot buy accuracy with an overconfident covariance),
+then the held-out fold is scored with that choice. The shipped defaults are :func:`tune` on all
+trials; their held-out numbers are the folds'. Start: :data:`BROAD_START`.
 
 Procedure (all of it deterministic):
 
@@ -26,7 +38,7 @@ import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -37,7 +49,10 @@ from ukf_orientation_node.calibrate import align_log, fit_calibration  # noqa: E
 from imu_replay_node.calibration import ImuCalibration, calibrated_samples  # noqa: E402
 from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
 from ukf_orientation_node.batch import self_calibrate_gyro_scale  # noqa: E402
-from ukf_orientation_node.evaluation import Accuracy, accuracy, consistency  # noqa: E402
+from imu_replay_node.logs import SiLog, load_broad_log  # noqa: E402
+from imu_replay_node import quaternion as quat  # noqa: E402
+from ukf_orientation_node.evaluation import (Accuracy, accuracy, benchmark_errors, consistency,  # noqa: E402
+                                             inclination_consistency)
 from ukf_orientation_node.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
 
 #: (name, how to read it from a config, how to write it back) of each tuned scalar.
@@ -50,6 +65,16 @@ VECTOR_KNOBS = {
 SCALAR_KNOBS = ("frozen_gyro_pseudo_std",)
 GATE_VALUES = {"accel_norm_gate": (math.inf, 4.0, 2.0, 1.0), "accel_mahalanobis_gate": (math.inf, 50.0, 20.0, 10.0)}
 FACTORS = (0.25, 0.5, 2.0, 4.0)
+#: Knobs of the rig tuning: multiplicative (VECTOR_KNOBS, scalars) or a fixed candidate list.
+RIG_KNOBS = list(VECTOR_KNOBS) + list(SCALAR_KNOBS) + list(GATE_VALUES)
+#: Knobs of the generic (BROAD) tuning and their candidates: a factor list or fixed values.
+BROAD_KNOBS: dict[str, tuple[float, ...]] = {
+    "accel_noise": (0.5, 2.0), "orientation_process_noise": (0.5, 2.0), "rate_process_noise": (0.5, 2.0),
+    "gyro_noise": (0.5, 2.0), "gyro_bias_noise": (0.01, 100.0), "rest_rate_std": (0.3, 3.0),
+}
+BROAD_CHOICES: dict[str, tuple[float, ...]] = {"accel_lowpass_seconds": (0.0, 0.5, 1.0, 2.0, 3.0, 5.0)}
+#: Fewest training samples inside the 3-sigma bound before the objective is penalised.
+MIN_INSIDE_3SIGMA = 0.95
 #: The starting point on the course rig: the generic defaults plus what is known of the board
 #: itself (its gyro sticks for seconds with one count of flicker, clips at 5.75 rad/s), noise
 #: densities from first principles at its 100 Hz (accelerometer 5 (m/s^2)^2 per sample, about
@@ -100,20 +125,37 @@ def objectives(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence
     return list(scores / len(logs))
 
 
-def tune(start: FilterConfig, cal: ImuCalibration, logs: Sequence[Log], smooth: bool,
+Objective = Callable[[Sequence[FilterConfig]], list[float]]
+
+
+def rig_objective(cal: ImuCalibration, logs: Sequence[Log], smooth: bool) -> Objective:
+    """:func:`objectives` on the rig logs with this calibration."""
+    return lambda cfgs: objectives(cfgs, cal, logs, smooth)
+
+
+def rig_candidates(name: str, x0: float) -> list[float]:
+    return list(GATE_VALUES[name]) if name in GATE_VALUES else [x0 * f for f in FACTORS]
+
+
+def broad_candidates(name: str, x0: float) -> list[float]:
+    return list(BROAD_CHOICES[name]) if name in BROAD_CHOICES else [x0 * f for f in BROAD_KNOBS[name]]
+
+
+def tune(start: FilterConfig, objective: Objective, knobs: Sequence[str] = RIG_KNOBS,
+         candidates: Callable[[str, float], list[float]] = rig_candidates, rounds: int = ROUNDS,
          verbose: bool = False) -> tuple[FilterConfig, float]:
-    """Coordinate descent (step 2 of the module docstring). A knob's candidates differ from the
-    current configuration in that knob only, so they are scored together; they are then accepted
-    in order, as if tried one by one."""
-    best_cfg, best = start, objectives([start], cal, logs, smooth)[0]
-    for rnd in range(ROUNDS):
+    """Coordinate descent (step 2 of the module docstring) of ``objective`` (scores of a list of
+    configurations, lower is better). A knob's candidates differ from the current configuration in
+    that knob only, so they are scored together; they are then accepted in order, as if tried one
+    by one."""
+    best_cfg, best = start, objective([start])[0]
+    for rnd in range(rounds):
         improved = False
-        for name in list(VECTOR_KNOBS) + list(SCALAR_KNOBS) + list(GATE_VALUES):
+        for name in knobs:
             x0 = get_knob(best_cfg, name)
-            candidates = [x for x in (GATE_VALUES[name] if name in GATE_VALUES else [x0 * f for f in FACTORS])
-                          if x != x0]
-            cfgs = [set_knob(best_cfg, name, x) for x in candidates]
-            for x, cfg, score in zip(candidates, cfgs, objectives(cfgs, cal, logs, smooth)):
+            values = [x for x in candidates(name, x0) if x != x0]
+            cfgs = [set_knob(best_cfg, name, x) for x in values]
+            for x, cfg, score in zip(values, cfgs, objective(cfgs)):
                 if score < best - 1e-3:
                     best_cfg, best, improved = cfg, score, True
                     if verbose:
@@ -127,9 +169,8 @@ def calibrate_on(logs_by_name: dict, names: Sequence[str], aligned: dict) -> Imu
     return fit_calibration([aligned[n] for n in names]).calibration
 
 
-def describe(cfg: FilterConfig) -> str:
-    return ", ".join(f"{k} {get_knob(cfg, k):.3g}" for k in list(VECTOR_KNOBS) + list(SCALAR_KNOBS)
-                     + list(GATE_VALUES))
+def describe(cfg: FilterConfig, knobs: Sequence[str] = RIG_KNOBS) -> str:
+    return ", ".join(f"{k} {get_knob(cfg, k):.3g}" for k in knobs)
 
 
 def _yaml_float(v: float) -> str:
@@ -143,11 +184,14 @@ def _yaml_float(v: float) -> str:
     return mantissa + (f"e{exponent}" if exponent else "")
 
 
-def write_params(path: Path, cfg: FilterConfig) -> None:
+RIG_KEYS = ("process_noise", "measurement_noise", "frozen_gyro_pseudo_std", "accel_norm_gate", "accel_mahalanobis_gate")
+BROAD_KEYS = ("process_noise", "measurement_noise", "accel_lowpass_seconds", "gyro_bias_noise", "rest_rate_std")
+
+
+def write_params(path: Path, cfg: FilterConfig, keys: Sequence[str] = RIG_KEYS) -> None:
     """Rewrite the tuned keys of a ROS parameters file, keeping its comments and other keys."""
     text = path.read_text()
-    for key in ("process_noise", "measurement_noise", "frozen_gyro_pseudo_std", "accel_norm_gate",
-                "accel_mahalanobis_gate"):
+    for key in keys:
         value = getattr(cfg, key)
         # floats with a decimal point: ROS's YAML parser types 10 as an integer and rejects mixed lists
         if isinstance(value, tuple):
@@ -160,10 +204,96 @@ def write_params(path: Path, cfg: FilterConfig) -> None:
     path.write_text(text)
 
 
+# -- the generic defaults: folds of BROAD trials ----------------------------------------------------------
+#: The generic starting point: the parameter table's defaults with the estimator's extensions on
+#: (gyro-bias state, rest detection, inertial-frame low-pass of the accelerometer).
+BROAD_START = FilterConfig(gyro_bias_estimation=True, rest_seconds=1.5, accel_lowpass_seconds=1.0)
+
+
+def motion_type(trial: str) -> str:
+    """``'08_undisturbed_fast_rotation_with_breaks_A'`` -> ``'undisturbed_fast_rotation_with_breaks'``."""
+    parts = trial.split("_")[1:]
+    return "_".join(parts[:-1] if len(parts) > 1 else parts)
+
+
+def broad_folds(names: Sequence[str], k: int) -> np.ndarray:
+    """Fold index of each trial: trials of one motion type dealt round robin over the folds, the
+    next type starting where the last left off (so the folds are balanced in size and in kind)."""
+    folds = np.empty(len(names), dtype=int)
+    nxt = 0
+    for kind in sorted({motion_type(n) for n in names}):
+        for i in [i for i, n in enumerate(names) if motion_type(n) == kind]:
+            folds[i] = nxt % k
+            nxt += 1
+    return folds
+
+
+def broad_scores(cfgs: Sequence[FilterConfig], trials: Sequence[SiLog]) -> tuple[np.ndarray, np.ndarray]:
+    """Per configuration and trial: the online inclination RMSE (deg, BROAD's metric) and the
+    fraction of scored samples inside the inclination's 3-sigma bound."""
+    rmse, inside = np.empty((len(cfgs), len(trials))), np.empty((len(cfgs), len(trials)))
+    for j, log in enumerate(trials):
+        for i, out in enumerate(run_filters(log.t, log.gyro, log.accel, cfgs)):
+            rmse[i, j] = benchmark_errors(quat.normalize(out.q), log.truth, log.movement).inclination_rmse
+            inside[i, j] = inclination_consistency(out.q, out.covariance, log.truth, log.movement)[0]
+    return rmse, inside
+
+
+def broad_objective(trials: Sequence[SiLog]) -> Objective:
+    """Mean inclination RMSE, plus 0.1 deg per percent of samples the 3-sigma bound misses below
+    :data:`MIN_INSIDE_3SIGMA` (mean over the trials)."""
+    def objective(cfgs: Sequence[FilterConfig]) -> list[float]:
+        rmse, inside = broad_scores(cfgs, trials)
+        shortfall = np.maximum(MIN_INSIDE_3SIGMA - inside.mean(axis=1), 0.0)
+        return list(rmse.mean(axis=1) + 10.0 * shortfall)
+    return objective
+
+
+def tune_broad(data_dir: Path, k: int, report: Path | None, write: Path | None) -> int:
+    files = sorted(Path(data_dir).glob("*.mat"))
+    if not files:
+        print(f"tune.py: error: no BROAD trials (*.mat) in {data_dir}", file=sys.stderr)
+        return 2
+    names = [f.stem for f in files]
+    trials = [load_broad_log(f) for f in files]
+    folds = broad_folds(names, k)
+    knobs = list(BROAD_CHOICES) + list(BROAD_KNOBS)
+    held_rmse, held_inside, chosen = np.empty(len(trials)), np.empty(len(trials)), []
+    for f in range(k):
+        train = [t for t, g in zip(trials, folds) if g != f]
+        cfg, train_score = tune(BROAD_START, broad_objective(train), knobs, broad_candidates, rounds=2)
+        test = [i for i, g in enumerate(folds) if g == f]
+        rmse, inside = broad_scores([cfg], [trials[i] for i in test])
+        held_rmse[test], held_inside[test] = rmse[0], inside[0]
+        chosen.append(describe(cfg, knobs))
+        print(f"fold {f + 1}/{k} (held out {', '.join(names[i] for i in test)}): held-out {rmse.mean():.3f} deg, "
+              f"{100 * inside.mean():.1f} % inside 3-sigma; train objective {train_score:.3f}; {chosen[-1]}",
+              flush=True)
+    print(f"held-out mean inclination RMSE {held_rmse.mean():.3f} deg, {100 * held_inside.mean():.1f} % inside 3-sigma")
+    final, score = tune(BROAD_START, broad_objective(trials), knobs, broad_candidates, rounds=2, verbose=True)
+    print(f"all trials: objective {score:.3f} with {describe(final, knobs)}")
+    if report:
+        lines = [f"Generic defaults: {k} folds of the BROAD trials (by motion type); tuned on the other folds "
+                 "(online inclination RMSE, penalised below 95 % inside 3-sigma), scored on the held-out fold.", "",
+                 "| trial | fold | held-out inclination RMSE [deg] | inside 3-sigma |", "|---|---|---|---|"]
+        lines += [f"| {n} | {g + 1} | {r:.2f} | {100 * i:.1f} % |"
+                  for n, g, r, i in zip(names, folds, held_rmse, held_inside)]
+        lines += [f"| **mean** | | **{held_rmse.mean():.3f}** | {100 * held_inside.mean():.1f} % |", ""]
+        lines += [f"- fold {f + 1}: {c}" for f, c in enumerate(chosen)]
+        lines += ["", f"Shipped (tuned on all trials, objective {score:.3f} in-sample): {describe(final, knobs)}", ""]
+        report.write_text("\n".join(lines))
+    if write:
+        write_params(write, final, BROAD_KEYS)
+        print(f"wrote {write}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--data-dir", type=Path, required=True)
-    parser.add_argument("--dataset", action="append", required=True)
+    parser.add_argument("--broad", type=Path, help="tune the generic defaults on the BROAD trials in this folder")
+    parser.add_argument("--folds", type=int, default=3, help="BROAD folds (default 3)")
+    parser.add_argument("--data-dir", type=Path)
+    parser.add_argument("--dataset", action="append")
     parser.add_argument("--target", choices=("filter", "smoother"), default="filter",
                         help="tune the online filter or the offline smoother (default: filter)")
     parser.add_argument("--write", type=Path, help="parameters file whose tuned keys are rewritten")
@@ -171,6 +301,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--self-calibrate", action="store_true",
                         help="self-calibrate the gyro scale on each held-out log, as estimate_rot does")
     args = parser.parse_args(argv)
+    if args.broad:
+        return tune_broad(args.broad, args.folds, args.report, args.write)
+    if not (args.data_dir and args.dataset):
+        parser.error("give --broad DIR, or --data-dir DIR with --dataset N (repeatable)")
     smooth = args.target == "smoother"
     logs = {}
     aligned = {}
@@ -184,7 +318,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for held in args.dataset:
         train = [n for n in args.dataset if n != held]
         cal = calibrate_on(logs, train, aligned)
-        cfg, train_score = tune(start, cal, [logs[n] for n in train], smooth)
+        train_logs = [logs[n] for n in train]
+        cfg, train_score = tune(start, rig_objective(cal, train_logs, smooth))
         # what estimate_rot does on an unseen log: adapt the gyro scale to it (no Vicon involved)
         held_cal = self_calibrate_gyro_scale(logs[held].imu, cal, cfg) if args.self_calibrate else cal
         for mode in (False, True):          # the tuned configuration, filtered and smoothed
@@ -198,7 +333,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     means = {m: float(np.mean([r[2].rotation_rmse for r in rows if r[1] == m])) for m in ("filter", "smoother")}
     print("  mean held-out rotation RMSE: " + ", ".join(f"{m} {v:.2f} deg" for m, v in means.items()))
     cal_all = calibrate_on(logs, args.dataset, aligned)
-    final, score = tune(start, cal_all, list(logs.values()), smooth, verbose=True)
+    final, score = tune(start, rig_objective(cal_all, list(logs.values()), smooth), verbose=True)
     print(f"all logs: {score:.2f} deg with {describe(final)}")
     if args.report:
         lines = [f"Leave-one-out: calibration and tuning ({args.target} objective) on the other logs, run on the "

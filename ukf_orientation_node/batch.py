@@ -137,7 +137,7 @@ def write_csv(path: Path, result: BatchResult) -> None:
     float64); the same text as the streamed CSV of ``ukf_batch`` (:mod:`~ukf_orientation_node.streaming`)."""
     from ukf_orientation_node.streaming import csv_rows
     out = result.output
-    diag = np.diagonal(out.covariance, axis1=1, axis2=2)
+    diag = np.diagonal(out.covariance, axis1=1, axis2=2)[:, :6]
     rpy = result.rpy
     # written under a temporary name in the same folder and renamed when complete: an interrupted
     # or failed write (Ctrl-C, full disk) never leaves a truncated CSV under the final name

@@ -149,3 +149,38 @@ def benchmark_errors(q_est: np.ndarray, q_true: np.ndarray, movement: np.ndarray
         ok &= np.asarray(movement, bool)
     rms = lambda x: float(np.degrees(np.sqrt(np.mean(x[ok] ** 2)))) if ok.any() else float("nan")  # noqa: E731
     return BenchmarkErrors(rms(inclination), rms(heading), rms(total), int(ok.sum()))
+
+
+#: chi-square(2) quantile of the 3-sigma probability 0.9973 (a "3-sigma" bound on a 2-D error).
+CHI2_2DOF_3SIGMA = 11.829
+
+
+def inclination_consistency(q_est: np.ndarray, covariance: np.ndarray, q_true: np.ndarray,
+                            scored: np.ndarray | None = None) -> tuple[float, float]:
+    """How honest the covariance is about the **inclination** (what a 6-D filter without a
+    magnetometer can know; its heading is arbitrary).
+
+    The world-frame error ``exp(e) = q_true q_est^-1`` is split into a rotation about the world z
+    axis and the rest (swing-twist), whose rotation vector ``s`` is horizontal: the inclination
+    error (2 dof, its angle is BROAD's inclination error). Its squared Mahalanobis distance under
+    the x-y block of the world-axes covariance ``R P R^T`` is ``d2``. Returns (fraction of scored
+    samples with d2 <= 11.83, the chi-square(2) 3-sigma bound; mean d2, which is 2 for a perfectly
+    calibrated covariance). ``scored``: which samples count (e.g. BROAD's ``movement``); truth
+    NaN is skipped.
+    """
+    q_est, q_true = np.asarray(q_est, float), np.asarray(q_true, float)
+    e = quat.multiply(q_true, quat.conjugate(q_est))
+    ok = np.all(np.isfinite(e), axis=1)
+    if scored is not None:
+        ok &= np.asarray(scored, bool)
+    e = e[ok] / np.linalg.norm(e[ok], axis=1, keepdims=True)
+    twist = np.zeros_like(e)
+    twist[:, 0], twist[:, 3] = e[:, 0], e[:, 3]
+    twist /= np.maximum(np.linalg.norm(twist, axis=1, keepdims=True), 1e-300)
+    swing = quat.log(quat.multiply(e, quat.conjugate(twist)))[:, :2]
+    r = quat.to_matrix(q_est[ok])
+    p_world = np.einsum("nij,njk,nlk->nil", r, np.asarray(covariance)[ok][:, :3, :3], r)[:, :2, :2]
+    d2 = np.einsum("ni,ni->n", swing, np.linalg.solve(p_world, swing[:, :, None])[:, :, 0])
+    if d2.size == 0:
+        return float("nan"), float("nan")
+    return float(np.mean(d2 <= CHI2_2DOF_3SIGMA)), float(np.mean(d2))

@@ -58,10 +58,6 @@ import numpy as np
 
 from ukf_orientation_node._jit import njit
 
-N_STATE = 6
-N_SIGMA = 2 * N_STATE
-SIGMA_SCALE = math.sqrt(N_STATE)
-
 #: Options of every kernel: cached on disk (numba's cache, keyed on this file), GIL released.
 JIT = dict(cache=True, nogil=True)
 
@@ -382,21 +378,26 @@ def _gain(cross, low_s):
 # The unscented transform on the manifold
 # ---------------------------------------------------------------------------------------------
 @njit(**JIT)
-def _sigma_points(q, omega, low):
-    """Sigma points of N((q, omega), L L^T), W = sqrt(n) [L, -L]: (12, 4) quaternions
-    ``q * exp(W_i[:3])``, (12, 3) rates ``omega + W_i[3:]`` and the (12, 6) deviations W_i."""
-    dev = np.empty((N_SIGMA, N_STATE))
-    for i in range(N_STATE):
-        for j in range(N_STATE):
-            dev[i, j] = SIGMA_SCALE * low[j, i]
-            dev[N_STATE + i, j] = -SIGMA_SCALE * low[j, i]
-    rot = np.empty((N_SIGMA, 3))
-    xw = np.empty((N_SIGMA, 3))
-    for i in range(N_SIGMA):
+def _sigma_points(q, v, low):
+    """Sigma points of N((q, v), L L^T) with n = L's size (6, or 9 with the gyro-bias state) and
+    W = sqrt(n) [L, -L]: (2n, 4) quaternions ``q * exp(W_i[:3])``, (2n, n - 3) vectors
+    ``v + W_i[3:]`` (v = omega, or (omega, bias)) and the (2n, n) deviations W_i."""
+    n = low.shape[0]
+    m = 2 * n
+    scale = math.sqrt(n)
+    dev = np.empty((m, n))
+    for i in range(n):
+        for j in range(n):
+            dev[i, j] = scale * low[j, i]
+            dev[n + i, j] = -scale * low[j, i]
+    rot = np.empty((m, 3))
+    xv = np.empty((m, n - 3))
+    for i in range(m):
         for k in range(3):
             rot[i, k] = dev[i, k]
-            xw[i, k] = omega[k] + dev[i, 3 + k]
-    return _qmul(_row(q), _qexp(rot)), xw, dev
+        for k in range(n - 3):
+            xv[i, k] = v[k] + dev[i, 3 + k]
+    return _qmul(_row(q), _qexp(rot)), xv, dev
 
 
 @njit(**JIT)
@@ -425,100 +426,119 @@ def _quaternion_mean(quats, q_init, tol, max_iter):
 
 
 @njit(**JIT)
-def _predict(q, omega, cov, process_diag, dt, tol, max_iter):
-    """Time update: returns (q-, omega-, P-, C, gradient-descent iterations)::
+def _predict(q, v, cov, process_diag, dt, tol, max_iter):
+    """Time update: returns (q-, v-, P-, C, gradient-descent iterations)::
 
-        S = P + R dt;  X_i = sigma points of (q, omega, S);  Y_i = (X_i.q exp(X_i.omega dt), X_i.omega)
-        q- = quaternion mean of Y_i.q;  omega- = mean Y_i.omega;  P- = mean [e_i; dw_i][e_i; dw_i]^T
+        S = P + R dt;  X_i = sigma points of (q, v, S)
+        Y_i = (X_i.q exp(X_i.omega dt), X_i.v)        (rate and bias: random walks)
+        q- = quaternion mean of Y_i.q;  v- = mean Y_i.v;  P- = mean [e_i; dv_i][e_i; dv_i]^T
 
-    ``C = Cov(x_k, x_k+1)`` (6x6, body-frame errors at the two means) is what the RTS smoother
+    ``C = Cov(x_k, x_k+1)`` (n x n, body-frame errors at the two means) is what the RTS smoother
     needs. The sigma points sample ``x_k + w`` (noise added before them), so their cross-covariance
     ``C_s`` is mapped back with the Gaussian regression ``C = P S^-1 C_s``.
     """
-    s = np.empty((N_STATE, N_STATE))
+    n = cov.shape[0]
+    m = 2 * n
+    s = np.empty((n, n))
     _set2(s, cov)
-    for i in range(N_STATE):
+    for i in range(n):
         s[i, i] += process_diag[i] * dt
     s, low = _make_pd(s)
-    xq, xw, sig_dev = _sigma_points(q, omega, low)
-    step = np.empty((N_SIGMA, 3))
-    for i in range(N_SIGMA):
+    xq, xv, sig_dev = _sigma_points(q, v, low)
+    step = np.empty((m, 3))
+    for i in range(m):
         for k in range(3):
-            step[i, k] = xw[i, k] * dt
+            step[i, k] = xv[i, k] * dt
     yq = _qmul(xq, _qexp(step))
     omega_dt = np.empty((1, 3))
     for k in range(3):
-        omega_dt[0, k] = omega[k] * dt
+        omega_dt[0, k] = v[k] * dt
     q_init = _qmul(_row(q), _qexp(omega_dt))[0]
     q_pred, errors, iters = _quaternion_mean(yq, q_init, tol, max_iter)
-    omega_pred = _column_means(xw)
-    dev = np.empty((N_SIGMA, N_STATE))
-    for i in range(N_SIGMA):
+    v_pred = _column_means(xv)
+    dev = np.empty((m, n))
+    for i in range(m):
         for k in range(3):
             dev[i, k] = errors[i, k]
-            dev[i, 3 + k] = xw[i, k] - omega_pred[k]
+        for k in range(n - 3):
+            dev[i, 3 + k] = xv[i, k] - v_pred[k]
     cov_pred = _mean_outer(dev, dev)
     cross = _mm(cov, _chol_solve(low, _mean_outer(sig_dev, dev)))
-    return q_pred, omega_pred, _symmetrized(cov_pred), cross, iters
+    return q_pred, v_pred, _symmetrized(cov_pred), cross, iters
+
+
+#: Rows of the measurement vector z (9): accelerometer, gyroscope (model omega + bias), and a
+#: zero-rate pseudo measurement of omega itself (at rest, or replacing a frozen gyro).
+Z_ACCEL, Z_GYRO, Z_RATE = 0, 3, 6
+N_Z = 9
 
 
 @njit(**JIT)
-def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanobis_gate):
-    """Measurement update with the rows of z = (accel, gyro) that are in use::
+def _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate, gravity, mahalanobis_gate):
+    """Measurement update with the rows of z = (accel, gyro, rate) that are in use::
 
-        Z_i = (R(X_i.q)^T [0, 0, g], X_i.omega);  Szz = cov(Z) + Q;  Sxz = mean W_i (Z_i - zbar)^T
-        K = Sxz Szz^-1;  d = K (z - zbar);  q+ = q- exp(d[:3]);  omega+ = omega- + d[3:];  P+ = P- - K Szz K^T
+        Z_i = (R(X_i.q)^T [0, 0, g],  X_i.omega + X_i.bias,  X_i.omega)
+        Szz = cov(Z) + Q;  Sxz = mean W_i (Z_i - zbar)^T;  K = Sxz Szz^-1;  d = K (z - zbar)
+        q+ = q- exp(d[:3]);  v+ = v- + d[3:];  P+ = P- - K Szz K^T
 
-    The accelerometer rows are dropped when the squared Mahalanobis distance of their innovation
-    exceeds ``mahalanobis_gate``. Returns (q+, omega+, P+, accel_used, accel_d2): accel_d2 is that
-    distance (NaN when the accelerometer was not offered).
+    (without the bias state the gyro row's model is X_i.omega: ``z`` then holds the gyro minus
+    the start-up bias). The accelerometer rows are dropped when the squared Mahalanobis distance
+    of their innovation exceeds ``mahalanobis_gate``. Returns (q+, v+, P+, accel_used, accel_d2):
+    accel_d2 is that distance (NaN when the accelerometer was not offered).
     """
+    n = cov.shape[0]
+    m = 2 * n
     cov, low = _make_pd(cov)
-    xq, xw, dev = _sigma_points(q, omega, low)
-    zs = np.empty((N_SIGMA, 6))
+    xq, xv, dev = _sigma_points(q, v, low)
+    zs = np.empty((m, N_Z))
     gb = _gravity_in_body(xq, gravity)
-    for i in range(N_SIGMA):
+    for i in range(m):
         for k in range(3):
-            zs[i, k] = gb[i, k]
-            zs[i, 3 + k] = xw[i, k]
+            zs[i, Z_ACCEL + k] = gb[i, k]
+            zs[i, Z_GYRO + k] = xv[i, k] + xv[i, 3 + k] if n > 6 else xv[i, k]
+            zs[i, Z_RATE + k] = xv[i, k]
     zbar = _column_means(zs)
-    zc = np.empty((N_SIGMA, 6))
-    for i in range(N_SIGMA):
-        for k in range(6):
+    zc = np.empty((m, N_Z))
+    for i in range(m):
+        for k in range(N_Z):
             zc[i, k] = zs[i, k] - zbar[k]
     accel_d2 = np.nan
     if use_accel:
-        za = np.empty((N_SIGMA, 3))
-        for i in range(N_SIGMA):
+        za = np.empty((m, 3))
+        for i in range(m):
             for k in range(3):
-                za[i, k] = zc[i, k]
+                za[i, k] = zc[i, Z_ACCEL + k]
         saa = _mean_outer(za, za)
         for k in range(3):
-            saa[k, k] += meas_diag[k]
+            saa[k, k] += meas_diag[Z_ACCEL + k]
         saa, lowa = _make_pd(saa)
         nu_a = np.empty((3, 1))
         for k in range(3):
-            nu_a[k, 0] = z[k] - zbar[k]
+            nu_a[k, 0] = z[Z_ACCEL + k] - zbar[Z_ACCEL + k]
         solved = _chol_solve(lowa, nu_a)
         accel_d2 = 0.0
         for k in range(3):
             accel_d2 += nu_a[k, 0] * solved[k, 0]
         if accel_d2 > mahalanobis_gate:
             use_accel = False
-    m = (3 if use_accel else 0) + (3 if use_gyro else 0)
-    if m == 0:
-        return q, omega, cov, use_accel, accel_d2
-    first = 0 if use_accel else 3
-    zc_used = np.empty((N_SIGMA, m))
-    nu = np.empty((m, 1))
-    for j in range(m):
-        row = first + j
-        for i in range(N_SIGMA):
+    rows = np.empty(N_Z, dtype=np.int64)
+    r = 0
+    for k in range(N_Z):
+        if (use_accel and k < Z_GYRO) or (use_gyro and Z_GYRO <= k < Z_RATE) or (use_rate and k >= Z_RATE):
+            rows[r] = k
+            r += 1
+    if r == 0:
+        return q, v, cov, use_accel, accel_d2
+    zc_used = np.empty((m, r))
+    nu = np.empty((r, 1))
+    for j in range(r):
+        row = rows[j]
+        for i in range(m):
             zc_used[i, j] = zc[i, row]
         nu[j, 0] = z[row] - zbar[row]
     szz = _mean_outer(zc_used, zc_used)
-    for j in range(m):
-        szz[j, j] += meas_diag[first + j]
+    for j in range(r):
+        szz[j, j] += meas_diag[rows[j]]
     sxz = _mean_outer(dev, zc_used)
     szz, lowz = _make_pd(szz)
     gain = _gain(sxz, lowz)
@@ -527,16 +547,16 @@ def _update(q, omega, cov, z, meas_diag, use_accel, use_gyro, gravity, mahalanob
     for k in range(3):
         rot[0, k] = d[k, 0]
     q_new = _normalized(_qmul(_row(q), _qexp(rot))[0])
-    omega_new = np.empty(3)
-    for k in range(3):
-        omega_new[k] = omega[k] + d[3 + k, 0]
+    v_new = np.empty(n - 3)
+    for k in range(n - 3):
+        v_new[k] = v[k] + d[3 + k, 0]
     correction = _mm(_mm(gain, szz), _transpose(gain))
-    cov_new = np.empty((N_STATE, N_STATE))
-    for i in range(N_STATE):
-        for j in range(N_STATE):
+    cov_new = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
             cov_new[i, j] = cov[i, j] - correction[i, j]
     cov_new, _ = _make_pd(cov_new)
-    return q_new, omega_new, cov_new, use_accel, accel_d2
+    return q_new, v_new, cov_new, use_accel, accel_d2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -603,18 +623,23 @@ def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tole
  P_FROZEN_MOTION, P_PSEUDO_STD, P_SATURATION, P_STARTUP_SECONDS, P_STATIC_GYRO, P_STATIC_ACCEL,
  P_MAX_DT) = range(14)
 P_INITIAL_COV, P_PROCESS, P_MEASUREMENT = 14, 20, 26      # 6 values each
-N_PARAMS = 32
+(P_BIAS_NOISE, P_BIAS_STD, P_LOWPASS, P_REST_SECONDS, P_REST_GYRO, P_REST_ACCEL, P_REST_STD) = range(32, 39)
+N_PARAMS = 39
 # Layout of the filter's scalar state:
 (A_T, A_T0, A_INITIALIZED, A_STARTUP_DONE, A_STATIC_N) = range(5)
 A_GYRO_BIAS, A_SUM_GYRO, A_SUM_ACCEL = 5, 8, 11            # 3 values each
 A_ACCEL_D2 = 14
-N_AUX = 15
+A_LP_INIT, A_LP_Q, A_LP_ACCEL = 15, 16, 20                 # low-pass: flag, frame (4), accel (3)
+A_REST_GYRO, A_REST_ACCEL, A_QUIET_SECONDS = 23, 26, 29    # rest detector: gyro (3), accel (3) low-passed
+N_AUX = 30
 # Layout of the counters (int64), the last step's flags included:
 (C_SAMPLES, C_ACCEL_REJECTED, C_FROZEN_SAMPLES, C_FROZEN_EPISODES, C_SATURATED, C_CLAMPED,
- C_MEAN_ITERATIONS, C_ACCEL_USED, C_GYRO_USED) = range(9)
-N_COUNTS = 9
+ C_MEAN_ITERATIONS, C_ACCEL_USED, C_GYRO_USED, C_REST_SAMPLES, C_AT_REST) = range(11)
+N_COUNTS = 11
 #: Shortest dt used to turn noise densities into a sample's variance, s (the first sample has dt 0).
 NOISE_MIN_DT = 1e-5
+#: Time constant of the rest detector's low-pass filters, s (VQF's restFilterTau).
+REST_FILTER_SECONDS = 0.5
 
 
 def _pack_config(cfg) -> np.ndarray:
@@ -627,18 +652,21 @@ def _pack_config(cfg) -> np.ndarray:
                          cfg.max_dt)
     p[P_INITIAL_COV:P_PROCESS] = cfg.initial_covariance
     p[P_PROCESS:P_MEASUREMENT] = cfg.process_noise
-    p[P_MEASUREMENT:] = cfg.measurement_noise
+    p[P_MEASUREMENT:P_BIAS_NOISE] = cfg.measurement_noise
+    p[P_BIAS_NOISE:] = (cfg.gyro_bias_noise, cfg.initial_gyro_bias_std, cfg.accel_lowpass_seconds,
+                        cfg.rest_seconds, cfg.rest_gyro_threshold, cfg.rest_accel_threshold, cfg.rest_rate_std)
     return p
 
 
 @njit(**JIT)
-def _initial_covariance(q, diagonal):
-    """P_0 (6x6, body-frame errors) from a diagonal whose orientation part is about the **world**
-    axes: ``R^T diag(d[:3]) R`` at ``q``; the rate part as given."""
+def _initial_covariance(q, diagonal, n, bias_std):
+    """P_0 (n x n, body-frame errors) from a diagonal whose orientation part is about the **world**
+    axes: ``R^T diag(d[:3]) R`` at ``q``; the rate part as given; with the bias state (n = 9)
+    ``bias_std^2`` for each bias axis."""
     r = rotation_matrix(q)
-    cov = np.zeros((N_STATE, N_STATE))
-    for i in range(N_STATE):
-        cov[i, i] = diagonal[i]
+    cov = np.zeros((n, n))
+    for i in range(n):
+        cov[i, i] = diagonal[i] if i < 6 else bias_std * bias_std
     for i in range(3):
         for j in range(3):
             acc = 0.0
@@ -654,13 +682,13 @@ def _norm3(v):
 
 
 @njit(**JIT)
-def _initialise(q, omega, cov, aux, params, t, accel):
+def _initialise(q, v, cov, aux, params, t, accel):
     """First sample: attitude from the accelerometer (heading 0: it defines the world yaw), zero
-    rate, P_0 from ``initial_covariance``; the start-up stretch begins."""
+    rate and bias, P_0 from ``initial_covariance``; the start-up stretch begins."""
     _set1(q, _attitude_from_accel(accel, 0.0))
-    for k in range(3):
-        omega[k] = 0.0
-    _set2(cov, _initial_covariance(q, params[P_INITIAL_COV:P_PROCESS]))
+    for k in range(v.shape[0]):
+        v[k] = 0.0
+    _set2(cov, _initial_covariance(q, params[P_INITIAL_COV:P_PROCESS], cov.shape[0], params[P_BIAS_STD]))
     aux[A_T] = t
     aux[A_T0] = t
     aux[A_INITIALIZED] = 1.0
@@ -669,20 +697,22 @@ def _initialise(q, omega, cov, aux, params, t, accel):
 
 @njit(**JIT)
 def _time_step(aux, counts, t, max_dt):
-    """Seconds since the last sample; a gap longer than ``max_dt`` is bridged with ``max_dt``."""
+    """Seconds since the last sample and whether it was a gap: a gap longer than ``max_dt`` is
+    bridged with ``max_dt``."""
     dt = t - aux[A_T]
-    if dt > max_dt:
+    gap = dt > max_dt
+    if gap:
         dt = max_dt
         counts[C_CLAMPED] += 1
     aux[A_T] = t
-    return dt
+    return dt, gap
 
 
 @njit(**JIT)
-def _startup_stretch(q, omega, aux, params, t, gyro, accel, accel_norm):
+def _startup_stretch(q, v, aux, params, t, gyro, accel, accel_norm):
     """Average gyro and accelerometer over the initial static stretch (``startup_bias_seconds``);
-    when it ends (time up or motion), take the mean gyro as bias and re-level the attitude from the
-    mean accelerometer, heading kept."""
+    when it ends (time up or motion), take the mean gyro as bias (the bias state's mean, or the
+    fixed bias without it) and re-level the attitude from the mean accelerometer, heading kept."""
     static = (_norm3(gyro) < params[P_STATIC_GYRO]
               and abs(accel_norm - params[P_GRAVITY]) < params[P_STATIC_ACCEL])
     if static:
@@ -696,57 +726,156 @@ def _startup_stretch(q, omega, aux, params, t, gyro, accel, accel_norm):
         if n_static >= 10:
             mean_accel = np.empty(3)
             for k in range(3):
-                aux[A_GYRO_BIAS + k] = aux[A_SUM_GYRO + k] / n_static
+                bias = aux[A_SUM_GYRO + k] / n_static
+                if v.shape[0] > 3:          # the bias state takes it; omega + bias is kept
+                    v[k] -= bias - v[3 + k]
+                    v[3 + k] = bias
+                else:
+                    aux[A_GYRO_BIAS + k] = bias
+                    v[k] -= bias
                 mean_accel[k] = aux[A_SUM_ACCEL + k] / n_static
             _set1(q, _attitude_from_accel(mean_accel, _yaw(q)))
-            for k in range(3):
-                omega[k] -= aux[A_GYRO_BIAS + k]
 
 
 @njit(**JIT)
-def _measurement(aux, counts, params, gyro, accel, frozen, dt):
-    """The measurement ``z = (accel, gyro - bias)``, its noise diagonal Q and whether the gyro rows
-    are used: not when saturated; a frozen gyro becomes a zero-rate pseudo measurement of std
-    ``frozen_gyro_pseudo_std`` (or unused with inf). Returns (z, q_diag, use_gyro, gyro_measured).
+def _accel_lowpass(aux, rate, dt, accel, tau, restart):
+    """The accelerometer low-passed in an almost inertial frame (VQF, Laidig & Seel 2023): the
+    frame ``I`` follows the body by integrating the bias-corrected gyro ``rate`` (rad/s: the raw
+    rate, not the filter's smoothed one, so quick turns and taps are followed at once; ``q_I <- q_I
+    exp(rate dt)``), the specific force is rotated into it, low-passed there with time constant
+    ``tau`` s (first order; gravity is constant in ``I`` and passes, the body's own accelerations
+    average out) and rotated back into the body frame. ``tau`` 0: the raw accelerometer. A gap
+    (``restart``) starts the filter over at the current sample."""
+    out = np.empty(3)
+    if tau <= 0.0:
+        _set1(out, accel)
+        return out
+    frame = np.empty((1, 4))
+    if aux[A_LP_INIT] == 0.0 or restart:
+        frame[0, 0], frame[0, 1], frame[0, 2], frame[0, 3] = 1.0, 0.0, 0.0, 0.0
+        for k in range(3):
+            aux[A_LP_ACCEL + k] = accel[k]
+        aux[A_LP_INIT] = 1.0
+        r = rotation_matrix(frame[0])
+    else:
+        turn = np.empty((1, 3))
+        for k in range(4):
+            frame[0, k] = aux[A_LP_Q + k]
+        for k in range(3):
+            turn[0, k] = rate[k] * dt
+        frame = _row(_normalized(_qmul(frame, _qexp(turn))[0]))
+        r = rotation_matrix(frame[0])
+        alpha = 1.0 - math.exp(-dt / tau)
+        for i in range(3):
+            a_i = r[i, 0] * accel[0] + r[i, 1] * accel[1] + r[i, 2] * accel[2]
+            aux[A_LP_ACCEL + i] += alpha * (a_i - aux[A_LP_ACCEL + i])
+    for k in range(4):
+        aux[A_LP_Q + k] = frame[0, k]
+    for i in range(3):
+        out[i] = (r[0, i] * aux[A_LP_ACCEL] + r[1, i] * aux[A_LP_ACCEL + 1] + r[2, i] * aux[A_LP_ACCEL + 2])
+    return out
+
+
+@njit(**JIT)
+def _corrected_rate(aux, v, params, gyro, frozen):
+    """The gyro minus the bias estimate (the bias state's, else the start-up one), rad/s; the
+    filter's rate estimate instead while the gyro is frozen or saturated."""
+    out = np.empty(3)
+    usable = not frozen
+    for k in range(3):
+        if abs(gyro[k]) >= params[P_SATURATION]:
+            usable = False
+    for k in range(3):
+        if not usable:
+            out[k] = v[k]
+        else:
+            out[k] = gyro[k] - (v[3 + k] if v.shape[0] > 3 else aux[A_GYRO_BIAS + k])
+    return out
+
+
+@njit(**JIT)
+def _rest_detect(aux, params, dt, gyro, accel, restart):
+    """Rest detector (after VQF): gyro and accelerometer are low-passed (``REST_FILTER_SECONDS``);
+    a sample is quiet when each deviates from its low-passed value by less than
+    ``rest_gyro_threshold`` rad/s and ``rest_accel_threshold`` m/s^2 and the low-passed gyro is
+    below ``static_gyro_threshold`` (the largest bias); the board is at rest after
+    ``rest_seconds`` of quiet samples. Returns whether it is at rest (False with ``rest_seconds`` 0)."""
+    if params[P_REST_SECONDS] <= 0.0:
+        return False
+    beta = 1.0 if restart else 1.0 - math.exp(-dt / REST_FILTER_SECONDS)
+    dg2 = da2 = g2 = 0.0
+    for k in range(3):
+        aux[A_REST_GYRO + k] += beta * (gyro[k] - aux[A_REST_GYRO + k])
+        aux[A_REST_ACCEL + k] += beta * (accel[k] - aux[A_REST_ACCEL + k])
+        dg2 += (gyro[k] - aux[A_REST_GYRO + k]) ** 2
+        da2 += (accel[k] - aux[A_REST_ACCEL + k]) ** 2
+        g2 += aux[A_REST_GYRO + k] ** 2
+    quiet = (dg2 < params[P_REST_GYRO] ** 2 and da2 < params[P_REST_ACCEL] ** 2
+             and g2 < params[P_STATIC_GYRO] ** 2)
+    aux[A_QUIET_SECONDS] = aux[A_QUIET_SECONDS] + dt if quiet and not restart else 0.0
+    return aux[A_QUIET_SECONDS] >= params[P_REST_SECONDS]
+
+
+@njit(**JIT)
+def _measurement(aux, counts, params, gyro, accel, frozen, at_rest, dt):
+    """The measurement ``z = (accel, gyro - fixed bias, 0)``, its noise diagonal Q (9) and which
+    rows are used: the gyro rows not when saturated or frozen; the zero-rate rows (a pseudo
+    measurement omega = 0) replace a frozen gyro (std ``frozen_gyro_pseudo_std``; inf: unused) and
+    hold the rate at rest (std ``rest_rate_std``; inf: unused). Returns (z, q_diag, use_gyro,
+    use_rate, gyro_measured). ``accel`` is the (possibly low-passed) accelerometer.
 
     ``measurement_noise`` holds noise *densities* (variance times seconds): the sample's variance is
     density / dt, so a sensor at any rate gets the same weight per second of data."""
-    z = np.empty(6)
-    meas_diag = np.empty(6)
+    z = np.empty(N_Z)
+    meas_diag = np.empty(N_Z)
     dt_noise = max(dt, NOISE_MIN_DT)
     for k in range(6):
         meas_diag[k] = params[P_MEASUREMENT + k] / dt_noise
     saturated = False
     for k in range(3):
-        z[k] = accel[k]
-        z[3 + k] = gyro[k] - aux[A_GYRO_BIAS + k]
+        z[Z_ACCEL + k] = accel[k]
+        z[Z_GYRO + k] = gyro[k] - aux[A_GYRO_BIAS + k]
+        z[Z_RATE + k] = 0.0
         if abs(gyro[k]) >= params[P_SATURATION]:
             saturated = True
     if saturated:
         counts[C_SATURATED] += 1
     gyro_measured = not (frozen or saturated)
-    use_gyro = gyro_measured
+    rate_var = math.inf
     pseudo_std = params[P_PSEUDO_STD]
     if frozen and not saturated and math.isfinite(pseudo_std):
-        for k in range(3):
-            z[3 + k] = 0.0
-            meas_diag[3 + k] = pseudo_std * pseudo_std
-        use_gyro = True
-    return z, meas_diag, use_gyro, gyro_measured
+        rate_var = pseudo_std * pseudo_std
+    if at_rest and math.isfinite(params[P_REST_STD]):
+        rate_var = min(rate_var, params[P_REST_STD] ** 2)
+    for k in range(3):
+        meas_diag[Z_RATE + k] = rate_var
+    return z, meas_diag, gyro_measured, math.isfinite(rate_var), gyro_measured
 
 
 @njit(**JIT)
-def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_omega, pred_cov, cross,
+def _process_diagonal(params, n):
+    """Process noise densities of the n error states: orientation, rate, then (n = 9) the gyro
+    bias random walk ``gyro_bias_noise``."""
+    out = np.empty(n)
+    for i in range(n):
+        out[i] = params[P_PROCESS + i] if i < 6 else params[P_BIAS_NOISE]
+    return out
+
+
+@njit(**JIT)
+def _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_v, pred_cov, cross,
           params, t, gyro, accel):
     """Process one IMU sample in place (see ``QuaternionUKF.step``).
 
-    State: ``q`` (4,), ``omega`` (3,), ``cov`` (6, 6), ``aux`` (N_AUX), ``counts`` (N_COUNTS), the
-    detector's ``det``/``det_gyro``/``det_accel``; written for the smoother: the prediction into
-    this sample ``pred_*`` and ``cross`` = Cov(x_k-1, x_k). ``params``: :func:`_pack_config`.
+    State: ``q`` (4,), ``v`` (3,) = omega or (6,) = (omega, gyro bias), ``cov`` (n, n) with n = 3 +
+    len(v), ``aux`` (N_AUX), ``counts`` (N_COUNTS), the detector's ``det``/``det_gyro``/``det_accel``;
+    written for the smoother: the prediction into this sample ``pred_*`` and ``cross`` =
+    Cov(x_k-1, x_k). ``params``: :func:`_pack_config`.
     """
+    n = cov.shape[0]
     if aux[A_INITIALIZED] == 0.0:
-        _initialise(q, omega, cov, aux, params, t, accel)
-    dt = _time_step(aux, counts, t, params[P_MAX_DT])
+        _initialise(q, v, cov, aux, params, t, accel)
+    dt, gap = _time_step(aux, counts, t, params[P_MAX_DT])
     frozen = frozen_gyro_update(det, det_gyro, det_accel, gyro, accel, int(params[P_FROZEN_WINDOW]),
                                 params[P_FROZEN_TOL], params[P_FROZEN_MOTION])
     if frozen:
@@ -754,27 +883,35 @@ def _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_ome
     counts[C_FROZEN_EPISODES] = int(det[DET_EPISODES])
     accel_norm = _norm3(accel)
     if aux[A_STARTUP_DONE] == 0.0:
-        _startup_stretch(q, omega, aux, params, t, gyro, accel, accel_norm)
+        _startup_stretch(q, v, aux, params, t, gyro, accel, accel_norm)
+    restart = gap or counts[C_SAMPLES] == 0
+    at_rest = _rest_detect(aux, params, dt, gyro, accel, restart)
+    counts[C_AT_REST] = 1 if at_rest else 0
+    if at_rest:
+        counts[C_REST_SAMPLES] += 1
+    accel_meas = _accel_lowpass(aux, _corrected_rate(aux, v, params, gyro, frozen), dt, accel, params[P_LOWPASS],
+                                restart)
     use_accel = abs(accel_norm - params[P_GRAVITY]) <= params[P_NORM_GATE]
-    z, meas_diag, use_gyro, gyro_measured = _measurement(aux, counts, params, gyro, accel, frozen, dt)
+    z, meas_diag, use_gyro, use_rate, gyro_measured = _measurement(aux, counts, params, gyro, accel_meas,
+                                                                   frozen, at_rest, dt)
 
     if dt > 0.0:
-        q_p, omega_p, cov_p, c, iters = _predict(q, omega, cov, params[P_PROCESS:P_MEASUREMENT], dt,
-                                                 params[P_MEAN_TOL], int(params[P_MEAN_ITER]))
+        q_p, v_p, cov_p, c, iters = _predict(q, v, cov, _process_diagonal(params, n), dt,
+                                             params[P_MEAN_TOL], int(params[P_MEAN_ITER]))
         _set1(q, q_p)
-        _set1(omega, omega_p)
+        _set1(v, v_p)
         _set2(cov, cov_p)
         _set2(cross, c)
         counts[C_MEAN_ITERATIONS] = iters
     else:  # first sample: the identity transition
         _set2(cross, cov)
     _set1(pred_q, q)
-    _set1(pred_omega, omega)
+    _set1(pred_v, v)
     _set2(pred_cov, cov)
-    q_u, omega_u, cov_u, accel_used, d2 = _update(q, omega, cov, z, meas_diag, use_accel, use_gyro,
-                                                  params[P_GRAVITY], params[P_MAHALANOBIS_GATE])
+    q_u, v_u, cov_u, accel_used, d2 = _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate,
+                                              params[P_GRAVITY], params[P_MAHALANOBIS_GATE])
     _set1(q, q_u)
-    _set1(omega, omega_u)
+    _set1(v, v_u)
     _set2(cov, cov_u)
     aux[A_ACCEL_D2] = d2
     counts[C_ACCEL_USED] = 1 if accel_used else 0
@@ -791,68 +928,71 @@ def _run_log(state, params, t, gyro, accel, out, pred, keep_predictions, smooth)
     and with ``smooth`` (which needs them) :func:`rts_smooth`'s backward pass then replaces the
     outputs (a whole log only).
 
-    ``state`` = (q, omega, cov, aux, counts, det, det_gyro, det_accel), updated in place (what
-    ``QuaternionUKF`` holds); ``out`` = (q, omega, cov, accel_used, gyro_used, accel_d2) with T
-    rows; ``pred`` = (q, omega, cov, cross) with T rows when kept (else any).
+    ``state`` = (q, v, cov, aux, counts, det, det_gyro, det_accel), updated in place (what
+    ``QuaternionUKF`` holds); ``out`` = (q, v, cov, accel_used, gyro_used, accel_d2) with T
+    rows; ``pred`` = (q, v, cov, cross) with T rows when kept (else any).
     """
-    q, omega, cov, aux, counts, det, det_gyro, det_accel = state
-    q_out, omega_out, cov_out, accel_used, gyro_used, accel_d2 = out
-    q_pred, omega_pred, cov_pred, cross = pred
-    pq, pw, pc, cr = np.empty(4), np.empty(3), np.empty((6, 6)), np.empty((6, 6))
+    q, v, cov, aux, counts, det, det_gyro, det_accel = state
+    q_out, v_out, cov_out, accel_used, gyro_used, accel_d2 = out
+    q_pred, v_pred, cov_pred, cross = pred
+    n = cov.shape[0]
+    pq, pv, pc, cr = np.empty(4), np.empty(n - 3), np.empty((n, n)), np.empty((n, n))
     for k in range(t.shape[0]):
-        _step(q, omega, cov, aux, counts, det, det_gyro, det_accel, pq, pw, pc, cr, params, t[k], gyro[k], accel[k])
+        _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pq, pv, pc, cr, params, t[k], gyro[k], accel[k])
         _set1(q_out[k], q)
-        _set1(omega_out[k], omega)
+        _set1(v_out[k], v)
         _set2(cov_out[k], cov)
         accel_used[k] = counts[C_ACCEL_USED] != 0
         gyro_used[k] = counts[C_GYRO_USED] != 0
         accel_d2[k] = aux[A_ACCEL_D2]
         if keep_predictions:
             _set1(q_pred[k], pq)
-            _set1(omega_pred[k], pw)
+            _set1(v_pred[k], pv)
             _set2(cov_pred[k], pc)
             _set2(cross[k], cr)
     if smooth and t.shape[0] > 1:
-        rts_smooth(q_out, omega_out, cov_out, q_pred, omega_pred, cov_pred, cross)
+        rts_smooth(q_out, v_out, cov_out, q_pred, v_pred, cov_pred, cross)
 
 
 @njit(**JIT)
-def rts_smooth(q, omega, cov, q_p, omega_p, cov_p, cross):
+def rts_smooth(q, v, cov, q_p, v_p, cov_p, cross):
     """Unscented RTS smoother on the manifold: the backward pass over a filtered run, **in place**.
 
-    Inputs per sample ``k`` (T of each): the filtered estimate ``(q, omega, cov)[k]`` (overwritten
-    with the smoothed one), the prediction into ``k`` ``(q_p, omega_p, cov_p)[k]`` and
-    ``cross[k] = Cov(x_k-1, x_k)``. For ``k = T-2 .. 0``::
+    Inputs per sample ``k`` (T of each): the filtered estimate ``(q, v, cov)[k]`` (overwritten
+    with the smoothed one; ``v`` = omega or (omega, bias)), the prediction into ``k``
+    ``(q_p, v_p, cov_p)[k]`` and ``cross[k] = Cov(x_k-1, x_k)``. For ``k = T-2 .. 0``::
 
         G_k   = C_k+1 P-_k+1^-1
-        d     = ( log(q-_k+1^-1 q^s_k+1),  omega^s_k+1 - omega-_k+1 )
-        q^s_k = q_k * exp((G_k d)[:3]),  omega^s_k = omega_k + (G_k d)[3:]
+        d     = ( log(q-_k+1^-1 q^s_k+1),  v^s_k+1 - v-_k+1 )
+        q^s_k = q_k * exp((G_k d)[:3]),  v^s_k = v_k + (G_k d)[3:]
         P^s_k = P_k + G_k (P^s_k+1 - P-_k+1) G_k^T
     """
     n = q.shape[0]
-    d = np.empty((N_STATE, 1))
+    dim = cov.shape[1]
+    d = np.empty((dim, 1))
     for k in range(n - 2, -1, -1):
         pp, low = _make_pd(cov_p[k + 1])
         gain = _gain(cross[k + 1], low)
         rot = _qlog(_qmul(_qconj(_row(q_p[k + 1])), _row(q[k + 1])))
         for i in range(3):
             d[i, 0] = rot[0, i]
-            d[3 + i, 0] = omega[k + 1, i] - omega_p[k + 1, i]
+        for i in range(dim - 3):
+            d[3 + i, 0] = v[k + 1, i] - v_p[k + 1, i]
         dx = _mm(gain, d)
         step = np.empty((1, 3))
         for i in range(3):
             step[0, i] = dx[i, 0]
         _set1(q[k], _normalized(_qmul(_row(q[k]), _qexp(step))[0]))
-        for i in range(3):
-            omega[k, i] += dx[3 + i, 0]
-        diff = np.empty((N_STATE, N_STATE))
-        for i in range(N_STATE):
-            for j in range(N_STATE):
+        for i in range(dim - 3):
+            v[k, i] += dx[3 + i, 0]
+        diff = np.empty((dim, dim))
+        for i in range(dim):
+            for j in range(dim):
                 diff[i, j] = cov[k + 1, i, j] - pp[i, j]
         correction = _mm(_mm(gain, diff), _transpose(gain))
-        c = np.empty((N_STATE, N_STATE))
-        for i in range(N_STATE):
-            for j in range(N_STATE):
+        c = np.empty((dim, dim))
+        for i in range(dim):
+            for j in range(dim):
                 c[i, j] = cov[k, i, j] + correction[i, j]
         c, _ = _make_pd(c)
         _set2(cov[k], c)

@@ -173,6 +173,9 @@ class Diagnostics:
                   "frozen_gyro_samples": str(st.gyro_frozen_samples),
                   "saturated_gyro_samples": str(st.gyro_saturated_samples), "clamped_steps": str(st.clamped_steps),
                   "unknown_accel_covariances": str(node._writer.unknown_covariances),
+                  "gyro_bias_rad_s": " ".join(f"{b:.6g}" for b in ukf.gyro_bias),
+                  "gyro_bias_estimated": str(ukf.config.gyro_bias_estimation).lower(),
+                  "at_rest": str(st.at_rest).lower(), "rest_samples": str(st.rest_samples),
                   "covariance_trace": f"{float(np.trace(ukf.covariance)):.6g}",
                   "processing_time_mean_ms": f"{1e3 * self._proc_sum / max(self._processed, 1):.4f}",
                   "processing_time_max_ms": f"{1e3 * self._proc_max:.4f}",
@@ -374,7 +377,7 @@ class UkfOrientationNode(Node):
         if imu or pose:
             cov_world = world_covariance(q, cov)
             if imu:
-                self._publish(self.pub_imu, writer.imu(sample, q, omega, cov_world, cov[3:, 3:]))
+                self._publish(self.pub_imu, writer.imu(sample, q, omega, cov_world, cov[3:6, 3:6]))
             if pose:
                 self._publish(self.pub_pose, writer.pose(sample.sec, sample.nanosec, q, cov_world))
         self.counters["published"] = n + 1

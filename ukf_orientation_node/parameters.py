@@ -158,6 +158,26 @@ _FILTER = (
     ParameterSpec("static_accel_threshold", 0.5, "m/s^2",
                   "static (start-up bias) if | |a| - gravity | is below this", 1e-3, 100.0),
     ParameterSpec("max_dt", 0.1, "s", "a longer time step (a gap in the input) is clamped to this", 1e-4, 10.0),
+    ParameterSpec("gyro_bias_estimation", False, "",
+                  "estimate the gyro bias as a state (n = 9: orientation, rate, bias; false: the seed's 6-state UKF "
+                  "with the start-up bias held fixed)", runtime=False),
+    ParameterSpec("gyro_bias_noise", 1e-8, "(rad/s)^2/s", "random-walk density of the gyro bias state", 1e-16, 1.0),
+    ParameterSpec("initial_gyro_bias_std", 0.01, "rad/s",
+                  "std of the initial gyro bias (the start-up mean when the board rests, else zero)", 1e-6, 1.0),
+    ParameterSpec("accel_lowpass_seconds", 0.0, "s",
+                  "low-pass the accelerometer with this time constant in an almost inertial frame (VQF's "
+                  "tauAcc: gravity passes, the body's own accelerations average out; 0: raw accelerometer)",
+                  0.0, 100.0),
+    ParameterSpec("rest_seconds", 0.0, "s",
+                  "the board is at rest after this long quiet (0: no rest detection)", 0.0, 600.0),
+    ParameterSpec("rest_gyro_threshold", 0.035, "rad/s",
+                  "quiet: the gyro deviates from its 0.5 s low-pass by less than this (and the low-passed gyro is "
+                  "below static_gyro_threshold)", 1e-4, 10.0),
+    ParameterSpec("rest_accel_threshold", 0.5, "m/s^2",
+                  "quiet: the accelerometer deviates from its 0.5 s low-pass by less than this", 1e-3, 100.0),
+    ParameterSpec("rest_rate_std", 0.01, "rad/s",
+                  "std of the zero-rate pseudo measurement at rest (inf: rest only reported)",
+                  1e-5, 100.0, inf_allowed=True),
 )
 
 _NODE = (
@@ -269,6 +289,19 @@ class FilterConfig:
     static_gyro_threshold: float = _D["static_gyro_threshold"]
     static_accel_threshold: float = _D["static_accel_threshold"]
     max_dt: float = _D["max_dt"]
+    gyro_bias_estimation: bool = _D["gyro_bias_estimation"]
+    gyro_bias_noise: float = _D["gyro_bias_noise"]
+    initial_gyro_bias_std: float = _D["initial_gyro_bias_std"]
+    accel_lowpass_seconds: float = _D["accel_lowpass_seconds"]
+    rest_seconds: float = _D["rest_seconds"]
+    rest_gyro_threshold: float = _D["rest_gyro_threshold"]
+    rest_accel_threshold: float = _D["rest_accel_threshold"]
+    rest_rate_std: float = _D["rest_rate_std"]
+
+    @property
+    def state_size(self) -> int:
+        """Size n of the error state: 6 (orientation, rate) or 9 (and the gyro bias)."""
+        return 9 if self.gyro_bias_estimation else 6
 
     def __post_init__(self) -> None:
         for name in FILTER_PARAMETER_NAMES:

@@ -277,19 +277,30 @@ def stream_filter(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path,
     with CsvStream(csv_path, columns) as w:
         for t, q, omega, cov, a_used, g_used in _threaded(chunks, work):
             start = w.rows
-            w.write(t, q, omega, np.diagonal(cov, axis1=1, axis2=2), quat.to_euler_zyx(q), a_used, g_used)
+            w.write(t, q, omega, np.diagonal(cov, axis1=1, axis2=2)[:, :6], quat.to_euler_zyx(q), a_used, g_used)
             for o in observers:
                 o.add(start, t, q, cov)
     return StreamSummary(w.rows)
 
 
 # -- the smoother ----------------------------------------------------------------------------------------
-#: Per-sample records of the smoother's temporary files.
-FILTERED = np.dtype([("t", "<f8"), ("q", "<f8", (4,)), ("omega", "<f8", (3,)), ("cov", "<f8", (6, 6)),
-                     ("accel_used", "u1"), ("gyro_used", "u1")])
-PREDICTED = np.dtype([("q", "<f8", (4,)), ("omega", "<f8", (3,)), ("cov", "<f8", (6, 6)), ("cross", "<f8", (6, 6))])
-#: Temporary disk per sample of ``--smooth`` (bytes).
-SMOOTH_BYTES_PER_SAMPLE = FILTERED.itemsize + PREDICTED.itemsize
+def smoother_records(n: int = 6) -> tuple[np.dtype, np.dtype]:
+    """Per-sample records of the smoother's temporary files for an n-state filter (6, or 9 with
+    the gyro bias): the filtered estimate and the prediction with its cross-covariance; ``v`` is
+    omega or (omega, bias)."""
+    filtered = np.dtype([("t", "<f8"), ("q", "<f8", (4,)), ("v", "<f8", (n - 3,)), ("cov", "<f8", (n, n)),
+                         ("accel_used", "u1"), ("gyro_used", "u1")])
+    predicted = np.dtype([("q", "<f8", (4,)), ("v", "<f8", (n - 3,)), ("cov", "<f8", (n, n)), ("cross", "<f8", (n, n))])
+    return filtered, predicted
+
+
+#: Temporary disk per sample of ``--smooth`` (bytes), 6-state filter (9 states: ``smoother_records(9)``).
+SMOOTH_BYTES_PER_SAMPLE = sum(d.itemsize for d in smoother_records(6))
+
+
+def _state_vectors(out) -> np.ndarray:
+    """The filter's vector state per sample: omega, or (omega, bias) with the bias state."""
+    return out.omega if out.gyro_bias is None else np.hstack([out.omega, out.gyro_bias])
 
 
 def _read(f, dtype: np.dtype, a: int, b: int) -> np.ndarray:
@@ -303,6 +314,7 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
     ``run_filter(..., smooth=True)``; temporary disk :data:`SMOOTH_BYTES_PER_SAMPLE` per sample in a
     hidden folder next to ``csv_path`` (removed at the end, also on errors)."""
     ukf = QuaternionUKF(config)
+    filtered_dtype, predicted_dtype = smoother_records(config.state_size)
     store = Path(tempfile.mkdtemp(prefix=f".{Path(csv_path).name}.", suffix=".smoother", dir=Path(csv_path).parent))
     try:
         n = 0
@@ -310,12 +322,12 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
             for c in chunks:
                 out = ukf.run(*c, keep_predictions=True)
                 pred = out.predictions
-                rec = np.empty(out.t.shape[0], FILTERED)
-                rec["t"], rec["q"], rec["omega"], rec["cov"] = out.t, out.q, out.omega, out.covariance
+                rec = np.empty(out.t.shape[0], filtered_dtype)
+                rec["t"], rec["q"], rec["v"], rec["cov"] = out.t, out.q, _state_vectors(out), out.covariance
                 rec["accel_used"], rec["gyro_used"] = out.accel_used, out.gyro_used
                 rec.tofile(ff)
-                prec = np.empty(out.t.shape[0], PREDICTED)
-                prec["q"], prec["omega"], prec["cov"], prec["cross"] = pred
+                prec = np.empty(out.t.shape[0], predicted_dtype)
+                prec["q"], prec["v"], prec["cov"], prec["cross"] = pred
                 prec.tofile(fp)
                 n += out.t.shape[0]
         # backward: windows [a, b] from the end; row b is the (already smoothed) start of the later window
@@ -323,24 +335,23 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
             last = None
             for a in range(((n - 1) // chunk) * chunk, -1, -chunk):
                 b = min(a + chunk, n - 1)
-                rec = _read(ff, FILTERED, a, b + 1)
+                rec = _read(ff, filtered_dtype, a, b + 1)
                 if last is not None:
                     rec[-1] = last
-                prec = _read(fp, PREDICTED, a, b + 1)
-                q, omega, cov = (np.ascontiguousarray(rec[k]) for k in ("q", "omega", "cov"))
+                prec = _read(fp, predicted_dtype, a, b + 1)
+                q, v, cov = (np.ascontiguousarray(rec[k]) for k in ("q", "v", "cov"))
                 if b > a:
-                    kernels.rts_smooth(q, omega, cov, *(np.ascontiguousarray(prec[k])
-                                                        for k in ("q", "omega", "cov", "cross")))
-                rec["q"], rec["omega"], rec["cov"] = q, omega, cov
+                    kernels.rts_smooth(q, v, cov, *(np.ascontiguousarray(prec[k]) for k in ("q", "v", "cov", "cross")))
+                rec["q"], rec["v"], rec["cov"] = q, v, cov
                 last = rec[0].copy()
                 if b > a:
-                    ff.seek(a * FILTERED.itemsize)
+                    ff.seek(a * filtered_dtype.itemsize)
                     rec[:-1].tofile(ff)
         with open(store / "filtered.bin", "rb") as ff, CsvStream(csv_path, columns) as w:
             for a in range(0, n, chunk):
-                rec = _read(ff, FILTERED, a, min(a + chunk, n))
+                rec = _read(ff, filtered_dtype, a, min(a + chunk, n))
                 q, cov = np.ascontiguousarray(rec["q"]), rec["cov"]
-                w.write(rec["t"], q, rec["omega"], np.diagonal(cov, axis1=1, axis2=2), quat.to_euler_zyx(q),
+                w.write(rec["t"], q, rec["v"][:, :3], np.diagonal(cov, axis1=1, axis2=2)[:, :6], quat.to_euler_zyx(q),
                         rec["accel_used"], rec["gyro_used"])
                 for o in observers:
                     o.add(a, rec["t"], q, cov)

@@ -3,7 +3,8 @@
 State and frames (Hamilton quaternions, layout ``(w, x, y, z)``): the mean ``x = (q, omega)``, ``q``
 the body-to-world rotation (world ENU, z up, REP 103), ``omega`` the body angular velocity in
 rad/s; the 6 x 6 covariance ``P`` over the error ``(delta, d_omega)`` with the orientation error a
-body-frame rotation vector, ``q_true = q * exp(delta)``. The equations of one step are in
+body-frame rotation vector, ``q_true = q * exp(delta)``. With ``gyro_bias_estimation`` the state
+is ``(q, omega, b)`` (b: gyro bias, rad/s, body frame) and ``P`` is 9 x 9. The equations of one step are in
 :mod:`ukf_orientation_node.kernels`, which holds the compiled code; the parameters and their table
 are in :mod:`ukf_orientation_node.parameters`.
 
@@ -25,7 +26,7 @@ import numpy as np
 from ukf_orientation_node.kernels import (
     A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_CLAMPED,
     C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MEAN_ITERATIONS, C_SAMPLES, C_SATURATED, DET_EPISODES,
-    DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config, _run_log, _step,
+    C_AT_REST, C_REST_SAMPLES, DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config, _run_log, _step,
     rotation_matrix, rts_smooth, world_covariance)
 from ukf_orientation_node.parameters import FilterConfig
 
@@ -33,13 +34,16 @@ __all__ = ["FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "att
            "initial_covariance", "rotation_matrix", "rts_smooth", "run_filter", "run_filters", "warm_up"]
 
 
-def initial_covariance(q: np.ndarray, diagonal: Iterable[float]) -> np.ndarray:
-    """P_0 (6x6, body-frame errors) from ``initial_covariance``: its orientation part is given
-    about the **world** axes (x, y: tilt, z: heading) and rotated into the body frame at ``q``.
+def initial_covariance(q: np.ndarray, diagonal: Iterable[float], state_size: int = 6,
+                       bias_std: float = 0.0) -> np.ndarray:
+    """P_0 (n x n, body-frame errors) from ``initial_covariance``: its orientation part is given
+    about the **world** axes (x, y: tilt, z: heading) and rotated into the body frame at ``q``;
+    with ``state_size`` 9 the gyro bias block is ``bias_std^2`` (rad/s)^2.
 
     The start heading defines the world frame's yaw, so a tiny z variance pins that gauge (the
     smoother then cannot shift the whole log's yaw)."""
-    return _initial_covariance(np.asarray(q, dtype=float), np.asarray(tuple(diagonal), dtype=float))
+    return _initial_covariance(np.asarray(q, dtype=float), np.asarray(tuple(diagonal), dtype=float),
+                               int(state_size), float(bias_std))
 
 
 def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
@@ -63,6 +67,8 @@ class FilterStatus:
     gyro_saturated_samples: int = 0
     clamped_steps: int = 0
     startup_done: bool = False
+    at_rest: bool = False
+    rest_samples: int = 0
 
     @classmethod
     def _from_state(cls, counts: np.ndarray, aux: np.ndarray) -> FilterStatus:
@@ -71,7 +77,8 @@ class FilterStatus:
                    accel_mahalanobis2=float(aux[A_ACCEL_D2]), mean_iterations=c[C_MEAN_ITERATIONS],
                    samples=c[C_SAMPLES], accel_rejected=c[C_ACCEL_REJECTED], gyro_frozen_samples=c[C_FROZEN_SAMPLES],
                    frozen_episodes=c[C_FROZEN_EPISODES], gyro_saturated_samples=c[C_SATURATED],
-                   clamped_steps=c[C_CLAMPED], startup_done=bool(aux[A_STARTUP_DONE]))
+                   clamped_steps=c[C_CLAMPED], startup_done=bool(aux[A_STARTUP_DONE]), at_rest=bool(c[C_AT_REST]),
+                   rest_samples=c[C_REST_SAMPLES])
 
 
 def _vector3(v) -> np.ndarray:
@@ -88,13 +95,15 @@ class FilterOutput:
         t: (T,) sample times, s.
         q: (T, 4) body-to-world quaternions (w, x, y, z).
         omega: (T, 3) body angular velocity estimates, rad/s.
-        covariance: (T, 6, 6) body-frame error covariances.
+        covariance: (T, n, n) body-frame error covariances (n = 6, or 9 with the bias state).
+        gyro_bias: (T, 3) gyro bias estimates, rad/s, with ``gyro_bias_estimation``; else None.
         accel_used, gyro_used: (T,) bool, which measurements each step used.
         accel_mahalanobis2: (T,) squared Mahalanobis distance of each accelerometer innovation
             (NaN where the accelerometer was gated by its norm).
         status: the filter's counters at the end.
-        predictions: with ``keep_predictions``, (q (T, 4), omega (T, 3), covariance (T, 6, 6),
-            cross (T, 6, 6)): the prediction into each sample and Cov(x_k-1, x_k); else None.
+        predictions: with ``keep_predictions``, (q (T, 4), v (T, n - 3), covariance (T, n, n),
+            cross (T, n, n)): the prediction into each sample and Cov(x_k-1, x_k), ``v`` = omega
+            or (omega, bias); else None.
     """
 
     t: np.ndarray
@@ -105,15 +114,17 @@ class FilterOutput:
     gyro_used: np.ndarray
     accel_mahalanobis2: np.ndarray
     status: FilterStatus = field(default_factory=FilterStatus)
+    gyro_bias: np.ndarray | None = None
     predictions: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 class QuaternionUKF:
-    """Quaternion UKF over (q, omega), one sample at a time.
+    """Quaternion UKF over (q, omega) (and the gyro bias with ``gyro_bias_estimation``), one sample
+    at a time.
 
     >>> ukf = QuaternionUKF(FilterConfig())
     >>> ukf.step(t, gyro_rad_s, accel_m_s2)   # first call initialises from the accelerometer
-    >>> ukf.q, ukf.omega, ukf.covariance     # (w, x, y, z) body-to-world, rad/s body, 6x6 body-frame
+    >>> ukf.q, ukf.omega, ukf.covariance     # (w, x, y, z) body-to-world, rad/s body, n x n body-frame
 
     The step is the compiled :func:`_step`; the state lives in arrays it updates in place (the
     properties return copies).
@@ -126,14 +137,15 @@ class QuaternionUKF:
 
     def reset(self) -> None:
         """Forget the state; the next :meth:`step` initialises from its accelerometer reading."""
+        n = self.config.state_size
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._omega = np.zeros(3)
-        self._cov = np.diag(np.asarray(self.config.initial_covariance, dtype=float))
+        self._v = np.zeros(n - 3)            # omega, or (omega, gyro bias)
+        self._cov = initial_covariance(self._q, self.config.initial_covariance, n, self.config.initial_gyro_bias_std)
         self._aux = np.zeros(N_AUX)
         self._aux[A_ACCEL_D2] = math.nan
         self._counts = np.zeros(N_COUNTS, dtype=np.int64)
         self._new_detector(episodes=0)
-        self._pred = (np.empty(4), np.empty(3), np.empty((6, 6)), np.zeros((6, 6)))
+        self._pred = (np.empty(4), np.empty(n - 3), np.empty((n, n)), np.zeros((n, n)))
 
     def _new_detector(self, episodes: int) -> None:
         rows = max(self.config.frozen_gyro_samples, 1)
@@ -143,19 +155,24 @@ class QuaternionUKF:
         self._det_accel = np.zeros((rows, 3))
 
     q = property(lambda self: self._q.copy(), doc="body-to-world orientation (w, x, y, z)")
-    omega = property(lambda self: self._omega.copy(), doc="body angular velocity, rad/s")
-    covariance = property(lambda self: self._cov.copy(), doc="6x6 covariance of the body-frame error")
+    omega = property(lambda self: self._v[:3].copy(), doc="body angular velocity, rad/s")
+    covariance = property(lambda self: self._cov.copy(), doc="n x n covariance of the body-frame error")
     t = property(lambda self: float(self._aux[A_T]) if self.initialized else None, doc="time of the last sample, s")
     initialized = property(lambda self: bool(self._aux[A_INITIALIZED]))
-    gyro_bias = property(lambda self: self._aux[A_GYRO_BIAS:A_GYRO_BIAS + 3].copy(),
-                         doc="gyro bias from the start-up stretch, rad/s (zero until it ends)")
+    gyro_bias = property(lambda self: (self._v[3:6] if self._v.shape[0] > 3
+                                       else self._aux[A_GYRO_BIAS:A_GYRO_BIAS + 3]).copy(),
+                         doc="gyro bias, rad/s, body frame: the bias state's estimate, or without it the "
+                             "start-up stretch's mean (zero until it ends)")
     status = property(lambda self: FilterStatus._from_state(self._counts, self._aux),
                       doc="flags of the last step and counters since the last reset")
 
     def set_config(self, config: FilterConfig) -> None:
         """Use new tuning from the next sample on (the state is kept; a changed frozen-gyro
-        detector starts over, its episode count kept)."""
+        detector starts over, its episode count kept). ``gyro_bias_estimation`` (the state's size)
+        cannot change: build a new filter."""
         old = self.config
+        if config.state_size != old.state_size:
+            raise ValueError("gyro_bias_estimation changes the state size; build a new QuaternionUKF")
         self.config = config
         self._params = _pack_config(config)
         if (config.frozen_gyro_samples, config.frozen_gyro_tolerance, config.frozen_accel_motion) != \
@@ -174,13 +191,16 @@ class QuaternionUKF:
         n = t.shape[0]
         keep = smooth or keep_predictions
         m = n if keep else 1        # predictions are kept only when asked for or smoothed
-        out = (np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 6, 6)), np.empty(n, dtype=bool),
+        d = self._cov.shape[0]
+        out = (np.empty((n, 4)), np.empty((n, d - 3)), np.empty((n, d, d)), np.empty(n, dtype=bool),
                np.empty(n, dtype=bool), np.empty(n))
-        pred = (np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 6, 6)), np.empty((m, 6, 6)))
-        state = (self._q, self._omega, self._cov, self._aux, self._counts, self._det, self._det_gyro, self._det_accel)
+        pred = (np.empty((m, 4)), np.empty((m, d - 3)), np.empty((m, d, d)), np.empty((m, d, d)))
+        state = (self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro, self._det_accel)
         _run_log(state, self._params, t, gyro, accel, out, pred, keep, smooth)
-        return FilterOutput(t=t, q=out[0], omega=out[1], covariance=out[2], accel_used=out[3], gyro_used=out[4],
+        v = out[1]
+        return FilterOutput(t=t, q=out[0], omega=v[:, :3], covariance=out[2], accel_used=out[3], gyro_used=out[4],
                             accel_mahalanobis2=out[5], status=self.status,
+                            gyro_bias=v[:, 3:6] if d > 6 else None,
                             predictions=pred if keep_predictions else None)
 
     def step(self, t: float, gyro: Iterable[float], accel: Iterable[float]) -> FilterStatus:
@@ -193,20 +213,21 @@ class QuaternionUKF:
 
         The caller guarantees finite inputs and increasing ``t`` (the node and the batch check).
         """
-        _step(self._q, self._omega, self._cov, self._aux, self._counts, self._det, self._det_gyro,
+        _step(self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro,
               self._det_accel, *self._pred, self._params, float(t), _vector3(gyro), _vector3(accel))
         return self.status
 
     def advance(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
         """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path):
         ``gyro`` and ``accel`` must be contiguous float64 arrays of 3 (the caller may reuse them)."""
-        _step(self._q, self._omega, self._cov, self._aux, self._counts, self._det, self._det_gyro,
+        _step(self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro,
               self._det_accel, *self._pred, self._params, t, gyro, accel)
 
     def views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q, omega, covariance)``: the state arrays themselves, not copies (read them before
-        the next :meth:`step`, :meth:`advance` or :meth:`reset`, and do not write them)."""
-        return self._q, self._omega, self._cov
+        the next :meth:`step`, :meth:`advance` or :meth:`reset`, and do not write them); the
+        covariance is n x n (orientation, rate, bias)."""
+        return self._q, self._v[:3], self._cov
 
 
 def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
