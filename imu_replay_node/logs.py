@@ -21,6 +21,7 @@ import numpy as np
 from scipy import io
 
 from imu_replay_node.errors import LogFormatError
+from imu_replay_node.magnetometer import TESLA_PER_MICROTESLA
 from imu_replay_node.stamps import STAMP_MAX_SECONDS, STAMP_MIN_SECONDS
 
 #: Row order of ``vals`` in the raw IMU log.
@@ -195,7 +196,8 @@ class SiLog:
         accel: (T, 3) specific force, m/s^2, body x, y, z (+9.81 on z when level).
         truth: (T, 4) body-to-world truth quaternions (w, x, y, z), world ENU, NaN where lost, or None.
         movement: (T,) bool, the samples a benchmark scores (BROAD's ``movement``), or None.
-        mag: (T, 3) magnetic field, uT, body frame, or None.
+        mag: (T, 3) magnetic field, **tesla** (SI, as in sensor_msgs/MagneticField), body frame, or
+            None when the log has no magnetometer (the course rig's logs, bags without one).
     """
 
     path: Path
@@ -213,6 +215,9 @@ class SiLog:
 #: Fields of a BROAD-layout file (Laidig et al., BROAD benchmark): required, then optional.
 BROAD_FIELDS = ("imu_gyr", "imu_acc", "sampling_rate")
 BROAD_OPTIONAL = ("imu_mag", "opt_quat", "movement")
+#: Plausible range of the median |imu_mag| of a BROAD-layout file, uT: Earth's field is 25-65 uT and a
+#: MEMS magnetometer's range a few mT; a median outside means another unit (tesla, gauss, nT).
+BROAD_MAG_MEDIAN_RANGE_UT = (1.0, 5000.0)
 
 
 def is_broad_layout(data: dict) -> bool:
@@ -228,10 +233,32 @@ def _columns3(path: Path, data: dict, name: str, n: int | None) -> np.ndarray:
     return np.ascontiguousarray(value)
 
 
+def _magnetometer(path: Path, data: dict, n: int) -> np.ndarray:
+    """``imu_mag`` (T, 3) uT of a BROAD-layout file, validated, in tesla."""
+    mag_ut = _columns3(path, data, "imu_mag", n)
+    bad = np.flatnonzero(~np.all(np.isfinite(mag_ut), axis=1))
+    if bad.size:
+        raise LogFormatError(path, "imu_mag", f"expected finite values (uT), got {mag_ut[bad[0]].tolist()} at row "
+                                              f"{bad[0]}")
+    median = float(np.median(np.linalg.norm(mag_ut, axis=1)))
+    low, high = BROAD_MAG_MEDIAN_RANGE_UT
+    if not low <= median <= high:
+        raise LogFormatError(path, "imu_mag", f"expected microtesla (median |m| {low:g}-{high:g} uT; Earth's field "
+                                              f"is 25-65 uT), got a median |m| of {median:.6g}: another unit?")
+    mag = mag_ut * TESLA_PER_MICROTESLA                       # uT -> T (SI, sensor_msgs/MagneticField)
+    mag.setflags(write=False)
+    return mag
+
+
 def load_broad_log(path: str | Path, data: dict | None = None) -> SiLog:
     """Read and validate a BROAD-layout ``.mat`` (``imu_gyr`` rad/s, ``imu_acc`` m/s^2 (T, 3),
     ``sampling_rate`` Hz; optional ``imu_mag`` uT, ``opt_quat`` (T, 4) w-first, ``movement`` (T, 1));
-    sample k is at ``k / sampling_rate``. Raises :class:`LogFormatError`."""
+    sample k is at ``k / sampling_rate``. Raises :class:`LogFormatError`.
+
+    ``imu_mag`` becomes :attr:`SiLog.mag` in tesla. BROAD marks missing data only in its optical
+    truth (``opt_quat`` NaN where the cameras lost the body, kept here); its IMU channels are always
+    finite, so a non-finite gyro, accelerometer or magnetometer sample is a corrupt file and an error,
+    as is a median ``|imu_mag|`` outside :data:`BROAD_MAG_MEDIAN_RANGE_UT` (a file in another unit)."""
     path = Path(path)
     data = _load_mat(path) if data is None else data
     missing = [name for name in BROAD_FIELDS if name not in data]
@@ -251,7 +278,7 @@ def load_broad_log(path: str | Path, data: dict | None = None) -> SiLog:
         bad = np.flatnonzero(~np.all(np.isfinite(arr), axis=1))
         if bad.size:
             raise LogFormatError(path, name, f"expected finite values, got {arr[bad[0]].tolist()} at row {bad[0]}")
-    mag = _columns3(path, data, "imu_mag", n) if "imu_mag" in data else None
+    mag = _magnetometer(path, data, n) if "imu_mag" in data else None
     truth = movement = None
     if "opt_quat" in data:
         truth = _field(path, data, "opt_quat").astype(np.float64)

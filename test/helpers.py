@@ -74,6 +74,30 @@ def good_vicon_fields(n: int = 20, t0: float = 1.3e9) -> dict:
     return {"rots": rots, "ts": ts}
 
 
+# -- BROAD-layout files (Laidig et al. 2021: SI units, sample k at k / sampling_rate) -------------------------
+#: BROAD's sampling rate, Hz.
+BROAD_RATE = 285.714285714
+
+
+def broad_fields(n: int, mag_ut: np.ndarray | None) -> dict:
+    """The fields of a small BROAD-layout file: n samples, level, small gyro noise, identity truth."""
+    rng = np.random.default_rng(5)
+    fields = {"imu_gyr": rng.normal(0, 0.1, (n, 3)), "imu_acc": np.tile([0.0, 0.0, 9.81], (n, 1)),
+              "sampling_rate": np.array([[BROAD_RATE]]), "opt_quat": np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+              "movement": np.ones((n, 1), np.uint8)}
+    if mag_ut is not None:
+        fields["imu_mag"] = mag_ut
+    return fields
+
+
+def broad_mag_file(path, mag_ut: np.ndarray | None, **extra):
+    """A BROAD-layout .mat (level and nearly still, BROAD_RATE Hz) whose ``imu_mag`` (uT) is ``mag_ut``
+    (None: no magnetometer, 200 samples); ``extra`` fields are added or replace these."""
+    n = 200 if mag_ut is None else len(mag_ut)
+    io.savemat(str(path), {**broad_fields(n, mag_ut), **extra})
+    return path
+
+
 # -- simulated logs in SI units ---------------------------------------------------------------------------
 def si_signals(log, calibration=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(t, gyro rad/s, accel m/s^2)`` of a :class:`SimulatedLog` through its (or a given) calibration."""
