@@ -1,4 +1,5 @@
-"""ROS messages of the sensor side: stamps, calibrated IMU samples, Vicon truth (no rclpy context needed).
+"""ROS messages of the sensor side: stamps, calibrated IMU samples, magnetometer samples, Vicon truth
+(no rclpy context needed).
 
 Layouts: ROS quaternions are ``(x, y, z, w)``; the package's arrays are ``(w, x, y, z)`` (Hamilton).
 This module and ``ukf_orientation_node.messages`` are the only places that convert between them.
@@ -8,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import QuaternionStamped
-from sensor_msgs.msg import Imu
+from sensor_msgs.msg import Imu, MagneticField
 
 from imu_replay_node.stamps import stamp_from_seconds
 
@@ -45,4 +46,19 @@ def raw_imu_message(t: float, frame_id: str, accel: np.ndarray, gyro: np.ndarray
     msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (float(v) for v in gyro)
     msg.linear_acceleration_covariance = np.diag(np.asarray(accel_variance, float)).ravel()
     msg.angular_velocity_covariance = np.diag(np.asarray(gyro_variance, float)).ravel()
+    return msg
+
+
+def magnetic_field_message(t: float, frame_id: str, field_tesla: np.ndarray,
+                           covariance: np.ndarray | None = None) -> MagneticField:
+    """Magnetometer sample as published on ``imu/mag``: the field in **tesla** (SI, REP 145; BROAD
+    logs are converted from uT on loading), body frame ``frame_id``. ``magnetic_field_covariance``
+    (T^2, row-major 3x3) is all zeros = unknown (the message's documented convention) unless a
+    3x3 ``covariance`` is given."""
+    msg = MagneticField()
+    msg.header.stamp = stamp(t)
+    msg.header.frame_id = frame_id
+    msg.magnetic_field.x, msg.magnetic_field.y, msg.magnetic_field.z = (float(v) for v in field_tesla)
+    if covariance is not None:
+        msg.magnetic_field_covariance = np.asarray(covariance, float).reshape(9)
     return msg

@@ -8,6 +8,10 @@ Publishes
   (``config/calibration.yaml``); specific force in m/s^2 (+g on z when level), body rate in rad/s,
   ``orientation_covariance[0] = -1`` (no orientation), diagonal covariances from
   ``accel_variance``/``gyro_variance``, frame ``frame_id``;
+* ``imu/mag`` (sensor_msgs/MagneticField, frame ``frame_id``), only for a log with a magnetometer
+  (a BROAD-layout file's ``imu_mag``, converted from uT to tesla): the same stamps and QoS as
+  ``imu/data_raw``, each sample published right after its IMU message; covariance all zeros
+  (unknown). The course rig has no magnetometer: its replay creates no ``imu/mag`` publisher;
 * ``vicon/orientation`` (geometry_msgs/QuaternionStamped, frame ``world_frame``): Vicon's
   body-to-world rotation at Vicon's own stamps, where the Vicon file exists (dropout frames are
   skipped);
@@ -33,7 +37,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from geometry_msgs.msg import QuaternionStamped
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Imu
+from sensor_msgs.msg import Imu, MagneticField
 
 from imu_replay_node import topics
 from imu_replay_node.calibration import PARAMETER_NAMES, ImuCalibration
@@ -43,12 +47,14 @@ from imu_replay_node.publishing import (DEFAULT_PUBLISH_TIMEOUT, PublishAborted,
 from imu_replay_node.logs import (imu_path, is_broad_layout, load_broad_log, load_imu_log, load_mat, load_vicon_log,
                                   vicon_path)
 from imu_replay_node.config import load_calibration
-from imu_replay_node.messages import raw_imu_message, stamp, vicon_message
+from imu_replay_node.messages import magnetic_field_message, raw_imu_message, stamp, vicon_message
 from imu_replay_node.quaternion import from_matrix
 from imu_replay_node.ros_main import make_qos, run_node
 
 #: Messages published per timer tick at most when replaying as fast as possible.
 BURST = 200
+#: Event kinds of the replay schedule; at equal times they go out in this order.
+_IMU, _MAG, _VICON = 0, 1, 2
 
 
 class ImuReplayNode(Node):
@@ -131,9 +137,10 @@ class ImuReplayNode(Node):
             raise ParameterError("parameters: expected 'imu_file', or 'data_dir' and 'dataset'")
         data = load_mat(imu_file)
         truth_t = truth_q = None
+        self.mag: np.ndarray | None = None      # (T, 3) tesla where the log has a magnetometer
         if is_broad_layout(data):       # a foreign IMU already in SI units (BROAD layout), truth inside
             log = load_broad_log(imu_file, data)
-            self.imu_t, self.accel, self.gyro = log.t, log.accel, log.gyro
+            self.imu_t, self.accel, self.gyro, self.mag = log.t, log.accel, log.gyro, log.mag
             if log.truth is not None:
                 ok = np.all(np.isfinite(log.truth), axis=1)
                 truth_t, truth_q = log.t[ok], log.truth[ok] / np.linalg.norm(log.truth[ok], axis=1, keepdims=True)
@@ -162,6 +169,9 @@ class ImuReplayNode(Node):
                                  f"got {p['qos_history']!r}")
         qos = make_qos(p["qos_history"], int(p["qos_depth"]))
         self.pub_imu = self.create_publisher(Imu, topics.IMU_RAW, qos)
+        # only a log with a magnetometer gets an imu/mag publisher (no empty topic for the rig)
+        self.pub_mag = (self.create_publisher(MagneticField, topics.IMU_MAG, qos) if self.mag is not None
+                        else None)
         self.pub_vicon = self.create_publisher(QuaternionStamped, topics.VICON, qos)
         self.pub_clock = self.create_publisher(Clock, topics.CLOCK, 10) if self.publish_clock else None
         if truth_t is not None:
@@ -174,6 +184,8 @@ class ImuReplayNode(Node):
             self.vicon_t = np.zeros(0)
             self.vicon_q = np.zeros((0, 4))
         self.published = {topics.IMU_RAW: 0, topics.VICON: 0}
+        if self.mag is not None:
+            self.published[topics.IMU_MAG] = 0
         self.loops = 0
         self.done = False
         self._created = time.monotonic()
@@ -181,14 +193,18 @@ class ImuReplayNode(Node):
         self._events = self._schedule()
         self.timer = self.create_timer(0.001, self._tick)
         self.get_logger().info(f"replaying {imu_file} ({len(self.imu_t)} IMU samples"
+                               + (", magnetometer" if self.mag is not None else "")
                                + (f", {len(self.vicon_t)} truth frames" if len(self.vicon_t) else ", no truth")
                                + f") at rate {self.rate:g}")
 
     def _schedule(self):
         """Merged, time-ordered (t, kind, index) events of one pass over the log."""
-        imu = ((float(t), 0, i) for i, t in enumerate(self.imu_t))
-        vic = ((float(t), 1, i) for i, t in enumerate(self.vicon_t))
-        return iter(heapq.merge(imu, vic))
+        imu = ((float(t), _IMU, i) for i, t in enumerate(self.imu_t))
+        vic = ((float(t), _VICON, i) for i, t in enumerate(self.vicon_t))
+        if self.mag is None:
+            return iter(heapq.merge(imu, vic))
+        mag = ((float(t), _MAG, i) for i, t in enumerate(self.imu_t))
+        return iter(heapq.merge(imu, mag, vic))
 
     def _t0(self) -> float:
         return float(self.imu_t[0] if not len(self.vicon_t) else min(self.imu_t[0], self.vicon_t[0]))
@@ -246,7 +262,8 @@ class ImuReplayNode(Node):
         """Block until every subscriber acknowledged everything published (reliable QoS), so the
         tail of the log is not lost when the process exits."""
         from rclpy.duration import Duration
-        return all(pub.wait_for_all_acked(Duration(seconds=timeout)) for pub in (self.pub_imu, self.pub_vicon))
+        pubs = [p for p in (self.pub_imu, self.pub_mag, self.pub_vicon) if p is not None]
+        return all(pub.wait_for_all_acked(Duration(seconds=timeout)) for pub in pubs)
 
     def _on_wait(self, attempt: int, waited: float) -> None:
         self.publish_waits += 1
@@ -259,12 +276,16 @@ class ImuReplayNode(Node):
                            should_stop=self.stop_requested)
 
     def _publish(self, t: float, kind: int, i: int) -> None:
-        if self.pub_clock is not None:
+        if self.pub_clock is not None and kind != _MAG:      # a magnetometer sample shares its IMU's time
             self._send(self.pub_clock, Clock(clock=stamp(t)))
-        if kind == 0:
+        if kind == _IMU:
             self._send(self.pub_imu, raw_imu_message(t, self.frame_id, self.accel[i], self.gyro[i],
                                                      self.accel_variance, self.gyro_variance))
             self.published[topics.IMU_RAW] += 1
+        elif kind == _MAG:
+            assert self.pub_mag is not None and self.mag is not None
+            self._send(self.pub_mag, magnetic_field_message(t, self.frame_id, self.mag[i]))
+            self.published[topics.IMU_MAG] += 1
         else:
             self._send(self.pub_vicon, vicon_message(t, self.world_frame, self.vicon_q[i]))
             self.published[topics.VICON] += 1

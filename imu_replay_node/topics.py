@@ -1,11 +1,15 @@
 """The package's topic names, one table (relative names resolve in the node's namespace).
 
-REP 145 names: ``imu/data_raw`` (calibrated, no orientation) and ``imu/data`` (with orientation).
+REP 145 names: ``imu/data_raw`` (calibrated, no orientation), ``imu/data`` (with orientation) and
+``imu/mag`` (magnetic field, tesla).
 """
 from __future__ import annotations
 
 #: Calibrated IMU samples: replay -> filter (sensor_msgs/Imu).
 IMU_RAW = "imu/data_raw"
+#: Magnetometer samples, tesla, body frame: replay -> filter / recorder (sensor_msgs/MagneticField), only
+#: for logs that have a magnetometer (BROAD-layout files); same stamps as ``imu/data_raw``.
+IMU_MAG = "imu/mag"
 #: The filter's IMU output: the input plus orientation (sensor_msgs/Imu).
 IMU_FILTERED = "imu/data"
 #: The filter's orientation (geometry_msgs/QuaternionStamped).
@@ -20,4 +24,5 @@ CLOCK = "/clock"
 DIAGNOSTICS = "/diagnostics"
 
 #: Topics the recorder and the demo record by default (absolute, in the root namespace).
-RECORDED = ["/" + IMU_RAW, "/" + ORIENTATION, "/" + IMU_FILTERED, "/" + POSE, "/" + VICON]
+#: (The recorder subscribes a topic once it has a publisher: ``imu/mag`` is recorded where it exists.)
+RECORDED = ["/" + IMU_RAW, "/" + IMU_MAG, "/" + ORIENTATION, "/" + IMU_FILTERED, "/" + POSE, "/" + VICON]

@@ -4,6 +4,9 @@
 * Subscribes with ``raw=True``: the CDR bytes from DDS go into the bag unchanged.
 * Each topic is subscribed as soon as a publisher appears, with the publisher's reliability and
   durability; the offered QoS profiles are stored in the bag's metadata.
+* Default ``topics``: :data:`imu_replay_node.topics.RECORDED`, including ``imu/mag``
+  (sensor_msgs/MagneticField): a topic without publishers (the rig replay has no magnetometer) is
+  simply never subscribed and does not appear in the bag.
 * **Bag timestamps are receive times** (the recorder's wall clock, ns), as ``ros2 bag record``
   does; the messages keep their header stamps inside.
 * Never overwrites: an existing output path is an error. The bag is closed cleanly on SIGINT,
