@@ -35,6 +35,7 @@ setup(
         "console_scripts": [
             "imu_replay_node = imu_replay_node.replay_node:main",
             "calibrate_imu = ukf_orientation_node.calibrate:main",
+            "calibrate_mag = ukf_orientation_node.calibrate_mag:main",
             "make_demo_log = imu_replay_node.simulator:main",
             "ukf_orientation_node = ukf_orientation_node.node:main",
             "ukf_batch = ukf_orientation_node.batch:main",

@@ -191,7 +191,8 @@ def test_colcon_build_gives_ros2_run_layout_and_executables_start(tmp_path):
     assert build.returncode == 0, build.stdout + build.stderr
     prefix = tmp_path / "install" / "ukf_orientation"
     lib = prefix / "lib" / "ukf_orientation"
-    for exe in ("imu_replay_node", "ukf_orientation_node", "orientation_recorder", "ukf_batch", "calibrate_imu"):
+    for exe in ("imu_replay_node", "ukf_orientation_node", "orientation_recorder", "ukf_batch", "calibrate_imu",
+                "calibrate_mag"):
         assert (lib / exe).is_file() and os.access(lib / exe, os.X_OK), exe
     share = prefix / "share" / "ukf_orientation"
     assert (share / "package.xml").is_file() and (share / "config" / "ukf.yaml").is_file()
