@@ -34,9 +34,15 @@ The fit (:func:`fit_ellipsoid`):
    minimises what is reported, the deviation of ``|m_cal|`` from the norm (the algebraic fit
    minimises an algebraic distance, which weighs the samples unevenly). On clean simulated data
    the two agree closely; the refinement never reports a larger relative residual (% of F).
-4. **Checks after the fit**: the quadric is an ellipsoid and the calibrated directions
-   ``m_cal / |m_cal|`` cover the sphere (smallest eigenvalue of their second-moment matrix at
-   least ``min_direction_moment``: 1/3 for an even cover, 0 for rotations about one axis).
+4. **Checks after the fit**: the quadric is an ellipsoid; the samples determine it: the
+   Gauss-Newton matrix ``J^T J`` of the radial residuals (centred, scaled samples) has a smallest
+   to largest eigenvalue ratio of at least ``min_condition`` (4e-4: an even cover gives about
+   0.2, BROAD's rotation trials 1.5e-3 to 5e-2; partial covers whose fit slides along a valley of
+   nearly equal residual, e.g. a hard iron of 170 uT and a norm of 109 uT, 1e-7 to 1e-4); and
+   the calibrated directions ``m_cal / |m_cal|`` cover the sphere (smallest eigenvalue of their
+   second-moment matrix at least ``min_direction_moment``: 1/3 for an even cover, 0 for
+   rotations about one axis). The formal standard error of the hard iron (white noise assumed,
+   so optimistic for real logs) is reported as well.
 
 Every problem is a :class:`~imu_replay_node.errors.ParameterError` whose one-line message names
 what was found and what was expected.
@@ -62,6 +68,10 @@ MIN_SAMPLES = 50
 #: Default coverage thresholds, see the module docstring.
 MIN_SPREAD = 0.05
 MIN_DIRECTION_MOMENT = 0.02
+MIN_CONDITION = 4e-4
+#: A residual after calibration above this (% of F) is flagged in the report: no ellipsoid explains the
+#: samples (a field that is not homogeneous: iron or a magnet nearby, or one that moved relative to the sensor).
+RESIDUAL_WARNING_PERCENT = 5.0
 #: Plausible range of the Earth's field strength, T (for reports; not enforced by the fit).
 EARTH_FIELD_RANGE = (25e-6, 65e-6)
 
@@ -152,6 +162,9 @@ class MagFit:
         direction_moments: (3,) eigenvalues (ascending) of the second-moment matrix of the
             calibrated directions ``m_cal / |m_cal|`` (sum 1; 1/3 each for an even cover).
         iterations: refinement iterations run (0: algebraic fit only).
+        condition: smallest / largest eigenvalue of ``J^T J`` at the solution (see the module
+            docstring; the larger, the better the samples determine the calibration).
+        hard_iron_std: (3,) formal standard error of the hard iron, tesla (white noise assumed).
     """
 
     calibration: MagCalibration
@@ -163,6 +176,8 @@ class MagFit:
     mean_norm_before: float
     direction_moments: np.ndarray
     iterations: int
+    condition: float
+    hard_iron_std: np.ndarray
 
     @property
     def rms_before_percent(self) -> float:
@@ -191,11 +206,18 @@ class MagFit:
             f"max {self.max_after * uT:.3f} uT",
             "direction cover:      " + " ".join(f"{v:.3f}" for v in self.direction_moments)
             + " (eigenvalues of the calibrated directions' second moments; 1/3 each = even)",
+            f"conditioning:         {self.condition:.3g} (smallest / largest eigenvalue of J^T J; refused below "
+            f"{MIN_CONDITION:g})",
             f"refinement:           {self.iterations} iterations",
-            "hard iron [uT]:       " + "  ".join(f"{v:+.4f}" for v in h),
+            "hard iron [uT]:       " + "  ".join(f"{v:+.4f}" for v in h)
+            + "   (formal std " + " ".join(f"{v:.3f}" for v in self.hard_iron_std * uT) + ")",
             "soft iron (det 1):",
             *("    " + "  ".join(f"{v:+.6f}" for v in row) for row in s),
         ]
+        if self.rms_after_percent > RESIDUAL_WARNING_PERCENT:
+            lines.append(f"warning: the residual after calibration is above {RESIDUAL_WARNING_PERCENT:g} % of F: no "
+                         f"single ellipsoid explains these samples (iron or a magnet nearby, or one that moved "
+                         f"relative to the sensor); fit a stretch without it")
         return "\n".join(lines)
 
 
@@ -281,6 +303,18 @@ def _residuals(x: np.ndarray, centre: np.ndarray, s: np.ndarray) -> tuple[np.nda
     return np.linalg.norm(u, axis=1) - 1.0, d, u
 
 
+def _jacobian(s: np.ndarray, d: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(N, 9) derivatives of ``|S d|`` (``d = x - h``, ``u = S d``) by ``h`` (3) and the six free
+    elements of the symmetric ``S`` (order :data:`_SYM`)."""
+    n = np.maximum(np.linalg.norm(u, axis=1), 1e-300)
+    jac = np.empty((d.shape[0], 9))
+    jac[:, :3] = -(u @ s) / n[:, None]                  # d|S d| / dh = -(S^T u)^T / |u|
+    for k, (i, j) in enumerate(_SYM):
+        col = u[:, i] * d[:, j] if i == j else u[:, i] * d[:, j] + u[:, j] * d[:, i]
+        jac[:, 3 + k] = col / n
+    return jac
+
+
 def _refine(x: np.ndarray, centre: np.ndarray, s: np.ndarray, max_iterations: int = 100,
             tolerance: float = 1e-12) -> tuple[np.ndarray, np.ndarray, int]:
     """Levenberg-Marquardt on ``sum (|S (x_i - h)| - 1)^2`` over ``h`` (3) and symmetric ``S`` (6)."""
@@ -291,13 +325,7 @@ def _refine(x: np.ndarray, centre: np.ndarray, s: np.ndarray, max_iterations: in
     it = 0
     while it < max_iterations:
         it += 1
-        s_now = _sym_from(theta[3:])
-        n = np.maximum(np.linalg.norm(u, axis=1), 1e-300)[:, None]
-        jac = np.empty((x.shape[0], 9))
-        jac[:, :3] = -(u @ s_now) / n                     # d|S d| / dh = -(S^T u)^T / |u|
-        for k, (i, j) in enumerate(_SYM):
-            col = u[:, i] * d[:, j] if i == j else u[:, i] * d[:, j] + u[:, j] * d[:, i]
-            jac[:, 3 + k] = col / n[:, 0]
+        jac = _jacobian(_sym_from(theta[3:]), d, u)
         jtj, jtr = jac.T @ jac, jac.T @ r
         improved, rel = False, 0.0
         while lam < 1e12:
@@ -335,6 +363,7 @@ def check_coverage(m: np.ndarray, min_spread: float = MIN_SPREAD) -> None:
 
 
 def fit_ellipsoid(m: np.ndarray, *, refine: bool = True, min_spread: float = MIN_SPREAD,
+                  min_condition: float = MIN_CONDITION,
                   min_direction_moment: float = MIN_DIRECTION_MOMENT) -> MagFit:
     """Fit the hard/soft-iron calibration to magnetometer samples.
 
@@ -344,6 +373,8 @@ def fit_ellipsoid(m: np.ndarray, *, refine: bool = True, min_spread: float = MIN
         refine: Levenberg-Marquardt refinement of the algebraic fit (recommended).
         min_spread: coverage check before the fit (fraction of the mean magnitude, see the module
             docstring); 0 switches it off.
+        min_condition: conditioning check after the fit (smallest / largest eigenvalue of the
+            Gauss-Newton matrix); 0 switches it off.
         min_direction_moment: coverage check after the fit (smallest eigenvalue of the calibrated
             directions' second-moment matrix); 0 switches it off.
 
@@ -381,6 +412,16 @@ def fit_ellipsoid(m: np.ndarray, *, refine: bool = True, min_spread: float = MIN
         if np.linalg.eigvalsh(s)[0] <= 0:
             raise ParameterError("magnetometer samples: the refined fit is not an ellipsoid; expected samples "
                                  "that span many orientations in a homogeneous field")
+    r, d, u = _residuals(x, centre, s)
+    jac = _jacobian(s, d, u)
+    jtj = jac.T @ jac
+    ev = np.linalg.eigvalsh(jtj)
+    condition = float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
+    if min_condition > 0 and condition < min_condition:
+        raise ParameterError(f"magnetometer samples do not determine the ellipsoid: the fit is ill-conditioned "
+                             f"(smallest / largest eigenvalue of J^T J {condition:.2g}; expected >= "
+                             f"{min_condition:g}): turn the sensor through more orientations, about all three axes")
+    cov = np.linalg.pinv(jtj) * float(r @ r) / max(x.shape[0] - 9, 1)
     det = float(np.linalg.det(s))
     norm_x = det ** (-1.0 / 3.0)                         # F in the scaled units: det(S F) = 1
     soft = s * norm_x
@@ -401,4 +442,5 @@ def fit_ellipsoid(m: np.ndarray, *, refine: bool = True, min_spread: float = MIN
                   rms_before=float(np.sqrt(np.mean((raw_norms - mean_before) ** 2))),
                   rms_after=float(np.sqrt(np.mean((norms - field_norm) ** 2))),
                   max_after=float(np.abs(norms - field_norm).max()), mean_norm_before=mean_before,
-                  direction_moments=moments, iterations=iterations)
+                  direction_moments=moments, iterations=iterations, condition=condition,
+                  hard_iron_std=scale * np.sqrt(np.maximum(np.diag(cov)[:3], 0.0)))

@@ -179,7 +179,19 @@ def test_a_small_cap_of_orientations_is_refused_after_the_fit():
     u = _directions(rng, 20000)
     u = u[u[:, 2] > 0.97]
     with pytest.raises(ParameterError, match="smallest second moment"):
-        fit_ellipsoid(FIELD * u + rng.normal(0, 0.05 * uT, u.shape), min_spread=0)
+        fit_ellipsoid(FIELD * u + rng.normal(0, 0.05 * uT, u.shape), min_spread=0, min_condition=0)
+
+
+def test_an_ill_conditioned_fit_is_refused():
+    """A belt of orientations (|z| < 0.15: rotations about z with a small wobble) passes the spread
+    check, but the samples hardly determine the ellipsoid's z extent: refused on the conditioning."""
+    rng = np.random.default_rng(13)
+    u = _directions(rng, 20000)
+    u = u[np.abs(u[:, 2]) < 0.15][:4000]
+    m = FIELD * u @ D_SYM.T + HARD + rng.normal(0, NOISE, u.shape)
+    with pytest.raises(ParameterError, match=r"do not determine the ellipsoid.*expected >= 0.0004"):
+        fit_ellipsoid(m)
+    assert fit_ellipsoid(m, min_condition=0, min_direction_moment=0).condition < 4e-4
 
 
 @pytest.mark.parametrize("m, phrase", [
@@ -194,11 +206,11 @@ def test_bad_sample_arrays_are_clear_errors(m, phrase):
     assert phrase in str(info.value)
 
 
-# -- a real BROAD trial ----------------------------------------------------------------------------------
+# -- real BROAD trials ------------------------------------------------------------------------------------
 @needs_broad
 def test_fit_on_a_broad_trial():
     """BROAD trial 01 (Laidig et al. 2021, CC BY 4.0; slow rotations, undisturbed): the residual
-    drops and the fitted norm is the Earth's (Berlin: about 50 uT; the lab reads 41-48 uT)."""
+    drops and the fitted norm is the Earth's (the lab reads 41-48 uT)."""
     log = load_broad_log(BROAD_TRIAL)
     assert log.mag is not None
     fit = fit_ellipsoid(log.mag)
@@ -208,3 +220,21 @@ def test_fit_on_a_broad_trial():
     # the sensor is factory calibrated: small corrections
     assert np.abs(fit.calibration.hard_iron).max() < 5 * uT
     assert np.abs(fit.calibration.soft_iron - np.eye(3)).max() < 0.1
+
+
+MAGNET_TRIAL = BROAD / "34_disturbed_attached_magnet_3cm.mat"
+
+
+@pytest.mark.skipif(not MAGNET_TRIAL.is_file(), reason=f"BROAD trial {MAGNET_TRIAL} not found")
+def test_fit_on_a_broad_trial_with_a_magnet_attached():
+    """BROAD trial 34, 48-98 s: a magnet fixed 3 cm from the sensor moves with it, a real hard iron
+    (and in the whole trial, with and without it, no single ellipsoid fits: refused)."""
+    log = load_broad_log(MAGNET_TRIAL)
+    assert log.mag is not None
+    span = (log.t >= 48.0) & (log.t <= 98.0)
+    fit = fit_ellipsoid(log.mag[span])
+    assert 25 * uT <= fit.field_norm <= 65 * uT
+    assert abs(fit.calibration.hard_iron[2]) > 10 * uT
+    assert fit.rms_after < 0.3 * fit.rms_before and fit.rms_after_percent < 3.0
+    with pytest.raises(ParameterError, match="span too few orientations|do not determine the ellipsoid"):
+        fit_ellipsoid(log.mag)

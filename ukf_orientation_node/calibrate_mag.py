@@ -158,7 +158,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ParameterError as exc:
         raise ParameterError(f"{args.input}: {exc}") from None
     print(f"input:                {args.input} ({t[0]:.3f} to {t[-1]:.3f} s)")
-    print(fit.report())
+    report = fit.report()
+    print(report.replace("fit a stretch without it", "fit a stretch without it (--start/--end)"))
     if args.out is not None:
         made_by = f"{PROG} --input {args.input}"
         made_by += f" --start {args.start:g}" if args.start is not None else ""
