@@ -24,10 +24,10 @@ from collections.abc import Iterable
 import numpy as np
 
 from ukf_orientation_node.kernels import (
-    A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_CLAMPED,
-    C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MEAN_ITERATIONS, C_SAMPLES, C_SATURATED, DET_EPISODES,
-    C_AT_REST, C_REST_SAMPLES, DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config, _run_log, _step,
-    rotation_matrix, rts_smooth, world_covariance)
+    A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_AT_REST,
+    C_CLAMPED, C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MEAN_ITERATIONS, C_REST_SAMPLES, C_SAMPLES,
+    C_SATURATED, DET_EPISODES, DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config,
+    _run_log, _step, rotation_matrix, rts_smooth, world_covariance)
 from ukf_orientation_node.parameters import FilterConfig
 
 __all__ = ["FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "attitude_from_accel",
