@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A foreign IMU: this filter against VQF, Madgwick, Mahony and Fusion on BROAD trials (6-D).
+"""A foreign IMU: this filter against VQF, Madgwick, Mahony and Fusion on BROAD trials, 6-D and 9-D.
 
 Command (from the project root)::
 
@@ -8,20 +8,23 @@ Command (from the project root)::
 The data are trials of the BROAD benchmark (D. Laidig, M. Caruso, A. Cereatti, T. Seel, "BROAD - A
 Benchmark for Robust Inertial Orientation Estimation", Data 6(7):72, 2021,
 doi:10.3390/data6070072, CC BY 4.0): a myon aktos-t IMU at 285.7 Hz in SI units with optical
-truth. The metric is the benchmark's own (``evaluation.benchmark_errors``): inclination RMSE over the
-``movement`` samples, no alignment (a 6-D filter's heading is arbitrary, so only inclination is
-scored). Every estimator gets the trial from its first sample, with no per-trial setting:
+truth. The metric is the benchmark's own (``evaluation.benchmark_errors``): inclination, heading and
+total RMSE over the ``movement`` samples, no alignment (a 6-D filter's heading is arbitrary, so
+only inclination is scored in 6-D). Every estimator gets the trial from its first sample, with no
+per-trial setting, in 6-D (gyro + accelerometer) and 9-D (+ magnetometer):
 
 * ours: ``run_filter`` with the generic defaults (``config/ukf.yaml`` = ``FilterConfig()``), online
-  and RTS-smoothed;
+  and RTS-smoothed, and the seed's plain Appendix UKF (``FilterConfig.appendix()``) for reference;
 * ``vqf`` (Laidig & Seel's VQF, PyPI): ``VQF`` (defaults), ``offlineVQF``, ``BasicVQF``;
 * ``ahrs`` Madgwick and Mahony (defaults, ``frequency`` = the trial's rate; pure Python, slow:
   ``--no-ahrs`` skips them), ``imufusion`` Ahrs (x-io's example settings: NWU convention converted,
-  gain 0.5, acceleration rejection 10 deg, recovery 5 s).
+  gain 0.5, acceleration and magnetic rejection 10 deg, recovery 5 s).
 
-``--cv`` also reports how the defaults' two noise densities were chosen: 3 folds of the trials
-(round robin in trial order, so each fold holds slow/fast rotation, translation and disturbed
-trials), a 4 x 4 grid chosen on two folds, scored on the third (held-out numbers).
+Also our covariance's honesty: the fraction of samples inside the inclination's 3-sigma bound and
+the mean NEES (``evaluation.inclination_consistency``). ``--cv`` adds held-out choices: 3 folds by
+motion type (``evaluation.broad_folds``), a grid point chosen on two folds and scored on the third,
+for the 6-D low-pass (time constant x noise density) and the 9-D heading noise.
+(``tools/tune.py --broad`` is the full tuning, with the same folds.)
 
 Samples/s: whole-trial calls, wall clock, one core. Writes section ``broad`` of ``<out>/results.md``
 and ``<out>/broad.json``.
@@ -37,7 +40,6 @@ import _common  # noqa: E402
 _common.pin_threads()
 
 import argparse  # noqa: E402
-import itertools  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -47,40 +49,45 @@ import numpy as np  # noqa: E402
 from imu_replay_node.logs import SiLog, load_broad_log  # noqa: E402
 from imu_replay_node import quaternion as quat  # noqa: E402
 from ukf_orientation_node.config import load_filter_config  # noqa: E402
-from ukf_orientation_node.evaluation import benchmark_errors  # noqa: E402
+from ukf_orientation_node.evaluation import (BenchmarkErrors, benchmark_errors, broad_folds,  # noqa: E402
+                                             inclination_consistency)
 from ukf_orientation_node.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 
 Estimator = Callable[[SiLog], np.ndarray]     # a trial -> (T, 4) body-to-world quaternions (w, x, y, z)
 
 
-def ours(config: FilterConfig, smooth: bool) -> Estimator:
-    return lambda log: run_filter(log.t, log.gyro, log.accel, config, smooth=smooth).q
+def ours(config: FilterConfig, smooth: bool, mag: bool = False) -> Estimator:
+    return lambda log: run_filter(log.t, log.gyro, log.accel, config, smooth=smooth,
+                                  mag=log.mag if mag else None).q
 
 
-def vqf_estimator(kind: str) -> Estimator:
+def vqf_estimator(kind: str, mag: bool = False) -> Estimator:
     import vqf
 
     def run(log: SiLog) -> np.ndarray:
         ts = float(log.t[1] - log.t[0])
         gyr, acc = np.ascontiguousarray(log.gyro), np.ascontiguousarray(log.accel)
+        m = np.ascontiguousarray(log.mag * 1e6) if mag else None      # VQF takes any unit; uT as BROAD
+        key = "quat9D" if mag else "quat6D"
         if kind == "offline":
-            return np.asarray(vqf.offlineVQF(gyr, acc, None, ts)["quat6D"])
+            return np.asarray(vqf.offlineVQF(gyr, acc, m, ts)[key])
         cls = vqf.VQF if kind == "online" else vqf.BasicVQF
-        return np.asarray(cls(ts).updateBatch(gyr, acc)["quat6D"])
+        return np.asarray(cls(ts).updateBatch(gyr, acc, m)[key])
     return run
 
 
-def ahrs_estimator(kind: str) -> Estimator:
+def ahrs_estimator(kind: str, mag: bool = False) -> Estimator:
     from ahrs.filters import Madgwick, Mahony
 
     def run(log: SiLog) -> np.ndarray:
         rate = 1.0 / float(log.t[1] - log.t[0])
         cls = Madgwick if kind == "madgwick" else Mahony
-        return np.asarray(cls(gyr=log.gyro, acc=log.accel, frequency=rate).Q)
+        extra = {"mag": log.mag * 1e6} if mag else {}        # ahrs: nT or uT alike (normalised); ENU
+        return np.asarray(cls(gyr=log.gyro, acc=log.accel, frequency=rate, **extra).Q)
     return run
 
 
-def fusion_estimator() -> Estimator:
+def fusion_estimator(mag: bool = False) -> Estimator:
     import imufusion
 
     def run(log: SiLog) -> np.ndarray:
@@ -93,32 +100,51 @@ def fusion_estimator() -> Estimator:
         ahrs.set_settings(settings)
         ahrs.set_sample_period(dt)
         gdeg, ag = np.ascontiguousarray(np.degrees(log.gyro)), np.ascontiguousarray(log.accel / 9.81)
+        mu = np.ascontiguousarray(log.mag * 1e6) if mag else None
         out = np.empty((len(log), 4))
         for k in range(len(log)):
-            ahrs.update_no_magnetometer(gdeg[k], ag[k])
+            if mu is None:
+                ahrs.update_no_magnetometer(gdeg[k], ag[k])
+            else:
+                ahrs.update(gdeg[k], ag[k], mu[k])
             out[k] = ahrs.get_quaternion()
         return out
     return run
 
 
-def score(estimator: Estimator, trials: list[SiLog]) -> tuple[list[float], float]:
-    """Per-trial inclination RMSE (deg) and samples/s over all trials."""
+def score(estimator: Estimator, trials: list[SiLog]) -> tuple[list[BenchmarkErrors], float]:
+    """Per-trial benchmark errors (deg) and samples/s over all trials."""
     errors, samples, seconds = [], 0, 0.0
     for log in trials:
         t0 = time.perf_counter()
         q = estimator(log)
         seconds += time.perf_counter() - t0
         samples += len(log)
-        errors.append(benchmark_errors(quat.normalize(q), log.truth, log.movement).inclination_rmse)
+        errors.append(benchmark_errors(quat.normalize(q), log.truth, log.movement))
     return errors, samples / seconds
 
 
-def cross_validation(trials: list[SiLog], base: FilterConfig) -> dict:
-    """3-fold choice of the accelerometer and gyroscope noise densities (module docstring)."""
-    grid = list(itertools.product((0.05, 0.1, 0.2, 0.4), (2e-5, 5e-5, 1e-4, 2e-4)))
-    scores = np.array([score(ours(base.replace(measurement_noise=(a,) * 3 + (g,) * 3), False), trials)[0]
-                       for a, g in grid])
-    folds = np.arange(len(trials)) % 3
+def consistency_of(config: FilterConfig, trials: list[SiLog], smooth: bool) -> tuple[float, float]:
+    """Fraction of scored samples inside the inclination's 3-sigma bound and mean 2-dof NEES
+    (expected 2), pooled over the trials."""
+    inside, nees, weights = [], [], []
+    for log in trials:
+        out = run_filter(log.t, log.gyro, log.accel, config, smooth=smooth)
+        i, d = inclination_consistency(out.q, out.covariance, log.truth, log.movement)
+        inside.append(i)
+        nees.append(d)
+        weights.append(int(np.sum(log.movement)))
+    w = np.asarray(weights, float)
+    return float(np.average(inside, weights=w)), float(np.average(nees, weights=w))
+
+
+def held_out(trials: list[SiLog], names: list[str], base: FilterConfig, grid: list[dict],
+             metric: str, mag: bool) -> dict:
+    """3 folds by motion type (``evaluation.broad_folds``): each fold's grid point is chosen on the
+    other two folds (mean ``metric`` online), then scored on it."""
+    scores = np.array([[getattr(e, metric) for e in score(ours(base.replace(**g), False, mag), trials)[0]]
+                       for g in grid])
+    folds = broad_folds(names, 3)
     chosen, held = [], np.empty(len(trials))
     for f in range(3):
         train = folds != f
@@ -126,14 +152,14 @@ def cross_validation(trials: list[SiLog], base: FilterConfig) -> dict:
         chosen.append(grid[best])
         held[~train] = scores[best, ~train]
     return {"grid": grid, "chosen_per_fold": chosen, "held_out_mean": float(held.mean()),
-            "held_out_per_trial": held.tolist()}
+            "held_out_per_trial": held.tolist(), "metric": metric}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data-dir", type=Path, default=Path("../shared/data/broad"))
     ap.add_argument("--no-ahrs", action="store_true", help="skip the pure-Python ahrs filters (minutes)")
-    ap.add_argument("--cv", action="store_true", help="also the held-out choice of the noise densities")
+    ap.add_argument("--cv", action="store_true", help="also the held-out choice of the main tuning values")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
     args = ap.parse_args(argv)
     files = sorted(args.data_dir.glob("*.mat"))
@@ -143,50 +169,103 @@ def main(argv: list[str] | None = None) -> int:
     trials = [load_broad_log(f) for f in files]
     names = [f.stem for f in files]
     generic = load_filter_config()
+    appendix = FilterConfig.appendix()
     warm_up()
-    estimators: dict[str, Estimator] = {"ours, online (generic defaults)": ours(generic, False),
-                                        "ours, RTS-smoothed (offline)": ours(generic, True),
-                                        "VQF (defaults)": vqf_estimator("online"),
-                                        "offline VQF": vqf_estimator("offline"),
-                                        "BasicVQF": vqf_estimator("basic"),
-                                        "Fusion (imufusion, x-io example settings)": fusion_estimator()}
+    estimators: dict[str, tuple[Estimator, bool]] = {
+        "ours, online (generic defaults)": (ours(generic, False), False),
+        "ours, RTS-smoothed (offline)": (ours(generic, True), False),
+        "ours, Appendix UKF (no extensions), online": (ours(appendix, False), False),
+        "VQF (defaults)": (vqf_estimator("online"), False),
+        "offline VQF": (vqf_estimator("offline"), False),
+        "BasicVQF": (vqf_estimator("basic"), False),
+        "Fusion (imufusion, x-io example settings)": (fusion_estimator(), False),
+        "ours 9-D, online (generic defaults)": (ours(generic, False, mag=True), True),
+        "ours 9-D, RTS-smoothed (offline)": (ours(generic, True, mag=True), True),
+        "VQF 9-D (defaults)": (vqf_estimator("online", mag=True), True),
+        "offline VQF 9-D": (vqf_estimator("offline", mag=True), True),
+        "BasicVQF 9-D": (vqf_estimator("basic", mag=True), True),
+        "Fusion 9-D (imufusion, x-io example settings)": (fusion_estimator(mag=True), True),
+    }
     if not args.no_ahrs:
-        estimators["Madgwick (ahrs, defaults)"] = ahrs_estimator("madgwick")
-        estimators["Mahony (ahrs, defaults)"] = ahrs_estimator("mahony")
+        estimators["Madgwick (ahrs, defaults)"] = (ahrs_estimator("madgwick"), False)
+        estimators["Mahony (ahrs, defaults)"] = (ahrs_estimator("mahony"), False)
+        estimators["Madgwick 9-D (ahrs, defaults)"] = (ahrs_estimator("madgwick", mag=True), True)
+        estimators["Mahony 9-D (ahrs, defaults)"] = (ahrs_estimator("mahony", mag=True), True)
     results = {}
-    for name, est in estimators.items():
+    for name, (est, nine) in estimators.items():
         errors, rate = score(est, trials)
-        results[name] = {"per_trial": errors, "mean": float(np.mean(errors)), "samples_per_s": rate}
-        print(f"{name:45s} mean inclination RMSE {np.mean(errors):5.2f} deg   {rate:12,.0f} samples/s", flush=True)
-    cv = cross_validation(trials, generic) if args.cv else None
-    if cv:
-        print(f"held-out (3 folds) mean of the density choice: {cv['held_out_mean']:.2f} deg; "
-              f"chosen per fold {cv['chosen_per_fold']}")
+        r = {"nine_d": nine, "samples_per_s": rate}
+        for metric in ("inclination_rmse", "heading_rmse", "total_rmse"):
+            r[metric] = [getattr(e, metric) for e in errors]
+            r[metric + "_mean"] = float(np.mean(r[metric]))
+        results[name] = r
+        extra = f", heading {r['heading_rmse_mean']:5.2f}, total {r['total_rmse_mean']:5.2f}" if nine else ""
+        print(f"{name:48s} inclination {r['inclination_rmse_mean']:5.2f}{extra} deg  {rate:12,.0f} samples/s",
+              flush=True)
+    honesty = {mode: consistency_of(generic, trials, smooth) for mode, smooth in (("online", False), ("smoothed", True))}
+    for mode, (inside, nees) in honesty.items():
+        print(f"ours {mode}: {100 * inside:.1f} % of samples inside the inclination's 3-sigma bound, mean NEES "
+              f"{nees:.2f} (2 dof: 2 expected)")
+    cv = {}
+    if args.cv:
+        six = [{"accel_lowpass_seconds": tau, "accel_lowpass_noise": n} for tau in (1.0, 2.0, 3.0)
+               for n in (0.005, 0.01, 0.02)]
+        cv["6-D"] = held_out(trials, names, generic, six, "inclination_rmse", False)
+        cv["9-D"] = held_out(trials, names, generic, [{"mag_heading_noise": n} for n in (0.1, 0.3, 1.0, 3.0)],
+                             "heading_rmse", True)
+        for k, c in cv.items():
+            print(f"held-out (3 folds by motion type), {k}: mean {c['metric']} {c['held_out_mean']:.3f} deg; "
+                  f"chosen per fold {c['chosen_per_fold']}")
 
-    summary = [[n, f"{r['mean']:.2f}", f"{r['samples_per_s']:,.0f}"] for n, r in results.items()]
-    short = {n: n.split(" (")[0].split(",")[0] if not n.startswith("ours") else n.split(", ")[1].split(" ")[0]
-             for n in results}
-    per_trial = [[name] + [f"{results[n]['per_trial'][i]:.2f}" for n in results] for i, name in enumerate(names)]
-    cv_text = ""
-    if cv:
-        cv_text = (f"\nNoise densities of the generic defaults, chosen on held-out folds: grid accelerometer "
-                   f"{sorted({a for a, _ in cv['grid']})} (m/s^2)^2 s x gyroscope {sorted({g for _, g in cv['grid']})} "
-                   f"(rad/s)^2 s; each fold's choice (on the other two folds): {cv['chosen_per_fold']}; "
-                   f"held-out mean inclination RMSE **{cv['held_out_mean']:.2f} deg** (online).\n")
+    def table(nine: bool) -> str:
+        rows = [[n, f"{r['inclination_rmse_mean']:.2f}"]
+                + ([f"{r['heading_rmse_mean']:.2f}", f"{r['total_rmse_mean']:.2f}"] if nine else [])
+                + [f"{r['samples_per_s']:,.0f}"] for n, r in results.items() if r["nine_d"] == nine]
+        head = ["estimator", "inclination RMSE [deg]"] + (["heading [deg]", "total [deg]"] if nine else []) + ["samples/s"]
+        return _common.md_table(head, rows)
+
+    def per_trial(metric: str, nine: bool) -> str:
+        cols = [n for n, r in results.items() if r["nine_d"] == nine]
+        rows = [[name] + [f"{results[n][metric][i]:.2f}" for n in cols] for i, name in enumerate(names)]
+        return _common.md_table(["trial"] + cols, rows)
+
+    cv_text = "".join(
+        f"\n{k} held out (3 folds by motion type; grid {c['grid']}; each fold's choice made on the other two: "
+        f"{c['chosen_per_fold']}): mean {c['metric'].replace('_', ' ')} **{c['held_out_mean']:.3f} deg** online.\n"
+        for k, c in cv.items())
+    hon = "; ".join(f"{mode}: {100 * i:.1f} % inside the inclination's 3-sigma bound, mean NEES {d:.2f} (2 dof, 2 "
+                    f"expected)" for mode, (i, d) in honesty.items())
     body = f"""Command: `{_common.command_line()}`; code: {_common.code_state()}. {len(trials)} BROAD trials
-(Laidig et al. 2021, CC BY 4.0), 6-D (no magnetometer), the benchmark's inclination RMSE over the movement
-samples, no alignment, mean over trials. Samples/s: whole-trial calls, one core.
+(Laidig et al. 2021, CC BY 4.0), the benchmark's RMSEs over the movement samples, no alignment, mean over
+trials. Samples/s: whole-trial calls, one core.
 
-{_common.md_table(['estimator', 'mean inclination RMSE [deg]', 'samples/s'], summary)}
+6-D (no magnetometer; a 6-D heading is arbitrary, so only inclination is scored):
+
+{table(False)}
+
+Honest uncertainty, ours (generic defaults, pooled over the trials): {hon}.
 {cv_text}
-Per trial [deg]:
+9-D (with the magnetometer; heading relative to magnetic north, BROAD's world is aligned with it):
 
-{_common.md_table(['trial'] + [short[n] for n in results], per_trial)}
+{table(True)}
+
+Per trial, 6-D inclination [deg]:
+
+{per_trial("inclination_rmse", False)}
+
+Per trial, 9-D heading [deg]:
+
+{per_trial("heading_rmse", True)}
+
+Per trial, 9-D inclination [deg]:
+
+{per_trial("inclination_rmse", True)}
 
 {_common.machine_table()}
 """
     _common.update_section(args.out / "results.md", "broad", body)
-    (args.out / "broad.json").write_text(json.dumps({"trials": names, "results": results, "cv": cv}, indent=1))
+    (args.out / "broad.json").write_text(json.dumps({"trials": names, "results": results, "cv": cv,
+                                                      "consistency": honesty}, indent=1))
     return 0
 
 

@@ -444,3 +444,21 @@ def fit_ellipsoid(m: np.ndarray, *, refine: bool = True, min_spread: float = MIN
                   max_after=float(np.abs(norms - field_norm).max()), mean_norm_before=mean_before,
                   direction_moments=moments, iterations=iterations, condition=condition,
                   hard_iron_std=scale * np.sqrt(np.maximum(np.diag(cov)[:3], 0.0)))
+
+
+def match_to_imu(t_imu: np.ndarray, t_mag: np.ndarray, mag: np.ndarray, max_age: float) -> np.ndarray:
+    """The magnetometer sample each IMU sample fuses, by stamp (the filter node's rule): a sample
+    of stamp ``s`` goes to the first IMU sample at or after ``s`` if that is at most ``max_age``
+    seconds later (else it is dropped); of several for one IMU sample the latest wins.
+
+    ``t_imu`` (T,) and ``t_mag`` (M,) s, increasing; ``mag`` (M, 3) tesla. Returns (T, 3) with NaN
+    rows for IMU samples without a magnetometer sample (what ``run_filter(mag=...)`` takes).
+    """
+    t_imu, t_mag = np.asarray(t_imu, float), np.asarray(t_mag, float)
+    out = np.full((t_imu.shape[0], 3), np.nan)
+    k = np.searchsorted(t_imu, t_mag, side="left")
+    ok = k < t_imu.shape[0]
+    ok[ok] &= t_imu[k[ok]] - t_mag[ok] <= max_age
+    j = np.flatnonzero(ok)
+    out[k[j]] = np.asarray(mag, float)[j]          # fancy assignment: the last (latest) j of a k wins
+    return out

@@ -122,7 +122,8 @@ def test_gyro_update_equals_the_closed_form_kalman_update():
     cov = _spd(6) * 0.01
     z = np.r_[0.0, 0.0, 9.81, omega + RNG.normal(scale=0.05, size=3), 0.0, 0.0, 0.0]
     r_diag = np.r_[1.0, 1.0, 1.0, 0.004, 0.006, 0.005, np.inf, np.inf, np.inf]
-    q_new, omega_new, cov_new, accel_used, d2 = k._update(q, omega, cov, z, r_diag, False, True, False, 9.81, np.inf)
+    q_new, omega_new, cov_new, accel_used, d2 = k._update(q, omega, cov, z, r_diag, False, True, False, 9.81, np.inf,
+                                                          False, True)
     h = np.hstack([np.zeros((3, 3)), np.eye(3)])
     s = h @ cov @ h.T + np.diag(r_diag[3:6])
     gain = cov @ h.T @ np.linalg.inv(s)
@@ -144,7 +145,8 @@ def test_gyro_and_rate_updates_with_the_bias_state_equal_the_closed_form_kalman_
     z = np.r_[0.0, 0.0, 9.81, gyro, 0.0, 0.0, 0.0]
     r_diag = np.r_[1.0, 1.0, 1.0, 0.004, 0.006, 0.005, 0.01, 0.02, 0.03]
     use_gyro, use_rate = rows in ("gyro", "both"), rows in ("rate", "both")
-    q_new, v_new, cov_new, _, _ = k._update(q, v, cov, z, r_diag, False, use_gyro, use_rate, 9.81, np.inf)
+    q_new, v_new, cov_new, _, _ = k._update(q, v, cov, z, r_diag, False, use_gyro, use_rate, 9.81, np.inf, False,
+                                            True)
     blocks, noise, nu = [], [], []
     if use_gyro:
         blocks.append(np.hstack([np.zeros((3, 3)), np.eye(3), np.eye(3)]))
@@ -186,7 +188,7 @@ def test_bias_state_prediction_keeps_the_bias_and_adds_its_random_walk():
 def test_update_with_nothing_to_use_changes_nothing():
     q, omega, cov = random_quaternions(RNG, (1,))[0], RNG.normal(size=3), _spd(6) * 0.01
     q_new, omega_new, cov_new, _, _ = k._update(q, omega, cov, np.zeros(9), np.ones(9), False, False, False,
-                                                9.81, np.inf)
+                                                9.81, np.inf, False, True)
     np.testing.assert_array_equal(q_new, q)
     np.testing.assert_array_equal(omega_new, omega)
 

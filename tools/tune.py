@@ -12,8 +12,9 @@ Usage::
 **BROAD** (``--broad``): the trials are split into folds by motion type (each type's trials dealt
 round robin, so every fold holds slow and fast rotation, translation and disturbed trials). For each
 fold, :func:`tune` on the other folds (objective: mean inclination RMSE online, the benchmark's
-metric; a configuration with fewer than 95 % of the training samples inside the inclination's
-3-sigma bound is penalised, so the tuning cannot buy accuracy with an overconfident covariance),
+metric; a configuration is penalised for each training trial with fewer than 95 % of its samples
+inside the inclination's 3-sigma bound, so the tuning cannot buy accuracy with an overconfident
+covariance),
 then the held-out fold is scored with that choice. The shipped defaults are :func:`tune` on all
 trials; their held-out numbers are the folds'. Start: :data:`BROAD_START`.
 
@@ -51,8 +52,8 @@ from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
 from ukf_orientation_node.batch import self_calibrate_gyro_scale  # noqa: E402
 from imu_replay_node.logs import SiLog, load_broad_log  # noqa: E402
 from imu_replay_node import quaternion as quat  # noqa: E402
-from ukf_orientation_node.evaluation import (Accuracy, accuracy, benchmark_errors, consistency,  # noqa: E402
-                                             inclination_consistency)
+from ukf_orientation_node.evaluation import (Accuracy, accuracy, benchmark_errors, broad_folds,  # noqa: E402
+                                             consistency, inclination_consistency)
 from ukf_orientation_node.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
 
 #: (name, how to read it from a config, how to write it back) of each tuned scalar.
@@ -69,10 +70,10 @@ FACTORS = (0.25, 0.5, 2.0, 4.0)
 RIG_KNOBS = list(VECTOR_KNOBS) + list(SCALAR_KNOBS) + list(GATE_VALUES)
 #: Knobs of the generic (BROAD) tuning and their candidates: a factor list or fixed values.
 BROAD_KNOBS: dict[str, tuple[float, ...]] = {
-    "accel_noise": (0.5, 2.0), "orientation_process_noise": (0.5, 2.0), "rate_process_noise": (0.5, 2.0),
-    "gyro_noise": (0.5, 2.0), "gyro_bias_noise": (0.01, 100.0), "rest_rate_std": (0.3, 3.0),
+    "accel_lowpass_noise": (0.5, 2.0), "orientation_process_noise": (0.5, 2.0), "rate_process_noise": (0.25, 4.0),
+    "gyro_noise": (0.5, 2.0),
 }
-BROAD_CHOICES: dict[str, tuple[float, ...]] = {"accel_lowpass_seconds": (0.0, 0.5, 1.0, 2.0, 3.0, 5.0)}
+BROAD_CHOICES: dict[str, tuple[float, ...]] = {"accel_lowpass_seconds": (0.0, 1.0, 2.0, 3.0)}
 #: Fewest training samples inside the 3-sigma bound before the objective is penalised.
 MIN_INSIDE_3SIGMA = 0.95
 #: The starting point on the course rig: the generic defaults plus what is known of the board
@@ -185,7 +186,8 @@ def _yaml_float(v: float) -> str:
 
 
 RIG_KEYS = ("process_noise", "measurement_noise", "frozen_gyro_pseudo_std", "accel_norm_gate", "accel_mahalanobis_gate")
-BROAD_KEYS = ("process_noise", "measurement_noise", "accel_lowpass_seconds", "gyro_bias_noise", "rest_rate_std")
+BROAD_KEYS = ("process_noise", "measurement_noise", "accel_lowpass_seconds", "accel_lowpass_noise", "gyro_bias_noise",
+              "rest_rate_std")
 
 
 def write_params(path: Path, cfg: FilterConfig, keys: Sequence[str] = RIG_KEYS) -> None:
@@ -210,24 +212,6 @@ def write_params(path: Path, cfg: FilterConfig, keys: Sequence[str] = RIG_KEYS) 
 BROAD_START = FilterConfig(gyro_bias_estimation=True, rest_seconds=1.5, accel_lowpass_seconds=1.0)
 
 
-def motion_type(trial: str) -> str:
-    """``'08_undisturbed_fast_rotation_with_breaks_A'`` -> ``'undisturbed_fast_rotation_with_breaks'``."""
-    parts = trial.split("_")[1:]
-    return "_".join(parts[:-1] if len(parts) > 1 else parts)
-
-
-def broad_folds(names: Sequence[str], k: int) -> np.ndarray:
-    """Fold index of each trial: trials of one motion type dealt round robin over the folds, the
-    next type starting where the last left off (so the folds are balanced in size and in kind)."""
-    folds = np.empty(len(names), dtype=int)
-    nxt = 0
-    for kind in sorted({motion_type(n) for n in names}):
-        for i in [i for i, n in enumerate(names) if motion_type(n) == kind]:
-            folds[i] = nxt % k
-            nxt += 1
-    return folds
-
-
 def broad_scores(cfgs: Sequence[FilterConfig], trials: Sequence[SiLog]) -> tuple[np.ndarray, np.ndarray]:
     """Per configuration and trial: the online inclination RMSE (deg, BROAD's metric) and the
     fraction of scored samples inside the inclination's 3-sigma bound."""
@@ -240,11 +224,12 @@ def broad_scores(cfgs: Sequence[FilterConfig], trials: Sequence[SiLog]) -> tuple
 
 
 def broad_objective(trials: Sequence[SiLog]) -> Objective:
-    """Mean inclination RMSE, plus 0.1 deg per percent of samples the 3-sigma bound misses below
-    :data:`MIN_INSIDE_3SIGMA` (mean over the trials)."""
+    """Mean inclination RMSE, plus 0.1 deg per percent of samples by which a trial's fraction
+    inside the 3-sigma bound falls short of :data:`MIN_INSIDE_3SIGMA` (mean over the trials: the
+    covariance must be honest on every kind of motion, not only on average)."""
     def objective(cfgs: Sequence[FilterConfig]) -> list[float]:
         rmse, inside = broad_scores(cfgs, trials)
-        shortfall = np.maximum(MIN_INSIDE_3SIGMA - inside.mean(axis=1), 0.0)
+        shortfall = np.maximum(MIN_INSIDE_3SIGMA - inside, 0.0).mean(axis=1)
         return list(rmse.mean(axis=1) + 10.0 * shortfall)
     return objective
 

@@ -233,6 +233,15 @@ def load_input(path: Path, imu_topic: str) -> SiLog:
                  movement=log.movement, mag=log.mag)
 
 
+def input_mag(log: SiLog, path: Path) -> np.ndarray:
+    """The magnetometer of a foreign log, one row per IMU sample (tesla, NaN where none), for
+    ``--mag``; a log without one is an error naming the file."""
+    if log.mag is None:
+        raise LogFormatError(path, "imu_mag", "--mag: expected a magnetometer in the log (BROAD's imu_mag, or "
+                                              "sensor_msgs/MagneticField on --mag-topic), found none")
+    return log.mag
+
+
 def run_input(log: SiLog, config: FilterConfig, smooth: bool = False) -> BatchResult:
     """Filter (and with ``smooth`` RTS-smooth) a foreign log already in SI units."""
     return BatchResult(imu=log, accel=log.accel, gyro=log.gyro,
@@ -255,6 +264,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "BROAD-layout .mat or a rosbag2 bag (folder or .mcap); writes <out>/<stem>.csv")
     parser.add_argument("--imu-topic", default="/" + topics.IMU_RAW, help="sensor_msgs/Imu topic of --input bags "
                         "(default: the filter node's input, /imu/data_raw)")
+    parser.add_argument("--mag", action="store_true", help="9-D: also fuse the magnetometer of --input (imu_mag of "
+                        "BROAD-layout files, sensor_msgs/MagneticField on --mag-topic of bags)")
+    parser.add_argument("--mag-topic", default="/" + topics.IMU_MAG, help="sensor_msgs/MagneticField topic of --input "
+                        "bags with --mag (default: /imu/mag)")
     parser.add_argument("--calibration", type=Path, help="calibration parameters file (default: shipped)")
     parser.add_argument("--params", type=Path, help="filter parameters file (default: the generic "
                         "config/ukf.yaml for --input, the rig profile config/penn_rig.yaml for --data-dir)")
@@ -296,14 +309,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         log = load_input(path, args.imu_topic)
         csv_path = args.out / f"{Path(path).stem or Path(path).name}.csv"
         scorer = streaming.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None
-        run_stream(streaming.si_chunks(log.t, log.gyro, log.accel), generic, csv_path, list(CSV_COLUMNS),
+        mag = input_mag(log, path) if args.mag else None
+        run_stream(streaming.si_chunks(log.t, log.gyro, log.accel, mag=mag), generic, csv_path, list(CSV_COLUMNS),
                    observers=[scorer] if scorer else [])
         print(f"{path}: {len(log)} samples -> {csv_path}")
         if scorer is not None:
             e = scorer.result()
             line = (f"{Path(path).name}: inclination {e.inclination_rmse:.2f} deg, heading {e.heading_rmse:.2f} deg, "
-                    f"total {e.total_rmse:.2f} deg RMSE over {e.samples} samples (BROAD metric; 6-D: heading "
-                    f"is not observable)")
+                    f"total {e.total_rmse:.2f} deg RMSE over {e.samples} samples (BROAD metric; "
+                    + ("9-D: heading relative to magnetic north)" if args.mag else "6-D: heading is not observable)"))
             bench_lines.append(line)
             print("  " + line)
     for n in args.dataset:

@@ -14,6 +14,7 @@ matched second) by a fixed world-z rotation of the whole estimate; ``False`` com
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -184,3 +185,21 @@ def inclination_consistency(q_est: np.ndarray, covariance: np.ndarray, q_true: n
     if d2.size == 0:
         return float("nan"), float("nan")
     return float(np.mean(d2 <= CHI2_2DOF_3SIGMA)), float(np.mean(d2))
+
+
+def broad_motion_type(trial: str) -> str:
+    """``'08_undisturbed_fast_rotation_with_breaks_A'`` -> ``'undisturbed_fast_rotation_with_breaks'``."""
+    parts = trial.split("_")[1:]
+    return "_".join(parts[:-1] if len(parts) > 1 else parts)
+
+
+def broad_folds(names: Sequence[str], k: int) -> np.ndarray:
+    """Fold index of each trial: trials of one motion type dealt round robin over the folds, the
+    next type starting where the last left off (so the folds are balanced in size and in kind)."""
+    folds = np.empty(len(names), dtype=int)
+    nxt = 0
+    for kind in sorted({broad_motion_type(n) for n in names}):
+        for i in [i for i, n in enumerate(names) if broad_motion_type(n) == kind]:
+            folds[i] = nxt % k
+            nxt += 1
+    return folds

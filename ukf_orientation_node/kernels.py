@@ -474,7 +474,8 @@ N_Z = 9
 
 
 @njit(**JIT)
-def _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate, gravity, mahalanobis_gate):
+def _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate, gravity, mahalanobis_gate, decouple,
+            accel_bias):
     """Measurement update with the rows of z = (accel, gyro, rate) that are in use::
 
         Z_i = (R(X_i.q)^T [0, 0, g],  X_i.omega + X_i.bias,  X_i.omega)
@@ -482,8 +483,14 @@ def _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate, gravity, mah
         q+ = q- exp(d[:3]);  v+ = v- + d[3:];  P+ = P- - K Szz K^T
 
     (without the bias state the gyro row's model is X_i.omega: ``z`` then holds the gyro minus
-    the start-up bias). The accelerometer rows are dropped when the squared Mahalanobis distance
-    of their innovation exceeds ``mahalanobis_gate``. Returns (q+, v+, P+, accel_used, accel_d2):
+    the start-up bias). With ``decouple`` (9-D: a magnetometer owns the heading) the gain's
+    rotation part is projected off the world vertical, so these rows correct inclination only,
+    and ``P+ = P - K Sxz^T - Sxz K^T + K Szz K^T`` (exact for that gain); the same formula when
+    ``accel_bias`` is false: the accelerometer rows then do not correct the bias (its gain rows are
+    zero; a low-passed accelerometer's errors are correlated over its time constant and would teach
+    the bias a drift that feeds back into the inertial frame). The accelerometer rows
+    are dropped when the squared Mahalanobis distance of their innovation exceeds
+    ``mahalanobis_gate``. Returns (q+, v+, P+, accel_used, accel_d2):
     accel_d2 is that distance (NaN when the accelerometer was not offered).
     """
     n = cov.shape[0]
@@ -542,6 +549,17 @@ def _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate, gravity, mah
     sxz = _mean_outer(dev, zc_used)
     szz, lowz = _make_pd(szz)
     gain = _gain(sxz, lowz)
+    modified = decouple or (not accel_bias and use_accel and n > 6)
+    if decouple:
+        r = rotation_matrix(q)
+        for j in range(gain.shape[1]):
+            along = r[2, 0] * gain[0, j] + r[2, 1] * gain[1, j] + r[2, 2] * gain[2, j]
+            for k in range(3):
+                gain[k, j] -= along * r[2, k]
+    if not accel_bias and use_accel:
+        for j in range(3):                  # the accelerometer's columns come first
+            for k in range(6, n):
+                gain[k, j] = 0.0
     d = _mm(gain, nu)
     rot = np.empty((1, 3))
     for k in range(3):
@@ -551,6 +569,14 @@ def _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate, gravity, mah
     for k in range(n - 3):
         v_new[k] = v[k] + d[3 + k, 0]
     correction = _mm(_mm(gain, szz), _transpose(gain))
+    if modified:
+        kc = _mm(gain, _transpose(sxz))
+        for i in range(n):
+            for j in range(n):
+                correction[i, j] -= kc[i, j] + kc[j, i]
+        for i in range(n):
+            for j in range(n):
+                correction[i, j] = -correction[i, j]
     cov_new = np.empty((n, n))
     for i in range(n):
         for j in range(n):
@@ -623,23 +649,38 @@ def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tole
  P_FROZEN_MOTION, P_PSEUDO_STD, P_SATURATION, P_STARTUP_SECONDS, P_STATIC_GYRO, P_STATIC_ACCEL,
  P_MAX_DT) = range(14)
 P_INITIAL_COV, P_PROCESS, P_MEASUREMENT = 14, 20, 26      # 6 values each
-(P_BIAS_NOISE, P_BIAS_STD, P_LOWPASS, P_REST_SECONDS, P_REST_GYRO, P_REST_ACCEL, P_REST_STD) = range(32, 39)
-N_PARAMS = 39
+(P_BIAS_NOISE, P_BIAS_STD, P_LOWPASS, P_LOWPASS_NOISE, P_REST_SECONDS, P_REST_GYRO, P_REST_ACCEL,
+ P_REST_STD) = range(32, 40)
+(P_MAG_NOISE, P_MAG_NORM_TOL, P_MAG_DIP_TOL, P_MAG_REJECT_SECONDS, P_MAG_REF_SECONDS, P_DECLINATION) = range(40, 46)
+P_MAG_HARD, P_MAG_SOFT = 46, 49                            # hard iron (3, tesla), soft iron (9, row-major)
+P_MAG_GATE = 58
+N_PARAMS = 59
 # Layout of the filter's scalar state:
 (A_T, A_T0, A_INITIALIZED, A_STARTUP_DONE, A_STATIC_N) = range(5)
 A_GYRO_BIAS, A_SUM_GYRO, A_SUM_ACCEL = 5, 8, 11            # 3 values each
 A_ACCEL_D2 = 14
 A_LP_INIT, A_LP_Q, A_LP_ACCEL = 15, 16, 20                 # low-pass: flag, frame (4), accel (3)
 A_REST_GYRO, A_REST_ACCEL, A_QUIET_SECONDS = 23, 26, 29    # rest detector: gyro (3), accel (3) low-passed
-N_AUX = 30
+(A_MAG_INIT, A_MAG_NORM, A_MAG_DIP, A_MAG_DISTURBED_SECONDS, A_MAG_D2, A_MAG_QUIET_SECONDS, A_MAG_CAND_NORM,
+ A_MAG_CAND_DIP, A_MAG_CAND_SECONDS) = range(30, 39)      # magnetometer: reference, disturbance, candidate
+A_LP_SECONDS = 39                                          # low-pass: time since it (re)started
+A_MAG_GATED_SECONDS = 40                                   # magnetometer: heading gate's account
+N_AUX = 41
 # Layout of the counters (int64), the last step's flags included:
 (C_SAMPLES, C_ACCEL_REJECTED, C_FROZEN_SAMPLES, C_FROZEN_EPISODES, C_SATURATED, C_CLAMPED,
- C_MEAN_ITERATIONS, C_ACCEL_USED, C_GYRO_USED, C_REST_SAMPLES, C_AT_REST) = range(11)
-N_COUNTS = 11
+ C_MEAN_ITERATIONS, C_ACCEL_USED, C_GYRO_USED, C_REST_SAMPLES, C_AT_REST, C_MAG_SAMPLES, C_MAG_USED,
+ C_MAG_REJECTED, C_MAG_RECOVERIES) = range(15)
+N_COUNTS = 15
 #: Shortest dt used to turn noise densities into a sample's variance, s (the first sample has dt 0).
 NOISE_MIN_DT = 1e-5
 #: Time constant of the rest detector's low-pass filters, s (VQF's restFilterTau).
 REST_FILTER_SECONDS = 0.5
+#: The field must agree with the reference this long before a disturbance ends, s (VQF's magMinUndisturbedTime).
+MAG_MIN_UNDISTURBED_SECONDS = 0.5
+#: A disturbance's field must stay this steady before it may become the new reference, s; its
+#: norm and dip are low-passed with time constant MAG_CANDIDATE_FILTER_SECONDS.
+MAG_CANDIDATE_SECONDS = 5.0
+MAG_CANDIDATE_FILTER_SECONDS = 1.0
 
 
 def _pack_config(cfg) -> np.ndarray:
@@ -653,8 +694,14 @@ def _pack_config(cfg) -> np.ndarray:
     p[P_INITIAL_COV:P_PROCESS] = cfg.initial_covariance
     p[P_PROCESS:P_MEASUREMENT] = cfg.process_noise
     p[P_MEASUREMENT:P_BIAS_NOISE] = cfg.measurement_noise
-    p[P_BIAS_NOISE:] = (cfg.gyro_bias_noise, cfg.initial_gyro_bias_std, cfg.accel_lowpass_seconds,
-                        cfg.rest_seconds, cfg.rest_gyro_threshold, cfg.rest_accel_threshold, cfg.rest_rate_std)
+    p[P_BIAS_NOISE:P_MAG_NOISE] = (cfg.gyro_bias_noise, cfg.initial_gyro_bias_std, cfg.accel_lowpass_seconds,
+                                   cfg.accel_lowpass_noise, cfg.rest_seconds, cfg.rest_gyro_threshold,
+                                   cfg.rest_accel_threshold, cfg.rest_rate_std)
+    p[P_MAG_NOISE:P_MAG_HARD] = (cfg.mag_heading_noise, cfg.mag_norm_tolerance, cfg.mag_dip_tolerance,
+                                 cfg.mag_rejection_seconds, cfg.mag_reference_seconds, cfg.declination)
+    p[P_MAG_HARD:P_MAG_SOFT] = cfg.mag_hard_iron
+    p[P_MAG_SOFT:P_MAG_GATE] = cfg.mag_soft_iron
+    p[P_MAG_GATE] = cfg.mag_heading_gate
     return p
 
 
@@ -745,7 +792,8 @@ def _accel_lowpass(aux, rate, dt, accel, tau, restart):
     exp(rate dt)``), the specific force is rotated into it, low-passed there with time constant
     ``tau`` s (first order; gravity is constant in ``I`` and passes, the body's own accelerations
     average out) and rotated back into the body frame. ``tau`` 0: the raw accelerometer. A gap
-    (``restart``) starts the filter over at the current sample."""
+    (``restart``) starts the filter over at the current sample; for its first ``tau`` seconds it
+    is the running mean (gain ``dt / elapsed``), so the first samples do not linger."""
     out = np.empty(3)
     if tau <= 0.0:
         _set1(out, accel)
@@ -756,6 +804,7 @@ def _accel_lowpass(aux, rate, dt, accel, tau, restart):
         for k in range(3):
             aux[A_LP_ACCEL + k] = accel[k]
         aux[A_LP_INIT] = 1.0
+        aux[A_LP_SECONDS] = 0.0
         r = rotation_matrix(frame[0])
     else:
         turn = np.empty((1, 3))
@@ -765,7 +814,8 @@ def _accel_lowpass(aux, rate, dt, accel, tau, restart):
             turn[0, k] = rate[k] * dt
         frame = _row(_normalized(_qmul(frame, _qexp(turn))[0]))
         r = rotation_matrix(frame[0])
-        alpha = 1.0 - math.exp(-dt / tau)
+        aux[A_LP_SECONDS] += dt
+        alpha = max(1.0 - math.exp(-dt / tau), dt / max(aux[A_LP_SECONDS], 1e-12))
         for i in range(3):
             a_i = r[i, 0] * accel[0] + r[i, 1] * accel[1] + r[i, 2] * accel[2]
             aux[A_LP_ACCEL + i] += alpha * (a_i - aux[A_LP_ACCEL + i])
@@ -825,12 +875,16 @@ def _measurement(aux, counts, params, gyro, accel, frozen, at_rest, dt):
     use_rate, gyro_measured). ``accel`` is the (possibly low-passed) accelerometer.
 
     ``measurement_noise`` holds noise *densities* (variance times seconds): the sample's variance is
-    density / dt, so a sensor at any rate gets the same weight per second of data."""
+    density / dt, so a sensor at any rate gets the same weight per second of data; a low-passed
+    accelerometer has its own density (``accel_lowpass_noise``)."""
     z = np.empty(N_Z)
     meas_diag = np.empty(N_Z)
     dt_noise = max(dt, NOISE_MIN_DT)
     for k in range(6):
         meas_diag[k] = params[P_MEASUREMENT + k] / dt_noise
+    if params[P_LOWPASS] > 0.0:
+        for k in range(3):
+            meas_diag[Z_ACCEL + k] = params[P_LOWPASS_NOISE] / dt_noise
     saturated = False
     for k in range(3):
         z[Z_ACCEL + k] = accel[k]
@@ -862,15 +916,205 @@ def _process_diagonal(params, n):
     return out
 
 
+# ---------------------------------------------------------------------------------------------
+# Magnetometer: heading-only update with disturbance rejection (after VQF, Laidig & Seel 2023)
+# ---------------------------------------------------------------------------------------------
+@njit(**JIT)
+def _wrap(angle):
+    """An angle wrapped into [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(**JIT)
+def _field_heading(q, m):
+    """Azimuth (rad, from the world x = east axis, counter-clockwise about z = up) of the
+    horizontal part of the body-frame field ``m`` expressed in the world frame by ``q``."""
+    r = rotation_matrix(q)
+    east = r[0, 0] * m[0] + r[0, 1] * m[1] + r[0, 2] * m[2]
+    north = r[1, 0] * m[0] + r[1, 1] * m[1] + r[1, 2] * m[2]
+    return math.atan2(north, east)
+
+
+@njit(**JIT)
+def _calibrated_field(params, mag):
+    """``soft_iron (mag - hard_iron)``: the magnetometer sample (tesla, body frame) corrected."""
+    out = np.empty(3)
+    for i in range(3):
+        acc = 0.0
+        for j in range(3):
+            acc += params[P_MAG_SOFT + 3 * i + j] * (mag[j] - params[P_MAG_HARD + j])
+        out[i] = acc
+    return out
+
+
+@njit(**JIT)
+def _turn_heading(q, angle):
+    """``exp(angle e_z) q``: q turned about the world's vertical by ``angle`` rad."""
+    turn = np.empty((1, 4))
+    turn[0, 0], turn[0, 1], turn[0, 2], turn[0, 3] = math.cos(0.5 * angle), 0.0, 0.0, math.sin(0.5 * angle)
+    return _normalized(_qmul(turn, _row(q))[0])
+
+
+@njit(**JIT)
+def _mag_undisturbed(aux, counts, params, norm, dip, dt):
+    """Magnetic disturbance rejection (after VQF): whether this sample (norm in tesla, dip in rad)
+    may be fused.
+
+    A sample agrees with the reference when its norm is within ``mag_norm_tolerance`` (fraction)
+    and its dip within ``mag_dip_tolerance`` of the reference's; a disturbance begins at a sample
+    that does not and ends only after ``MAG_MIN_UNDISTURBED_SECONDS`` of agreeing samples (a field
+    that agrees now and then by chance, as near a magnet fixed to the sensor, stays rejected).
+    Rejected time accumulates (and decays at twice the rate while undisturbed); after
+    ``mag_rejection_seconds`` a disturbed field that has been steady (norm and dip within the
+    tolerances of their 1 s low-pass) for ``MAG_CANDIDATE_SECONDS`` becomes the new reference
+    (recovery: the field has changed for good, e.g. another room). An unsteady one, which has no
+    heading to give, never does: the filter then carries on 6-D."""
+    agrees = (abs(norm - aux[A_MAG_NORM]) <= params[P_MAG_NORM_TOL] * aux[A_MAG_NORM]
+              and abs(dip - aux[A_MAG_DIP]) <= params[P_MAG_DIP_TOL])
+    aux[A_MAG_QUIET_SECONDS] = aux[A_MAG_QUIET_SECONDS] + dt if agrees else 0.0
+    if aux[A_MAG_QUIET_SECONDS] >= MAG_MIN_UNDISTURBED_SECONDS or (agrees and aux[A_MAG_DISTURBED_SECONDS] == 0.0):
+        aux[A_MAG_DISTURBED_SECONDS] = max(aux[A_MAG_DISTURBED_SECONDS] - 2.0 * dt, 0.0)
+        aux[A_MAG_CAND_SECONDS] = 0.0
+        beta = 1.0 - math.exp(-dt / params[P_MAG_REF_SECONDS])
+        aux[A_MAG_NORM] += beta * (norm - aux[A_MAG_NORM])
+        aux[A_MAG_DIP] += beta * (dip - aux[A_MAG_DIP])
+        return True
+    # disturbed: follow the candidate field, and take it as the new reference once steady long enough
+    aux[A_MAG_DISTURBED_SECONDS] += dt
+    steady = (aux[A_MAG_CAND_SECONDS] > 0.0
+              and abs(norm - aux[A_MAG_CAND_NORM]) <= params[P_MAG_NORM_TOL] * aux[A_MAG_CAND_NORM]
+              and abs(dip - aux[A_MAG_CAND_DIP]) <= params[P_MAG_DIP_TOL])
+    if steady:
+        gamma = 1.0 - math.exp(-dt / MAG_CANDIDATE_FILTER_SECONDS)
+        aux[A_MAG_CAND_NORM] += gamma * (norm - aux[A_MAG_CAND_NORM])
+        aux[A_MAG_CAND_DIP] += gamma * (dip - aux[A_MAG_CAND_DIP])
+        aux[A_MAG_CAND_SECONDS] += dt
+    else:
+        aux[A_MAG_CAND_NORM], aux[A_MAG_CAND_DIP], aux[A_MAG_CAND_SECONDS] = norm, dip, 1e-9
+    if (aux[A_MAG_DISTURBED_SECONDS] >= params[P_MAG_REJECT_SECONDS]
+            and aux[A_MAG_CAND_SECONDS] >= MAG_CANDIDATE_SECONDS):
+        aux[A_MAG_NORM], aux[A_MAG_DIP] = aux[A_MAG_CAND_NORM], aux[A_MAG_CAND_DIP]
+        aux[A_MAG_DISTURBED_SECONDS], aux[A_MAG_QUIET_SECONDS] = 0.0, MAG_MIN_UNDISTURBED_SECONDS
+        counts[C_MAG_RECOVERIES] += 1
+        return True
+    return False
+
+
+@njit(**JIT)
+def _mag_step(q, v, cov, aux, counts, params, mag, dt):
+    """One magnetometer sample (tesla, body frame; NaN: none), in place.
+
+    The reference field is learned from the data: its norm and dip (angle below the horizon, from
+    the filter's vertical) at the first sample, then low-passed (``mag_reference_seconds``) while
+    undisturbed; :func:`_mag_undisturbed` decides which samples are used. The first sample sets the heading (the
+    horizontal field points to magnetic north, the world's +y in ENU, turned by ``declination``)
+    and widens the heading's variance to the initial tilt's.
+
+    The update is heading only. With ``psi_i`` the azimuth of the field under sigma point ``i``::
+
+        h_i = psi_i (unwrapped about the mean's),  S = var(h) + mag_heading_noise / dt
+        K = Cov(x, h) S^-1, its rotation part projected on the world vertical (a disturbed field
+        cannot tilt the estimate), its rate and bias part zero;  nu = wrap(psi_north - mean h);  x+ = x + K nu
+        P+ = P - K Cov(x, h)^T - Cov(x, h) K^T + K S K^T      (exact for any gain K)
+    """
+    counts[C_MAG_USED] = 0
+    if not (math.isfinite(mag[0]) and math.isfinite(mag[1]) and math.isfinite(mag[2])):
+        return
+    counts[C_MAG_SAMPLES] += 1
+    m = _calibrated_field(params, mag)
+    norm = _norm3(m)
+    if not norm > 0.0:
+        counts[C_MAG_REJECTED] += 1
+        return
+    r = rotation_matrix(q)
+    up_dot = r[2, 0] * m[0] + r[2, 1] * m[1] + r[2, 2] * m[2]
+    dip = math.asin(min(max(-up_dot / norm, -1.0), 1.0))
+    north = 0.5 * math.pi - params[P_DECLINATION]
+    n = cov.shape[0]
+    if aux[A_MAG_INIT] == 0.0:
+        aux[A_MAG_INIT], aux[A_MAG_NORM], aux[A_MAG_DIP], aux[A_MAG_DISTURBED_SECONDS] = 1.0, norm, dip, 0.0
+        _set1(q, _turn_heading(q, _wrap(north - _field_heading(q, m))))
+        r = rotation_matrix(q)
+        for i in range(3):
+            for j in range(3):
+                cov[i, j] += params[P_INITIAL_COV] * r[2, i] * r[2, j]
+        counts[C_MAG_USED] = 1
+        return
+    if not _mag_undisturbed(aux, counts, params, norm, dip, dt):
+        counts[C_MAG_REJECTED] += 1
+        return
+    cov, low = _make_pd(cov)
+    xq, _, dev = _sigma_points(q, v, low)
+    ns = 2 * n
+    psi0 = _field_heading(q, m)
+    h = np.empty(ns)
+    hbar = 0.0
+    for i in range(ns):
+        h[i] = psi0 + _wrap(_field_heading(xq[i], m) - psi0)
+        hbar += h[i]
+    hbar /= ns
+    szz = params[P_MAG_NOISE] / max(dt, NOISE_MIN_DT)
+    sxz = np.zeros(n)
+    for i in range(ns):
+        szz += (h[i] - hbar) ** 2 / ns
+        for j in range(n):
+            sxz[j] += dev[i, j] * (h[i] - hbar) / ns
+    gain = np.empty(n)
+    for j in range(n):
+        gain[j] = sxz[j] / szz
+    # heading only: of the rotation keep the turn about the world vertical (body-frame axis
+    # r[2, :]); rate and bias are left alone (a field bent by a magnet would teach a wrong bias)
+    vertical = r[2, 0] * gain[0] + r[2, 1] * gain[1] + r[2, 2] * gain[2]
+    for k in range(3):
+        gain[k] = vertical * r[2, k]
+    for k in range(3, n):
+        gain[k] = 0.0
+    nu = _wrap(north - hbar)
+    aux[A_MAG_D2] = nu * nu / szz
+    # heading gate: a field whose heading disagrees with the prediction by more than 3 sigma of the
+    # heading plus mag_heading_gate is disturbed too (norm and dip can agree by chance near a magnet
+    # on the sensor); gated for mag_rejection_seconds on balance, the field's heading is taken as is
+    prior_std = math.sqrt(max(szz - params[P_MAG_NOISE] / max(dt, NOISE_MIN_DT), 0.0))
+    if abs(nu) > 3.0 * prior_std + params[P_MAG_GATE]:
+        aux[A_MAG_GATED_SECONDS] += dt
+        if aux[A_MAG_GATED_SECONDS] < params[P_MAG_REJECT_SECONDS]:
+            counts[C_MAG_REJECTED] += 1
+            return
+        _set1(q, _turn_heading(q, _wrap(north - _field_heading(q, m))))
+        r = rotation_matrix(q)
+        for i in range(3):
+            for j in range(3):
+                cov[i, j] += params[P_INITIAL_COV] * r[2, i] * r[2, j]
+        aux[A_MAG_GATED_SECONDS] = 0.0
+        counts[C_MAG_RECOVERIES] += 1
+        counts[C_MAG_USED] = 1
+        return
+    aux[A_MAG_GATED_SECONDS] = max(aux[A_MAG_GATED_SECONDS] - dt, 0.0)
+    rot = np.empty((1, 3))
+    for k in range(3):
+        rot[0, k] = gain[k] * nu
+    _set1(q, _normalized(_qmul(_row(q), _qexp(rot))[0]))
+    for k in range(n - 3):
+        v[k] += gain[3 + k] * nu
+    new = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            new[i, j] = cov[i, j] - gain[i] * sxz[j] - sxz[i] * gain[j] + gain[i] * szz * gain[j]
+    new, _ = _make_pd(new)
+    _set2(cov, new)
+    counts[C_MAG_USED] = 1
+
+
 @njit(**JIT)
 def _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_v, pred_cov, cross,
-          params, t, gyro, accel):
+          params, t, gyro, accel, mag):
     """Process one IMU sample in place (see ``QuaternionUKF.step``).
 
     State: ``q`` (4,), ``v`` (3,) = omega or (6,) = (omega, gyro bias), ``cov`` (n, n) with n = 3 +
     len(v), ``aux`` (N_AUX), ``counts`` (N_COUNTS), the detector's ``det``/``det_gyro``/``det_accel``;
     written for the smoother: the prediction into this sample ``pred_*`` and ``cross`` =
-    Cov(x_k-1, x_k). ``params``: :func:`_pack_config`.
+    Cov(x_k-1, x_k). ``params``: :func:`_pack_config`. ``mag``: the magnetometer sample of this
+    step (tesla, body frame) or NaN (none: 6-D).
     """
     n = cov.shape[0]
     if aux[A_INITIALIZED] == 0.0:
@@ -909,11 +1153,13 @@ def _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_v, pred
     _set1(pred_v, v)
     _set2(pred_cov, cov)
     q_u, v_u, cov_u, accel_used, d2 = _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate,
-                                              params[P_GRAVITY], params[P_MAHALANOBIS_GATE])
+                                              params[P_GRAVITY], params[P_MAHALANOBIS_GATE], aux[A_MAG_INIT] != 0.0,
+                                              params[P_LOWPASS] <= 0.0)
     _set1(q, q_u)
     _set1(v, v_u)
     _set2(cov, cov_u)
     aux[A_ACCEL_D2] = d2
+    _mag_step(q, v, cov, aux, counts, params, mag, dt)
     counts[C_ACCEL_USED] = 1 if accel_used else 0
     counts[C_GYRO_USED] = 1 if gyro_measured else 0
     if not accel_used:
@@ -922,9 +1168,10 @@ def _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_v, pred
 
 
 @njit(**JIT)
-def _run_log(state, params, t, gyro, accel, out, pred, keep_predictions, smooth):
+def _run_log(state, params, t, gyro, accel, mag, out, pred, keep_predictions, smooth):
     """:func:`_step` over a stretch of samples, continuing from ``state``, writing each sample's
-    results; with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``,
+    results (``mag``: (T, 3) magnetometer samples, NaN rows where none, or no rows for a 6-D run);
+    with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``,
     and with ``smooth`` (which needs them) :func:`rts_smooth`'s backward pass then replaces the
     outputs (a whole log only).
 
@@ -937,8 +1184,11 @@ def _run_log(state, params, t, gyro, accel, out, pred, keep_predictions, smooth)
     q_pred, v_pred, cov_pred, cross = pred
     n = cov.shape[0]
     pq, pv, pc, cr = np.empty(4), np.empty(n - 3), np.empty((n, n)), np.empty((n, n))
+    no_mag = np.full(3, np.nan)
+    with_mag = mag.shape[0] == t.shape[0]
     for k in range(t.shape[0]):
-        _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pq, pv, pc, cr, params, t[k], gyro[k], accel[k])
+        _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pq, pv, pc, cr, params, t[k], gyro[k], accel[k],
+              mag[k] if with_mag else no_mag)
         _set1(q_out[k], q)
         _set1(v_out[k], v)
         _set2(cov_out[k], cov)

@@ -45,7 +45,7 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
-from sensor_msgs.msg import Imu
+from sensor_msgs.msg import Imu, MagneticField
 from std_srvs.srv import Trigger
 
 from imu_replay_node import topics
@@ -69,7 +69,7 @@ MAX_TAKE = 100000
 #: Node parameters the data path reads per message: cached as attributes ``_<name>``, updated by
 #: the set-parameters callback (``get_parameter`` per message costs microseconds each).
 _CACHED = ("max_angular_rate", "max_acceleration", "reset_on_time_jump", "imu_data_every", "pose_every",
-           "input_queue_size")
+           "input_queue_size", "mag_max_age")
 
 
 def _ros_value(value):
@@ -176,6 +176,9 @@ class Diagnostics:
                   "gyro_bias_rad_s": " ".join(f"{b:.6g}" for b in ukf.gyro_bias),
                   "gyro_bias_estimated": str(ukf.config.gyro_bias_estimation).lower(),
                   "at_rest": str(st.at_rest).lower(), "rest_samples": str(st.rest_samples),
+                  "magnetometer": node.magnetometer_state(now, stale_after),
+                  "mag_samples_fused": str(st.mag_samples - st.mag_rejected), "mag_disturbed": str(st.mag_rejected),
+                  "mag_recoveries": str(st.mag_recoveries),
                   "covariance_trace": f"{float(np.trace(ukf.covariance)):.6g}",
                   "processing_time_mean_ms": f"{1e3 * self._proc_sum / max(self._processed, 1):.4f}",
                   "processing_time_max_ms": f"{1e3 * self._proc_max:.4f}",
@@ -230,10 +233,18 @@ class UkfOrientationNode(Node):
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.POSE, out_qos)
         # raw: the callback gets the CDR bytes and writes the outputs' bytes (ukf_orientation_node.cdr)
         self.sub = self.create_subscription(Imu, topics.IMU_RAW, self._on_raw, in_qos, raw=True)
+        # magnetometer samples wait here (stamp, x, y, z; tesla) for the IMU sample at or after their stamp
+        self._use_mag = bool(self.get_parameter("use_mag").value)
+        self._mag_queue: deque = deque(maxlen=10000)
+        self._mag = np.full(3, np.nan)
+        self._last_mag: float | None = None
+        self.mag_sub = (self.create_subscription(MagneticField, topics.IMU_MAG, self._on_mag, in_qos)
+                        if self._use_mag else None)
         self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_out_of_range": 0,
                          "dropped_duplicate_stamp": 0, "dropped_old_stamp": 0, "dropped_queue_full": 0,
-                         "resets": 0, "time_jump_resets": 0, "publish_waits": 0, "dropped_outputs": 0}
+                         "resets": 0, "time_jump_resets": 0, "publish_waits": 0, "dropped_outputs": 0,
+                         "mag_received": 0, "mag_dropped_nonfinite": 0, "mag_dropped_late": 0}
         self._publish_timeout = float(self.get_parameter("publish_timeout").value)
         self.stop_requested = lambda: False   # run_node sets this to its signal flag
         self._last_t: float | None = None
@@ -274,6 +285,16 @@ class UkfOrientationNode(Node):
         response.success = True
         response.message = "filter reset; it initialises from the next IMU message"
         return response
+
+    def magnetometer_state(self, now: float, stale_after: float) -> str:
+        """``off`` (use_mag false), ``no samples`` / ``stale`` (the filter carries on 6-D), ``ok``."""
+        if not self._use_mag:
+            return "off"
+        if self._last_mag is None:
+            return "no samples: 6-D"
+        if now - self._last_mag > stale_after:
+            return f"stale: none for {now - self._last_mag:.1f} s, 6-D"
+        return "ok: 9-D"
 
     def reset_filter(self) -> None:
         self.ukf.reset()
@@ -328,6 +349,34 @@ class UkfOrientationNode(Node):
             except PublishAborted:
                 self.counters["dropped_outputs"] += 1
 
+    def _on_mag(self, msg: MagneticField) -> None:
+        """A magnetometer sample (tesla): queued for the IMU sample at or after its stamp."""
+        self.counters["mag_received"] += 1
+        f = msg.magnetic_field
+        if not (math.isfinite(f.x) and math.isfinite(f.y) and math.isfinite(f.z)):
+            self.counters["mag_dropped_nonfinite"] += 1
+            return
+        self._last_mag = time.monotonic()
+        self._mag_queue.append((seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec), f.x, f.y, f.z))
+
+    def _mag_for(self, t: float) -> np.ndarray:
+        """The magnetometer sample of the IMU sample at ``t`` (NaN: none): those waiting are taken
+        first, then the latest with a stamp at or before ``t`` and at most ``mag_max_age`` older is
+        used (``imu_replay_node.magnetometer.match_to_imu`` is the same rule for the batch)."""
+        handle = self.mag_sub.handle
+        with handle:
+            while (item := handle.take_message(MagneticField, False)) is not None:
+                self._on_mag(item[0])
+        m, queue = self._mag, self._mag_queue
+        m[0] = m[1] = m[2] = math.nan
+        while queue and queue[0][0] <= t:
+            stamp, x, y, z = queue.popleft()
+            if t - stamp <= self._mag_max_age:
+                m[0], m[1], m[2] = x, y, z
+            else:
+                self.counters["mag_dropped_late"] += 1
+        return m
+
     def _on_imu(self, msg: Imu) -> None:
         """One input as a message object (in-process callers, tests): the subscription's path."""
         self._process(serialize_message(msg))
@@ -366,7 +415,7 @@ class UkfOrientationNode(Node):
         g, a = self._gyro, self._accel
         g[0], g[1], g[2] = gyro
         a[0], a[1], a[2] = accel
-        self.ukf.advance(t, g, a)
+        self.ukf.advance(t, g, a, self._mag_for(t) if self._use_mag else None)
         q, omega, cov = self.ukf.views()
         writer = self._writer
         self._publish(self.pub_orientation, writer.orientation(sample.sec, sample.nanosec, q))

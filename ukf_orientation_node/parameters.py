@@ -96,7 +96,7 @@ class ParameterSpec:
         if kind == "diagonal":
             if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != len(self.default):
                 raise ParameterError(f"{where}expected {len(self.default)} numbers in {self.range_text()} "
-                                     f"{self.unit} (a diagonal), got {value!r}")
+                                     f"{self.unit}, got {value!r}")
             return tuple(self._check_number(v, f"{where}element {i}: ") for i, v in enumerate(value))
         if kind == "float":
             return self._check_number(value, where)
@@ -168,6 +168,9 @@ _FILTER = (
                   "low-pass the accelerometer with this time constant in an almost inertial frame (VQF's "
                   "tauAcc: gravity passes, the body's own accelerations average out; 0: raw accelerometer)",
                   0.0, 100.0),
+    ParameterSpec("accel_lowpass_noise", 0.01, "(m/s^2)^2 s",
+                  "noise density of the low-passed accelerometer (used instead of measurement_noise's accelerometer "
+                  "part while accel_lowpass_seconds > 0)", 1e-10, 1e3),
     ParameterSpec("rest_seconds", 0.0, "s",
                   "the board is at rest after this long quiet (0: no rest detection)", 0.0, 600.0),
     ParameterSpec("rest_gyro_threshold", 0.035, "rad/s",
@@ -178,9 +181,39 @@ _FILTER = (
     ParameterSpec("rest_rate_std", 0.01, "rad/s",
                   "std of the zero-rate pseudo measurement at rest (inf: rest only reported)",
                   1e-5, 100.0, inf_allowed=True),
+    ParameterSpec("mag_heading_noise", 0.5, "rad^2 s",
+                  "noise density of the magnetometer's heading (a sample's variance is this / dt)", 1e-8, 1e4),
+    ParameterSpec("mag_norm_tolerance", 0.1, "",
+                  "magnetic disturbance: the field's norm differs from the learned reference by more than this "
+                  "fraction", 0.001, 10.0),
+    ParameterSpec("mag_dip_tolerance", 0.175, "rad",
+                  "magnetic disturbance: the field's dip differs from the learned reference by more than this "
+                  "(0.175 rad = 10 deg)", 0.001, 3.2),
+    ParameterSpec("mag_heading_gate", 0.26, "rad",
+                  "magnetic disturbance: the field's heading disagrees with the prediction by more than 3 sigma plus "
+                  "this (0.26 rad = 15 deg)", 0.0, 3.2),
+    ParameterSpec("mag_rejection_seconds", 60.0, "s",
+                  "a disturbance lasting this long, whose field has been steady for 5 s, becomes the new reference "
+                  "(recovery)", 0.0, 3600.0),
+    ParameterSpec("mag_reference_seconds", 20.0, "s",
+                  "time constant of the reference field's norm and dip, learned while undisturbed", 0.01, 3600.0),
+    ParameterSpec("declination", 0.0, "rad",
+                  "magnetic declination, east positive: 0 gives heading relative to magnetic north; the local "
+                  "value gives true north", -3.15, 3.15),
+    ParameterSpec("mag_hard_iron", (0.0, 0.0, 0.0), "T",
+                  "hard-iron offset subtracted from the magnetometer (calibrate_mag writes it)", -1.0, 1.0),
+    ParameterSpec("mag_soft_iron", (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), "",
+                  "soft-iron matrix (row-major 3 x 3) applied after the offset (calibrate_mag writes it)",
+                  -100.0, 100.0),
 )
 
 _NODE = (
+    ParameterSpec("use_mag", False, "",
+                  "subscribe imu/mag (sensor_msgs/MagneticField, tesla) and fuse it (9-D: heading relative to "
+                  "magnetic north); without samples the filter carries on 6-D", runtime=False, in_filter=False),
+    ParameterSpec("mag_max_age", 0.1, "s",
+                  "a magnetometer sample is used at the first IMU sample at or after its stamp, and only within "
+                  "this long of it", 1e-4, 10.0, in_filter=False),
     ParameterSpec("world_frame", "world", "", "frame_id of orientation and pose (the fixed ENU world)",
                   runtime=False, in_filter=False),
     ParameterSpec("qos_depth", 1000, "messages", "history depth of the subscription and publishers", 1, 100000,
@@ -293,10 +326,37 @@ class FilterConfig:
     gyro_bias_noise: float = _D["gyro_bias_noise"]
     initial_gyro_bias_std: float = _D["initial_gyro_bias_std"]
     accel_lowpass_seconds: float = _D["accel_lowpass_seconds"]
+    accel_lowpass_noise: float = _D["accel_lowpass_noise"]
     rest_seconds: float = _D["rest_seconds"]
     rest_gyro_threshold: float = _D["rest_gyro_threshold"]
     rest_accel_threshold: float = _D["rest_accel_threshold"]
     rest_rate_std: float = _D["rest_rate_std"]
+    mag_heading_noise: float = _D["mag_heading_noise"]
+    mag_norm_tolerance: float = _D["mag_norm_tolerance"]
+    mag_dip_tolerance: float = _D["mag_dip_tolerance"]
+    mag_heading_gate: float = _D["mag_heading_gate"]
+    mag_rejection_seconds: float = _D["mag_rejection_seconds"]
+    mag_reference_seconds: float = _D["mag_reference_seconds"]
+    declination: float = _D["declination"]
+    mag_hard_iron: tuple[float, ...] = _D["mag_hard_iron"]
+    mag_soft_iron: tuple[float, ...] = _D["mag_soft_iron"]
+
+    @classmethod
+    def appendix(cls, **changes: Value) -> FilterConfig:
+        """The seed's plain UKF (Appendix A: state (q, omega), 6 x 6 covariance) with this table's
+        noise values: every extension off (no gyro-bias state, start-up bias, rest detection,
+        accelerometer low-pass, gates or sensor checks; a magnetometer is still used if given)."""
+        plain = dict(gyro_bias_estimation=False, startup_bias_seconds=0.0, rest_seconds=0.0, accel_lowpass_seconds=0.0,
+                     accel_norm_gate=math.inf, accel_mahalanobis_gate=math.inf, frozen_gyro_samples=0,
+                     gyro_saturation=math.inf)
+        return cls(**{**plain, **changes})
+
+    def offline(self) -> FilterConfig:
+        """The configuration the RTS smoother runs: this one without the accelerometer low-pass
+        (the smoother already uses every later sample; low-passed, correlated measurements would be
+        counted twice and the smoothed covariance would be overconfident: 92 % instead of 98 %
+        inside the 3-sigma bound on BROAD, README "Estimator")."""
+        return self if self.accel_lowpass_seconds == 0.0 else self.replace(accel_lowpass_seconds=0.0)
 
     @property
     def state_size(self) -> int:

@@ -45,8 +45,9 @@ from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF
 #: Samples per chunk (about 50 MB of working arrays with the CSV text).
 CHUNK = 65_536
 
-#: A chunk of SI input: t (n,) s, gyro (n, 3) rad/s, accel (n, 3) m/s^2.
-Chunk = tuple[np.ndarray, np.ndarray, np.ndarray]
+#: A chunk of SI input: t (n,) s, gyro (n, 3) rad/s, accel (n, 3) m/s^2 (and optionally the
+#: magnetometer, (n, 3) tesla with NaN rows where none).
+Chunk = tuple[np.ndarray, ...]
 
 
 def imu_chunks(t: np.ndarray, counts: np.ndarray, calibration: ImuCalibration, chunk: int = CHUNK,
@@ -61,12 +62,16 @@ def imu_chunks(t: np.ndarray, counts: np.ndarray, calibration: ImuCalibration, c
 
 
 def si_chunks(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, chunk: int = CHUNK, start: int = 0,
-              stop: int | None = None) -> Iterator[Chunk]:
-    """Chunks of a log already in SI units."""
+              stop: int | None = None, mag: np.ndarray | None = None) -> Iterator[Chunk]:
+    """Chunks of a log already in SI units (with ``mag``, 4-tuples)."""
     stop = t.shape[0] if stop is None else stop
     for a in range(start, stop, chunk):
         b = min(a + chunk, stop)
-        yield t[a:b], gyro[a:b], accel[a:b]
+        yield (t[a:b], gyro[a:b], accel[a:b]) + (() if mag is None else (mag[a:b],))
+
+
+def _run_chunk(ukf: QuaternionUKF, c: Chunk, keep_predictions: bool = False):
+    return ukf.run(c[0], c[1], c[2], keep_predictions=keep_predictions, mag=c[3] if len(c) > 3 else None)
 
 
 # -- CSV -------------------------------------------------------------------------------------------------
@@ -271,7 +276,7 @@ def stream_filter(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path,
     ukf = QuaternionUKF(config)
 
     def work(c: Chunk):
-        out = ukf.run(*c)
+        out = _run_chunk(ukf, c)
         return out.t, out.q, out.omega, out.covariance, out.accel_used, out.gyro_used
 
     with CsvStream(csv_path, columns) as w:
@@ -312,7 +317,8 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
                     observers: Sequence = (), chunk: int = CHUNK) -> StreamSummary:
     """The RTS smoother over ``chunks`` (a whole log from a fresh filter) into the CSV, equal to
     ``run_filter(..., smooth=True)``; temporary disk :data:`SMOOTH_BYTES_PER_SAMPLE` per sample in a
-    hidden folder next to ``csv_path`` (removed at the end, also on errors)."""
+    hidden folder next to ``csv_path`` (removed at the end, also on errors). Runs ``config.offline()``."""
+    config = config.offline()
     ukf = QuaternionUKF(config)
     filtered_dtype, predicted_dtype = smoother_records(config.state_size)
     store = Path(tempfile.mkdtemp(prefix=f".{Path(csv_path).name}.", suffix=".smoother", dir=Path(csv_path).parent))
@@ -320,7 +326,7 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
         n = 0
         with open(store / "filtered.bin", "wb") as ff, open(store / "predicted.bin", "wb") as fp:
             for c in chunks:
-                out = ukf.run(*c, keep_predictions=True)
+                out = _run_chunk(ukf, c, keep_predictions=True)
                 pred = out.predictions
                 rec = np.empty(out.t.shape[0], filtered_dtype)
                 rec["t"], rec["q"], rec["v"], rec["cov"] = out.t, out.q, _state_vectors(out), out.covariance

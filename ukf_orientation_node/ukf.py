@@ -25,7 +25,8 @@ import numpy as np
 
 from ukf_orientation_node.kernels import (
     A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_AT_REST,
-    C_CLAMPED, C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MEAN_ITERATIONS, C_REST_SAMPLES, C_SAMPLES,
+    C_CLAMPED, C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MAG_RECOVERIES, C_MAG_REJECTED, C_MAG_SAMPLES,
+    C_MAG_USED, C_MEAN_ITERATIONS, C_REST_SAMPLES, C_SAMPLES,
     C_SATURATED, DET_EPISODES, DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config,
     _run_log, _step, rotation_matrix, rts_smooth, world_covariance)
 from ukf_orientation_node.parameters import FilterConfig
@@ -69,6 +70,10 @@ class FilterStatus:
     startup_done: bool = False
     at_rest: bool = False
     rest_samples: int = 0
+    mag_used: bool = False
+    mag_samples: int = 0
+    mag_rejected: int = 0
+    mag_recoveries: int = 0
 
     @classmethod
     def _from_state(cls, counts: np.ndarray, aux: np.ndarray) -> FilterStatus:
@@ -78,7 +83,11 @@ class FilterStatus:
                    samples=c[C_SAMPLES], accel_rejected=c[C_ACCEL_REJECTED], gyro_frozen_samples=c[C_FROZEN_SAMPLES],
                    frozen_episodes=c[C_FROZEN_EPISODES], gyro_saturated_samples=c[C_SATURATED],
                    clamped_steps=c[C_CLAMPED], startup_done=bool(aux[A_STARTUP_DONE]), at_rest=bool(c[C_AT_REST]),
-                   rest_samples=c[C_REST_SAMPLES])
+                   rest_samples=c[C_REST_SAMPLES], mag_used=bool(c[C_MAG_USED]), mag_samples=c[C_MAG_SAMPLES],
+                   mag_rejected=c[C_MAG_REJECTED], mag_recoveries=c[C_MAG_RECOVERIES])
+
+
+_NO_MAG = np.full(3, np.nan)      # "no magnetometer sample in this step" (never written)
 
 
 def _vector3(v) -> np.ndarray:
@@ -180,14 +189,17 @@ class QuaternionUKF:
             self._new_detector(episodes=int(self._det[DET_EPISODES]))
 
     def run(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, smooth: bool = False,
-            keep_predictions: bool = False) -> FilterOutput:
+            keep_predictions: bool = False, mag: np.ndarray | None = None) -> FilterOutput:
         """Process a stretch of samples in compiled code, continuing from the current state (call it
         again with the next stretch to stream a long log in bounded memory): ``t`` (T,) s, ``gyro``
         (T, 3) rad/s, ``accel`` (T, 3) m/s^2. Exactly :meth:`step` per sample. ``smooth``: RTS-smooth
         the stretch afterwards (meaningful for a whole log from a fresh filter).
         ``keep_predictions``: also return, in :attr:`FilterOutput.predictions`, each sample's
-        prediction and cross-covariance (what a smoother run over several stretches needs)."""
+        prediction and cross-covariance (what a smoother run over several stretches needs).
+        ``mag``: (T, 3) magnetometer samples, tesla, body frame, NaN rows where a step has none
+        (None: 6-D)."""
         t, gyro, accel = _log_arrays(t, gyro, accel)
+        mag = _mag_array(mag, t.shape[0])
         n = t.shape[0]
         keep = smooth or keep_predictions
         m = n if keep else 1        # predictions are kept only when asked for or smoothed
@@ -196,32 +208,36 @@ class QuaternionUKF:
                np.empty(n, dtype=bool), np.empty(n))
         pred = (np.empty((m, 4)), np.empty((m, d - 3)), np.empty((m, d, d)), np.empty((m, d, d)))
         state = (self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro, self._det_accel)
-        _run_log(state, self._params, t, gyro, accel, out, pred, keep, smooth)
+        _run_log(state, self._params, t, gyro, accel, mag, out, pred, keep, smooth)
         v = out[1]
         return FilterOutput(t=t, q=out[0], omega=v[:, :3], covariance=out[2], accel_used=out[3], gyro_used=out[4],
                             accel_mahalanobis2=out[5], status=self.status,
                             gyro_bias=v[:, 3:6] if d > 6 else None,
                             predictions=pred if keep_predictions else None)
 
-    def step(self, t: float, gyro: Iterable[float], accel: Iterable[float]) -> FilterStatus:
+    def step(self, t: float, gyro: Iterable[float], accel: Iterable[float],
+             mag: Iterable[float] | None = None) -> FilterStatus:
         """Process one IMU sample.
 
         Args:
             t: sample time, s (any epoch; only differences are used).
             gyro: body angular velocity, rad/s (x, y, z).
             accel: body specific force, m/s^2 (x, y, z; +gravity on z when level).
+            mag: a magnetometer sample for this step, tesla, body frame (None: none).
 
         The caller guarantees finite inputs and increasing ``t`` (the node and the batch check).
         """
         _step(self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro,
-              self._det_accel, *self._pred, self._params, float(t), _vector3(gyro), _vector3(accel))
+              self._det_accel, *self._pred, self._params, float(t), _vector3(gyro), _vector3(accel),
+              _NO_MAG if mag is None else _vector3(mag))
         return self.status
 
-    def advance(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+    def advance(self, t: float, gyro: np.ndarray, accel: np.ndarray, mag: np.ndarray | None = None) -> None:
         """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path):
-        ``gyro`` and ``accel`` must be contiguous float64 arrays of 3 (the caller may reuse them)."""
+        ``gyro``, ``accel`` and ``mag`` (NaN: no sample) must be contiguous float64 arrays of 3
+        (the caller may reuse them)."""
         _step(self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro,
-              self._det_accel, *self._pred, self._params, t, gyro, accel)
+              self._det_accel, *self._pred, self._params, t, gyro, accel, _NO_MAG if mag is None else mag)
 
     def views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q, omega, covariance)``: the state arrays themselves, not copies (read them before
@@ -231,14 +247,17 @@ class QuaternionUKF:
 
 
 def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-               config: FilterConfig | None = None, smooth: bool = False) -> FilterOutput:
+               config: FilterConfig | None = None, smooth: bool = False, mag: np.ndarray | None = None) -> FilterOutput:
     """Run the filter over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s, ``accel`` (T, 3)
     m/s^2, body frame; the same compiled step the ROS node runs, looped in compiled code.
 
     With ``smooth=True`` the result is the unscented Rauch-Tung-Striebel smoother's
-    (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only).
+    (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only),
+    with ``config.offline()`` (no accelerometer low-pass).
+    ``mag`` (T, 3), tesla, NaN rows where none: 9-D fusion (heading relative to magnetic north).
     """
-    return QuaternionUKF(config).run(t, gyro, accel, smooth)
+    config = config or FilterConfig()
+    return QuaternionUKF(config.offline() if smooth else config).run(t, gyro, accel, smooth, mag=mag)
 
 
 def _log_arrays(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -252,15 +271,26 @@ def _log_arrays(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.
     return t, gyro, accel
 
 
+def _mag_array(mag: np.ndarray | None, n: int) -> np.ndarray:
+    """The magnetometer argument of the compiled loop: (T, 3) float64, or no rows (6-D)."""
+    if mag is None:
+        return np.empty((0, 3))
+    mag = np.ascontiguousarray(mag, dtype=float)
+    if mag.shape != (n, 3):
+        raise ValueError(f"expected mag of shape ({n}, 3) (NaN rows where none), got {mag.shape}")
+    return mag
+
+
 def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                 configs: Iterable[FilterConfig], smooth: bool = False,
-                threads: int | None = None) -> list[FilterOutput]:
+                threads: int | None = None, mag: np.ndarray | None = None) -> list[FilterOutput]:
     """:func:`run_filter` for several configurations of one log, the filters run in parallel on
     ``threads`` Python threads (default: one per CPU; the compiled loop releases the GIL); what a
     tuner needs. Each result is what that configuration gives alone."""
     t, gyro, accel = _log_arrays(t, gyro, accel)
     configs = list(configs)
-    one = lambda config: QuaternionUKF(config).run(t, gyro, accel, smooth)  # noqa: E731
+    one = lambda config: QuaternionUKF(config.offline() if smooth else config).run(  # noqa: E731
+        t, gyro, accel, smooth, mag=mag)
     workers = min(len(configs), threads or os.cpu_count() or 1)
     if workers <= 1:
         return [one(c) for c in configs]
@@ -277,7 +307,7 @@ def warm_up(batch: bool = True) -> None:
     accel = np.array([level, level, level * 2.0, level])
     ukf = QuaternionUKF(config)
     for k in range(accel.shape[0]):
-        ukf.step(0.01 * k, np.zeros(3), accel[k])
+        ukf.step(0.01 * k, np.zeros(3), accel[k], None if k < 2 else np.array([0.0, 2e-5, -4e-5]))
     world_covariance(ukf._q, ukf._cov)      # the outputs' world-axes covariance (node and bags)
     if batch:
         run_filter(0.01 * np.arange(accel.shape[0]), np.zeros((accel.shape[0], 3)), accel, config, smooth=True)
