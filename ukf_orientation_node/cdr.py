@@ -115,3 +115,72 @@ class OutputWriter:
         cov6 = self._cov6
         cov6[3:, 3:] = cov_world
         return self._pose.pack(CDR_LE, sec, nanosec, self._frame, 0.0, 0.0, 0.0, x, y, z, w) + cov6.tobytes()
+
+
+# -- many messages at once (bag reading) ------------------------------------------------------------------
+#: Bytes of a ``sensor_msgs/MagneticField`` after its header: magnetic_field (3 doubles), its covariance (9).
+MAGNETIC_FIELD_BODY = 96
+#: Offsets in an Imu body (from ``orientation``) of angular_velocity and linear_acceleration (3 doubles each).
+IMU_GYRO, IMU_ACCEL = 104, 200
+
+
+def _header_rows(rows: np.ndarray, body_bytes: int) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """(sec, nanosec, offset of the first double) of ``rows`` (n, size) uint8, each a serialized
+    message of one size; None unless every row is little-endian plain CDR with the same header
+    layout (frame_id lengths that pad to the same offset) and room for ``body_bytes`` after it."""
+    n, size = rows.shape
+    if n == 0 or size < 16 or not (np.all(rows[:, 0] == 0) and np.all(rows[:, 1] == 1)):
+        return None
+    head = np.ascontiguousarray(rows[:, 4:16]).view("<u4")          # sec, nanosec, len(frame_id) + 1
+    frame = head[:, 2]
+    if not np.all(frame == frame[0]):
+        pad = (12 + frame.astype(np.int64) + 7) & ~7
+        if not np.all(pad == pad[0]):
+            return None
+    body = 4 + _align8(12 + int(frame[0]))
+    if size < body + body_bytes:
+        return None
+    return head[:, 0].view("<i4").astype(np.int64), head[:, 1].astype(np.int64), body
+
+
+def _doubles(rows: np.ndarray, start: int, count: int) -> np.ndarray:
+    """(n, count) float64 read from byte ``start`` of each little-endian row."""
+    return np.ascontiguousarray(rows[:, start:start + 8 * count]).view("<f8").astype(np.float64)
+
+
+def parse_imu_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`parse_imu` for many messages at once: ``rows`` (n, size) uint8 holds n serialized
+    ``sensor_msgs/Imu`` of one size (a strided view is fine). Returns header ``sec`` (n,) and
+    ``nanosec`` (n,) as int64, angular velocity (n, 3) rad/s and linear acceleration (n, 3) m/s^2,
+    the very floats :func:`parse_imu` reads; None if the rows are not all little-endian with one
+    header layout (then parse them one by one)."""
+    head = _header_rows(rows, IMU_BODY)
+    if head is None:
+        return None
+    sec, nanosec, body = head
+    return sec, nanosec, _doubles(rows, body + IMU_GYRO, 3), _doubles(rows, body + IMU_ACCEL, 3)
+
+
+def parse_magnetic_field(raw: bytes) -> tuple[int, int, tuple[float, float, float]]:
+    """Stamp (sec, nanosec) and magnetic field (x, y, z, tesla) of a serialized
+    ``sensor_msgs/MagneticField``; raises ``ValueError`` for bytes that are not a plain-CDR one."""
+    endian = raw[:2]
+    head = _HEAD.get(endian)
+    if head is None or len(raw) < 16:
+        raise ValueError(f"not plain CDR (encapsulation {raw[:4].hex()})")
+    sec, nanosec, n = head.unpack_from(raw, 4)
+    body = 4 + _align8(12 + n)
+    if len(raw) < body + MAGNETIC_FIELD_BODY:
+        raise ValueError(f"{len(raw)} bytes: too short for a MagneticField with a {n}-byte frame_id")
+    x, y, z = _VEC3[endian].unpack_from(raw, body)
+    return sec, nanosec, (x, y, z)
+
+
+def parse_magnetic_field_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`parse_magnetic_field` for many messages of one size at once (see :func:`parse_imu_rows`):
+    ``sec``, ``nanosec`` (n,) int64 and the field (n, 3) in tesla; None if the rows need parsing one by one."""
+    head = _header_rows(rows, MAGNETIC_FIELD_BODY)
+    if head is None:
+        return None
+    sec, nanosec, body = head
+    return sec, nanosec, _doubles(rows, body, 3)
