@@ -182,28 +182,12 @@ def read_imu(path: Path, topic: str = RAW) -> SiLog:
     """The ``sensor_msgs/Imu`` samples of ``topic`` in a bag (a folder, or a bare ``.mcap``) as an
     :class:`~imu_replay_node.logs.SiLog`: header stamps (s), angular velocity (rad/s) and linear
     acceleration (m/s^2), in stamp order; the everyday case of filtering a recorded robot offline.
-    Samples with non-finite values or a repeated stamp are dropped (as the node drops them)."""
-    with _reader(path) as r:
-        conns = [c for c in r.connections if c.topic == topic]
-        if not conns:
-            raise LogFormatError(path, topic, f"expected topic {topic} in the bag, found "
-                                              f"{sorted({c.topic for c in r.connections})}")
-        if any(c.msgtype != "sensor_msgs/msg/Imu" for c in conns):
-            raise LogFormatError(path, topic, f"expected sensor_msgs/msg/Imu, got {conns[0].msgtype}")
-        rows = []
-        for conn, _, raw in r.messages(connections=conns):
-            m = r.deserialize(raw, conn.msgtype)
-            w, a = m.angular_velocity, m.linear_acceleration
-            rows.append((seconds_from_stamp(m.header.stamp.sec, m.header.stamp.nanosec), w.x, w.y, w.z, a.x, a.y, a.z))
-    data = np.asarray(rows, dtype=float).reshape(-1, 7)
-    data = data[np.all(np.isfinite(data), axis=1)]
-    data = data[np.argsort(data[:, 0], kind="stable")]
-    if data.shape[0]:
-        data = data[np.r_[True, np.diff(data[:, 0]) > 0]]
-    if data.shape[0] < 2:
-        raise LogFormatError(path, topic, f"expected at least 2 IMU messages with finite values, got {data.shape[0]}")
-    return SiLog(path=Path(path), t=data[:, 0].copy(), gyro=np.ascontiguousarray(data[:, 1:4]),
-                 accel=np.ascontiguousarray(data[:, 4:7]))
+    Samples with non-finite values or a repeated stamp are dropped (as the node drops them). The
+    whole topic in memory (56 B per sample); :func:`ukf_orientation_node.bag_reader.imu_chunks`
+    reads it in chunks."""
+    from ukf_orientation_node.bag_reader import read_imu_arrays
+    t, gyro, accel = read_imu_arrays(path, topic)
+    return SiLog(path=Path(path), t=t, gyro=gyro, accel=accel)
 
 
 def evaluate_bag(path: Path, estimate_topic: str = ORIENTATION, truth_topic: str = VICON):
