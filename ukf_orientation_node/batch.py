@@ -209,13 +209,19 @@ def check_bag_path(path: Path, what: str = "--bag") -> None:
             break
 
 
+def is_bag_input(path: Path) -> bool:
+    """Whether ``ukf_batch --input`` reads ``path`` as a rosbag2 bag (a folder, ``.mcap`` or ``.db3``)."""
+    path = Path(path)
+    return path.is_dir() or path.suffix in (".mcap", ".db3")
+
+
 def load_input(path: Path, imu_topic: str) -> SiLog:
     """A foreign log for ``ukf_batch --input``: a BROAD-layout ``.mat`` (SI units, ``imu_gyr``,
     ``imu_acc``, ``sampling_rate``) or a rosbag2 bag (folder or ``.mcap``) with ``sensor_msgs/Imu``
     on ``imu_topic``. Times go through ROS stamps as the node would read them. Raises
     :class:`LogFormatError` naming the file for anything else."""
     path = Path(path)
-    if path.is_dir() or path.suffix in (".mcap", ".db3"):
+    if is_bag_input(path):
         from ukf_orientation_node.bags import read_imu
         log = read_imu(path, imu_topic)
     elif path.suffix == ".mat" or path.is_file():
@@ -293,8 +299,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     stream = not (args.plots or args.bag or args.self_calibrate)
     run_stream = streaming.stream_smoother if args.smooth else streaming.stream_filter
     for path in args.input:
-        log = load_input(path, args.imu_topic)
         csv_path = args.out / f"{Path(path).stem or Path(path).name}.csv"
+        if is_bag_input(path):
+            # streamed from the bag in chunks (bag_reader): time and memory linear in the bag
+            from functools import partial
+
+            from ukf_orientation_node.bag_reader import stream_imu
+            written = stream_imu(path, args.imu_topic, partial(run_stream, config=generic, csv_path=csv_path,
+                                                               columns=list(CSV_COLUMNS)))
+            print(f"{path}: {written.samples} samples -> {csv_path}")
+            continue
+        log = load_input(path, args.imu_topic)
         scorer = streaming.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None
         run_stream(streaming.si_chunks(log.t, log.gyro, log.accel), generic, csv_path, list(CSV_COLUMNS),
                    observers=[scorer] if scorer else [])
