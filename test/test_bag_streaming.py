@@ -413,3 +413,19 @@ def test_streaming_stamp_order_equals_the_whole_bag_sort_or_says_it_cannot(monke
         for got, w in zip((np.concatenate(c) for c in zip(*handed)), want):
             np.testing.assert_array_equal(got, w)
     assert min(outcomes.values()) > 30, outcomes
+
+
+def test_chunks_without_the_topic_are_not_read(motion, tmp_path, monkeypatch):
+    """A bag whose other topics fill whole chunks (a camera beside the IMU): the mcap chunk index
+    says which chunks hold the IMU topic, and only those are read."""
+    t, gyro, accel = motion
+    other = [(MAG, MAG_TYPE, 10 ** 9 + k, _mag_raw(1.0 + 1e-3 * k, [1e-6, 0, 0])) for k in range(8000)]
+    bag = _write_bag(tmp_path / "two", other + _plain_messages(motion))      # mag chunks first, then the IMU
+    read = []
+    original = bag_reader._chunk_messages
+    monkeypatch.setattr(bag_reader, "_chunk_messages", lambda f, c, *a: read.append(c) or original(f, c, *a))
+    got = bag_reader.read_imu_arrays(bag, IMU)
+    for g, w in zip(got, _reference_arrays(bag)):
+        np.testing.assert_array_equal(g, w)
+    channels, chunks = bag_reader._mcap_plan(next(bag.glob("*.mcap")), IMU)
+    assert 0 < len(read) < len(chunks) and all(c.indexed & channels for c in read)

@@ -84,6 +84,7 @@ class _ChunkIndex(NamedTuple):
     offset: int
     length: int
     compression: str
+    indexed: frozenset[int]          # channels with a message index for this chunk (empty: unknown)
 
 
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
@@ -129,8 +130,9 @@ def _mcap_plan(path: Path, topic: str) -> tuple[set[int], list[_ChunkIndex]]:
         elif op == 0x08:                                 # ChunkIndex
             start, stop, offset, chunk_length = struct.unpack_from("<QQQQ", rec, 0)
             (index_bytes,) = _U32.unpack_from(rec, 32)
+            indexed = frozenset(cid for cid, _ in struct.iter_unpack("<HQ", rec[36:36 + index_bytes]))
             compression, _ = _string(rec, 36 + index_bytes + 8)
-            chunks.append(_ChunkIndex(start, stop, offset, chunk_length, compression))
+            chunks.append(_ChunkIndex(start, stop, offset, chunk_length, compression, indexed))
         off += 9 + length
     if not chunks:
         raise _NotSimple
@@ -264,6 +266,8 @@ def _mcap_batches(files: list[Path], topic: str) -> Callable[[], Iterator[tuple]
                 continue
             with open(f, "rb") as fh:
                 for c in chunks:
+                    if c.indexed and not c.indexed & channels:
+                        continue                 # indexed, and none of the topic's messages in it
                     got = _chunk_messages(fh, c, channels, f)
                     if got is not None:
                         yield got
@@ -315,8 +319,9 @@ def _raw_batches(path: Path, topic: str, kind: _Kind) -> Iterator[tuple]:
         if not conns:
             raise LogFormatError(path, topic, f"expected topic {topic} in the bag, found "
                                               f"{sorted({c.topic for c in r.connections})}")
-        if any(c.msgtype != kind.msgtype for c in conns):
-            raise LogFormatError(path, topic, f"expected {kind.msgtype}, got {conns[0].msgtype}")
+        wrong = [c.msgtype for c in conns if c.msgtype != kind.msgtype]
+        if wrong:
+            raise LogFormatError(path, topic, f"expected {kind.msgtype}, got {wrong[0]}")
         files = _mcap_files(path)
         batches = None
         if files is not None:
