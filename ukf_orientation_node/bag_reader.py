@@ -1,9 +1,10 @@
 """Reading a rosbag2 topic in chunks of numpy arrays: ``sensor_msgs/Imu`` (and ``MagneticField``)
 samples of a bag of any length in time and memory linear in the bag, with small constants.
 
-Why not rosbags' deserialiser: turning each message into a Python object costs about 9 us per
-``Imu`` (110,000 messages/s), and keeping every sample as a Python tuple about 200 B. Here the
-serialized CDR bytes of many messages are read at once with numpy
+Why not rosbags' deserialiser: turning each message into a Python object and a row of a Python
+list cost the previous ``read_imu`` about 14 us and ``ukf_batch --input`` about 440 B per message
+(measured; README, Benchmarks). Here the serialized CDR bytes of many messages are read at once
+with numpy
 (:func:`ukf_orientation_node.cdr.parse_imu_rows`, the vectorised :func:`~ukf_orientation_node.cdr.parse_imu`):
 
 * **mcap** (a bag folder of ``.mcap`` files, or a bare ``.mcap``): the file's summary gives the
