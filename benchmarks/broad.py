@@ -23,7 +23,9 @@ per-trial setting, in 6-D (gyro + accelerometer) and 9-D (+ magnetometer):
 Also our covariance's honesty: the fraction of samples inside the inclination's 3-sigma bound and
 the mean NEES (``evaluation.inclination_consistency``). ``--cv`` adds held-out choices: 3 folds by
 motion type (``evaluation.broad_folds``), a grid point chosen on two folds and scored on the third,
-for the 6-D low-pass (time constant x noise density) and the 9-D heading noise.
+for the 6-D low-pass (time constant x noise density), the raw accelerometer's density (what the
+smoother uses: it runs without the low-pass) and, for 9-D, the heading noise x the rate process
+noise (which hardly matters for inclination but does for heading).
 (``tools/tune.py --broad`` is the full tuning, with the same folds.)
 
 Samples/s: whole-trial calls, wall clock, one core. Writes section ``broad`` of ``<out>/results.md``
@@ -40,6 +42,7 @@ import _common  # noqa: E402
 _common.pin_threads()
 
 import argparse  # noqa: E402
+import math  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -82,8 +85,10 @@ def ahrs_estimator(kind: str, mag: bool = False) -> Estimator:
     def run(log: SiLog) -> np.ndarray:
         rate = 1.0 / float(log.t[1] - log.t[0])
         cls = Madgwick if kind == "madgwick" else Mahony
-        extra = {"mag": log.mag * 1e6} if mag else {}        # ahrs: nT or uT alike (normalised); ENU
-        return np.asarray(cls(gyr=log.gyro, acc=log.accel, frequency=rate, **extra).Q)
+        extra = {"mag": log.mag * 1e6} if mag else {}        # ahrs: nT or uT alike (normalised)
+        q = np.asarray(cls(gyr=log.gyro, acc=log.accel, frequency=rate, **extra).Q)
+        # ahrs' world is north-west-up (x = magnetic north): turned by +90 deg about z into ENU
+        return quat.multiply(np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]), q) if mag else q
     return run
 
 
@@ -139,20 +144,25 @@ def consistency_of(config: FilterConfig, trials: list[SiLog], smooth: bool) -> t
 
 
 def held_out(trials: list[SiLog], names: list[str], base: FilterConfig, grid: list[dict],
-             metric: str, mag: bool) -> dict:
+             metric: str, mag: bool, choose_smoothed: bool = False) -> dict:
     """3 folds by motion type (``evaluation.broad_folds``): each fold's grid point is chosen on the
-    other two folds (mean ``metric`` online), then scored on it."""
-    scores = np.array([[getattr(e, metric) for e in score(ours(base.replace(**g), False, mag), trials)[0]]
-                       for g in grid])
+    other two folds (mean ``metric``, online or with ``choose_smoothed`` smoothed), then scored on
+    it, online and RTS-smoothed."""
+    def scores(smooth: bool) -> np.ndarray:
+        return np.array([[getattr(e, metric) for e in score(ours(base.replace(**g), smooth, mag), trials)[0]]
+                         for g in grid])
+    online, smoothed = scores(False), scores(True)
     folds = broad_folds(names, 3)
-    chosen, held = [], np.empty(len(trials))
+    chosen, held, held_smoothed = [], np.empty(len(trials)), np.empty(len(trials))
     for f in range(3):
         train = folds != f
-        best = int(np.argmin(scores[:, train].mean(axis=1)))
+        best = int(np.argmin((smoothed if choose_smoothed else online)[:, train].mean(axis=1)))
         chosen.append(grid[best])
-        held[~train] = scores[best, ~train]
+        held[~train] = online[best, ~train]
+        held_smoothed[~train] = smoothed[best, ~train]
     return {"grid": grid, "chosen_per_fold": chosen, "held_out_mean": float(held.mean()),
-            "held_out_per_trial": held.tolist(), "metric": metric}
+            "held_out_smoothed_mean": float(held_smoothed.mean()), "held_out_per_trial": held.tolist(),
+            "metric": metric}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -211,11 +221,16 @@ def main(argv: list[str] | None = None) -> int:
         six = [{"accel_lowpass_seconds": tau, "accel_lowpass_noise": n} for tau in (1.0, 2.0, 3.0)
                for n in (0.005, 0.01, 0.02)]
         cv["6-D"] = held_out(trials, names, generic, six, "inclination_rmse", False)
-        cv["9-D"] = held_out(trials, names, generic, [{"mag_heading_noise": n} for n in (0.1, 0.3, 1.0, 3.0)],
+        cv["6-D smoother"] = held_out(trials, names, generic,
+                                      [{"measurement_noise": (a,) * 3 + generic.measurement_noise[3:]}
+                                       for a in (0.1, 0.2, 0.5)], "inclination_rmse", False, choose_smoothed=True)
+        cv["9-D"] = held_out(trials, names, generic,
+                             [{"mag_heading_noise": n, "process_noise": generic.process_noise[:3] + (r,) * 3}
+                              for r in (10.0, 160.0) for n in (0.01, 0.03, 0.1)],
                              "heading_rmse", True)
         for k, c in cv.items():
-            print(f"held-out (3 folds by motion type), {k}: mean {c['metric']} {c['held_out_mean']:.3f} deg; "
-                  f"chosen per fold {c['chosen_per_fold']}")
+            print(f"held-out (3 folds by motion type), {k}: mean {c['metric']} {c['held_out_mean']:.3f} deg online, "
+                  f"{c['held_out_smoothed_mean']:.3f} smoothed; chosen per fold {c['chosen_per_fold']}")
 
     def table(nine: bool) -> str:
         rows = [[n, f"{r['inclination_rmse_mean']:.2f}"]
@@ -231,7 +246,8 @@ def main(argv: list[str] | None = None) -> int:
 
     cv_text = "".join(
         f"\n{k} held out (3 folds by motion type; grid {c['grid']}; each fold's choice made on the other two: "
-        f"{c['chosen_per_fold']}): mean {c['metric'].replace('_', ' ')} **{c['held_out_mean']:.3f} deg** online.\n"
+        f"{c['chosen_per_fold']}): mean {c['metric'].replace('_', ' ')} **{c['held_out_mean']:.3f} deg** online, "
+        f"**{c['held_out_smoothed_mean']:.3f} deg** RTS-smoothed.\n"
         for k, c in cv.items())
     hon = "; ".join(f"{mode}: {100 * i:.1f} % inside the inclination's 3-sigma bound, mean NEES {d:.2f} (2 dof, 2 "
                     f"expected)" for mode, (i, d) in honesty.items())

@@ -8,14 +8,15 @@ ukf_orientation_node:
     # angular velocity (rad/s)^2. The start heading defines the world yaw, hence its tiny variance.
     initial_covariance: [0.05, 0.05, 1.0e-06, 0.1, 0.1, 0.1]
     # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
-    process_noise: [1.0e-05, 1.0e-05, 1.0e-05, 160.0, 160.0, 160.0]
+    process_noise: [4.0e-05, 4.0e-05, 4.0e-05, 2.5, 2.5, 2.5]
     # measurement noise densities: accelerometer (m/s^2)^2 s, gyroscope (rad/s)^2 s (a sample's
-    # variance is density / dt: 10 (m/s^2)^2 and 0.005 (rad/s)^2 at the rig's 100 Hz)
-    measurement_noise: [0.1, 0.1, 0.1, 5.0e-05, 5.0e-05, 5.0e-05]
+    # variance is density / dt: 10 (m/s^2)^2 and 1.6e-4 (rad/s)^2 at the rig's 100 Hz; with the
+    # bias state the gyro is trusted for the rate and its bias is a state of its own)
+    measurement_noise: [0.1, 0.1, 0.1, 1.5625e-06, 1.5625e-06, 1.5625e-06]
     gravity: 9.81
     mean_tolerance: 1.0e-06
     mean_max_iterations: 20
-    accel_norm_gate: 2.0
+    accel_norm_gate: .inf
     accel_mahalanobis_gate: .inf
     # the board's gyro sticks for 1-3 s at times (one ADC count of flicker) and clips at 5.75 rad/s
     frozen_gyro_samples: 10
@@ -27,6 +28,28 @@ ukf_orientation_node:
     static_gyro_threshold: 0.1
     static_accel_threshold: 0.5
     max_dt: 0.1
+    # the estimator's extensions: the gyro-bias state and rest detection win on this board
+    # (leave-one-out 3.06 / 3.25 deg against 4.32 / 4.18 without; README, "Estimator"); the
+    # accelerometer low-pass does not (its gyro clips and freezes, so the inertial frame drifts)
+    gyro_bias_estimation: true
+    gyro_bias_noise: 1.0e-08
+    initial_gyro_bias_std: 0.01
+    accel_lowpass_seconds: 0.0
+    accel_lowpass_noise: 0.04
+    rest_seconds: 1.5
+    rest_gyro_threshold: 0.035
+    rest_accel_threshold: 0.5
+    rest_rate_std: 0.01
+    # the board has no magnetometer; these are the generic values
+    mag_heading_noise: 0.03
+    mag_norm_tolerance: 0.1
+    mag_dip_tolerance: 0.175
+    mag_heading_gate: 0.26
+    mag_rejection_seconds: 60.0
+    mag_reference_seconds: 20.0
+    declination: 0.0
+    mag_hard_iron: [0.0, 0.0, 0.0]
+    mag_soft_iron: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     # node only
     world_frame: world
     qos_depth: 1000

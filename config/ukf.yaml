@@ -7,10 +7,10 @@ ukf_orientation_node:
     # angular velocity (rad/s)^2. The start heading defines the world yaw, hence its tiny variance.
     initial_covariance: [0.05, 0.05, 1.0e-06, 0.1, 0.1, 0.1]
     # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
-    process_noise: [1.0e-05, 1.0e-05, 1.0e-05, 10.0, 10.0, 10.0]
+    process_noise: [4.0e-05, 4.0e-05, 4.0e-05, 10.0, 10.0, 10.0]
     # measurement noise densities: accelerometer (m/s^2)^2 s, gyroscope (rad/s)^2 s; a sample's
     # variance is density / dt, so the same values serve 50 Hz and 1 kHz
-    measurement_noise: [0.1, 0.1, 0.1, 2.0e-05, 2.0e-05, 2.0e-05]
+    measurement_noise: [0.2, 0.2, 0.2, 8.0e-05, 8.0e-05, 8.0e-05]
     gravity: 9.81
     mean_tolerance: 1.0e-06
     mean_max_iterations: 20
@@ -23,7 +23,32 @@ ukf_orientation_node:
     static_gyro_threshold: 0.1
     static_accel_threshold: 0.5
     max_dt: 0.1
+    # the estimator's extensions (README, "Estimator"); FilterConfig.appendix() is the seed's plain UKF
+    gyro_bias_estimation: true
+    gyro_bias_noise: 1.0e-08
+    initial_gyro_bias_std: 0.01
+    # the accelerometer low-passed in an almost inertial frame (VQF): time constant s, its noise density
+    accel_lowpass_seconds: 1.0
+    accel_lowpass_noise: 0.04
+    # rest: quiet for rest_seconds -> zero-rate pseudo measurement (pins the bias)
+    rest_seconds: 1.5
+    rest_gyro_threshold: 0.035
+    rest_accel_threshold: 0.5
+    rest_rate_std: 0.01
+    # magnetometer (node: use_mag true; batch: --mag): heading relative to magnetic north
+    mag_heading_noise: 0.03
+    mag_norm_tolerance: 0.1
+    mag_dip_tolerance: 0.175
+    mag_heading_gate: 0.26
+    mag_rejection_seconds: 60.0
+    mag_reference_seconds: 20.0
+    declination: 0.0
+    # hard/soft iron from calibrate_mag (tesla; row-major 3 x 3)
+    mag_hard_iron: [0.0, 0.0, 0.0]
+    mag_soft_iron: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     # node only
+    use_mag: false
+    mag_max_age: 0.1
     world_frame: world
     # message gates beyond any MEMS IMU's range (a corrupt message is dropped, never filtered)
     max_angular_rate: 100.0

@@ -242,5 +242,6 @@ def test_shipped_parameter_files_hold_numbers_not_strings():
     for f in fields(FilterConfig):
         value = params[f.name]
         items = value if isinstance(value, list) else [value]
-        expected = int if f.name in ("mean_max_iterations", "frozen_gyro_samples") else float
+        expected = (int if f.name in ("mean_max_iterations", "frozen_gyro_samples")
+                    else bool if isinstance(getattr(FilterConfig(), f.name), bool) else float)
         assert all(type(v) is expected for v in items), (f.name, value)

@@ -70,7 +70,7 @@ def test_streamed_csv_equals_the_whole_log_csv_with_chunks_shorter_than_the_log(
     table = np.loadtxt(tmp_path / "s.csv", delimiter=",", skiprows=1)
     np.testing.assert_array_equal(table[:, 1:5], out.q)              # the filter's (smoother's) q exactly
     np.testing.assert_array_equal(table[:, 5:8], out.omega)
-    np.testing.assert_array_equal(table[:, 8:14], np.diagonal(out.covariance, axis1=1, axis2=2))
+    np.testing.assert_array_equal(table[:, 8:14], np.diagonal(out.covariance, axis1=1, axis2=2)[:, :6])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.csv", "whole.csv"]   # no temporary left
 
 

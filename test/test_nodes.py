@@ -193,7 +193,7 @@ def test_parameter_ranges_are_the_tables(ros_context):
                 continue
             for value, ok in ((spec.high, True), (spec.high * 1.5 + 1.0, False), (spec.low, spec.low_inclusive),
                               (math.inf, spec.inf_allowed)):
-                value = [float(value)] * 6 if spec.kind == "diagonal" else float(value)
+                value = [float(value)] * len(spec.default) if spec.kind == "diagonal" else float(value)
                 res = ukf.set_parameters([Parameter(name, value=value)])[0]
                 assert res.successful == ok, (name, value, res.reason)
                 if not ok:

@@ -178,7 +178,7 @@ def test_serialized_outputs_equal_the_message_objects():
             cov_world = world_covariance(q, cov)      # as the node: the 6x6 itself
             ori, imu, pose = filter_messages(imu_in.header, ukf.q, ukf.omega, ukf.covariance, imu_in, world, 17.5)
             assert deserialize_message(writer.orientation(sample.sec, sample.nanosec, q), QuaternionStamped) == ori
-            assert deserialize_message(writer.imu(sample, q, omega, cov_world, cov[3:, 3:]), Imu) == imu
+            assert deserialize_message(writer.imu(sample, q, omega, cov_world, cov[3:6, 3:6]), Imu) == imu
             assert deserialize_message(writer.pose(sample.sec, sample.nanosec, q, cov_world),
                                        PoseWithCovarianceStamped) == pose
     with pytest.raises(ValueError):

@@ -193,7 +193,7 @@ def test_covariance_stays_symmetric_positive_definite_over_a_long_run(config, sh
                                                            frozen_gyro_samples=20)
     out = run_filter(t, gyro, accel, cfg)
     p = out.covariance
-    assert p.shape == (t.size, 6, 6) and t.size > 5500
+    assert p.shape == (t.size, cfg.state_size, cfg.state_size) and t.size > 5500
     assert np.all(np.isfinite(p)) and np.all(np.isfinite(out.q)) and np.all(np.isfinite(out.omega))
     assert np.abs(p - np.swapaxes(p, 1, 2)).max() <= 1e-12
     eig = np.linalg.eigvalsh(p)

@@ -80,10 +80,13 @@ MIN_INSIDE_3SIGMA = 0.95
 #: itself (its gyro sticks for seconds with one count of flicker, clips at 5.75 rad/s), noise
 #: densities from first principles at its 100 Hz (accelerometer 5 (m/s^2)^2 per sample, about
 #: 0.2 g of hand acceleration; gyroscope 0.01 (rad/s)^2 per sample, a little above the calibration
-#: residual), and the frozen-gyro pseudo measurement's std for a hand's mean rate (0.3 rad/s).
+#: residual), the frozen-gyro pseudo measurement's std for a hand's mean rate (0.3 rad/s), the
+#: physical process noise of the first version (1e-5 rad^2/s, 10 (rad/s)^2/s), the gyro-bias state
+#: and rest detection on, and no accelerometer low-pass (the board's gyro clips and freezes).
 RIG_START = FilterConfig(measurement_noise=(0.05,) * 3 + (1e-4,) * 3, frozen_gyro_samples=10,
                          frozen_gyro_tolerance=0.025, frozen_accel_motion=0.3, frozen_gyro_pseudo_std=0.3,
-                         gyro_saturation=5.5)
+                         gyro_saturation=5.5, process_noise=(1e-5,) * 3 + (10.0,) * 3, accel_lowpass_seconds=0.0,
+                         gyro_bias_estimation=True, rest_seconds=1.5)
 ROUNDS = 3
 
 

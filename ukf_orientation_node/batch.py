@@ -248,6 +248,20 @@ def input_mag(log: SiLog, path: Path) -> np.ndarray:
     return log.mag
 
 
+def with_mag(chunks, t_mag: np.ndarray, field: np.ndarray, max_age: float | None = None):
+    """IMU chunks (t, gyro, accel) with the magnetometer each sample fuses appended (T, 3, tesla,
+    NaN where none), matched by stamp as the node matches them (``match_to_imu``; ``max_age``:
+    the node's ``mag_max_age``)."""
+    from imu_replay_node.magnetometer import match_to_imu
+    from ukf_orientation_node.parameters import PARAMETERS
+    max_age = PARAMETERS["mag_max_age"].default if max_age is None else max_age
+    last = -np.inf
+    for t, gyro, accel in chunks:
+        sel = (t_mag > last) & (t_mag <= t[-1])
+        yield t, gyro, accel, match_to_imu(t, t_mag[sel], field[sel], max_age)
+        last = t[-1]
+
+
 def run_input(log: SiLog, config: FilterConfig, smooth: bool = False) -> BatchResult:
     """Filter (and with ``smooth`` RTS-smooth) a foreign log already in SI units."""
     return BatchResult(imu=log, accel=log.accel, gyro=log.gyro,
@@ -317,9 +331,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             # streamed from the bag in chunks (bag_reader): time and memory linear in the bag
             from functools import partial
 
-            from ukf_orientation_node.bag_reader import stream_imu
-            written = stream_imu(path, args.imu_topic, partial(run_stream, config=generic, csv_path=csv_path,
-                                                               columns=list(CSV_COLUMNS)))
+            from ukf_orientation_node.bag_reader import read_magnetic_field, stream_imu
+            consume = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS))
+            if args.mag:
+                t_mag, field = read_magnetic_field(path, args.mag_topic)
+                consume = partial(lambda chunks, t_mag, field, run: run(with_mag(chunks, t_mag, field)),
+                                  t_mag=t_mag, field=field, run=consume)
+            written = stream_imu(path, args.imu_topic, consume)
             print(f"{path}: {written.samples} samples -> {csv_path}")
             continue
         log = load_input(path, args.imu_topic)

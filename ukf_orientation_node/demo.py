@@ -35,7 +35,7 @@ CONSOLE_SCRIPTS = {"imu_replay_node": "imu_replay_node.replay_node",
                    "ukf_orientation_node": "ukf_orientation_node.node",
                    "orientation_recorder": "ukf_orientation_node.recorder", "ukf_batch": "ukf_orientation_node.batch",
                    "calibrate_imu": "ukf_orientation_node.calibrate", "ukf_bag": "ukf_orientation_node.bags",
-                   "ukf_compile": "ukf_orientation_node.compile"}
+                   "ukf_compile": "ukf_orientation_node.compile", "calibrate_mag": "ukf_orientation_node.calibrate_mag"}
 
 
 def executable(name: str) -> list[str]:

@@ -1043,7 +1043,7 @@ def _mag_step(q, v, cov, aux, counts, params, mag, dt):
     if not _mag_undisturbed(aux, counts, params, norm, dip, dt):
         counts[C_MAG_REJECTED] += 1
         return
-    cov, low = _make_pd(cov)
+    prior, low = _make_pd(cov)           # a copy: the state ``cov`` is written at the end
     xq, _, dev = _sigma_points(q, v, low)
     ns = 2 * n
     psi0 = _field_heading(q, m)
@@ -1099,7 +1099,7 @@ def _mag_step(q, v, cov, aux, counts, params, mag, dt):
     new = np.empty((n, n))
     for i in range(n):
         for j in range(n):
-            new[i, j] = cov[i, j] - gain[i] * sxz[j] - sxz[i] * gain[j] + gain[i] * szz * gain[j]
+            new[i, j] = prior[i, j] - gain[i] * sxz[j] - sxz[i] * gain[j] + gain[i] * szz * gain[j]
     new, _ = _make_pd(new)
     _set2(cov, new)
     counts[C_MAG_USED] = 1

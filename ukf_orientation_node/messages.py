@@ -51,7 +51,7 @@ def filter_messages(header, q_wxyz: np.ndarray, omega: np.ndarray, covariance: n
     # numpy arrays of the right size take the generated setters' fast path (lists are checked per element)
     imu.orientation_covariance = cov_world.ravel()
     imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (float(v) for v in omega)
-    imu.angular_velocity_covariance = np.ascontiguousarray(covariance[3:, 3:]).ravel()
+    imu.angular_velocity_covariance = np.ascontiguousarray(covariance[3:6, 3:6]).ravel()
     a = imu.linear_acceleration      # copied by value: ``out`` must not share parts with an input
     if imu_in is not None:
         a_in = imu_in.linear_acceleration

@@ -123,9 +123,9 @@ _FILTER = (
     ParameterSpec("initial_covariance", (0.05, 0.05, 1e-6, 0.1, 0.1, 0.1), "rad^2, (rad/s)^2",
                   "diagonal of P0: orientation about the world x, y (tilt), z (heading) axes; body rate",
                   1e-12, 100.0),
-    ParameterSpec("process_noise", _diag(1e-5, 10.0), "rad^2/s, (rad/s)^2/s",
+    ParameterSpec("process_noise", _diag(4e-5, 10.0), "rad^2/s, (rad/s)^2/s",
                   "diagonal of the continuous-time process noise R (times each step's dt)", 1e-12, 1e4),
-    ParameterSpec("measurement_noise", _diag(0.1, 2e-5), "(m/s^2)^2 s, (rad/s)^2 s",
+    ParameterSpec("measurement_noise", _diag(0.2, 8e-5), "(m/s^2)^2 s, (rad/s)^2 s",
                   "noise densities of accelerometer x y z, gyroscope x y z: a sample's variance is this / dt, "
                   "so any rate gets the same weight per second", 1e-10, 1e3),
     ParameterSpec("gravity", 9.81, "m/s^2", "gravity magnitude of the accelerometer model R^T [0, 0, g]",
@@ -158,20 +158,20 @@ _FILTER = (
     ParameterSpec("static_accel_threshold", 0.5, "m/s^2",
                   "static (start-up bias) if | |a| - gravity | is below this", 1e-3, 100.0),
     ParameterSpec("max_dt", 0.1, "s", "a longer time step (a gap in the input) is clamped to this", 1e-4, 10.0),
-    ParameterSpec("gyro_bias_estimation", False, "",
+    ParameterSpec("gyro_bias_estimation", True, "",
                   "estimate the gyro bias as a state (n = 9: orientation, rate, bias; false: the seed's 6-state UKF "
                   "with the start-up bias held fixed)", runtime=False),
     ParameterSpec("gyro_bias_noise", 1e-8, "(rad/s)^2/s", "random-walk density of the gyro bias state", 1e-16, 1.0),
     ParameterSpec("initial_gyro_bias_std", 0.01, "rad/s",
                   "std of the initial gyro bias (the start-up mean when the board rests, else zero)", 1e-6, 1.0),
-    ParameterSpec("accel_lowpass_seconds", 0.0, "s",
+    ParameterSpec("accel_lowpass_seconds", 1.0, "s",
                   "low-pass the accelerometer with this time constant in an almost inertial frame (VQF's "
                   "tauAcc: gravity passes, the body's own accelerations average out; 0: raw accelerometer)",
                   0.0, 100.0),
-    ParameterSpec("accel_lowpass_noise", 0.01, "(m/s^2)^2 s",
+    ParameterSpec("accel_lowpass_noise", 0.04, "(m/s^2)^2 s",
                   "noise density of the low-passed accelerometer (used instead of measurement_noise's accelerometer "
                   "part while accel_lowpass_seconds > 0)", 1e-10, 1e3),
-    ParameterSpec("rest_seconds", 0.0, "s",
+    ParameterSpec("rest_seconds", 1.5, "s",
                   "the board is at rest after this long quiet (0: no rest detection)", 0.0, 600.0),
     ParameterSpec("rest_gyro_threshold", 0.035, "rad/s",
                   "quiet: the gyro deviates from its 0.5 s low-pass by less than this (and the low-passed gyro is "
@@ -181,7 +181,7 @@ _FILTER = (
     ParameterSpec("rest_rate_std", 0.01, "rad/s",
                   "std of the zero-rate pseudo measurement at rest (inf: rest only reported)",
                   1e-5, 100.0, inf_allowed=True),
-    ParameterSpec("mag_heading_noise", 0.5, "rad^2 s",
+    ParameterSpec("mag_heading_noise", 0.03, "rad^2 s",
                   "noise density of the magnetometer's heading (a sample's variance is this / dt)", 1e-8, 1e4),
     ParameterSpec("mag_norm_tolerance", 0.1, "",
                   "magnetic disturbance: the field's norm differs from the learned reference by more than this "
@@ -298,11 +298,15 @@ class FilterConfig:
 
     The defaults serve any MEMS IMU at any rate (``config/ukf.yaml`` holds the same values; the
     course board's settings are the rig profile ``config/penn_rig.yaml``): a tilt known to a few
-    degrees and the heading pinned (it defines the world yaw); orientation process noise for
-    unmodelled gyro errors (1e-5 rad^2/s, 0.2 deg/sqrt(s)); rate process noise for a hand's angular
-    accelerations (10 (rad/s)^2/s); noise densities 0.1 (m/s^2)^2 s for the accelerometer (mostly the
-    body's own linear acceleration) and 2e-5 (rad/s)^2 s for the gyroscope, chosen on held-out folds
-    of the BROAD trials (README, "Any IMU"); no sensor-specific checks (saturation, frozen readings).
+    degrees and the heading pinned (it defines the world yaw, until a magnetometer gives north);
+    the estimator's extensions on (gyro-bias state, rest detection, accelerometer low-pass in an
+    almost inertial frame, 1 s); no sensor-specific checks (saturation, frozen readings). The noise
+    values (orientation 4e-5 rad^2/s, low-passed accelerometer 0.04 (m/s^2)^2 s, gyroscope 8e-5
+    (rad/s)^2 s) and the low-pass time constant were chosen by ``tools/tune.py --broad`` on BROAD
+    trials, validated on held-out folds; the rate's 10 (rad/s)^2/s (a hand's angular
+    accelerations) and the magnetometer's heading noise by ``benchmarks/broad.py --cv`` (9-D
+    folds); the raw accelerometer's 0.2 (m/s^2)^2 s, which the smoother uses, likewise (README,
+    "Estimator").
     """
 
     initial_covariance: tuple[float, ...] = _D["initial_covariance"]
