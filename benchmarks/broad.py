@@ -87,8 +87,11 @@ def ahrs_estimator(kind: str, mag: bool = False) -> Estimator:
         cls = Madgwick if kind == "madgwick" else Mahony
         extra = {"mag": log.mag * 1e6} if mag else {}        # ahrs: nT or uT alike (normalised)
         q = np.asarray(cls(gyr=log.gyro, acc=log.accel, frequency=rate, **extra).Q)
-        # ahrs' world is north-west-up (x = magnetic north): turned by +90 deg about z into ENU
-        return quat.multiply(np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]), q) if mag else q
+        # ahrs' Madgwick references the field to x = magnetic north (north-west-up): turned by
+        # +90 deg about z into ENU (measured: heading 89.7 deg off without); its Mahony does not
+        if mag and kind == "madgwick":
+            return quat.multiply(np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]), q)
+        return q
     return run
 
 

@@ -67,7 +67,7 @@ def test_cli_time_span_selects_the_samples(tmp_path, capsys):
     ("missing", [], "file not found"),
     ("rig", [], "the rig has no magnetometer"),
     ("no_mag", [], "field 'imu_mag': missing"),
-    ("bag", [], "rosbag2 bags are not supported yet"),
+    ("bag", [], "not a rosbag2 bag"),
     ("static", [], "span too few orientations"),
     ("sim", ["--start", "5", "--end", "1"], "expected start < end"),
     ("sim", ["--start", "100"], "no samples in that span"),
@@ -103,3 +103,18 @@ def test_cli_console_script_exit_codes(tmp_path):
     assert_one_line_error(bad.stderr, "calibrate_mag: error:", "file not found")
     usage = subprocess.run(console_script("calibrate_mag"), capture_output=True, text=True, timeout=120)
     assert usage.returncode == 2 and "--input" in usage.stderr
+
+
+def test_cli_reads_a_bag_with_a_magnetic_field_topic(tmp_path, capsys):
+    """A rosbag2 bag with sensor_msgs/MagneticField on --mag-topic fits as the .mat does."""
+    from test_bag_streaming import MAG_TYPE, _mag_raw, _write_bag
+    field = _distorted(np.random.default_rng(10), 3000)                 # tesla
+    t = 1000.0 + np.arange(field.shape[0]) / BROAD_RATE
+    bag = _write_bag(tmp_path / "magbag", [("/mag", MAG_TYPE, int(round(tk * 1e9)), _mag_raw(tk, f))
+                                           for tk, f in zip(t, field)])
+    assert calibrate_mag.main(["--input", str(bag), "--mag-topic", "/mag"]) == 0
+    printed = capsys.readouterr().out
+    assert "samples:              3000" in printed and "residual after:" in printed
+    _, m_mat = calibrate_mag.load_magnetometer(broad_mag_file(tmp_path / "same.mat", field / uT))    # uT
+    _, m_bag = calibrate_mag.load_magnetometer(bag, mag_topic="/mag")
+    np.testing.assert_allclose(m_bag, m_mat, rtol=1e-12)                   # the same samples, in tesla

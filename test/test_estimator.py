@@ -274,3 +274,17 @@ def test_nine_d_heading_on_broad_trials():
                                 log.truth, log.movement)
         six = benchmark_errors(run_filter(log.t, log.gyro, log.accel, FilterConfig()).q, log.truth, log.movement)
         assert nine.heading_rmse < limit and nine.inclination_rmse <= six.inclination_rmse + 0.05, (stem, nine, six)
+
+
+def test_the_filter_applies_the_hard_and_soft_iron_calibration():
+    """A sensor with a hard-iron offset and a soft-iron distortion: with ``mag_hard_iron`` /
+    ``mag_soft_iron`` (what calibrate_mag writes) the heading is right, without them it is not."""
+    t, gyro, accel, mag, q_true = _motion(seconds=40.0, bias=np.zeros(3))
+    hard = np.array([15e-6, -8e-6, 6e-6])
+    distortion = np.array([[1.15, 0.05, 0.0], [0.05, 0.9, 0.02], [0.0, 0.02, 1.0]])
+    raw = mag @ distortion.T + hard                               # what the sensor reports
+    fix = np.linalg.inv(distortion)                               # m = fix (raw - hard)
+    cfg = FilterConfig(mag_hard_iron=tuple(hard), mag_soft_iron=tuple(fix.ravel()))
+    good = np.degrees(benchmark_error_angles(run_filter(t, gyro, accel, cfg, mag=raw).q, q_true)[1])
+    bad = np.degrees(benchmark_error_angles(run_filter(t, gyro, accel, FilterConfig(), mag=raw).q, q_true)[1])
+    assert np.sqrt(np.mean(good[t > 2.0] ** 2)) < 2.0 and np.sqrt(np.mean(bad[t > 2.0] ** 2)) > 5.0

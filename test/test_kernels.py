@@ -207,8 +207,8 @@ def real_runs():
 @needs_real_data
 @pytest.mark.parametrize("n", REAL_DATASETS)
 def test_smoother_is_accurate_and_honest_on_the_real_logs(real_runs, n):
-    """Shipped configuration, in-sample: measured 1.94/1.70/1.89 deg (filter 2.02/1.86/1.88) and
-    96.5/98.8/98.5 % of samples inside the 3-sigma bound, mean NEES 2.4-2.8."""
+    """Shipped configuration, in-sample: measured 1.31/1.95/1.26 deg (filter 1.40/1.81/1.26) and
+    95.3/97.6/98.2 % of samples inside the 3-sigma bound, mean NEES 2.8-2.9."""
     vicon, filtered, smoothed = real_runs[n]
     out = smoothed.output
     acc = accuracy(out.q, out.t, vicon)

@@ -62,14 +62,16 @@ def check_new_file(path: Path, what: str = "--out") -> None:
             break
 
 
-def load_magnetometer(path: Path, start: float | None = None,
-                      end: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``(t, mag)`` of a BROAD-layout file: times (s) and field (T, 3) in tesla, restricted to
+def load_magnetometer(path: Path, start: float | None = None, end: float | None = None,
+                      mag_topic: str = "/imu/mag") -> tuple[np.ndarray, np.ndarray]:
+    """``(t, mag)`` of a BROAD-layout file or a rosbag2 bag (``sensor_msgs/MagneticField`` on
+    ``mag_topic``): times (s from the first sample) and field (T, 3) in tesla, restricted to
     ``start <= t <= end``. Raises :class:`LogFormatError` / :class:`ParameterError` (one line)."""
     path = Path(path)
     if path.is_dir() or path.suffix in (".mcap", ".db3"):
-        raise LogFormatError(path, None, "rosbag2 bags are not supported yet; expected a BROAD-layout .mat file "
-                                         "with imu_mag (uT)")
+        from ukf_orientation_node.bag_reader import read_magnetic_field
+        t, mag = read_magnetic_field(path, mag_topic)
+        return _span(t - t[0], mag, start, end)
     data = load_mat(path)
     if not is_broad_layout(data):
         keys = sorted(k for k in data if not k.startswith("__"))
@@ -81,7 +83,11 @@ def load_magnetometer(path: Path, start: float | None = None,
     if log.mag is None:
         raise LogFormatError(path, "imu_mag", "missing: expected the magnetometer samples (T, 3) in uT; this log "
                                               "has no magnetometer")
-    t, mag = log.t, log.mag
+    return _span(log.t, log.mag, start, end)
+
+
+def _span(t: np.ndarray, mag: np.ndarray, start: float | None, end: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """The samples with ``start <= t <= end`` (s; None: open)."""
     for name, value in (("--start", start), ("--end", end)):
         if value is not None and not math.isfinite(value):
             raise ParameterError(f"{name}: expected a finite time in s, got {value!r}")
@@ -142,8 +148,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=PROG, description="Fit magnetometer hard- and soft-iron corrections "
                                      "(ellipsoid fit) from a log recorded while the sensor is turned through many "
                                      "orientations; print the residual and optionally write the parameters.")
-    parser.add_argument("--input", required=True, type=Path, help="BROAD-layout .mat with imu_mag (uT); "
-                        "rosbag2 bags are not supported yet")
+    parser.add_argument("--input", required=True, type=Path, help="BROAD-layout .mat with imu_mag (uT), or a "
+                        "rosbag2 bag (folder or .mcap) with sensor_msgs/MagneticField on --mag-topic")
+    parser.add_argument("--mag-topic", default="/imu/mag", help="MagneticField topic of a bag (default /imu/mag)")
     parser.add_argument("--start", type=float, help="fit samples from this time on (s from the first sample)")
     parser.add_argument("--end", type=float, help="fit samples up to this time (s from the first sample)")
     parser.add_argument("--out", type=Path, help="new YAML file: ROS 2 parameters of ukf_orientation_node "
@@ -152,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.out is not None:
         check_new_file(args.out)
-    t, mag = load_magnetometer(args.input, args.start, args.end)
+    t, mag = load_magnetometer(args.input, args.start, args.end, args.mag_topic)
     try:
         fit = fit_ellipsoid(mag, refine=not args.no_refine)
     except ParameterError as exc:

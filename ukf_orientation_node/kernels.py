@@ -27,7 +27,12 @@ Beyond the Appendix, and each switchable by :class:`FilterConfig`: the accelerom
 gated against dynamic acceleration (``| |a| - gravity |`` and the innovation's Mahalanobis
 distance); a frozen gyroscope (stuck within one count for several samples while the board moves)
 is replaced by a zero-rate pseudo measurement and a saturated one is not used; a gyro bias is
-estimated from the initial static stretch.
+estimated from the initial static stretch; a gyro-bias **state** (n = 9: the error state is
+(delta, d_omega, d_b), the gyro row measures ``omega + b``, b a random walk); rest detection with
+a zero-rate pseudo measurement (:func:`_rest_detect`); the accelerometer low-passed in an almost
+inertial frame (:func:`_accel_lowpass`, VQF's idea); and a magnetometer: a heading-only update
+with disturbance rejection (:func:`_mag_step`, :func:`_mag_undisturbed`). Every kernel works for
+n = 6 or 9 (the sizes come from the arrays), so one compiled signature serves both.
 
 One compiled function, :func:`_step`, processes a sample (all of the above, predict, update);
 ``NUMBA_DISABLE_JIT=1`` runs the very same code as plain numpy, for debugging. The ROS node calls

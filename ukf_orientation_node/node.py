@@ -2,7 +2,10 @@
 
 Subscribes ``imu/data_raw`` (sensor_msgs/Imu: specific force in m/s^2, body rate in rad/s, body
 frame ``header.frame_id``) and, per message, runs :meth:`QuaternionUKF.step` (the same code as
-the batch mode) with the time of ``header.stamp``. Publishes, with the input's stamp:
+the batch mode) with the time of ``header.stamp``. With ``use_mag`` it also subscribes ``imu/mag``
+(sensor_msgs/MagneticField, tesla): a sample is fused at the first IMU sample at or after its
+stamp, within ``mag_max_age`` (``imu_replay_node.magnetometer.match_to_imu`` is the batch's copy
+of the rule). Publishes, with the input's stamp:
 
 * ``orientation`` (geometry_msgs/QuaternionStamped, frame ``world_frame``): body-to-world;
 * ``imu/data`` (sensor_msgs/Imu): the input plus orientation, ``orientation_covariance`` (about the
