@@ -44,7 +44,7 @@ STEPS = (("Appendix UKF (seed)", {}),
          ("+ start-up bias", {"startup_bias_seconds": 1.0}),
          ("+ gyro-bias state", {"gyro_bias_estimation": True}),
          ("+ rest detection", {"rest_seconds": 1.5}),
-         ("+ accelerometer low-pass (= generic defaults)", {"accel_lowpass_seconds": 1.0}))
+         ("+ accelerometer low-pass (= generic defaults)", {"accel_lowpass_seconds": 2.0}))
 
 
 def ladder(base: FilterConfig) -> list[FilterConfig]:

@@ -28,8 +28,8 @@ ukf_orientation_node:
     gyro_bias_noise: 1.0e-08
     initial_gyro_bias_std: 0.01
     # the accelerometer low-passed in an almost inertial frame (VQF): time constant s, its noise density
-    accel_lowpass_seconds: 1.0
-    accel_lowpass_noise: 0.04
+    accel_lowpass_seconds: 2.0
+    accel_lowpass_noise: 0.02
     # rest: quiet for rest_seconds -> zero-rate pseudo measurement (pins the bias)
     rest_seconds: 1.5
     rest_gyro_threshold: 0.035

@@ -100,7 +100,7 @@ def test_low_pass_rejects_the_bodys_own_acceleration():
     shake = np.column_stack([4.0 * np.sin(2 * np.pi * 1.3 * t), 3.0 * np.sin(2 * np.pi * 0.9 * t + 1), 0 * t])
     r = quat.to_matrix(log.q_true)
     accel = log.specific_force_true + np.einsum("nji,nj->ni", r, shake)
-    raw = FilterConfig(gyro_bias_estimation=True, rest_seconds=1.5)
+    raw = FilterConfig(accel_lowpass_seconds=0.0)
     after = t > 8.0
     errs = [benchmark_errors(run_filter(t, log.omega_true, accel, c).q[after], log.q_true[after]).inclination_rmse
             for c in (raw, raw.replace(accel_lowpass_seconds=2.0))]

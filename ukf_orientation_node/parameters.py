@@ -164,11 +164,11 @@ _FILTER = (
     ParameterSpec("gyro_bias_noise", 1e-8, "(rad/s)^2/s", "random-walk density of the gyro bias state", 1e-16, 1.0),
     ParameterSpec("initial_gyro_bias_std", 0.01, "rad/s",
                   "std of the initial gyro bias (the start-up mean when the board rests, else zero)", 1e-6, 1.0),
-    ParameterSpec("accel_lowpass_seconds", 1.0, "s",
+    ParameterSpec("accel_lowpass_seconds", 2.0, "s",
                   "low-pass the accelerometer with this time constant in an almost inertial frame (VQF's "
                   "tauAcc: gravity passes, the body's own accelerations average out; 0: raw accelerometer)",
                   0.0, 100.0),
-    ParameterSpec("accel_lowpass_noise", 0.04, "(m/s^2)^2 s",
+    ParameterSpec("accel_lowpass_noise", 0.02, "(m/s^2)^2 s",
                   "noise density of the low-passed accelerometer (used instead of measurement_noise's accelerometer "
                   "part while accel_lowpass_seconds > 0)", 1e-10, 1e3),
     ParameterSpec("rest_seconds", 1.5, "s",
@@ -300,14 +300,12 @@ class FilterConfig:
     course board's settings are the rig profile ``config/penn_rig.yaml``): a tilt known to a few
     degrees and the heading pinned (it defines the world yaw, until a magnetometer gives north);
     the estimator's extensions on (gyro-bias state, rest detection, accelerometer low-pass in an
-    almost inertial frame, 1 s); no sensor-specific checks (saturation, frozen readings). The noise
-    values (orientation 4e-5 rad^2/s, low-passed accelerometer 0.04 (m/s^2)^2 s, gyroscope 8e-5
-    (rad/s)^2 s) and the low-pass time constant were chosen by ``tools/tune.py --broad`` on BROAD
-    trials, validated on held-out folds; the rate's 10 (rad/s)^2/s (a hand's angular
-    accelerations) and the magnetometer's heading noise by ``benchmarks/broad.py --cv`` (9-D
-    folds); the raw accelerometer's 0.2 (m/s^2)^2 s, which the smoother uses, likewise (README,
-    "Estimator").
-    """
+    almost inertial frame); no sensor-specific checks (saturation, frozen readings). The noise
+    values of orientation (4e-5 rad^2/s) and gyroscope (8e-5 (rad/s)^2 s) come from
+    ``tools/tune.py --broad`` on BROAD trials (held-out folds); the rate's 10 (rad/s)^2/s (a hand's
+    angular accelerations) and the magnetometer's heading noise from 9-D folds, the low-pass (2 s,
+    0.02 (m/s^2)^2 s) from 6-D folds (``benchmarks/broad.py --cv``); the raw accelerometer's 0.2
+    (m/s^2)^2 s is what the smoother uses (README, "Estimator")."""
 
     initial_covariance: tuple[float, ...] = _D["initial_covariance"]
     process_noise: tuple[float, ...] = _D["process_noise"]
