@@ -517,7 +517,7 @@ def magnetic_field_chunks(path: Path, topic: str, chunk: int = CHUNK, window: in
         yield cols[0], cols[1]
 
 
-def _stamped(path: Path, topic: str, chunks: Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]
+def _stamped(path: Path, topic: str, chunks: Iterator[tuple[np.ndarray, ...]]
              ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Times rounded through ROS stamps as the node reads them
     (:func:`~imu_replay_node.stamps.quantize_to_stamps`, as ``batch.load_input`` does)."""
