@@ -129,7 +129,7 @@ def test_generic_defaults_are_honest_on_broad(smooth):
         nees.append(d)
         weight.append(log.movement.sum())
     inside_all, nees_all = np.average(inside, weights=weight), np.average(nees, weights=weight)
-    # measured: online 99.7 % and NEES 0.90, smoothed 99.97 % and 0.63 (2 expected): conservative
+    # measured: online 98.6 % and NEES 1.31, smoothed 100.0 % and 0.64 (2 expected): conservative
     assert inside_all >= 0.95 and 0.5 <= nees_all <= 3.5, (inside_all, nees_all)
 
 
