@@ -961,6 +961,17 @@ def _turn_heading(q, angle):
 
 
 @njit(**JIT)
+def _take_field_heading(q, cov, m, north, variance):
+    """Turn ``q`` about the world vertical so that the field ``m`` points to ``north`` (rad from
+    east) and add ``variance`` (rad^2) to the heading's: the start, or a recovery, of the heading."""
+    _set1(q, _turn_heading(q, _wrap(north - _field_heading(q, m))))
+    r = rotation_matrix(q)
+    for i in range(3):
+        for j in range(3):
+            cov[i, j] += variance * r[2, i] * r[2, j]
+
+
+@njit(**JIT)
 def _mag_undisturbed(aux, counts, params, norm, dip, dt):
     """Magnetic disturbance rejection (after VQF): whether this sample (norm in tesla, dip in rad)
     may be fused.
@@ -1038,11 +1049,7 @@ def _mag_step(q, v, cov, aux, counts, params, mag, dt):
     n = cov.shape[0]
     if aux[A_MAG_INIT] == 0.0:
         aux[A_MAG_INIT], aux[A_MAG_NORM], aux[A_MAG_DIP], aux[A_MAG_DISTURBED_SECONDS] = 1.0, norm, dip, 0.0
-        _set1(q, _turn_heading(q, _wrap(north - _field_heading(q, m))))
-        r = rotation_matrix(q)
-        for i in range(3):
-            for j in range(3):
-                cov[i, j] += params[P_INITIAL_COV] * r[2, i] * r[2, j]
+        _take_field_heading(q, cov, m, north, params[P_INITIAL_COV])
         counts[C_MAG_USED] = 1
         return
     if not _mag_undisturbed(aux, counts, params, norm, dip, dt):
@@ -1085,11 +1092,7 @@ def _mag_step(q, v, cov, aux, counts, params, mag, dt):
         if aux[A_MAG_GATED_SECONDS] < params[P_MAG_REJECT_SECONDS]:
             counts[C_MAG_REJECTED] += 1
             return
-        _set1(q, _turn_heading(q, _wrap(north - _field_heading(q, m))))
-        r = rotation_matrix(q)
-        for i in range(3):
-            for j in range(3):
-                cov[i, j] += params[P_INITIAL_COV] * r[2, i] * r[2, j]
+        _take_field_heading(q, cov, m, north, params[P_INITIAL_COV])
         aux[A_MAG_GATED_SECONDS] = 0.0
         counts[C_MAG_RECOVERIES] += 1
         counts[C_MAG_USED] = 1
