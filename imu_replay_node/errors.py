@@ -51,3 +51,30 @@ def one_line_errors(main: Callable[..., int | None]) -> Callable[..., int]:
             raise SystemExit(2) from None
 
     return wrapper
+
+
+def check_new_path(path, what: str, kind: str = "file") -> None:
+    """Fail early, with one line (:class:`ParameterError` naming the option ``what``), if a new
+    ``kind`` ("file" or "folder") cannot be created at ``path``: it exists (never overwritten),
+    lies under a file, or its nearest existing folder is read-only or not writable. Creates nothing."""
+    import errno
+    import os
+    from pathlib import Path
+    path = Path(path)
+    if path.exists() or path.is_symlink():
+        raise ParameterError(f"{what} {path}: already exists; refusing to overwrite it (expected a new path)")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ParameterError(f"{what} {path}: lies under {parent}, which is a file; expected a new "
+                                     f"{kind} path")
+            try:
+                read_only = bool(os.statvfs(parent).f_flag & os.ST_RDONLY)
+            except OSError:
+                read_only = False
+            if read_only:
+                raise ParameterError(f"{what} {path}: cannot create it in {parent} "
+                                     f"({os.strerror(errno.EROFS).lower()})")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise ParameterError(f"{what} {path}: cannot create it in {parent} (permission denied)")
+            break

@@ -19,7 +19,7 @@ import numpy as np
 
 from imu_replay_node import topics
 from imu_replay_node.calibration import ImuCalibration, calibrated_samples
-from imu_replay_node.errors import LogFormatError, ParameterError, one_line_errors
+from imu_replay_node.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
 from imu_replay_node.stamps import quantize_to_stamps
 from imu_replay_node.logs import (ImuLog, SiLog, ViconLog, imu_path, is_broad_layout, load_broad_log, load_imu_log,
                                   load_mat, load_vicon_log, vicon_path)
@@ -187,26 +187,7 @@ def check_output_dir(path: Path, what: str = "--out") -> None:
 def check_bag_path(path: Path, what: str = "--bag") -> None:
     """Fail early if a bag cannot be created at ``path`` (exists, or its folder is not writable);
     creates nothing."""
-    import errno
-    import os
-    path = Path(path)
-    if path.exists() or path.is_symlink():
-        raise ParameterError(f"{what} {path}: already exists; refusing to overwrite it (expected a new path)")
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ParameterError(f"{what} {path}: lies under {parent}, which is a file; expected a new "
-                                     f"folder path")
-            try:
-                read_only = bool(os.statvfs(parent).f_flag & os.ST_RDONLY)
-            except OSError:
-                read_only = False
-            if read_only:
-                raise ParameterError(f"{what} {path}: cannot create it in {parent} "
-                                     f"({os.strerror(errno.EROFS).lower()})")
-            if not os.access(parent, os.W_OK | os.X_OK):
-                raise ParameterError(f"{what} {path}: cannot create it in {parent} (permission denied)")
-            break
+    check_new_path(path, what, "folder")
 
 
 def is_bag_input(path: Path) -> bool:

@@ -22,7 +22,6 @@ orientations) is one line ``calibrate_mag: error: ...`` and exit status 2.
 from __future__ import annotations
 
 import argparse
-import errno
 import math
 import os
 import sys
@@ -33,33 +32,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from imu_replay_node.errors import LogFormatError, ParameterError, one_line_errors
+from imu_replay_node.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
 from imu_replay_node.logs import is_broad_layout, load_broad_log, load_mat
 from imu_replay_node.magnetometer import MAG_CALIBRATION_NODE, MagFit, fit_ellipsoid
 
 PROG = "calibrate_mag"
-
-
-def check_new_file(path: Path, what: str = "--out") -> None:
-    """Fail early, with one line, if a new file cannot be created at ``path``: it exists (never
-    overwritten), lies under a file, or its folder is read-only or not writable. Creates nothing."""
-    path = Path(path)
-    if path.exists() or path.is_symlink():
-        raise ParameterError(f"{what} {path}: already exists; refusing to overwrite it (expected a new path)")
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ParameterError(f"{what} {path}: lies under {parent}, which is a file; expected a new file path")
-            try:
-                read_only = bool(os.statvfs(parent).f_flag & os.ST_RDONLY)
-            except OSError:
-                read_only = False
-            if read_only:
-                raise ParameterError(f"{what} {path}: cannot create it in {parent} "
-                                     f"({os.strerror(errno.EROFS).lower()})")
-            if not os.access(parent, os.W_OK | os.X_OK):
-                raise ParameterError(f"{what} {path}: cannot create it in {parent} (permission denied)")
-            break
 
 
 def load_magnetometer(path: Path, start: float | None = None, end: float | None = None,
@@ -158,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-refine", action="store_true", help="algebraic fit only (no Levenberg-Marquardt)")
     args = parser.parse_args(argv)
     if args.out is not None:
-        check_new_file(args.out)
+        check_new_path(args.out, "--out")
     t, mag = load_magnetometer(args.input, args.start, args.end, args.mag_topic)
     try:
         fit = fit_ellipsoid(mag, refine=not args.no_refine)
