@@ -574,14 +574,11 @@ def _update(q, v, cov, z, meas_diag, use_accel, use_gyro, use_rate, gravity, mah
     for k in range(n - 3):
         v_new[k] = v[k] + d[3 + k, 0]
     correction = _mm(_mm(gain, szz), _transpose(gain))
-    if modified:
+    if modified:            # P - correction = P - K Sxz^T - Sxz K^T + K Szz K^T
         kc = _mm(gain, _transpose(sxz))
         for i in range(n):
             for j in range(n):
-                correction[i, j] -= kc[i, j] + kc[j, i]
-        for i in range(n):
-            for j in range(n):
-                correction[i, j] = -correction[i, j]
+                correction[i, j] = kc[i, j] + kc[j, i] - correction[i, j]
     cov_new = np.empty((n, n))
     for i in range(n):
         for j in range(n):
@@ -666,11 +663,11 @@ A_GYRO_BIAS, A_SUM_GYRO, A_SUM_ACCEL = 5, 8, 11            # 3 values each
 A_ACCEL_D2 = 14
 A_LP_INIT, A_LP_Q, A_LP_ACCEL = 15, 16, 20                 # low-pass: flag, frame (4), accel (3)
 A_REST_GYRO, A_REST_ACCEL, A_QUIET_SECONDS = 23, 26, 29    # rest detector: gyro (3), accel (3) low-passed
-(A_MAG_INIT, A_MAG_NORM, A_MAG_DIP, A_MAG_DISTURBED_SECONDS, A_MAG_D2, A_MAG_QUIET_SECONDS, A_MAG_CAND_NORM,
- A_MAG_CAND_DIP, A_MAG_CAND_SECONDS) = range(30, 39)      # magnetometer: reference, disturbance, candidate
-A_LP_SECONDS = 39                                          # low-pass: time since it (re)started
-A_MAG_GATED_SECONDS = 40                                   # magnetometer: heading gate's account
-N_AUX = 41
+(A_MAG_INIT, A_MAG_NORM, A_MAG_DIP, A_MAG_DISTURBED_SECONDS, A_MAG_QUIET_SECONDS, A_MAG_CAND_NORM,
+ A_MAG_CAND_DIP, A_MAG_CAND_SECONDS) = range(30, 38)      # magnetometer: reference, disturbance, candidate
+A_LP_SECONDS = 38                                          # low-pass: time since it (re)started
+A_MAG_GATED_SECONDS = 39                                   # magnetometer: heading gate's account
+N_AUX = 40
 # Layout of the counters (int64), the last step's flags included:
 (C_SAMPLES, C_ACCEL_REJECTED, C_FROZEN_SAMPLES, C_FROZEN_EPISODES, C_SATURATED, C_CLAMPED,
  C_MEAN_ITERATIONS, C_ACCEL_USED, C_GYRO_USED, C_REST_SAMPLES, C_AT_REST, C_MAG_SAMPLES, C_MAG_USED,
@@ -832,14 +829,10 @@ def _accel_lowpass(aux, rate, dt, accel, tau, restart):
 
 
 @njit(**JIT)
-def _corrected_rate(aux, v, params, gyro, frozen):
+def _corrected_rate(aux, v, gyro, usable):
     """The gyro minus the bias estimate (the bias state's, else the start-up one), rad/s; the
-    filter's rate estimate instead while the gyro is frozen or saturated."""
+    filter's rate estimate instead while the gyro is not ``usable`` (frozen or saturated)."""
     out = np.empty(3)
-    usable = not frozen
-    for k in range(3):
-        if abs(gyro[k]) >= params[P_SATURATION]:
-            usable = False
     for k in range(3):
         if not usable:
             out[k] = v[k]
@@ -872,12 +865,19 @@ def _rest_detect(aux, params, dt, gyro, accel, restart):
 
 
 @njit(**JIT)
-def _measurement(aux, counts, params, gyro, accel, frozen, at_rest, dt):
+def _gyro_saturated(gyro, saturation):
+    """Whether a component of the gyro sample reaches ``saturation`` rad/s (its range)."""
+    return abs(gyro[0]) >= saturation or abs(gyro[1]) >= saturation or abs(gyro[2]) >= saturation
+
+
+@njit(**JIT)
+def _measurement(aux, counts, params, gyro, accel, frozen, saturated, at_rest, dt):
     """The measurement ``z = (accel, gyro - fixed bias, 0)``, its noise diagonal Q (9) and which
     rows are used: the gyro rows not when saturated or frozen; the zero-rate rows (a pseudo
     measurement omega = 0) replace a frozen gyro (std ``frozen_gyro_pseudo_std``; inf: unused) and
     hold the rate at rest (std ``rest_rate_std``; inf: unused). Returns (z, q_diag, use_gyro,
-    use_rate, gyro_measured). ``accel`` is the (possibly low-passed) accelerometer.
+    use_rate): the gyro rows are used exactly when the gyro measured (neither frozen nor
+    saturated). ``accel`` is the (possibly low-passed) accelerometer.
 
     ``measurement_noise`` holds noise *densities* (variance times seconds): the sample's variance is
     density / dt, so a sensor at any rate gets the same weight per second of data; a low-passed
@@ -890,13 +890,10 @@ def _measurement(aux, counts, params, gyro, accel, frozen, at_rest, dt):
     if params[P_LOWPASS] > 0.0:
         for k in range(3):
             meas_diag[Z_ACCEL + k] = params[P_LOWPASS_NOISE] / dt_noise
-    saturated = False
     for k in range(3):
         z[Z_ACCEL + k] = accel[k]
         z[Z_GYRO + k] = gyro[k] - aux[A_GYRO_BIAS + k]
         z[Z_RATE + k] = 0.0
-        if abs(gyro[k]) >= params[P_SATURATION]:
-            saturated = True
     if saturated:
         counts[C_SATURATED] += 1
     gyro_measured = not (frozen or saturated)
@@ -908,7 +905,7 @@ def _measurement(aux, counts, params, gyro, accel, frozen, at_rest, dt):
         rate_var = min(rate_var, params[P_REST_STD] ** 2)
     for k in range(3):
         meas_diag[Z_RATE + k] = rate_var
-    return z, meas_diag, gyro_measured, math.isfinite(rate_var), gyro_measured
+    return z, meas_diag, gyro_measured, math.isfinite(rate_var)
 
 
 @njit(**JIT)
@@ -1082,7 +1079,6 @@ def _mag_step(q, v, cov, aux, counts, params, mag, dt):
     for k in range(3, n):
         gain[k] = 0.0
     nu = _wrap(north - hbar)
-    aux[A_MAG_D2] = nu * nu / szz
     # heading gate: a field whose heading disagrees with the prediction by more than 3 sigma of the
     # heading plus mag_heading_gate is disturbed too (norm and dip can agree by chance near a magnet
     # on the sensor); gated for mag_rejection_seconds on balance, the field's heading is taken as is
@@ -1141,11 +1137,12 @@ def _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_v, pred
     counts[C_AT_REST] = 1 if at_rest else 0
     if at_rest:
         counts[C_REST_SAMPLES] += 1
-    accel_meas = _accel_lowpass(aux, _corrected_rate(aux, v, params, gyro, frozen), dt, accel, params[P_LOWPASS],
-                                restart)
+    saturated = _gyro_saturated(gyro, params[P_SATURATION])
+    accel_meas = _accel_lowpass(aux, _corrected_rate(aux, v, gyro, not (frozen or saturated)), dt, accel,
+                                params[P_LOWPASS], restart)
     use_accel = abs(accel_norm - params[P_GRAVITY]) <= params[P_NORM_GATE]
-    z, meas_diag, use_gyro, use_rate, gyro_measured = _measurement(aux, counts, params, gyro, accel_meas,
-                                                                   frozen, at_rest, dt)
+    z, meas_diag, use_gyro, use_rate = _measurement(aux, counts, params, gyro, accel_meas, frozen, saturated,
+                                                    at_rest, dt)
 
     if dt > 0.0:
         q_p, v_p, cov_p, c, iters = _predict(q, v, cov, _process_diagonal(params, n), dt,
@@ -1169,7 +1166,7 @@ def _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_v, pred
     aux[A_ACCEL_D2] = d2
     _mag_step(q, v, cov, aux, counts, params, mag, dt)
     counts[C_ACCEL_USED] = 1 if accel_used else 0
-    counts[C_GYRO_USED] = 1 if gyro_measured else 0
+    counts[C_GYRO_USED] = 1 if use_gyro else 0
     if not accel_used:
         counts[C_ACCEL_REJECTED] += 1
     counts[C_SAMPLES] += 1
