@@ -250,6 +250,17 @@ def _magnetometer(path: Path, data: dict, n: int) -> np.ndarray:
     return mag
 
 
+def require_broad_layout(path: str | Path, data: dict, expected: str, rig_hint: str) -> None:
+    """Raise :class:`LogFormatError` naming the keys found unless ``data`` (a loaded ``.mat``) has
+    the BROAD layout: "unknown layout: expected ``expected``", and ``rig_hint`` when the file
+    looks like the course rig's raw-count log (``vals`` and ``ts``)."""
+    if is_broad_layout(data):
+        return
+    keys = sorted(k for k in data if not k.startswith("__"))
+    hint = rig_hint if "vals" in keys and "ts" in keys else ""
+    raise LogFormatError(path, None, f"unknown layout: expected {expected}, found keys {keys}{hint}")
+
+
 def load_broad_log(path: str | Path, data: dict | None = None) -> SiLog:
     """Read and validate a BROAD-layout ``.mat`` (``imu_gyr`` rad/s, ``imu_acc`` m/s^2 (T, 3),
     ``sampling_rate`` Hz; optional ``imu_mag`` uT, ``opt_quat`` (T, 4) w-first, ``movement`` (T, 1));

@@ -21,8 +21,8 @@ from imu_replay_node import topics
 from imu_replay_node.calibration import ImuCalibration, calibrated_samples
 from imu_replay_node.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
 from imu_replay_node.stamps import quantize_to_stamps
-from imu_replay_node.logs import (ImuLog, SiLog, ViconLog, imu_path, is_broad_layout, load_broad_log, load_imu_log,
-                                  load_mat, load_vicon_log, vicon_path)
+from imu_replay_node.logs import (ImuLog, SiLog, ViconLog, imu_path, load_broad_log, load_imu_log,
+                                  load_mat, load_vicon_log, require_broad_layout, vicon_path)
 from imu_replay_node import quaternion as quat
 from imu_replay_node.config import load_calibration
 from ukf_orientation_node import csvfast
@@ -207,12 +207,8 @@ def load_input(path: Path, imu_topic: str) -> SiLog:
         log = read_imu(path, imu_topic)
     elif path.suffix == ".mat" or path.is_file():
         data = load_mat(path)
-        if not is_broad_layout(data):
-            keys = sorted(k for k in data if not k.startswith("__"))
-            hint = ("; it looks like the course rig's raw-count log: use --data-dir/--dataset"
-                    if "vals" in keys and "ts" in keys else "")
-            raise LogFormatError(path, None, f"unknown layout: expected a BROAD-layout .mat (imu_gyr, imu_acc, "
-                                             f"sampling_rate) or a rosbag2 bag, found keys {keys}{hint}")
+        require_broad_layout(path, data, "a BROAD-layout .mat (imu_gyr, imu_acc, sampling_rate) or a rosbag2 bag",
+                             "; it looks like the course rig's raw-count log: use --data-dir/--dataset")
         log = load_broad_log(path, data)
     else:
         raise LogFormatError(path, None, "not found: expected a BROAD-layout .mat file or a rosbag2 bag")
@@ -241,6 +237,12 @@ def with_mag(chunks, t_mag: np.ndarray, field: np.ndarray, max_age: float | None
         sel = (t_mag > last) & (t_mag <= t[-1])
         yield t, gyro, accel, match_to_imu(t, t_mag[sel], field[sel], max_age)
         last = t[-1]
+
+
+def run_with_mag(chunks, run, mag: tuple[np.ndarray, np.ndarray]):
+    """``run`` (a streamed filter or smoother) over IMU ``chunks`` with the magnetometer samples
+    ``mag`` = (t, field) matched to them (:func:`with_mag`)."""
+    return run(with_mag(chunks, *mag))
 
 
 def run_input(log: SiLog, config: FilterConfig, smooth: bool = False) -> BatchResult:
@@ -313,12 +315,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from functools import partial
 
             from ukf_orientation_node.bag_reader import read_magnetic_field, stream_imu
-            consume = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS))
-            if args.mag:
-                t_mag, field = read_magnetic_field(path, args.mag_topic)
-                consume = partial(lambda chunks, t_mag, field, run: run(with_mag(chunks, t_mag, field)),
-                                  t_mag=t_mag, field=field, run=consume)
-            written = stream_imu(path, args.imu_topic, consume)
+            run = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS))
+            mag_samples = read_magnetic_field(path, args.mag_topic) if args.mag else None
+            written = stream_imu(path, args.imu_topic, run if mag_samples is None else
+                                 partial(run_with_mag, run=run, mag=mag_samples))
             print(f"{path}: {written.samples} samples -> {csv_path}")
             continue
         log = load_input(path, args.imu_topic)

@@ -33,7 +33,7 @@ import numpy as np
 import yaml
 
 from imu_replay_node.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
-from imu_replay_node.logs import is_broad_layout, load_broad_log, load_mat
+from imu_replay_node.logs import load_broad_log, load_mat, require_broad_layout
 from imu_replay_node.magnetometer import MAG_CALIBRATION_NODE, MagFit, fit_ellipsoid
 
 PROG = "calibrate_mag"
@@ -50,12 +50,8 @@ def load_magnetometer(path: Path, start: float | None = None, end: float | None 
         t, mag = read_magnetic_field(path, mag_topic)
         return _span(t - t[0], mag, start, end)
     data = load_mat(path)
-    if not is_broad_layout(data):
-        keys = sorted(k for k in data if not k.startswith("__"))
-        hint = ("; it looks like the course rig's raw-count log, and the rig has no magnetometer"
-                if "vals" in keys and "ts" in keys else "")
-        raise LogFormatError(path, None, f"unknown layout: expected a BROAD-layout .mat (imu_gyr, imu_acc, "
-                                         f"sampling_rate, imu_mag), found keys {keys}{hint}")
+    require_broad_layout(path, data, "a BROAD-layout .mat (imu_gyr, imu_acc, sampling_rate, imu_mag)",
+                         "; it looks like the course rig's raw-count log, and the rig has no magnetometer")
     log = load_broad_log(path, data)
     if log.mag is None:
         raise LogFormatError(path, "imu_mag", "missing: expected the magnetometer samples (T, 3) in uT; this log "

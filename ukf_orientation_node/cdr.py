@@ -50,17 +50,25 @@ class ImuSample:
         self.gyro, self.accel, self.endian = gyro, accel, endian
 
 
-def parse_imu(raw: bytes) -> ImuSample:
-    """Stamp, body rate and specific force of a serialized ``sensor_msgs/Imu``; raises
-    ``ValueError`` for bytes that are not a plain-CDR Imu (the node then uses rclpy's decoder)."""
+def _stamped_header(raw: bytes, body_size: int, what: str) -> tuple[bytes, int, int, int]:
+    """(endian, sec, nanosec, body offset) of a serialized message that starts with a
+    ``std_msgs/Header`` and has ``body_size`` bytes after it; ``ValueError`` for bytes that are not
+    plain CDR or are too short for a ``what``."""
     endian = raw[:2]
     head = _HEAD.get(endian)
     if head is None or len(raw) < 16:
         raise ValueError(f"not plain CDR (encapsulation {raw[:4].hex()})")
     sec, nanosec, n = head.unpack_from(raw, 4)
     body = 4 + _align8(12 + n)
-    if len(raw) < body + IMU_BODY:
-        raise ValueError(f"{len(raw)} bytes: too short for an Imu with a {n}-byte frame_id")
+    if len(raw) < body + body_size:
+        raise ValueError(f"{len(raw)} bytes: too short for {what} with a {n}-byte frame_id")
+    return endian, sec, nanosec, body
+
+
+def parse_imu(raw: bytes) -> ImuSample:
+    """Stamp, body rate and specific force of a serialized ``sensor_msgs/Imu``; raises
+    ``ValueError`` for bytes that are not a plain-CDR Imu (the node then uses rclpy's decoder)."""
+    endian, sec, nanosec, body = _stamped_header(raw, IMU_BODY, "an Imu")
     gx, gy, gz, ax, ay, az = _GYRO_ACCEL[endian].unpack_from(raw, body + 104)
     return ImuSample(raw, sec, nanosec, body, (gx, gy, gz), (ax, ay, az), endian)
 
@@ -164,14 +172,7 @@ def parse_imu_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
 def parse_magnetic_field(raw: bytes) -> tuple[int, int, tuple[float, float, float]]:
     """Stamp (sec, nanosec) and magnetic field (x, y, z, tesla) of a serialized
     ``sensor_msgs/MagneticField``; raises ``ValueError`` for bytes that are not a plain-CDR one."""
-    endian = raw[:2]
-    head = _HEAD.get(endian)
-    if head is None or len(raw) < 16:
-        raise ValueError(f"not plain CDR (encapsulation {raw[:4].hex()})")
-    sec, nanosec, n = head.unpack_from(raw, 4)
-    body = 4 + _align8(12 + n)
-    if len(raw) < body + MAGNETIC_FIELD_BODY:
-        raise ValueError(f"{len(raw)} bytes: too short for a MagneticField with a {n}-byte frame_id")
+    endian, sec, nanosec, body = _stamped_header(raw, MAGNETIC_FIELD_BODY, "a MagneticField")
     x, y, z = _VEC3[endian].unpack_from(raw, body)
     return sec, nanosec, (x, y, z)
 
