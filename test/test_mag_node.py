@@ -112,3 +112,29 @@ def test_ukf_batch_input_mag(tmp_path):
                      timeout=300)
     assert res.returncode == 2
     assert_one_line_error(res.stderr, "bare.mat", "imu_mag", "--mag")
+
+
+def test_ukf_batch_input_bag_mag_fuses_the_magnetic_field_topic(tmp_path):
+    """``--input BAG --mag``: the bag's sensor_msgs/MagneticField topic, matched to the IMU by
+    stamp, gives the heading relative to magnetic north (the truth's here); without --mag the
+    heading is the 6-D filter's arbitrary one."""
+    from test_bag_streaming import IMU_TYPE, MAG_TYPE, _imu_raw, _mag_raw, _write_bag
+
+    from imu_replay_node import quaternion as quat
+    from ukf_orientation_node.evaluation import benchmark_error_angles
+    t, gyro, accel, mag, q_true = _motion(seconds=10.0, yaw_offset=math.radians(60.0))
+    t = t + 1000.0
+    msgs = []
+    for k in range(t.size):
+        ns = int(round(t[k] * 1e9))
+        msgs += [("/imu/mag", MAG_TYPE, ns, _mag_raw(t[k], mag[k])),
+                 ("/imu/data_raw", IMU_TYPE, ns + 1, _imu_raw(t[k], gyro[k], accel[k]))]
+    bag = _write_bag(tmp_path / "bag", msgs)
+    heading = {}
+    for extra in ([], ["--mag"]):
+        out = tmp_path / f"out{len(extra)}"
+        res = run_module("ukf_orientation_node.batch", "--input", str(bag), *extra, "--out", str(out), timeout=300)
+        assert res.returncode == 0, res.stderr
+        q = np.loadtxt(out / "bag.csv", delimiter=",", skiprows=1)[:, 1:5]
+        heading[bool(extra)] = np.degrees(benchmark_error_angles(quat.normalize(q), q_true)[1])
+    assert heading[True][t > t[0] + 1.0].max() < 4.0 and heading[False].mean() > 40.0
