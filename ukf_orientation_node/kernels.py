@@ -34,10 +34,15 @@ inertial frame (:func:`_accel_lowpass`, VQF's idea); and a magnetometer: a headi
 with disturbance rejection (:func:`_mag_step`, :func:`_mag_undisturbed`). Every kernel works for
 n = 6 or 9 (the sizes come from the arrays), so one compiled signature serves both.
 
-One compiled function, :func:`_step`, processes a sample (all of the above, predict, update);
-``NUMBA_DISABLE_JIT=1`` runs the very same code as plain numpy, for debugging. The ROS node calls
-it once per message through ``QuaternionUKF.step``; ``run_filter`` (the batch mode) loops it over a
-log in compiled code (:func:`_run_log`), so their outputs agree sample for sample.
+One compiled entry, :func:`_run_log`, runs :func:`_step` (one sample: all of the above, predict,
+update) over a stretch of samples; ``NUMBA_DISABLE_JIT=1`` runs the very same code as plain numpy,
+for debugging. The ROS node calls it once per message with a stretch of one sample (through
+``QuaternionUKF.step``), ``run_filter`` (the batch mode) once per log, so their outputs agree sample
+for sample. ``_step`` is inlined into ``_run_log`` (``inline="always"``) rather than compiled on its
+own: numba optimises and emits machine code for every compiled function together with everything
+it calls, so a separately compiled step would have been compiled twice, alone and inside the loop
+(about 2.5 s of a 19 s cold compile, ``benchmarks/startup.py``). The smoother :func:`rts_smooth` is
+the other entry.
 
 Every ``@njit`` function of the filter lives in this one module: numba's cache keys a compiled
 kernel on its own file only, so a kernel calling into another file could run stale code after an
@@ -65,6 +70,8 @@ from ukf_orientation_node._jit import njit
 
 #: Options of every kernel: cached on disk (numba's cache, keyed on this file), GIL released.
 JIT = dict(cache=True, nogil=True)
+#: :func:`_step`'s: typed and compiled as part of its one caller, :func:`_run_log`.
+INLINED = dict(JIT, inline="always")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1109,10 +1116,11 @@ def _mag_step(q, v, cov, aux, counts, params, mag, dt):
     counts[C_MAG_USED] = 1
 
 
-@njit(**JIT)
+@njit(**INLINED)
 def _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_v, pred_cov, cross,
           params, t, gyro, accel, mag):
-    """Process one IMU sample in place (see ``QuaternionUKF.step``).
+    """Process one IMU sample in place (see ``QuaternionUKF.step``); inlined into :func:`_run_log`
+    (never called from Python: that would compile it a second time).
 
     State: ``q`` (4,), ``v`` (3,) = omega or (6,) = (omega, gyro bias), ``cov`` (n, n) with n = 3 +
     len(v), ``aux`` (N_AUX), ``counts`` (N_COUNTS), the detector's ``det``/``det_gyro``/``det_accel``;
@@ -1173,12 +1181,11 @@ def _step(q, v, cov, aux, counts, det, det_gyro, det_accel, pred_q, pred_v, pred
 
 
 @njit(**JIT)
-def _run_log(state, params, t, gyro, accel, mag, out, pred, keep_predictions, smooth):
-    """:func:`_step` over a stretch of samples, continuing from ``state``, writing each sample's
-    results (``mag``: (T, 3) magnetometer samples, NaN rows where none, or no rows for a 6-D run);
-    with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``,
-    and with ``smooth`` (which needs them) :func:`rts_smooth`'s backward pass then replaces the
-    outputs (a whole log only).
+def _run_log(state, params, t, gyro, accel, mag, out, pred, keep_predictions):
+    """:func:`_step` over a stretch of samples (T >= 1), continuing from ``state``, writing each
+    sample's results (``mag``: (T, 3) magnetometer samples, NaN rows where none, or no rows for a
+    6-D run); with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``
+    (what :func:`rts_smooth` needs).
 
     ``state`` = (q, v, cov, aux, counts, det, det_gyro, det_accel), updated in place (what
     ``QuaternionUKF`` holds); ``out`` = (q, v, cov, accel_used, gyro_used, accel_d2) with T
@@ -1205,8 +1212,6 @@ def _run_log(state, params, t, gyro, accel, mag, out, pred, keep_predictions, sm
             _set1(v_pred[k], pv)
             _set2(cov_pred[k], pc)
             _set2(cross[k], cr)
-    if smooth and t.shape[0] > 1:
-        rts_smooth(q_out, v_out, cov_out, q_pred, v_pred, cov_pred, cross)
 
 
 @njit(**JIT)

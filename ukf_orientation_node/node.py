@@ -55,7 +55,7 @@ from imu_replay_node import topics
 from imu_replay_node.errors import ParameterError
 from imu_replay_node.stamps import seconds_from_stamp
 from ukf_orientation_node.cdr import OutputWriter, parse_imu
-from ukf_orientation_node.compile import TYPICAL_COMPILE_SECONDS, kernels_cached
+from ukf_orientation_node.compile import TYPICAL_COMPILE_SECONDS, compile_kernels, kernels_cached
 from ukf_orientation_node.config import load_filter_config
 from imu_replay_node.publishing import PublishAborted, PublishTimeoutError, publish_with_retry
 from imu_replay_node.ros_main import make_qos, run_node
@@ -221,11 +221,13 @@ class UkfOrientationNode(Node):
         # Ready before subscribing: the subscription (and so this node, for the replay and any
         # driver waiting for subscribers) appears only once the filter can take messages at full
         # speed, so nothing published to it waits for the compiler.
-        if not kernels_cached(batch=False):
+        if kernels_cached(batch=False):
+            warm_up(batch=False)
+        else:
             self.get_logger().warning(
                 "filter kernels are not compiled on this machine yet: compiling them now (about "
                 f"{TYPICAL_COMPILE_SECONDS} s on 2 cores; `ukf_compile` does it once at set-up)")
-        warm_up(batch=False)
+            compile_kernels(batch=False)
         self.world_frame = self.get_parameter("world_frame").value
         self.position_variance = float(self.get_parameter("position_variance").value)
         history, depth = self.get_parameter("qos_history").value, int(self.get_parameter("qos_depth").value)

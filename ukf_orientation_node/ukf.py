@@ -9,8 +9,9 @@ is ``(q, omega, b)`` (b: gyro bias, rad/s, body frame) and ``P`` is 9 x 9. The e
 are in :mod:`ukf_orientation_node.parameters`.
 
 :class:`QuaternionUKF` (what the ROS node calls per message) and :func:`run_filter` (the batch:
-the same compiled step looped over a log in compiled code) run one function, ``kernels._step``,
-so their outputs agree sample for sample; :func:`run_filters` runs many configurations at once.
+the same compiled step looped over a log in compiled code) run one compiled function,
+``kernels._run_log`` (the node with stretches of one sample), so their outputs agree sample for
+sample; :func:`run_filters` runs many configurations at once.
 ``NUMBA_DISABLE_JIT=1`` runs the very same code as plain numpy, for debugging.
 """
 from __future__ import annotations
@@ -28,7 +29,7 @@ from ukf_orientation_node.kernels import (
     C_CLAMPED, C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MAG_RECOVERIES, C_MAG_REJECTED, C_MAG_SAMPLES,
     C_MAG_USED, C_MEAN_ITERATIONS, C_REST_SAMPLES, C_SAMPLES,
     C_SATURATED, DET_EPISODES, DET_SIZE, N_AUX, N_COUNTS, _attitude_from_accel, _initial_covariance, _pack_config,
-    _run_log, _step, rotation_matrix, rts_smooth, world_covariance)
+    _run_log, rotation_matrix, rts_smooth, world_covariance)
 from ukf_orientation_node.parameters import FilterConfig
 
 __all__ = ["FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "attitude_from_accel",
@@ -87,13 +88,21 @@ class FilterStatus:
                    mag_rejected=c[C_MAG_REJECTED], mag_recoveries=c[C_MAG_RECOVERIES])
 
 
-_NO_MAG = np.full(3, np.nan)      # "no magnetometer sample in this step" (never written)
+_NO_MAG = np.empty((0, 3))      # the magnetometer argument of a 6-D stretch: no rows (never written)
 
 
-def _vector3(v) -> np.ndarray:
-    """A contiguous float64 copy-if-needed of a 3-vector: the one array type ``_step`` is compiled for
-    (a strided row of a Fortran-ordered array would make numba compile another variant)."""
-    return np.ascontiguousarray(v, dtype=float)
+class _OneSample:
+    """Buffers of a one-sample stretch of ``_run_log`` (what :meth:`QuaternionUKF.step` passes):
+    the inputs are copied in, so any 3-sequence works and the compiled signature is always the same."""
+
+    def __init__(self, n: int):
+        self.t = np.empty(1)
+        self.gyro = np.empty((1, 3))
+        self.accel = np.empty((1, 3))
+        self.mag = np.empty((1, 3))
+        self.out = (np.empty((1, 4)), np.empty((1, n - 3)), np.empty((1, n, n)), np.empty(1, dtype=bool),
+                    np.empty(1, dtype=bool), np.empty(1))
+        self.pred = (np.empty((1, 4)), np.empty((1, n - 3)), np.empty((1, n, n)), np.empty((1, n, n)))
 
 
 @dataclass(frozen=True)
@@ -135,8 +144,8 @@ class QuaternionUKF:
     >>> ukf.step(t, gyro_rad_s, accel_m_s2)   # first call initialises from the accelerometer
     >>> ukf.q, ukf.omega, ukf.covariance     # (w, x, y, z) body-to-world, rad/s body, n x n body-frame
 
-    The step is the compiled :func:`_step`; the state lives in arrays it updates in place (the
-    properties return copies).
+    The step is the compiled ``kernels._run_log`` over one sample; the state lives in arrays it
+    updates in place (the properties return copies).
     """
 
     def __init__(self, config: FilterConfig | None = None):
@@ -154,7 +163,7 @@ class QuaternionUKF:
         self._aux[A_ACCEL_D2] = math.nan
         self._counts = np.zeros(N_COUNTS, dtype=np.int64)
         self._new_detector(episodes=0)
-        self._pred = (np.empty(4), np.empty(n - 3), np.empty((n, n)), np.zeros((n, n)))
+        self._one = _OneSample(n)
 
     def _new_detector(self, episodes: int) -> None:
         rows = max(self.config.frozen_gyro_samples, 1)
@@ -207,8 +216,9 @@ class QuaternionUKF:
         out = (np.empty((n, 4)), np.empty((n, d - 3)), np.empty((n, d, d)), np.empty(n, dtype=bool),
                np.empty(n, dtype=bool), np.empty(n))
         pred = (np.empty((m, 4)), np.empty((m, d - 3)), np.empty((m, d, d)), np.empty((m, d, d)))
-        state = (self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro, self._det_accel)
-        _run_log(state, self._params, t, gyro, accel, mag, out, pred, keep, smooth)
+        _run_log(self._state(), self._params, t, gyro, accel, mag, out, pred, keep)
+        if smooth and n > 1:
+            rts_smooth(out[0], out[1], out[2], *pred)
         v = out[1]
         return FilterOutput(t=t, q=out[0], omega=v[:, :3], covariance=out[2], accel_used=out[3], gyro_used=out[4],
                             accel_mahalanobis2=out[5], status=self.status,
@@ -227,17 +237,25 @@ class QuaternionUKF:
 
         The caller guarantees finite inputs and increasing ``t`` (the node and the batch check).
         """
-        _step(self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro,
-              self._det_accel, *self._pred, self._params, float(t), _vector3(gyro), _vector3(accel),
-              _NO_MAG if mag is None else _vector3(mag))
+        self.advance(t, gyro, accel, mag)
         return self.status
 
-    def advance(self, t: float, gyro: np.ndarray, accel: np.ndarray, mag: np.ndarray | None = None) -> None:
-        """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path):
-        ``gyro``, ``accel`` and ``mag`` (NaN: no sample) must be contiguous float64 arrays of 3
-        (the caller may reuse them)."""
-        _step(self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro,
-              self._det_accel, *self._pred, self._params, t, gyro, accel, _NO_MAG if mag is None else mag)
+    def advance(self, t: float, gyro: Iterable[float], accel: Iterable[float],
+                mag: Iterable[float] | None = None) -> None:
+        """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path);
+        the inputs are copied (the caller may reuse them), ``mag`` NaN counts as no sample."""
+        one = self._one
+        one.t[0] = t
+        one.gyro[0] = gyro
+        one.accel[0] = accel
+        if mag is not None:
+            one.mag[0] = mag
+        _run_log(self._state(), self._params, one.t, one.gyro, one.accel, _NO_MAG if mag is None else one.mag,
+                 one.out, one.pred, False)
+
+    def _state(self) -> tuple[np.ndarray, ...]:
+        """The arrays ``_run_log`` updates in place: (q, v, cov, aux, counts, det, det_gyro, det_accel)."""
+        return (self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro, self._det_accel)
 
     def views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q, omega, covariance)``: the state arrays themselves, not copies (read them before
@@ -300,7 +318,8 @@ def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
 
 def warm_up(batch: bool = True) -> None:
     """Compile (or load from numba's cache) every kernel signature before real data arrives: the
-    per-sample step (what the node runs) and, with ``batch``, the whole-log loop and smoother."""
+    filter loop (what the node runs per sample and the batch per log) and, with ``batch``, the
+    smoother (``ukf_orientation_node.compile`` does the same on two processes)."""
     config = FilterConfig(frozen_gyro_samples=2, frozen_accel_motion=1.0, accel_norm_gate=1.0,
                           accel_mahalanobis_gate=5.0)
     level = np.array([0.0, 0.0, 9.81])
