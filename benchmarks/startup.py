@@ -9,8 +9,8 @@ Each figure is a whole process, started as a user starts it, timed from ``Popen`
 (min / median / max over the runs):
 
 * **cold compile**: ``python -m ukf_orientation_node.compile`` (what ``make install`` and
-  ``ukf_compile`` run) with ``NUMBA_CACHE_DIR`` pointing at a new empty folder: every kernel is
-  compiled, nothing loaded;
+  ``ukf_compile`` run: two processes) with ``NUMBA_CACHE_DIR`` pointing at a new empty folder:
+  every kernel is compiled, nothing loaded; once more with ``--jobs 1`` (one process);
 * **warm ukf_batch**: ``ukf_batch --data-dir data --dataset 0 --out <tmp>`` (the demo log, 4023
   samples: load, calibrate, filter, CSV, accuracy table) to exit, with the project's cache;
 * **warm node ready**: ``ukf_orientation_node --ros-args --params-file config/ukf.yaml`` until it
@@ -55,13 +55,14 @@ def _timed(cmd: list[str], env: dict, timeout: float) -> float:
     return seconds
 
 
-def cold_compile(runs: int) -> list[float]:
-    """Seconds of ``python -m ukf_orientation_node.compile`` with an empty numba cache."""
+def cold_compile(runs: int, jobs: int = 2) -> list[float]:
+    """Seconds of ``python -m ukf_orientation_node.compile --jobs JOBS`` with an empty numba cache."""
     times = []
     for _ in range(runs):
         with tempfile.TemporaryDirectory(prefix="ukf_cold_cache_") as cache:
             env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-            times.append(_timed([sys.executable, "-m", "ukf_orientation_node.compile"], env, timeout=900))
+            times.append(_timed([sys.executable, "-m", "ukf_orientation_node.compile", "--jobs", str(jobs)], env,
+                                timeout=900))
     return times
 
 
@@ -172,11 +173,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     _common.ros_environment(os.environ.get("UKF_BENCH_DOMAIN_ID", "94"))
     load_before = os.getloadavg()[0]
-    results = {"cold_compile_s": cold_compile(args.cold_runs), "warm_ukf_batch_s": warm_batch(args.warm_runs),
+    results = {"cold_compile_s": cold_compile(args.cold_runs), "cold_compile_one_process_s": cold_compile(1, jobs=1),
+               "warm_ukf_batch_s": warm_batch(args.warm_runs),
                "warm_node_ready_s": warm_node(args.warm_runs), "layout_call_us": layout_call_cost(),
                "load_before": load_before, "load_after": os.getloadavg()[0]}
     rows = [["cold compile of every kernel (`ukf_compile`, empty cache)", _stats(results["cold_compile_s"]),
              "<= 15", str(args.cold_runs)],
+            ["... the same on one process (`ukf_compile --jobs 1`)", _stats(results["cold_compile_one_process_s"]),
+             "", "1"],
             ["`ukf_batch` on the demo log (4023 samples), warm cache", _stats(results["warm_ukf_batch_s"]),
              "<= 1.5", str(args.warm_runs)],
             ["filter node start to `ready:` (subscribed), warm cache", _stats(results["warm_node_ready_s"]),

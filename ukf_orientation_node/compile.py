@@ -88,7 +88,7 @@ def compile_kernels(batch: bool = True, jobs: int = 2) -> float:
     from ukf_orientation_node.ukf import warm_up
     started = time.perf_counter()
     helper = None
-    if jobs > 1 and not kernels_cached(batch):
+    if jobs > 1 and hasattr(kernels._run_log, "compile") and not kernels_cached(batch):   # not under NUMBA_DISABLE_JIT
         command = [sys.executable, "-m", "ukf_orientation_node.compile", "--helper"] + ([] if batch else ["--node"])
         helper = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
