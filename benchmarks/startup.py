@@ -161,6 +161,25 @@ def layout_call_cost(calls: int = 100_000) -> dict[str, float]:
     return out
 
 
+def step_call_us(calls: int = 20_000) -> float:
+    """Per-call cost (us) of ``QuaternionUKF.advance`` (the node's per-message filter call: one
+    compiled call over a stretch of one sample), generic defaults, best of 3."""
+    import numpy as np
+
+    from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF
+    ukf = QuaternionUKF(FilterConfig())
+    gyro, accel = np.array([0.01, -0.02, 0.03]), np.array([0.1, -0.2, 9.8])
+    for k in range(100):
+        ukf.advance(0.005 * k, gyro, accel)
+    best = float("inf")
+    for r in range(3):
+        t0 = time.perf_counter()
+        for k in range(calls):
+            ukf.advance(1.0 + 0.005 * (r * calls + k), gyro, accel)
+        best = min(best, time.perf_counter() - t0)
+    return best / calls * 1e6
+
+
 def _stats(xs: list[float]) -> str:
     return f"{min(xs):.2f} / {statistics.median(xs):.2f} / {max(xs):.2f}"
 
@@ -176,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     results = {"cold_compile_s": cold_compile(args.cold_runs), "cold_compile_one_process_s": cold_compile(1, jobs=1),
                "warm_ukf_batch_s": warm_batch(args.warm_runs),
                "warm_node_ready_s": warm_node(args.warm_runs), "layout_call_us": layout_call_cost(),
+               "step_call_us": step_call_us(),
                "load_before": load_before, "load_after": os.getloadavg()[0]}
     rows = [["cold compile of every kernel (`ukf_compile`, empty cache)", _stats(results["cold_compile_s"]),
              "<= 15", str(args.cold_runs)],
@@ -193,8 +213,9 @@ def main(argv: list[str] | None = None) -> int:
 
 Per call from Python into a compiled function (what the node does once per message), configuration
 passed as a packed float array: {layout['packed float array']:.2f} us; as a NamedTuple of the same fields:
-{layout['NamedTuple']:.2f} us (numba unboxes a tuple field by field). The filter step costs about 25 us
-per call, so named structures would add about {100 * (layout['NamedTuple'] - layout['packed float array']) / 25:.0f} %
+{layout['NamedTuple']:.2f} us (numba unboxes a tuple field by field). The filter step costs {results['step_call_us']:.1f} us
+per call (`QuaternionUKF.advance`, generic defaults), so named structures would add about
+{100 * (layout['NamedTuple'] - layout['packed float array']) / results['step_call_us']:.0f} %
 to the node's per-message filter time: the kernels keep the packed arrays, with named index constants.
 
 {_common.machine_table()}
