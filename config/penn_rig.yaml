@@ -40,6 +40,7 @@ ukf_orientation_node:
     rest_gyro_threshold: 0.035
     rest_accel_threshold: 0.5
     rest_rate_std: 0.01
+    smoother_noise_scale: 1.0
     # the board has no magnetometer; these are the generic values
     mag_heading_noise: 0.03
     mag_norm_tolerance: 0.1

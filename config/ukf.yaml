@@ -10,7 +10,7 @@ ukf_orientation_node:
     process_noise: [4.0e-05, 4.0e-05, 4.0e-05, 10.0, 10.0, 10.0]
     # measurement noise densities: accelerometer (m/s^2)^2 s, gyroscope (rad/s)^2 s; a sample's
     # variance is density / dt, so the same values serve 50 Hz and 1 kHz
-    measurement_noise: [0.2, 0.2, 0.2, 8.0e-05, 8.0e-05, 8.0e-05]
+    measurement_noise: [0.5, 0.5, 0.5, 8.0e-05, 8.0e-05, 8.0e-05]
     gravity: 9.81
     mean_tolerance: 1.0e-06
     mean_max_iterations: 20
@@ -35,6 +35,9 @@ ukf_orientation_node:
     rest_gyro_threshold: 0.035
     rest_accel_threshold: 0.5
     rest_rate_std: 0.01
+    # the RTS smoother (batch only) runs with every noise variance times this: the smoothed
+    # covariance's level (tools/tune.py step 3)
+    smoother_noise_scale: 1.0
     # magnetometer (node: use_mag true; batch: --mag): heading relative to magnetic north
     mag_heading_noise: 0.03
     mag_norm_tolerance: 0.1

@@ -115,6 +115,41 @@ def test_smoother_runs_without_the_low_pass():
                                   run_filter(t, gyro, accel, cfg.offline(), smooth=True).q)
 
 
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(2 * np.arcsin(np.minimum(1.0, np.linalg.norm(quat.multiply(quat.conjugate(a), b)[:, 1:], axis=1))))
+
+
+def test_noise_level_scales_the_covariance_and_keeps_the_estimate():
+    """``noise_scaled(c)``: every gain stays, so the estimate stays (to hundredths of a degree: the
+    sigma points spread with the covariance) while the covariance scales by c."""
+    t, gyro, accel, mag, _ = _motion(seconds=30.0)
+    cfg = FilterConfig()
+    for c, use_mag in ((0.5, None), (2.0, mag)):
+        a, b = (run_filter(t, gyro, accel, x, mag=use_mag) for x in (cfg, cfg.noise_scaled(c)))
+        late = t > 5.0
+        assert _angle_deg(a.q[late], b.q[late]).max() < 0.05
+        ratio = b.covariance[late][:, [0, 1, 2], [0, 1, 2]] / a.covariance[late][:, [0, 1, 2], [0, 1, 2]]
+        assert np.median(ratio) == pytest.approx(c, rel=0.03), np.median(ratio)
+    scaled = cfg.noise_scaled(4.0)
+    assert scaled.process_noise == tuple(4.0 * x for x in cfg.process_noise)
+    assert scaled.rest_rate_std == pytest.approx(2.0 * cfg.rest_rate_std)
+    assert scaled.initial_covariance == tuple(4.0 * x for x in cfg.initial_covariance)
+
+
+def test_smoother_noise_scale_sets_the_smoothed_covariance_only():
+    t, gyro, accel, _, _ = _motion(seconds=30.0)
+    base, cfg = FilterConfig(), FilterConfig(smoother_noise_scale=0.25)
+    offline = cfg.offline()
+    assert offline.smoother_noise_scale == 1.0 and offline.offline() is offline
+    assert offline == base.noise_scaled(0.25).replace(accel_lowpass_seconds=0.0)
+    np.testing.assert_array_equal(run_filter(t, gyro, accel, cfg).q, run_filter(t, gyro, accel, base).q)  # online
+    a, b = (run_filter(t, gyro, accel, x, smooth=True) for x in (base, cfg))
+    late = t > 5.0
+    assert _angle_deg(a.q[late], b.q[late]).max() < 0.05
+    ratio = b.covariance[late][:, [0, 1], [0, 1]] / a.covariance[late][:, [0, 1], [0, 1]]
+    assert np.median(ratio) == pytest.approx(0.25, rel=0.03), np.median(ratio)
+
+
 @needs_broad
 @pytest.mark.parametrize("smooth", [False, True], ids=["online", "smoothed"])
 def test_generic_defaults_are_honest_on_broad(smooth):

@@ -28,8 +28,18 @@ Procedure (all of it deterministic):
    pseudo-measurement and the accelerometer gates): each round tries every parameter at
    x/4, x/2, 2x, 4x (gates: a few fixed values) and keeps any change that lowers the objective,
    the mean rotation-angle RMSE (initial yaw aligned) over the training logs; three rounds.
-3. **Shipped values** = step 2 on all logs (the calibration shipped is ``calibrate_imu`` on all
+3. **Covariance level** (:func:`calibrate_levels`): the noise values' common level does not move
+   the estimate (``FilterConfig.noise_scaled``: every gain stays) but sets the covariance, so it
+   is chosen for honesty after the accuracy tuning: the level that brings the training logs' mean
+   NEES to its expected value (3: the 3-dof rotation error), then, at that level, the smoother's
+   ``smoother_noise_scale`` the same way from the smoothed NEES. Held out like step 2.
+4. **Shipped values** = steps 2-3 on all logs (the calibration shipped is ``calibrate_imu`` on all
    logs too). ``--write`` rewrites those keys of the given parameters file in place.
+
+**Covariance level of the generic defaults** (``--broad DIR --levels``): step 3 alone, on the
+shipped ``config/ukf.yaml`` (whose accuracy values come from the BROAD tuning above and
+``benchmarks/broad.py --cv``), with the inclination's NEES (2 dof: 2 expected), chosen on each
+fold's other folds and reported on the held-out fold; ``--write`` applies the all-trial choice.
 """
 from __future__ import annotations
 
@@ -54,6 +64,7 @@ from imu_replay_node.logs import SiLog, load_broad_log  # noqa: E402
 from imu_replay_node import quaternion as quat  # noqa: E402
 from ukf_orientation_node.evaluation import (Accuracy, accuracy, benchmark_errors, broad_folds,  # noqa: E402
                                              consistency, inclination_consistency)
+from ukf_orientation_node.config import load_filter_config  # noqa: E402
 from ukf_orientation_node.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
 
 #: (name, how to read it from a config, how to write it back) of each tuned scalar.
@@ -88,6 +99,9 @@ RIG_START = FilterConfig(measurement_noise=(0.05,) * 3 + (1e-4,) * 3, frozen_gyr
                          gyro_saturation=5.5, process_noise=(1e-5,) * 3 + (10.0,) * 3, accel_lowpass_seconds=0.0,
                          gyro_bias_estimation=True, rest_seconds=1.5)
 ROUNDS = 3
+#: Mean NEES of an honest covariance: the rig's 3-dof rotation error (initial yaw aligned) and
+#: BROAD's 2-dof inclination error (a 6-D filter has no heading to be honest about).
+NEES_EXPECTED_RIG, NEES_EXPECTED_BROAD = 3.0, 2.0
 
 
 def get_knob(cfg: FilterConfig, name: str) -> float:
@@ -169,12 +183,39 @@ def tune(start: FilterConfig, objective: Objective, knobs: Sequence[str] = RIG_K
     return best_cfg, best
 
 
+NeesOf = Callable[[FilterConfig, bool], float]
+
+
+def covariance_level(nees: float, expected: float) -> float:
+    """The :meth:`~FilterConfig.noise_scaled` factor that brings a mean NEES measured at factor 1
+    to ``expected`` (the covariance scales with the factor while the estimate stays, so the NEES
+    scales as its inverse), to two significant digits."""
+    return float(f"{nees / expected:.2g}")
+
+
+def calibrate_levels(cfg: FilterConfig, nees_of: NeesOf, expected: float) -> FilterConfig:
+    """Step 3: ``cfg``'s noise level from its online mean NEES (``nees_of(cfg, smooth)``), then at
+    that level the smoother's ``smoother_noise_scale`` from the smoothed mean NEES."""
+    cfg = cfg.replace(smoother_noise_scale=1.0)
+    cfg = cfg.noise_scaled(covariance_level(nees_of(cfg, False), expected))
+    return cfg.replace(smoother_noise_scale=covariance_level(nees_of(cfg, True), expected))
+
+
+def rig_nees(cal: ImuCalibration, logs: Sequence[Log]) -> NeesOf:
+    """Mean over ``logs`` of each log's mean 3-dof NEES (``evaluation.consistency``)."""
+    def nees(cfg: FilterConfig, smooth: bool) -> float:
+        return float(np.mean([consistency(out.q, out.covariance, log.imu.t, log.vicon)[1]
+                              for log in logs for out in [run(cfg, cal, log, smooth)]]))
+    return nees
+
+
 def calibrate_on(logs_by_name: dict, names: Sequence[str], aligned: dict) -> ImuCalibration:
     return fit_calibration([aligned[n] for n in names]).calibration
 
 
 def describe(cfg: FilterConfig, knobs: Sequence[str] = RIG_KNOBS) -> str:
-    return ", ".join(f"{k} {get_knob(cfg, k):.3g}" for k in knobs)
+    return ", ".join(f"{k} {get_knob(cfg, k):.3g}" for k in knobs) + \
+        f", smoother_noise_scale {cfg.smoother_noise_scale:.2g}"
 
 
 def _yaml_float(v: float) -> str:
@@ -188,9 +229,13 @@ def _yaml_float(v: float) -> str:
     return mantissa + (f"e{exponent}" if exponent else "")
 
 
-RIG_KEYS = ("process_noise", "measurement_noise", "frozen_gyro_pseudo_std", "accel_norm_gate", "accel_mahalanobis_gate")
-BROAD_KEYS = ("process_noise", "measurement_noise", "accel_lowpass_seconds", "accel_lowpass_noise", "gyro_bias_noise",
-              "rest_rate_std")
+#: What noise_scaled changes, written with the level.
+LEVEL_KEYS = ("process_noise", "measurement_noise", "gyro_bias_noise", "accel_lowpass_noise", "mag_heading_noise",
+              "rest_rate_std", "frozen_gyro_pseudo_std", "smoother_noise_scale")
+RIG_KEYS = tuple(dict.fromkeys(("process_noise", "measurement_noise", "frozen_gyro_pseudo_std", "accel_norm_gate",
+                                "accel_mahalanobis_gate") + LEVEL_KEYS))
+BROAD_KEYS = tuple(dict.fromkeys(("process_noise", "measurement_noise", "accel_lowpass_seconds", "accel_lowpass_noise",
+                                  "gyro_bias_noise", "rest_rate_std") + LEVEL_KEYS))
 
 
 def write_params(path: Path, cfg: FilterConfig, keys: Sequence[str] = RIG_KEYS) -> None:
@@ -237,13 +282,83 @@ def broad_objective(trials: Sequence[SiLog]) -> Objective:
     return objective
 
 
-def tune_broad(data_dir: Path, k: int, report: Path | None, write: Path | None) -> int:
+def broad_consistency(cfg: FilterConfig, trials: Sequence[SiLog], smooth: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per trial: fraction of scored samples inside the inclination's 3-sigma bound, mean NEES."""
+    rows = [inclination_consistency(out.q, out.covariance, log.truth, log.movement)
+            for log in trials for out in [run_filter(log.t, log.gyro, log.accel, cfg, smooth=smooth)]]
+    return np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+
+
+def broad_nees(trials: Sequence[SiLog]) -> NeesOf:
+    """Mean 2-dof inclination NEES pooled over the scored samples of ``trials``."""
+    weights = [float(np.sum(log.movement)) for log in trials]
+    return lambda cfg, smooth: float(np.average(broad_consistency(cfg, trials, smooth)[1], weights=weights))
+
+
+def load_broad(data_dir: Path) -> tuple[list[str], list[SiLog]] | None:
     files = sorted(Path(data_dir).glob("*.mat"))
     if not files:
         print(f"tune.py: error: no BROAD trials (*.mat) in {data_dir}", file=sys.stderr)
+        return None
+    return [f.stem for f in files], [load_broad_log(f) for f in files]
+
+
+def levels_broad(data_dir: Path, k: int, params: Path, report: Path | None, write: Path | None) -> int:
+    """Step 3 alone on the generic defaults in ``params``: per fold on the other folds, held out."""
+    loaded = load_broad(data_dir)
+    if loaded is None:
         return 2
-    names = [f.stem for f in files]
-    trials = [load_broad_log(f) for f in files]
+    names, trials = loaded
+    base = load_filter_config(params)
+    folds = broad_folds(names, k)
+    weights = np.array([float(np.sum(log.movement)) for log in trials])
+    held = {mode: (np.empty(len(trials)), np.empty(len(trials))) for mode in ("online", "smoothed")}
+    chosen = []
+    for f in range(k):
+        train = [t for t, g in zip(trials, folds) if g != f]
+        test = [i for i, g in enumerate(folds) if g == f]
+        cfg = calibrate_levels(base, broad_nees(train), NEES_EXPECTED_BROAD)
+        level = cfg.process_noise[0] / base.process_noise[0]
+        chosen.append(f"level {level:.2g}, smoother_noise_scale {cfg.smoother_noise_scale:.2g}")
+        for mode, smooth in (("online", False), ("smoothed", True)):
+            inside, nees = broad_consistency(cfg, [trials[i] for i in test], smooth)
+            held[mode][0][test], held[mode][1][test] = inside, nees
+        print(f"fold {f + 1}/{k}: {chosen[-1]}; held out " + "; ".join(
+            f"{m} {100 * np.average(h[0][test], weights=weights[test]):.1f} % inside, NEES "
+            f"{np.average(h[1][test], weights=weights[test]):.2f}" for m, h in held.items()), flush=True)
+    pooled = {m: (float(np.average(h[0], weights=weights)), float(np.average(h[1], weights=weights)))
+              for m, h in held.items()}
+    print("held out, pooled: " + "; ".join(f"{m} {100 * i:.1f} % inside 3-sigma, mean NEES {d:.2f}"
+                                           for m, (i, d) in pooled.items()))
+    final = calibrate_levels(base, broad_nees(trials), NEES_EXPECTED_BROAD)
+    level = final.process_noise[0] / base.process_noise[0]
+    print(f"all trials: level {level:.2g} of {params}, smoother_noise_scale {final.smoother_noise_scale:.2g}")
+    if report:
+        lines = [f"Covariance level of the generic defaults ({params.name}): {k} folds of the BROAD trials (by motion "
+                 "type); the noise level and the smoother's scale that bring the other folds' pooled inclination "
+                 "NEES to 2 (2 dof), scored on the held-out fold (`tools/tune.py --broad DIR --levels`).", "",
+                 "| trial | fold | online inside 3-sigma | online NEES | smoothed inside 3-sigma | smoothed NEES |",
+                 "|---|---|---|---|---|---|"]
+        lines += [f"| {n} | {g + 1} | {100 * held['online'][0][i]:.1f} % | {held['online'][1][i]:.2f} | "
+                  f"{100 * held['smoothed'][0][i]:.1f} % | {held['smoothed'][1][i]:.2f} |"
+                  for i, (n, g) in enumerate(zip(names, folds))]
+        lines += [f"| **pooled** | | **{100 * pooled['online'][0]:.1f} %** | **{pooled['online'][1]:.2f}** | "
+                  f"**{100 * pooled['smoothed'][0]:.1f} %** | **{pooled['smoothed'][1]:.2f}** |", ""]
+        lines += [f"- fold {f + 1}: {c}" for f, c in enumerate(chosen)]
+        lines += ["", f"Shipped (all trials): level {level:.2g} of the previous values, smoother_noise_scale "
+                  f"{final.smoother_noise_scale:.2g}", ""]
+        report.write_text("\n".join(lines))
+    if write:
+        write_params(write, final, LEVEL_KEYS)
+        print(f"wrote {write}")
+    return 0
+
+
+def tune_broad(data_dir: Path, k: int, report: Path | None, write: Path | None) -> int:
+    loaded = load_broad(data_dir)
+    if loaded is None:
+        return 2
+    names, trials = loaded
     folds = broad_folds(names, k)
     knobs = list(BROAD_CHOICES) + list(BROAD_KNOBS)
     held_rmse, held_inside, chosen = np.empty(len(trials)), np.empty(len(trials)), []
@@ -259,6 +374,7 @@ def tune_broad(data_dir: Path, k: int, report: Path | None, write: Path | None) 
               flush=True)
     print(f"held-out mean inclination RMSE {held_rmse.mean():.3f} deg, {100 * held_inside.mean():.1f} % inside 3-sigma")
     final, score = tune(BROAD_START, broad_objective(trials), knobs, broad_candidates, rounds=2, verbose=True)
+    final = calibrate_levels(final, broad_nees(trials), NEES_EXPECTED_BROAD)
     print(f"all trials: objective {score:.3f} with {describe(final, knobs)}")
     if report:
         lines = [f"Generic defaults: {k} folds of the BROAD trials (by motion type); tuned on the other folds "
@@ -280,6 +396,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--broad", type=Path, help="tune the generic defaults on the BROAD trials in this folder")
     parser.add_argument("--folds", type=int, default=3, help="BROAD folds (default 3)")
+    parser.add_argument("--levels", action="store_true",
+                        help="with --broad: only the covariance level of the generic defaults (--params)")
+    parser.add_argument("--params", type=Path, default=REPO / "config" / "ukf.yaml",
+                        help="with --levels: the parameters file whose level is calibrated (default config/ukf.yaml)")
     parser.add_argument("--data-dir", type=Path)
     parser.add_argument("--dataset", action="append")
     parser.add_argument("--target", choices=("filter", "smoother"), default="filter",
@@ -290,6 +410,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="self-calibrate the gyro scale on each held-out log, as estimate_rot does")
     args = parser.parse_args(argv)
     if args.broad:
+        if args.levels:
+            return levels_broad(args.broad, args.folds, args.params, args.report, args.write)
         return tune_broad(args.broad, args.folds, args.report, args.write)
     if not (args.data_dir and args.dataset):
         parser.error("give --broad DIR, or --data-dir DIR with --dataset N (repeatable)")
@@ -308,6 +430,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cal = calibrate_on(logs, train, aligned)
         train_logs = [logs[n] for n in train]
         cfg, train_score = tune(start, rig_objective(cal, train_logs, smooth))
+        cfg = calibrate_levels(cfg, rig_nees(cal, train_logs), NEES_EXPECTED_RIG)
         # what estimate_rot does on an unseen log: adapt the gyro scale to it (no Vicon involved)
         held_cal = self_calibrate_gyro_scale(logs[held].imu, cal, cfg) if args.self_calibrate else cal
         for mode in (False, True):          # the tuned configuration, filtered and smoothed
@@ -322,6 +445,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("  mean held-out rotation RMSE: " + ", ".join(f"{m} {v:.2f} deg" for m, v in means.items()))
     cal_all = calibrate_on(logs, args.dataset, aligned)
     final, score = tune(start, rig_objective(cal_all, list(logs.values()), smooth), verbose=True)
+    final = calibrate_levels(final, rig_nees(cal_all, list(logs.values())), NEES_EXPECTED_RIG)
     print(f"all logs: {score:.2f} deg with {describe(final)}")
     if args.report:
         lines = [f"Leave-one-out: calibration and tuning ({args.target} objective) on the other logs, run on the "

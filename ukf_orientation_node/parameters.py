@@ -125,7 +125,7 @@ _FILTER = (
                   1e-12, 100.0),
     ParameterSpec("process_noise", _diag(4e-5, 10.0), "rad^2/s, (rad/s)^2/s",
                   "diagonal of the continuous-time process noise R (times each step's dt)", 1e-12, 1e4),
-    ParameterSpec("measurement_noise", _diag(0.2, 8e-5), "(m/s^2)^2 s, (rad/s)^2 s",
+    ParameterSpec("measurement_noise", _diag(0.5, 8e-5), "(m/s^2)^2 s, (rad/s)^2 s",
                   "noise densities of accelerometer x y z, gyroscope x y z: a sample's variance is this / dt, "
                   "so any rate gets the same weight per second", 1e-10, 1e3),
     ParameterSpec("gravity", 9.81, "m/s^2", "gravity magnitude of the accelerometer model R^T [0, 0, g]",
@@ -181,6 +181,10 @@ _FILTER = (
     ParameterSpec("rest_rate_std", 0.01, "rad/s",
                   "std of the zero-rate pseudo measurement at rest (inf: rest only reported)",
                   1e-5, 100.0, inf_allowed=True),
+    ParameterSpec("smoother_noise_scale", 1.0, "",
+                  "the RTS smoother (batch only; the node ignores it) runs with every noise variance of this table "
+                  "multiplied by this: it sets the level of the smoothed covariance and leaves the smoothed estimate "
+                  "as it is (FilterConfig.noise_scaled)", 1e-3, 1e3),
     ParameterSpec("mag_heading_noise", 0.03, "rad^2 s",
                   "noise density of the magnetometer's heading (a sample's variance is this / dt)", 1e-8, 1e4),
     ParameterSpec("mag_norm_tolerance", 0.1, "",
@@ -333,6 +337,7 @@ class FilterConfig:
     rest_gyro_threshold: float = _D["rest_gyro_threshold"]
     rest_accel_threshold: float = _D["rest_accel_threshold"]
     rest_rate_std: float = _D["rest_rate_std"]
+    smoother_noise_scale: float = _D["smoother_noise_scale"]
     mag_heading_noise: float = _D["mag_heading_noise"]
     mag_norm_tolerance: float = _D["mag_norm_tolerance"]
     mag_dip_tolerance: float = _D["mag_dip_tolerance"]
@@ -357,8 +362,32 @@ class FilterConfig:
         """The configuration the RTS smoother runs: this one without the accelerometer low-pass
         (the smoother already uses every later sample; low-passed, correlated measurements would be
         counted twice and the smoothed covariance would be overconfident: 92 % instead of 98 %
-        inside the 3-sigma bound on BROAD, README "Estimator")."""
-        return self if self.accel_lowpass_seconds == 0.0 else self.replace(accel_lowpass_seconds=0.0)
+        inside the 3-sigma bound on BROAD, README "Estimator"), its noise
+        :meth:`noise_scaled` by ``smoother_noise_scale``. The result's scale is 1, so
+        ``offline()`` of it is itself."""
+        if self.accel_lowpass_seconds == 0.0 and self.smoother_noise_scale == 1.0:
+            return self
+        return self.noise_scaled(self.smoother_noise_scale).replace(accel_lowpass_seconds=0.0,
+                                                                    smoother_noise_scale=1.0)
+
+    def noise_scaled(self, factor: float) -> FilterConfig:
+        """This configuration with every **variance** of its model multiplied by ``factor``: P0,
+        process and measurement noise, the gyro-bias random walk, the low-passed accelerometer's
+        and the magnetometer's heading density (the stds of the initial bias and of the rest and
+        frozen-gyro pseudo measurements by its square root). Every gain, and so the estimate, stays
+        as it is (exactly for a linear filter; here the sigma points spread with the covariance:
+        within 0.05 deg, tested) while the covariance scales by ``factor``: this sets the
+        covariance's level apart from the estimate's tuning (``tools/tune.py``, step 3)."""
+        root = math.sqrt(factor)
+        return self.replace(initial_covariance=tuple(factor * x for x in self.initial_covariance),
+                            initial_gyro_bias_std=root * self.initial_gyro_bias_std,
+                            process_noise=tuple(factor * x for x in self.process_noise),
+                            measurement_noise=tuple(factor * x for x in self.measurement_noise),
+                            gyro_bias_noise=factor * self.gyro_bias_noise,
+                            accel_lowpass_noise=factor * self.accel_lowpass_noise,
+                            mag_heading_noise=factor * self.mag_heading_noise,
+                            rest_rate_std=root * self.rest_rate_std,
+                            frozen_gyro_pseudo_std=root * self.frozen_gyro_pseudo_std)
 
     @property
     def state_size(self) -> int:
