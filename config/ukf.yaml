@@ -18,6 +18,7 @@ ukf_orientation_node:
     accel_mahalanobis_gate: .inf
     # sensor-specific checks, off: set them from your IMU's datasheet (see penn_rig.yaml)
     frozen_gyro_samples: 0
+    frozen_gyro_pseudo_std: 0.3
     gyro_saturation: .inf
     startup_bias_seconds: 1.0
     static_gyro_threshold: 0.1
