@@ -221,15 +221,18 @@ def main(argv: list[str] | None = None) -> int:
               f"{nees:.2f} (2 dof: 2 expected)")
     cv = {}
     if args.cv:
-        six = [{"accel_lowpass_seconds": tau, "accel_lowpass_noise": n} for tau in (1.0, 2.0, 3.0)
-               for n in (0.005, 0.01, 0.02)]
+        # grids relative to the shipped values (whose common level is the covariance's, tools/tune.py step 3)
+        lpf, raw, heading, rate = (generic.accel_lowpass_noise, generic.measurement_noise[0], generic.mag_heading_noise,
+                                   generic.process_noise[3])
+        six = [{"accel_lowpass_seconds": tau, "accel_lowpass_noise": f * lpf} for tau in (1.0, 2.0, 3.0)
+               for f in (0.25, 0.5, 1.0)]
         cv["6-D"] = held_out(trials, names, generic, six, "inclination_rmse", False)
         cv["6-D smoother"] = held_out(trials, names, generic,
-                                      [{"measurement_noise": (a,) * 3 + generic.measurement_noise[3:]}
-                                       for a in (0.1, 0.2, 0.5)], "inclination_rmse", False, choose_smoothed=True)
+                                      [{"measurement_noise": (f * raw,) * 3 + generic.measurement_noise[3:]}
+                                       for f in (0.2, 0.4, 1.0, 2.0)], "inclination_rmse", False, choose_smoothed=True)
         cv["9-D"] = held_out(trials, names, generic,
-                             [{"mag_heading_noise": n, "process_noise": generic.process_noise[:3] + (r,) * 3}
-                              for r in (10.0, 160.0) for n in (0.01, 0.03, 0.1)],
+                             [{"mag_heading_noise": fn * heading, "process_noise": generic.process_noise[:3] + (fr * rate,) * 3}
+                              for fr in (1.0, 16.0) for fn in (1 / 3, 1.0, 3.0)],
                              "heading_rmse", True)
         for k, c in cv.items():
             print(f"held-out (3 folds by motion type), {k}: mean {c['metric']} {c['held_out_mean']:.3f} deg online, "

@@ -5,12 +5,12 @@ ukf_orientation_node:
   ros__parameters:
     # initial covariance P0: orientation about the world x, y (tilt) and z (heading) axes, rad^2;
     # angular velocity (rad/s)^2. The start heading defines the world yaw, hence its tiny variance.
-    initial_covariance: [0.05, 0.05, 1.0e-06, 0.1, 0.1, 0.1]
+    initial_covariance: [0.033, 0.033, 6.6e-07, 0.066, 0.066, 0.066]
     # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
-    process_noise: [4.0e-05, 4.0e-05, 4.0e-05, 10.0, 10.0, 10.0]
+    process_noise: [2.64e-05, 2.64e-05, 2.64e-05, 6.6, 6.6, 6.6]
     # measurement noise densities: accelerometer (m/s^2)^2 s, gyroscope (rad/s)^2 s; a sample's
     # variance is density / dt, so the same values serve 50 Hz and 1 kHz
-    measurement_noise: [0.5, 0.5, 0.5, 8.0e-05, 8.0e-05, 8.0e-05]
+    measurement_noise: [0.33, 0.33, 0.33, 5.28e-05, 5.28e-05, 5.28e-05]
     gravity: 9.81
     mean_tolerance: 1.0e-06
     mean_max_iterations: 20
@@ -18,7 +18,7 @@ ukf_orientation_node:
     accel_mahalanobis_gate: .inf
     # sensor-specific checks, off: set them from your IMU's datasheet (see penn_rig.yaml)
     frozen_gyro_samples: 0
-    frozen_gyro_pseudo_std: 0.3
+    frozen_gyro_pseudo_std: 0.244
     gyro_saturation: .inf
     startup_bias_seconds: 1.0
     static_gyro_threshold: 0.1
@@ -26,21 +26,21 @@ ukf_orientation_node:
     max_dt: 0.1
     # the estimator's extensions (README, "Estimator"); FilterConfig.appendix() is the seed's plain UKF
     gyro_bias_estimation: true
-    gyro_bias_noise: 1.0e-08
-    initial_gyro_bias_std: 0.01
+    gyro_bias_noise: 6.6e-09
+    initial_gyro_bias_std: 0.00812
     # the accelerometer low-passed in an almost inertial frame (VQF): time constant s, its noise density
     accel_lowpass_seconds: 2.0
-    accel_lowpass_noise: 0.02
+    accel_lowpass_noise: 0.0132
     # rest: quiet for rest_seconds -> zero-rate pseudo measurement (pins the bias)
     rest_seconds: 1.5
     rest_gyro_threshold: 0.035
     rest_accel_threshold: 0.5
-    rest_rate_std: 0.01
+    rest_rate_std: 0.00812
     # the RTS smoother (batch only) runs with every noise variance times this: the smoothed
     # covariance's level (tools/tune.py step 3)
-    smoother_noise_scale: 1.0
+    smoother_noise_scale: 0.26
     # magnetometer (node: use_mag true; batch: --mag): heading relative to magnetic north
-    mag_heading_noise: 0.03
+    mag_heading_noise: 0.0198
     mag_norm_tolerance: 0.1
     mag_dip_tolerance: 0.175
     mag_heading_gate: 0.26
