@@ -6,13 +6,13 @@ ukf_orientation_node:
   ros__parameters:
     # initial covariance P0: orientation about the world x, y (tilt) and z (heading) axes, rad^2;
     # angular velocity (rad/s)^2. The start heading defines the world yaw, hence its tiny variance.
-    initial_covariance: [0.05, 0.05, 1.0e-06, 0.1, 0.1, 0.1]
+    initial_covariance: [0.029, 0.029, 5.8e-07, 0.058, 0.058, 0.058]
     # continuous-time process noise R (multiplied by dt): rad^2/s, (rad/s)^2/s
-    process_noise: [4.0e-05, 4.0e-05, 4.0e-05, 2.5, 2.5, 2.5]
+    process_noise: [2.32e-05, 2.32e-05, 2.32e-05, 1.45, 1.45, 1.45]
     # measurement noise densities: accelerometer (m/s^2)^2 s, gyroscope (rad/s)^2 s (a sample's
     # variance is density / dt: 10 (m/s^2)^2 and 1.6e-4 (rad/s)^2 at the rig's 100 Hz; with the
     # bias state the gyro is trusted for the rate and its bias is a state of its own)
-    measurement_noise: [0.1, 0.1, 0.1, 1.5625e-06, 1.5625e-06, 1.5625e-06]
+    measurement_noise: [0.058, 0.058, 0.058, 9.063e-07, 9.063e-07, 9.063e-07]
     gravity: 9.81
     mean_tolerance: 1.0e-06
     mean_max_iterations: 20
@@ -22,7 +22,7 @@ ukf_orientation_node:
     frozen_gyro_samples: 10
     frozen_gyro_tolerance: 0.025
     frozen_accel_motion: 0.3
-    frozen_gyro_pseudo_std: 0.6
+    frozen_gyro_pseudo_std: 0.4569
     gyro_saturation: 5.5
     startup_bias_seconds: 1.0
     static_gyro_threshold: 0.1
@@ -32,17 +32,17 @@ ukf_orientation_node:
     # (leave-one-out 3.06 / 3.25 deg against 4.32 / 4.18 without; README, "Estimator"); the
     # accelerometer low-pass does not (its gyro clips and freezes, so the inertial frame drifts)
     gyro_bias_estimation: true
-    gyro_bias_noise: 1.0e-08
-    initial_gyro_bias_std: 0.01
+    gyro_bias_noise: 5.8e-09
+    initial_gyro_bias_std: 0.007616
     accel_lowpass_seconds: 0.0
-    accel_lowpass_noise: 0.04
+    accel_lowpass_noise: 0.007656
     rest_seconds: 1.5
     rest_gyro_threshold: 0.035
     rest_accel_threshold: 0.5
-    rest_rate_std: 0.01
-    smoother_noise_scale: 1.0
+    rest_rate_std: 0.007616
+    smoother_noise_scale: 1.6
     # the board has no magnetometer; these are the generic values
-    mag_heading_noise: 0.03
+    mag_heading_noise: 0.01148
     mag_norm_tolerance: 0.1
     mag_dip_tolerance: 0.175
     mag_heading_gate: 0.26

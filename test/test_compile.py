@@ -35,7 +35,7 @@ def test_the_inlined_step_is_called_from_the_loop_only():
     for path in sorted(REPO.glob("*_node/**/*.py")):
         for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
             if isinstance(node, ast.FunctionDef):
-                for call in ast.walk(node):
-                    if isinstance(call, ast.Call) and getattr(call.func, "id", getattr(call.func, "attr", "")) == "_step":
+                for call in (c for c in ast.walk(node) if isinstance(c, ast.Call)):
+                    if getattr(call.func, "id", getattr(call.func, "attr", "")) == "_step":
                         callers.append(f"{path.relative_to(REPO)}:{node.name}")
     assert callers == ["ukf_orientation_node/kernels.py:_run_log"]

@@ -30,9 +30,12 @@ Procedure (all of it deterministic):
    the mean rotation-angle RMSE (initial yaw aligned) over the training logs; three rounds.
 3. **Covariance level** (:func:`calibrate_levels`): the noise values' common level does not move
    the estimate (``FilterConfig.noise_scaled``: every gain stays) but sets the covariance, so it
-   is chosen for honesty after the accuracy tuning: the level that brings the training logs' mean
-   NEES to its expected value (3: the 3-dof rotation error), then, at that level, the smoother's
-   ``smoother_noise_scale`` the same way from the smoothed NEES. Held out like step 2.
+   is chosen for honesty after the accuracy tuning: the level that brings the mean NEES to its
+   expected value (3: the 3-dof rotation error), then, at that level, the smoother's
+   ``smoother_noise_scale`` the same way from the smoothed NEES. The NEES comes from
+   out-of-sample errors (:func:`unseen_nees`): for a held-out log, each training log run with the
+   tuning of the other training log (nested leave-one-out); for the shipped values, the
+   leave-one-out runs of step 1.
 4. **Shipped values** = steps 2-3 on all logs (the calibration shipped is ``calibrate_imu`` on all
    logs too). ``--write`` rewrites those keys of the given parameters file in place.
 
@@ -93,11 +96,14 @@ MIN_INSIDE_3SIGMA = 0.95
 #: 0.2 g of hand acceleration; gyroscope 0.01 (rad/s)^2 per sample, a little above the calibration
 #: residual), the frozen-gyro pseudo measurement's std for a hand's mean rate (0.3 rad/s), the
 #: physical process noise of the first version (1e-5 rad^2/s, 10 (rad/s)^2/s), the gyro-bias state
-#: and rest detection on, and no accelerometer low-pass (the board's gyro clips and freezes).
+#: and rest detection on, and no accelerometer low-pass (the board's gyro clips and freezes); P0,
+#: the bias noise and the rest pseudo measurement physical too (a tilt known to 13 deg, a bias to
+#: 0.01 rad/s), not the generic defaults' (whose level is BROAD's, step 3).
 RIG_START = FilterConfig(measurement_noise=(0.05,) * 3 + (1e-4,) * 3, frozen_gyro_samples=10,
                          frozen_gyro_tolerance=0.025, frozen_accel_motion=0.3, frozen_gyro_pseudo_std=0.3,
                          gyro_saturation=5.5, process_noise=(1e-5,) * 3 + (10.0,) * 3, accel_lowpass_seconds=0.0,
-                         gyro_bias_estimation=True, rest_seconds=1.5)
+                         gyro_bias_estimation=True, rest_seconds=1.5, initial_covariance=(0.05, 0.05, 1e-6, 0.1, 0.1, 0.1),
+                         gyro_bias_noise=1e-8, initial_gyro_bias_std=0.01, rest_rate_std=0.01, smoother_noise_scale=1.0)
 ROUNDS = 3
 #: Mean NEES of an honest covariance: the rig's 3-dof rotation error (initial yaw aligned) and
 #: BROAD's 2-dof inclination error (a 6-D filter has no heading to be honest about).
@@ -201,11 +207,23 @@ def calibrate_levels(cfg: FilterConfig, nees_of: NeesOf, expected: float) -> Fil
     return cfg.replace(smoother_noise_scale=covariance_level(nees_of(cfg, True), expected))
 
 
-def rig_nees(cal: ImuCalibration, logs: Sequence[Log]) -> NeesOf:
-    """Mean over ``logs`` of each log's mean 3-dof NEES (``evaluation.consistency``)."""
+#: (configuration tuned and calibration fitted without the log, the log): an out-of-sample run.
+Unseen = tuple[FilterConfig, ImuCalibration, Log]
+
+
+def unseen_nees(reference: FilterConfig, unseen: Sequence[Unseen]) -> NeesOf:
+    """The rig's NEES for step 3, from out-of-sample errors: the level and smoother scale of the
+    configuration asked about (relative to ``reference``, the one :func:`calibrate_levels` scales)
+    applied to configurations tuned and calibrated **without** each log, run on it (mean over the
+    logs of each log's mean 3-dof NEES, ``evaluation.consistency``). On the logs a configuration
+    was tuned on its errors are smaller than on an unseen log, so their NEES would set too small
+    a covariance."""
     def nees(cfg: FilterConfig, smooth: bool) -> float:
-        return float(np.mean([consistency(out.q, out.covariance, log.imu.t, log.vicon)[1]
-                              for log in logs for out in [run(cfg, cal, log, smooth)]]))
+        level = cfg.process_noise[0] / reference.process_noise[0]
+        return float(np.mean([
+            consistency(out.q, out.covariance, log.imu.t, log.vicon)[1] for c, cal, log in unseen
+            for out in [run(c.noise_scaled(level).replace(smoother_noise_scale=cfg.smoother_noise_scale), cal, log,
+                            smooth)]]))
     return nees
 
 
@@ -219,11 +237,11 @@ def describe(cfg: FilterConfig, knobs: Sequence[str] = RIG_KNOBS) -> str:
 
 
 def _yaml_float(v: float) -> str:
-    """A float that both PyYAML (YAML 1.1: ``1e-05`` would be a string) and ROS's parser read as
-    a double (``10`` would be an integer): always a mantissa with a decimal point."""
+    """A float (4 significant digits) that both PyYAML (YAML 1.1: ``1e-05`` would be a string) and
+    ROS's parser read as a double (``10`` would be an integer): always a mantissa with a decimal point."""
     if v == math.inf:
         return ".inf"
-    mantissa, _, exponent = f"{v:.6g}".partition("e")
+    mantissa, _, exponent = f"{v:.4g}".partition("e")
     if "." not in mantissa:
         mantissa += ".0"
     return mantissa + (f"e{exponent}" if exponent else "")
@@ -426,12 +444,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     start = RIG_START           # the documented starting point; never the shipped (all-log) tuning
     rows = []
     print(f"leave-one-out ({args.target}):", flush=True)
+    def tuned_without(names: Sequence[str], held: str) -> Unseen:
+        """Step 2 on ``names`` (calibration too), for a run on the log ``held``."""
+        cal = calibrate_on(logs, names, aligned)
+        return tune(start, rig_objective(cal, [logs[n] for n in names], smooth))[0], cal, logs[held]
+
+    outer: list[Unseen] = []
     for held in args.dataset:
         train = [n for n in args.dataset if n != held]
         cal = calibrate_on(logs, train, aligned)
         train_logs = [logs[n] for n in train]
         cfg, train_score = tune(start, rig_objective(cal, train_logs, smooth))
-        cfg = calibrate_levels(cfg, rig_nees(cal, train_logs), NEES_EXPECTED_RIG)
+        outer.append((cfg, cal, logs[held]))
+        # step 3 from the training logs' out-of-sample errors: each tuned without it (nested)
+        inner = [tuned_without([n for n in train if n != t], t) for t in train]
+        cfg = calibrate_levels(cfg, unseen_nees(cfg, inner), NEES_EXPECTED_RIG)
         # what estimate_rot does on an unseen log: adapt the gyro scale to it (no Vicon involved)
         held_cal = self_calibrate_gyro_scale(logs[held].imu, cal, cfg) if args.self_calibrate else cal
         for mode in (False, True):          # the tuned configuration, filtered and smoothed
@@ -446,7 +473,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("  mean held-out rotation RMSE: " + ", ".join(f"{m} {v:.2f} deg" for m, v in means.items()))
     cal_all = calibrate_on(logs, args.dataset, aligned)
     final, score = tune(start, rig_objective(cal_all, list(logs.values()), smooth), verbose=True)
-    final = calibrate_levels(final, rig_nees(cal_all, list(logs.values())), NEES_EXPECTED_RIG)
+    final = calibrate_levels(final, unseen_nees(final, outer), NEES_EXPECTED_RIG)   # from the held-out runs
     print(f"all logs: {score:.2f} deg with {describe(final)}")
     if args.report:
         lines = [f"Leave-one-out: calibration and tuning ({args.target} objective) on the other logs, run on the "

@@ -305,11 +305,13 @@ class FilterConfig:
     degrees and the heading pinned (it defines the world yaw, until a magnetometer gives north);
     the estimator's extensions on (gyro-bias state, rest detection, accelerometer low-pass in an
     almost inertial frame); no sensor-specific checks (saturation, frozen readings). The noise
-    values of orientation (4e-5 rad^2/s) and gyroscope (8e-5 (rad/s)^2 s) come from
-    ``tools/tune.py --broad`` on BROAD trials (held-out folds); the rate's 10 (rad/s)^2/s (a hand's
-    angular accelerations) and the magnetometer's heading noise from 9-D folds, the low-pass (2 s,
-    0.02 (m/s^2)^2 s) from 6-D folds (``benchmarks/broad.py --cv``); the raw accelerometer's 0.2
-    (m/s^2)^2 s is what the smoother uses (README, "Estimator")."""
+    values' ratios were chosen for accuracy: orientation and gyroscope noise by ``tools/tune.py
+    --broad`` on BROAD trials (held-out folds); the rate's (a hand's angular accelerations) and the
+    magnetometer's heading noise from 9-D folds, the low-pass (2 s) and its noise from 6-D folds,
+    the raw accelerometer's density (what the smoother uses) from smoothed folds
+    (``benchmarks/broad.py --cv``). Their common level (0.66 of those values) and the smoother's
+    ``smoother_noise_scale`` (0.26) were then chosen for an honest covariance, by the NEES on
+    folds (``tools/tune.py --broad --levels``, README "Estimator")."""
 
     initial_covariance: tuple[float, ...] = _D["initial_covariance"]
     process_noise: tuple[float, ...] = _D["process_noise"]
