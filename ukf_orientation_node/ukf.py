@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from collections.abc import Iterable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ukf_orientation_node.kernels import (
     A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_AT_REST,
@@ -225,8 +226,7 @@ class QuaternionUKF:
                             gyro_bias=v[:, 3:6] if d > 6 else None,
                             predictions=pred if keep_predictions else None)
 
-    def step(self, t: float, gyro: Iterable[float], accel: Iterable[float],
-             mag: Iterable[float] | None = None) -> FilterStatus:
+    def step(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None) -> FilterStatus:
         """Process one IMU sample.
 
         Args:
@@ -240,8 +240,7 @@ class QuaternionUKF:
         self.advance(t, gyro, accel, mag)
         return self.status
 
-    def advance(self, t: float, gyro: Iterable[float], accel: Iterable[float],
-                mag: Iterable[float] | None = None) -> None:
+    def advance(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None) -> None:
         """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path);
         the inputs are copied (the caller may reuse them), ``mag`` NaN counts as no sample."""
         one = self._one
