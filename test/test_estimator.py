@@ -155,7 +155,7 @@ def test_smoother_noise_scale_sets_the_smoothed_covariance_only():
 @pytest.mark.parametrize("smooth", [False, True], ids=["online", "smoothed"])
 def test_generic_defaults_are_honest_on_broad(smooth):
     """Generic defaults on every BROAD trial here: >= 95 % of the scored samples inside the
-    inclination's 3-sigma bound (2 dof) and a mean NEES not far from 2."""
+    inclination's 3-sigma bound (2 dof) and a mean NEES near 2."""
     inside, nees, weight = [], [], []
     for f in sorted(BROAD.glob("*.mat")):
         log = load_broad_log(f)
@@ -165,8 +165,9 @@ def test_generic_defaults_are_honest_on_broad(smooth):
         nees.append(d)
         weight.append(log.movement.sum())
     inside_all, nees_all = np.average(inside, weights=weight), np.average(nees, weights=weight)
-    # measured: online 98.6 % and NEES 1.31, smoothed 100.0 % and 0.64 (2 expected): conservative
-    assert inside_all >= 0.95 and 0.5 <= nees_all <= 3.5, (inside_all, nees_all)
+    # measured: online 96.9 % and NEES 1.99, smoothed 97.4 % and 2.03 (2 expected; in-sample: the
+    # level was chosen on these trials, held out 2.45 / 2.14, tools/levels_broad.md)
+    assert inside_all >= 0.95 and 1.5 <= nees_all <= 2.5, (inside_all, nees_all)
 
 
 def test_inclination_consistency_is_blind_to_heading():

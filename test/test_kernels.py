@@ -208,7 +208,8 @@ def real_runs():
 @pytest.mark.parametrize("n", REAL_DATASETS)
 def test_smoother_is_accurate_and_honest_on_the_real_logs(real_runs, n):
     """Shipped configuration, in-sample: measured 1.31/1.95/1.26 deg (filter 1.40/1.81/1.26) and
-    95.3/97.6/98.2 % of samples inside the 3-sigma bound, mean NEES 2.8-2.9."""
+    94.7/97.2/98.1 % of samples inside the 3-sigma bound, mean NEES 3.0-3.2 (the level is set from
+    the leave-one-out runs' out-of-sample errors, tools/tune.py step 3)."""
     vicon, filtered, smoothed = real_runs[n]
     out = smoothed.output
     acc = accuracy(out.q, out.t, vicon)
@@ -216,5 +217,16 @@ def test_smoother_is_accurate_and_honest_on_the_real_logs(real_runs, n):
     assert acc.rotation_rmse < 2.5
     # the rig profile is tuned for the online filter: in-sample the smoother is within 0.2 deg of it
     assert acc.rotation_rmse <= accuracy(filtered.output.q, out.t, vicon).rotation_rmse + 0.2
-    assert inside >= 0.95 and 1.5 < nees < 4.5
+    assert inside >= 0.93 and 1.5 < nees < 4.5
     assert np.all(np.abs(np.linalg.norm(out.q, axis=1) - 1.0) < 1e-12)
+
+
+@needs_real_data
+def test_rig_covariance_is_honest_over_the_real_logs(real_runs):
+    """Mean over the three logs, in-sample: measured filter 97.5 % inside 3 sigma, mean NEES 2.72;
+    smoother 96.7 %, 3.06 (3 dof: 3 expected)."""
+    for mode in (1, 2):                  # filtered, smoothed
+        rows = [consistency(run[mode].output.q, run[mode].output.covariance, run[mode].output.t, run[0])
+                for run in real_runs.values()]
+        inside, nees = np.mean(rows, axis=0)
+        assert inside >= 0.95 and 2.0 < nees < 4.5, (mode, inside, nees)
