@@ -3,29 +3,37 @@ useful work (its signatures are the loop's, so the loop loads instead of compili
 from __future__ import annotations
 
 import ast
+import os
+import subprocess
+import sys
 
 import pytest
 
 from helpers import REPO
 
-from ukf_orientation_node import kernels
-from ukf_orientation_node.compile import HELPER_KERNELS, compile_helper_kernels, helper_signatures, kernels_cached
-from ukf_orientation_node.ukf import warm_up
+from ukf_orientation_node.compile import HELPER_KERNELS, helper_signatures
 
 numba = pytest.importorskip("numba")
 
 
-def test_helper_compiles_the_signatures_the_filter_loop_calls():
-    """After the helper's kernels and the filter loop (and smoother) are compiled or loaded, numba's
-    cache holds exactly one signature of each helper kernel: a signature the loop does not call
-    would be a second entry (the helper's work wasted, the loop compiling its own)."""
+@pytest.mark.timeout(900)
+def test_ukf_compile_on_an_empty_cache_uses_the_helpers_kernels(tmp_path):
+    """``ukf_compile`` from an empty cache (its own folder): afterwards the cache holds exactly one
+    signature of each helper kernel. A helper signature the loop does not call would be a second
+    entry: the helper's work wasted and the loop compiling its own (whether the helper or the loop
+    got there first, the same signature is one entry)."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    done = subprocess.run([sys.executable, "-m", "ukf_orientation_node.compile"], env=env, capture_output=True,
+                          text=True, timeout=840)
+    assert done.returncode == 0 and "compiled in" in done.stdout, done.stdout + done.stderr
+    assert "helper process failed" not in done.stderr, done.stderr
     assert set(helper_signatures()) == set(HELPER_KERNELS)
-    compile_helper_kernels()
-    warm_up()
-    assert kernels_cached()
+    indexes = {p.name.split("-")[0] for p in tmp_path.rglob("*.nbi")}
+    assert {f"kernels.{name}" for name in HELPER_KERNELS + ("_run_log",)} <= indexes, indexes
     for name in HELPER_KERNELS:
-        entries = getattr(kernels, name)._cache._cache_file._load_index()
-        assert len(entries) == 1, f"kernels.{name}: cache holds {len(entries)} signatures: {list(entries)}"
+        (index,) = tmp_path.rglob(f"kernels.{name}-*.nbi")
+        data = list(index.parent.glob(index.name.replace(".nbi", ".*.nbc")))
+        assert len(data) == 1, f"kernels.{name}: {len(data)} signatures in the cache: {data}"
 
 
 def test_the_inlined_step_is_called_from_the_loop_only():

@@ -108,7 +108,7 @@ def test_low_pass_rejects_the_bodys_own_acceleration():
 
 
 def test_smoother_runs_without_the_low_pass():
-    cfg = FilterConfig(accel_lowpass_seconds=2.0)
+    cfg = FilterConfig(accel_lowpass_seconds=2.0, smoother_noise_scale=1.0)
     assert cfg.offline().accel_lowpass_seconds == 0.0 and cfg.offline().replace(accel_lowpass_seconds=2.0) == cfg
     t, gyro, accel, _, _ = _motion(seconds=20.0)
     np.testing.assert_array_equal(run_filter(t, gyro, accel, cfg, smooth=True).q,
@@ -139,7 +139,7 @@ def test_noise_level_scales_the_covariance_and_keeps_the_estimate():
 
 def test_smoother_noise_scale_sets_the_smoothed_covariance_only():
     t, gyro, accel, _, _ = _motion(seconds=30.0)
-    base, cfg = FilterConfig(), FilterConfig(smoother_noise_scale=0.25)
+    base, cfg = FilterConfig(smoother_noise_scale=1.0), FilterConfig(smoother_noise_scale=0.25)
     offline = cfg.offline()
     assert offline.smoother_noise_scale == 1.0 and offline.offline() is offline
     assert offline == base.noise_scaled(0.25).replace(accel_lowpass_seconds=0.0)
