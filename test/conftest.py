@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import os
+import signal
 import tempfile
 
 import pytest
@@ -14,10 +15,18 @@ from helpers import console_script, spin_until  # noqa: F401 - fixtures' helpers
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 _worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
 if "UKF_TEST_DOMAIN_BASE" not in os.environ:
-    os.environ["UKF_TEST_DOMAIN_BASE"] = str(1 + (os.getppid() % 40) * 2)
+    # xdist workers share their parent's base; a plain run uses its own pid (two runs started in the
+    # background both have init as parent, and getppid alone put them on one domain)
+    _run = os.getppid() if "PYTEST_XDIST_WORKER" in os.environ else os.getpid()
+    os.environ["UKF_TEST_DOMAIN_BASE"] = str(1 + (_run % 40) * 2)
 os.environ["ROS_DOMAIN_ID"] = str(int(os.environ["UKF_TEST_DOMAIN_BASE"]) + _worker)
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="ukf_ros_log_"))
 os.environ.setdefault("MPLBACKEND", "Agg")
+# A run started in the background of a non-interactive shell (`cmd &`, nohup) has SIGINT ignored,
+# and its children would inherit that: the Ctrl-C tests would find their processes deaf to it.
+# A handler here is reset to the default in every child started by exec.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
