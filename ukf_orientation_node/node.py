@@ -254,7 +254,6 @@ class UkfOrientationNode(Node):
         self.stop_requested = lambda: False   # run_node sets this to its signal flag
         self._last_t: float | None = None
         self._writer = OutputWriter(self.world_frame, self.position_variance)
-        self._gyro, self._accel = np.empty(3), np.empty(3)     # the filter's input arrays, reused
         self.diagnostics = Diagnostics(self, float(self.get_parameter("diagnostics_period").value))
         self.get_logger().info(f"ready: {self.sub.topic_name} -> {self.pub_orientation.topic_name}, "
                                f"{self.pub_imu.topic_name}, {self.pub_pose.topic_name} "
@@ -417,10 +416,7 @@ class UkfOrientationNode(Node):
                 self.counters["time_jump_resets"] += 1
         self._last_t = t
         started = time.perf_counter()
-        g, a = self._gyro, self._accel
-        g[0], g[1], g[2] = gyro
-        a[0], a[1], a[2] = accel
-        self.ukf.advance(t, g, a, self._mag_for(t) if self._use_mag else None)
+        self.ukf.advance(t, gyro, accel, self._mag_for(t) if self._use_mag else None)
         q, omega, cov = self.ukf.views()
         writer = self._writer
         self._publish(self.pub_orientation, writer.orientation(sample.sec, sample.nanosec, q))
