@@ -180,6 +180,24 @@ def test_filter_node_on_sim_time_follows_the_replayed_clock(ros_context, executo
     assert np.all(np.diff(stamps) >= 0.0) and abs(np.median(np.diff(stamps)) - 0.5) < 0.05, np.diff(stamps)
 
 
+@pytest.mark.timeout(900)
+def test_filter_node_on_an_empty_kernel_cache_says_so_compiles_and_gets_ready(tmp_path):
+    """A machine where the kernels were never compiled (its own empty cache): the node says so in
+    one line, compiles (two processes), then logs ``ready:``; minutes are a safety net."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.Popen(console_script("ukf_orientation_node") + ["--ros-args", "--params-file",
+                            str(CONFIG / "ukf.yaml")], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        assert _wait_for_line(proc, "ready:", timeout=840), "".join(proc.lines_read)
+        said = [ln for ln in proc.lines_read if "not compiled on this machine yet" in ln]
+        assert len(said) == 1 and "ukf_compile" in said[0], "".join(proc.lines_read)
+        assert any(p.name.startswith("kernels._run_log") for p in (tmp_path / "cache").rglob("*.nbi"))  # kept
+    finally:
+        out = _stop(proc)
+    assert proc.returncode == 0, out
+
+
 @pytest.mark.timeout(720)
 def test_colcon_build_gives_ros2_run_layout_and_executables_start(tmp_path):
     colcon = Path(sys.executable).with_name("colcon")

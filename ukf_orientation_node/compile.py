@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from collections.abc import Sequence
@@ -87,18 +88,19 @@ def compile_kernels(batch: bool = True, jobs: int = 2) -> float:
     needs compiling; returns the seconds it took."""
     from ukf_orientation_node.ukf import warm_up
     started = time.perf_counter()
-    helper = None
-    if jobs > 1 and hasattr(kernels._run_log, "compile") and not kernels_cached(batch):   # not under NUMBA_DISABLE_JIT
-        command = [sys.executable, "-m", "ukf_orientation_node.compile", "--helper"] + ([] if batch else ["--node"])
-        helper = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
+    if jobs < 2 or not hasattr(kernels._run_log, "compile") or kernels_cached(batch):   # (no numba: NUMBA_DISABLE_JIT)
         warm_up(batch=batch)
-    finally:
-        if helper is not None:
-            _, errors = helper.communicate()
-            if helper.returncode != 0:    # harmless: warm_up compiled what the helper did not
+        return time.perf_counter() - started
+    command = [sys.executable, "-m", "ukf_orientation_node.compile", "--helper"] + ([] if batch else ["--node"])
+    with tempfile.TemporaryFile(mode="w+") as errors:      # a file, not a pipe: the helper never blocks on it
+        helper = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=errors, text=True)
+        try:
+            warm_up(batch=batch)
+        finally:
+            if helper.wait() != 0:        # harmless: warm_up compiled what the helper did not
+                errors.seek(0)
                 print(f"ukf_compile: the helper process failed ({helper.returncode}), compiled without it:\n"
-                      f"{errors[-2000:]}", file=sys.stderr, flush=True)
+                      f"{errors.read()[-2000:]}", file=sys.stderr, flush=True)
     return time.perf_counter() - started
 
 
