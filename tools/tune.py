@@ -16,7 +16,8 @@ metric; a configuration is penalised for each training trial with fewer than 95 
 inside the inclination's 3-sigma bound, so the tuning cannot buy accuracy with an overconfident
 covariance),
 then the held-out fold is scored with that choice. The shipped defaults are :func:`tune` on all
-trials; their held-out numbers are the folds'. Start: :data:`BROAD_START`.
+trials, then step 3 below (their level); their held-out numbers are the folds'. Start:
+:data:`BROAD_START`.
 
 Procedure (all of it deterministic):
 
