@@ -116,8 +116,7 @@ def test_smoother_runs_without_the_low_pass():
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    sine = np.linalg.norm(quat.multiply(quat.conjugate(a), b)[:, 1:], axis=1)
-    return np.degrees(2 * np.arcsin(np.minimum(1.0, sine)))
+    return np.degrees(quat.angle(quat.multiply(quat.conjugate(a), b)))
 
 
 def test_noise_level_scales_the_covariance_and_keeps_the_estimate():

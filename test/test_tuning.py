@@ -24,12 +24,12 @@ def test_covariance_levels_bring_the_nees_to_its_expected_value():
     tune = _tune()
     base = FilterConfig(smoother_noise_scale=3.0)          # a previous scale is not compounded
 
-    def nees(cfg: FilterConfig, smooth: bool) -> float:
-        assert cfg.smoother_noise_scale == 1.0
-        level = cfg.process_noise[0] / base.process_noise[0]
+    def nees(level: float, smoother_scale: float, smooth: bool) -> float:
+        assert smoother_scale == 1.0
         return (0.64 if smooth else 1.31) / level
 
-    cfg = tune.calibrate_levels(base, nees, 2.0)
+    cfg, level = tune.calibrate_levels(base, nees, 2.0)
+    assert level == 0.66
     assert cfg.process_noise[0] == pytest.approx(0.66 * base.process_noise[0])
     assert cfg.measurement_noise == pytest.approx(tuple(0.66 * x for x in base.measurement_noise))
     assert cfg.smoother_noise_scale == pytest.approx(float(f"{0.64 / 0.66 / 2.0:.2g}"))

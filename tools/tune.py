@@ -190,7 +190,9 @@ def tune(start: FilterConfig, objective: Objective, knobs: Sequence[str] = RIG_K
     return best_cfg, best
 
 
-NeesOf = Callable[[FilterConfig, bool], float]
+#: ``nees_of(level, smoother_scale, smooth)``: a mean NEES with every noise variance times
+#: ``level`` and the smoother's ``smoother_noise_scale`` = ``smoother_scale``.
+NeesOf = Callable[[float, float, bool], float]
 
 
 def covariance_level(nees: float, expected: float) -> float:
@@ -200,31 +202,32 @@ def covariance_level(nees: float, expected: float) -> float:
     return float(f"{nees / expected:.2g}")
 
 
-def calibrate_levels(cfg: FilterConfig, nees_of: NeesOf, expected: float) -> FilterConfig:
-    """Step 3: ``cfg``'s noise level from its online mean NEES (``nees_of(cfg, smooth)``), then at
-    that level the smoother's ``smoother_noise_scale`` from the smoothed mean NEES."""
-    cfg = cfg.replace(smoother_noise_scale=1.0)
-    cfg = cfg.noise_scaled(covariance_level(nees_of(cfg, False), expected))
-    return cfg.replace(smoother_noise_scale=covariance_level(nees_of(cfg, True), expected))
+def at_level(cfg: FilterConfig, level: float, smoother_scale: float) -> FilterConfig:
+    """``cfg`` with every noise variance times ``level`` and the smoother's own scale."""
+    return cfg.noise_scaled(level).replace(smoother_noise_scale=smoother_scale)
+
+
+def calibrate_levels(cfg: FilterConfig, nees_of: NeesOf, expected: float) -> tuple[FilterConfig, float]:
+    """Step 3: the noise level from the online mean NEES at level 1, then at that level the
+    smoother's ``smoother_noise_scale`` from the smoothed mean NEES (at scale 1). Returns ``cfg``
+    at both, and the level."""
+    level = covariance_level(nees_of(1.0, 1.0, False), expected)
+    return at_level(cfg, level, covariance_level(nees_of(level, 1.0, True), expected)), level
 
 
 #: (configuration tuned and calibration fitted without the log, the log): an out-of-sample run.
 Unseen = tuple[FilterConfig, ImuCalibration, Log]
 
 
-def unseen_nees(reference: FilterConfig, unseen: Sequence[Unseen]) -> NeesOf:
-    """The rig's NEES for step 3, from out-of-sample errors: the level and smoother scale of the
-    configuration asked about (relative to ``reference``, the one :func:`calibrate_levels` scales)
-    applied to configurations tuned and calibrated **without** each log, run on it (mean over the
-    logs of each log's mean 3-dof NEES, ``evaluation.consistency``). On the logs a configuration
-    was tuned on its errors are smaller than on an unseen log, so their NEES would set too small
-    a covariance."""
-    def nees(cfg: FilterConfig, smooth: bool) -> float:
-        level = cfg.process_noise[0] / reference.process_noise[0]
+def unseen_nees(unseen: Sequence[Unseen]) -> NeesOf:
+    """The rig's NEES for step 3, from out-of-sample errors: configurations tuned and calibrated
+    **without** each log, at the level asked about, run on it (mean over the logs of each log's
+    mean 3-dof NEES, ``evaluation.consistency``). On the logs a configuration was tuned on its
+    errors are smaller than on an unseen log, so their NEES would set too small a covariance."""
+    def nees(level: float, smoother_scale: float, smooth: bool) -> float:
         return float(np.mean([
             consistency(out.q, out.covariance, log.imu.t, log.vicon)[1] for c, cal, log in unseen
-            for out in [run(c.noise_scaled(level).replace(smoother_noise_scale=cfg.smoother_noise_scale), cal, log,
-                            smooth)]]))
+            for out in [run(at_level(c, level, smoother_scale), cal, log, smooth)]]))
     return nees
 
 
@@ -309,10 +312,12 @@ def broad_consistency(cfg: FilterConfig, trials: Sequence[SiLog], smooth: bool) 
     return np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
 
 
-def broad_nees(trials: Sequence[SiLog]) -> NeesOf:
-    """Mean 2-dof inclination NEES pooled over the scored samples of ``trials``."""
+def broad_nees(cfg: FilterConfig, trials: Sequence[SiLog]) -> NeesOf:
+    """Mean 2-dof inclination NEES of ``cfg`` at the level asked about, pooled over the scored
+    samples of ``trials``."""
     weights = [float(np.sum(log.movement)) for log in trials]
-    return lambda cfg, smooth: float(np.average(broad_consistency(cfg, trials, smooth)[1], weights=weights))
+    return lambda level, scale, smooth: float(np.average(
+        broad_consistency(at_level(cfg, level, scale), trials, smooth)[1], weights=weights))
 
 
 def load_broad(data_dir: Path) -> tuple[list[str], list[SiLog]] | None:
@@ -337,8 +342,7 @@ def levels_broad(data_dir: Path, k: int, params: Path, report: Path | None, writ
     for f in range(k):
         train = [t for t, g in zip(trials, folds) if g != f]
         test = [i for i, g in enumerate(folds) if g == f]
-        cfg = calibrate_levels(base, broad_nees(train), NEES_EXPECTED_BROAD)
-        level = cfg.process_noise[0] / base.process_noise[0]
+        cfg, level = calibrate_levels(base, broad_nees(base, train), NEES_EXPECTED_BROAD)
         chosen.append(f"level {level:.2g}, smoother_noise_scale {cfg.smoother_noise_scale:.2g}")
         for mode, smooth in (("online", False), ("smoothed", True)):
             inside, nees = broad_consistency(cfg, [trials[i] for i in test], smooth)
@@ -350,8 +354,7 @@ def levels_broad(data_dir: Path, k: int, params: Path, report: Path | None, writ
               for m, h in held.items()}
     print("held out, pooled: " + "; ".join(f"{m} {100 * i:.1f} % inside 3-sigma, mean NEES {d:.2f}"
                                            for m, (i, d) in pooled.items()))
-    final = calibrate_levels(base, broad_nees(trials), NEES_EXPECTED_BROAD)
-    level = final.process_noise[0] / base.process_noise[0]
+    final, level = calibrate_levels(base, broad_nees(base, trials), NEES_EXPECTED_BROAD)
     print(f"all trials: level {level:.2g} of {params}, smoother_noise_scale {final.smoother_noise_scale:.2g}")
     if report:
         lines = [f"Covariance level of the generic defaults ({params.name}): {k} folds of the BROAD trials (by motion "
@@ -394,7 +397,7 @@ def tune_broad(data_dir: Path, k: int, report: Path | None, write: Path | None) 
               flush=True)
     print(f"held-out mean inclination RMSE {held_rmse.mean():.3f} deg, {100 * held_inside.mean():.1f} % inside 3-sigma")
     final, score = tune(BROAD_START, broad_objective(trials), knobs, broad_candidates, rounds=2, verbose=True)
-    final = calibrate_levels(final, broad_nees(trials), NEES_EXPECTED_BROAD)
+    final, _ = calibrate_levels(final, broad_nees(final, trials), NEES_EXPECTED_BROAD)
     print(f"all trials: objective {score:.3f} with {describe(final, knobs)}")
     if report:
         lines = [f"Generic defaults: {k} folds of the BROAD trials (by motion type); tuned on the other folds "
@@ -445,21 +448,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     start = RIG_START           # the documented starting point; never the shipped (all-log) tuning
     rows = []
     print(f"leave-one-out ({args.target}):", flush=True)
-    def tuned_without(names: Sequence[str], held: str) -> Unseen:
-        """Step 2 on ``names`` (calibration too), for a run on the log ``held``."""
+    def tuned_without(names: Sequence[str], held: str) -> tuple[Unseen, float]:
+        """Steps 1-2 on ``names`` (calibration, tuning) for a run on the log ``held``; and the
+        training objective."""
         cal = calibrate_on(logs, names, aligned)
-        return tune(start, rig_objective(cal, [logs[n] for n in names], smooth))[0], cal, logs[held]
+        cfg, score = tune(start, rig_objective(cal, [logs[n] for n in names], smooth))
+        return (cfg, cal, logs[held]), score
 
     outer: list[Unseen] = []
     for held in args.dataset:
         train = [n for n in args.dataset if n != held]
-        cal = calibrate_on(logs, train, aligned)
-        train_logs = [logs[n] for n in train]
-        cfg, train_score = tune(start, rig_objective(cal, train_logs, smooth))
-        outer.append((cfg, cal, logs[held]))
+        run_on_held, train_score = tuned_without(train, held)
+        outer.append(run_on_held)
+        cfg, cal, _ = run_on_held
         # step 3 from the training logs' out-of-sample errors: each tuned without it (nested)
-        inner = [tuned_without([n for n in train if n != t], t) for t in train]
-        cfg = calibrate_levels(cfg, unseen_nees(cfg, inner), NEES_EXPECTED_RIG)
+        inner = [tuned_without([n for n in train if n != t], t)[0] for t in train]
+        cfg, _ = calibrate_levels(cfg, unseen_nees(inner), NEES_EXPECTED_RIG)
         # what estimate_rot does on an unseen log: adapt the gyro scale to it (no Vicon involved)
         held_cal = self_calibrate_gyro_scale(logs[held].imu, cal, cfg) if args.self_calibrate else cal
         for mode in (False, True):          # the tuned configuration, filtered and smoothed
@@ -474,7 +478,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("  mean held-out rotation RMSE: " + ", ".join(f"{m} {v:.2f} deg" for m, v in means.items()))
     cal_all = calibrate_on(logs, args.dataset, aligned)
     final, score = tune(start, rig_objective(cal_all, list(logs.values()), smooth), verbose=True)
-    final = calibrate_levels(final, unseen_nees(final, outer), NEES_EXPECTED_RIG)   # from the held-out runs
+    final, _ = calibrate_levels(final, unseen_nees(outer), NEES_EXPECTED_RIG)   # from the held-out runs
     print(f"all logs: {score:.2f} deg with {describe(final)}")
     if args.report:
         lines = [f"Leave-one-out: calibration and tuning ({args.target} objective) on the other logs, run on the "
