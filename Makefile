@@ -20,15 +20,15 @@ $(STAMP): requirements.txt setup.py
 	$(VENV)/bin/pip install -q --disable-pip-version-check -r requirements.txt && \
 	$(VENV)/bin/pip install -q --disable-pip-version-check --no-deps -e . && \
 	echo "make install: packages installed in $$(( $$(date +%s) - start )) s"
-	$(PY) -m ukf_orientation_node.compile
+	$(PY) -m ukf_orientation_node.core.compile
 	touch $(STAMP)
 
 # Compile the filter kernels again if kernels.py changed (numba would do it on first use anyway).
 compile: $(STAMP)
-	$(PY) -m ukf_orientation_node.compile
+	$(PY) -m ukf_orientation_node.core.compile
 
 demo: $(STAMP) compile
-	$(PY) -m ukf_orientation_node.demo --data-dir data --dataset 0 --out out/demo
+	$(PY) -m ukf_orientation_node.offline.demo --data-dir data --dataset 0 --out out/demo
 
 test: $(STAMP) compile lint
 	$(PY) -m pytest -q
@@ -43,7 +43,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/run_all.py --data-dir ../shared/data/hw2_p2
 
 demo-data: $(STAMP)
-	$(PY) -m imu_replay_node.simulator --out data --dataset 0 --seed 0 --duration 40 --frozen-gyro-episodes 0
+	$(PY) -m imu_replay_node.sensor.simulator --out data --dataset 0 --seed 0 --duration 40 --frozen-gyro-episodes 0
 
 clean:
 	rm -rf $(VENV) build install log out *.egg-info

@@ -164,9 +164,9 @@ def load_signals(data_dir: str | Path, dataset: int | str):
 
     ``t`` goes through ROS stamps (``quantize_to_stamps``) exactly as in ``batch.run_log``.
     """
-    from imu_replay_node.logs import load_dataset
-    from imu_replay_node.calibration import calibrated_samples
-    from imu_replay_node.config import load_calibration
+    from imu_replay_node.sensor.logs import load_dataset
+    from imu_replay_node.sensor.calibration import calibrated_samples
+    from imu_replay_node.sensor.calibration import load_calibration
     imu, vicon = load_dataset(data_dir, dataset)
     cal = load_calibration()
     s = calibrated_samples(imu.t, imu.counts, cal)

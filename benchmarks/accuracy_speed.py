@@ -60,10 +60,10 @@ from dataclasses import asdict, dataclass  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from imu_replay_node import quaternion as quat  # noqa: E402
-from ukf_orientation_node.config import default_params_file, load_filter_config  # noqa: E402
-from ukf_orientation_node.evaluation import Accuracy, accuracy  # noqa: E402
-from ukf_orientation_node.ukf import (  # noqa: E402
+from imu_replay_node.sensor import quaternion as quat  # noqa: E402
+from ukf_orientation_node.core.profiles import default_params_file, load_filter_config  # noqa: E402
+from ukf_orientation_node.offline.evaluation import Accuracy, accuracy  # noqa: E402
+from ukf_orientation_node.core.ukf import (  # noqa: E402
     FilterConfig,
     FilterStatus,
     QuaternionUKF,
@@ -223,7 +223,7 @@ def run_ours_no_gravity_axis(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     :func:`no_heading_in_subprocess`."""
     import numba
 
-    from ukf_orientation_node import kernels
+    from ukf_orientation_node.core import kernels
     if not numba.config.DISABLE_JIT:
         raise RuntimeError("the _update wrapper needs NUMBA_DISABLE_JIT=1")
     original = kernels._update
@@ -355,7 +355,7 @@ def numpy_worker(data_dir: str, dataset: str, samples: int) -> None:
     config = load_filter_config()
     import numba
 
-    from ukf_orientation_node import ukf as ukf_mod
+    from ukf_orientation_node.core import ukf as ukf_mod
     jit_disabled = bool(numba.config.DISABLE_JIT)
     run_filter(t[:20], gyro[:20], accel[:20], config)
     rate, times = best_rate(lambda: ukf_mod.run_filter(t[:n], gyro[:n], accel[:n], config), n, 3)
@@ -382,7 +382,7 @@ def filters_worker(data_dir: str, dataset: str, k: int) -> None:
     the accelerometer noise scaled 0.1 .. 10, log-spaced), best of 3; prints json."""
     import numba
 
-    from ukf_orientation_node.ukf import run_filters
+    from ukf_orientation_node.core.ukf import run_filters
     t, gyro, accel, _imu, _vic = _common.load_signals(data_dir, dataset)
     config = load_filter_config()
     noise = np.asarray(config.measurement_noise)

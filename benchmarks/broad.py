@@ -49,12 +49,12 @@ from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from imu_replay_node.logs import SiLog, load_broad_log  # noqa: E402
-from imu_replay_node import quaternion as quat  # noqa: E402
-from ukf_orientation_node.config import load_filter_config  # noqa: E402
-from ukf_orientation_node.evaluation import (BenchmarkErrors, benchmark_errors, broad_folds,  # noqa: E402
+from imu_replay_node.sensor.logs import SiLog, load_broad_log  # noqa: E402
+from imu_replay_node.sensor import quaternion as quat  # noqa: E402
+from ukf_orientation_node.core.profiles import load_filter_config  # noqa: E402
+from ukf_orientation_node.offline.evaluation import (BenchmarkErrors, benchmark_errors, broad_folds,  # noqa: E402
                                              inclination_consistency)
-from ukf_orientation_node.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
+from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 
 Estimator = Callable[[SiLog], np.ndarray]     # a trial -> (T, 4) body-to-world quaternions (w, x, y, z)
 

@@ -31,14 +31,14 @@ import argparse  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from imu_replay_node import quaternion as quat  # noqa: E402
-from imu_replay_node.config import load_calibration  # noqa: E402
-from imu_replay_node.logs import load_broad_log, load_dataset  # noqa: E402
-from ukf_orientation_node.batch import run_log  # noqa: E402
-from ukf_orientation_node.config import load_filter_config, rig_params_file  # noqa: E402
-from ukf_orientation_node.evaluation import accuracy, benchmark_errors, inclination_consistency  # noqa: E402
-from ukf_orientation_node.parameters import FilterConfig  # noqa: E402
-from ukf_orientation_node.ukf import run_filters  # noqa: E402
+from imu_replay_node.sensor import quaternion as quat  # noqa: E402
+from imu_replay_node.sensor.calibration import load_calibration  # noqa: E402
+from imu_replay_node.sensor.logs import load_broad_log, load_dataset  # noqa: E402
+from ukf_orientation_node.offline.batch import run_log  # noqa: E402
+from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file  # noqa: E402
+from ukf_orientation_node.offline.evaluation import accuracy, benchmark_errors, inclination_consistency  # noqa: E402
+from ukf_orientation_node.core.parameters import FilterConfig  # noqa: E402
+from ukf_orientation_node.core.ukf import run_filters  # noqa: E402
 
 STEPS = (("Appendix UKF (seed)", {}),
          ("+ start-up bias", {"startup_bias_seconds": 1.0}),

@@ -55,13 +55,13 @@ def tiled_log(src: Path, n: int, dst: Path) -> None:
 def tiled_bag(data_dir: Path, dataset: str, n: int, dst: Path, block: int = 65_536) -> None:
     """Dataset ``dataset`` calibrated and tiled to ``n`` ``sensor_msgs/Imu`` messages (times
     continuing as in :func:`tiled_log`) in an mcap bag at ``dst``; the CDR bytes are built with numpy
-    from one ``serialize_message`` template (the layout of ``ukf_orientation_node.cdr``)."""
+    from one ``serialize_message`` template (the layout of ``ukf_orientation_node.io.cdr``)."""
     from rclpy.serialization import serialize_message
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from imu_replay_node.messages import raw_imu_message
-    from ukf_orientation_node import cdr
+    from imu_replay_node.ros.messages import raw_imu_message
+    from ukf_orientation_node.io import cdr
     t, gyro, accel, _imu, _vicon = _common.load_signals(data_dir, dataset)
     period = float(np.median(np.diff(t)))
     span = t[-1] - t[0] + period
@@ -144,7 +144,7 @@ Rig dataset {args.dataset} calibrated (shipped calibration) and tiled to each le
 continuing) as `sensor_msgs/Imu` messages on `/imu/data_raw` in an mcap bag written by rosbags
 (uncompressed 1 MiB chunks, as `orientation_recorder` and `ukf_batch --bag` write them; 371 B per
 message on disk); `ukf_batch --input BAG` with the generic defaults in its own process: the bag
-read chunk by chunk (`ukf_orientation_node.bag_reader`), filtered, CSV written and counted. Wall
+read chunk by chunk (`ukf_orientation_node.io.bag_reader`), filtered, CSV written and counted. Wall
 time and peak RSS (`ru_maxrss`) of that process; "bag written" is this script writing the input.
 
 {_common.md_table(head + ['bag [MB]', 'bag written [s]'], rows)}
@@ -178,7 +178,7 @@ def main(argv=None) -> int:
                 print(f"{n:,} samples: {kind} {size_mb:.0f} MB written in {written_s:.0f} s", flush=True)
                 for mode in args.modes:
                     out = work / f"out_{mode}"
-                    cmd = [sys.executable, "-m", "ukf_orientation_node.batch", *source, "--out", str(out)] + (
+                    cmd = [sys.executable, "-m", "ukf_orientation_node.offline.batch", *source, "--out", str(out)] + (
                         ["--smooth"] if mode == "smooth" else [])
                     wall, rss, code, tail = run_measured(cmd)
                     csv_out = out / csv.name

@@ -155,7 +155,7 @@ class Probe:
         from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import Imu
 
-        from imu_replay_node.messages import raw_imu_message
+        from imu_replay_node.ros.messages import raw_imu_message
 
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
@@ -361,12 +361,12 @@ def breakdown(accel: np.ndarray, gyro: np.ndarray, rate: float = 1000.0, seconds
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import Imu
 
-    from imu_replay_node.messages import raw_imu_message
-    from ukf_orientation_node.cdr import OutputWriter, parse_imu
-    from ukf_orientation_node.kernels import world_covariance
-    from ukf_orientation_node.messages import filter_messages
-    from ukf_orientation_node.node import UkfOrientationNode
-    from ukf_orientation_node.ukf import QuaternionUKF
+    from imu_replay_node.ros.messages import raw_imu_message
+    from ukf_orientation_node.io.cdr import OutputWriter, parse_imu
+    from ukf_orientation_node.core.kernels import world_covariance
+    from ukf_orientation_node.io.messages import filter_messages
+    from ukf_orientation_node.ros.filter_node import UkfOrientationNode
+    from ukf_orientation_node.core.ukf import QuaternionUKF
 
     domain = (int(os.environ["ROS_DOMAIN_ID"]) + 1) % 100       # nobody else there: publishes have no subscribers
     ctx, src_ctx = Context(), Context()
@@ -585,7 +585,7 @@ def main(argv=None) -> int:
     ap.add_argument("--params-file", default="config/ukf.yaml", help="the filter node's parameters file")
     ap.add_argument("--before-src", type=Path, default=None,
                     help="a source tree of earlier code (e.g. `git archive <commit> | tar -x -C DIR`): its node "
-                    "(python -m ukf_orientation_node.node, run in DIR) is measured too, for comparison")
+                    "(python -m ukf_orientation_node.ros.filter_node, run in DIR) is measured too, for comparison")
     ap.add_argument("--only", nargs="+", default=None, metavar="KIND",
                     help="run only these configurations: loopback echo node node_light loopback_stress node_stress "
                     "node_before")
@@ -613,7 +613,7 @@ def main(argv=None) -> int:
         before = args.before_src.resolve()
         rev = (before / "REVISION").read_text().strip() if (before / "REVISION").exists() else str(before)
         configs.append((f"filter node, earlier code ({rev})", "node_before",
-                        [sys.executable, "-m", "ukf_orientation_node.node", "--ros-args", "--params-file",
+                        [sys.executable, "-m", "ukf_orientation_node.ros.filter_node", "--ros-args", "--params-file",
                          str(before / args.params_file)], False))
     if args.only:
         configs = [c for c in configs if c[1] in args.only]

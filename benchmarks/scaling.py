@@ -63,8 +63,8 @@ def tiled(data_dir: str, dataset: str, factor: int):
 def filter_worker(data_dir: str, dataset: str, factor: int) -> dict:
     import gc
 
-    from ukf_orientation_node.config import load_filter_config
-    from ukf_orientation_node.ukf import QuaternionUKF, run_filter, warm_up
+    from ukf_orientation_node.core.profiles import load_filter_config
+    from ukf_orientation_node.core.ukf import QuaternionUKF, run_filter, warm_up
 
     config = load_filter_config()
     warm_up()
@@ -133,8 +133,8 @@ def node_feed(data_dir: str, dataset: str, factor: int) -> dict:
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
 
-    from imu_replay_node.messages import raw_imu_message
-    from ukf_orientation_node.node import UkfOrientationNode
+    from imu_replay_node.ros.messages import raw_imu_message
+    from ukf_orientation_node.ros.filter_node import UkfOrientationNode
 
     _t, gyro, accel, _imu, _vic = _common.load_signals(data_dir, dataset)
     base = len(gyro)

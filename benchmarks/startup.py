@@ -8,7 +8,7 @@ Command (from the project root)::
 Each figure is a whole process, started as a user starts it, timed from ``Popen`` to the event
 (min / median / max over the runs):
 
-* **cold compile**: ``python -m ukf_orientation_node.compile`` (what ``make install`` and
+* **cold compile**: ``python -m ukf_orientation_node.core.compile`` (what ``make install`` and
   ``ukf_compile`` run: two processes) with ``NUMBA_CACHE_DIR`` pointing at a new empty folder:
   every kernel is compiled, nothing loaded; once more with ``--jobs 1`` (one process);
 * **warm ukf_batch**: ``ukf_batch --data-dir data --dataset 0 --out <tmp>`` (the demo log, 4023
@@ -40,7 +40,7 @@ import tempfile  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 
-from ukf_orientation_node.demo import executable  # noqa: E402
+from ukf_orientation_node.offline.demo import executable  # noqa: E402
 
 REPO = _common.REPO
 
@@ -56,12 +56,12 @@ def _timed(cmd: list[str], env: dict, timeout: float) -> float:
 
 
 def cold_compile(runs: int, jobs: int = 2) -> list[float]:
-    """Seconds of ``python -m ukf_orientation_node.compile --jobs JOBS`` with an empty numba cache."""
+    """Seconds of ``python -m ukf_orientation_node.core.compile --jobs JOBS`` with an empty numba cache."""
     times = []
     for _ in range(runs):
         with tempfile.TemporaryDirectory(prefix="ukf_cold_cache_") as cache:
             env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-            times.append(_timed([sys.executable, "-m", "ukf_orientation_node.compile", "--jobs", str(jobs)], env,
+            times.append(_timed([sys.executable, "-m", "ukf_orientation_node.core.compile", "--jobs", str(jobs)], env,
                                 timeout=900))
     return times
 
@@ -166,7 +166,7 @@ def step_call_us(calls: int = 20_000) -> float:
     compiled call over a stretch of one sample), generic defaults, best of 3."""
     import numpy as np
 
-    from ukf_orientation_node.ukf import FilterConfig, QuaternionUKF
+    from ukf_orientation_node.core.ukf import FilterConfig, QuaternionUKF
     ukf = QuaternionUKF(FilterConfig())
     gyro, accel = np.array([0.01, -0.02, 0.03]), np.array([0.1, -0.2, 9.8])
     for k in range(100):

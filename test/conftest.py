@@ -8,7 +8,6 @@ import signal
 import tempfile
 
 import pytest
-
 from helpers import console_script, spin_until  # noqa: F401 - fixtures' helpers, one home: helpers.py
 
 # Before any rclpy.init: localhost discovery, a domain per run/worker, logs out of ~/.ros.

@@ -5,6 +5,8 @@ modules use ``from helpers import ...``.
 """
 from __future__ import annotations
 
+import functools
+import math
 import os
 import subprocess
 import sys
@@ -16,7 +18,9 @@ import pytest
 from scipy import io
 from scipy.spatial.transform import Rotation
 
-from imu_replay_node.calibration import calibrated_samples
+from imu_replay_node.sensor import quaternion as quat
+from imu_replay_node.sensor import simulator as sim
+from imu_replay_node.sensor.calibration import calibrated_samples
 
 #: The project root (``/work/main``).
 REPO = Path(__file__).resolve().parents[1]
@@ -74,6 +78,50 @@ def good_vicon_fields(n: int = 20, t0: float = 1.3e9) -> dict:
     return {"rots": rots, "ts": ts}
 
 
+#: Bad imuRaw*.mat contents, by name: (fields, the field named in the error, expected fragments).
+def imu_log_case(name: str) -> tuple[dict, str, list[str]]:
+    f = good_imu_fields(20)
+    vals, ts = f["vals"], f["ts"]
+    t_nan, t_inf, t_rep, t_dec = ts.copy(), ts.copy(), ts.copy(), ts.copy()
+    t_nan[0, 5] = np.nan
+    t_inf[0, 7] = np.inf
+    t_rep[0, 4] = t_rep[0, 3]
+    t_dec[0, 9] = t_dec[0, 8] - 0.005
+    v_nan = vals.astype(float)
+    v_nan[2, 3] = np.nan
+    v_neg = vals.astype(float)
+    v_neg[0, 0] = -3.0
+    return {
+        # name: (fields, field, expected fragments)
+        "missing vals": ({"ts": ts}, "vals", ["missing", "'ts'"]),
+        "missing ts": ({"vals": vals}, "ts", ["missing", "'vals'"]),
+        "vals 5 rows": ({"vals": vals[:5], "ts": ts}, "vals", ["expected shape (6, T)", "(5, 20)"]),
+        "vals transposed": ({"vals": vals.T.copy(), "ts": ts}, "vals", ["expected shape (6, T)", "(20, 6)"]),
+        "vals 3-d": ({"vals": np.zeros((6, 20, 2)), "ts": ts}, "vals", ["expected shape (6, T)"]),
+        "vals strings": ({"vals": np.array([list("abcdefghijklmnopqrst")] * 6), "ts": ts}, "vals",
+                         ["expected integer ADC counts", "<U1"]),
+        "vals complex": ({"vals": vals.astype(complex), "ts": ts}, "vals", ["expected integer ADC counts", "complex"]),
+        "vals cell": ({"vals": np.array([vals, vals[:3]], dtype=object), "ts": ts}, "vals",
+                      ["expected a numeric array"]),
+        "vals NaN": ({"vals": v_nan, "ts": ts}, "vals", ["expected finite counts"]),
+        "vals negative": ({"vals": v_neg, "ts": ts}, "vals", ["expected counts in [0, 65535]"]),
+        "ts column": ({"vals": vals, "ts": ts.T.copy()}, "ts", ["expected shape (1, N)", "(20, 1)"]),
+        "ts string": ({"vals": vals, "ts": "yesterday"}, "ts", ["expected shape (1, N)"]),
+        "ts integer": ({"vals": vals, "ts": ts.astype(np.int64)}, "ts", ["expected float64 unix seconds", "int64"]),
+        "ts complex": ({"vals": vals, "ts": ts.astype(complex)}, "ts", ["expected float64 unix seconds", "complex"]),
+        "empty": ({"vals": np.zeros((6, 0), np.uint16), "ts": np.zeros((1, 0))}, "ts",
+                  ["expected at least one sample", "empty"]),
+        "empty vals": ({"vals": np.zeros((0, 0), np.uint16), "ts": ts}, "vals", ["expected shape (6, T)", "(0, 0)"]),
+        "ts NaN": ({"vals": vals, "ts": t_nan}, "ts", ["expected finite times", "nan", "index 5"]),
+        "ts Inf": ({"vals": vals, "ts": t_inf}, "ts", ["expected finite times", "inf", "index 7"]),
+        "ts repeated": ({"vals": vals, "ts": t_rep}, "ts", ["expected strictly increasing times", "index 4"]),
+        "ts decreasing": ({"vals": vals, "ts": t_dec}, "ts", ["expected strictly increasing times", "index 9"]),
+        "length mismatch": ({"vals": vals[:, :19], "ts": ts}, "vals", ["expected 20 columns to match 'ts'", "19"]),
+        "length mismatch longer": ({"vals": np.hstack([vals, vals[:, :1]]), "ts": ts}, "vals",
+                                   ["expected 20 columns", "21"]),
+    }[name]
+
+
 # -- BROAD-layout files (Laidig et al. 2021: SI units, sample k at k / sampling_rate) -------------------------
 #: BROAD's sampling rate, Hz.
 BROAD_RATE = 285.714285714
@@ -96,6 +144,32 @@ def broad_mag_file(path, mag_ut: np.ndarray | None, **extra):
     n = 200 if mag_ut is None else len(mag_ut)
     io.savemat(str(path), {**broad_fields(n, mag_ut), **extra})
     return path
+
+
+# -- magnetometer fields with a known distortion ---------------------------------------------------------
+uT = 1e-6
+
+#: A known distortion: hard iron (T) and a symmetric soft-iron distortion D (measured = D b + h).
+HARD = np.array([21.0, -35.0, 12.5]) * uT
+D_SYM = np.array([[1.20, 0.10, -0.05],
+                  [0.10, 0.90, 0.08],
+                  [-0.05, 0.08, 1.05]])
+FIELD = 48.0 * uT
+NOISE = 0.5 * uT
+
+
+def random_directions(rng: np.random.Generator, n: int) -> np.ndarray:
+    b = rng.normal(size=(n, 3))
+    return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+
+def distorted_field(rng: np.random.Generator, n: int = 3000, d: np.ndarray = D_SYM, hard: np.ndarray = HARD,
+               noise: float = NOISE) -> np.ndarray:
+    """Field FIELD in n random orientations (uniform over the sphere), through ``d`` and ``hard``, plus noise."""
+    return FIELD * random_directions(rng, n) @ d.T + hard + rng.normal(0.0, noise, (n, 3))
+
+
+# -- loading ---------------------------------------------------------------------------------------------
 
 
 # -- simulated logs in SI units ---------------------------------------------------------------------------
@@ -137,7 +211,7 @@ def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
 
 def console_script(name: str) -> list[str]:
     """Command of a console script (the package's own resolver, as the demo uses it)."""
-    from ukf_orientation_node.demo import executable
+    from ukf_orientation_node.offline.demo import executable
     return executable(name)
 
 
@@ -146,10 +220,116 @@ def knock_until_answered(executor, publisher, answered, tries: int = 1500) -> bo
     discovery completes on the node's side a little after ours, and a volatile (or best-effort)
     reader misses what was sent before it matched. Up to ``tries`` x 0.2 s (a safety net: nodes
     answer within a second or two)."""
-    from imu_replay_node.messages import raw_imu_message
+    from imu_replay_node.ros.messages import raw_imu_message
     level = (np.array([0.0, 0.0, 9.81]), np.zeros(3), np.ones(3), np.ones(3))
     for k in range(tries):
         publisher.publish(raw_imu_message(4.0 + 0.0001 * k, "imu_link", *level))
         if spin_until(executor, answered, timeout=0.2):
             return True
     return False
+
+
+# -- simulated motion with a magnetometer, BROAD-layout trial files ---------------------------------------------
+#: The Earth's field in the ENU world of the tests, tesla: 20 uT north, 40 uT down (dip 63 deg).
+FIELD_WORLD = np.array([0.0, 20e-6, -40e-6])
+#: The gyro bias of :func:`simulated_motion`, rad/s.
+GYRO_BIAS = np.array([0.03, -0.02, 0.015])        # rad/s
+
+
+def simulated_motion(seed: int = 4, seconds: float = 60.0, static: float = 3.0, yaw_offset: float = 0.0,
+            bias: np.ndarray = GYRO_BIAS, mag_offset=None):
+    """Simulated SI signals: (t, gyro with ``bias``, accel, mag (tesla), q_true) of the simulator's
+    hand-held motion; the truth turned by ``yaw_offset`` rad about the world vertical (the filter
+    starts at yaw 0); ``mag_offset(t)`` (T, 3) adds a body-frame disturbance (a magnet)."""
+    log = sim.simulate(seed=seed, duration=seconds, static_seconds=static, frozen_gyro_episodes=0)
+    t = log.t_imu - log.t_imu[0]
+    turn = np.array([math.cos(yaw_offset / 2), 0.0, 0.0, math.sin(yaw_offset / 2)])
+    q_true = quat.multiply(turn[None, :], log.q_true)
+    rng = np.random.default_rng(seed)
+    gyro = log.omega_true + bias + rng.normal(0.0, 0.005, log.omega_true.shape)
+    accel = log.specific_force_true + rng.normal(0.0, 0.05, log.specific_force_true.shape)
+    r = quat.to_matrix(q_true)
+    mag = np.einsum("nji,j->ni", r, FIELD_WORLD) + rng.normal(0.0, 0.2e-6, (t.shape[0], 3))
+    if mag_offset is not None:
+        mag = mag + mag_offset(t)
+    return t, gyro, accel, mag, q_true
+
+
+def broad_trial_file(path, seconds: float = 20.0, seed: int = 3, rate: float = BROAD_RATE):
+    """A BROAD-layout file of simulated motion in SI units at ``rate`` Hz (truth = the simulator's)."""
+    log = sim.simulate(seed=seed, duration=seconds, frozen_gyro_episodes=0)
+    t_sim = log.t_imu - log.t_imu[0]
+    n = int(t_sim[-1] * rate)
+    t = np.arange(n) / rate
+    q_true = quat.interpolate(t_sim, log.q_true, t)[0]
+    omega = np.column_stack([np.interp(t, t_sim, log.omega_true[:, k]) for k in range(3)])
+    force = np.column_stack([np.interp(t, t_sim, log.specific_force_true[:, k]) for k in range(3)])
+    rng = np.random.default_rng(seed)
+    io.savemat(str(path), {"imu_gyr": omega + rng.normal(0, 0.01, omega.shape) + [0.01, -0.005, 0.003],
+                           "imu_acc": force + rng.normal(0, 0.05, force.shape), "opt_quat": q_true,
+                           "movement": np.ones((n, 1), np.uint8), "sampling_rate": np.array([[rate]]),
+                           "imu_mag": np.tile([20.0, 0.0, -40.0], (n, 1))})
+    return path
+
+
+# -- bags -------------------------------------------------------------------------------------------------
+#: Message types of the bags the tests write.
+IMU_TYPE, MAG_TYPE = "sensor_msgs/msg/Imu", "sensor_msgs/msg/MagneticField"
+
+
+@functools.cache
+def bag_typestore():
+    """The ROS 2 Jazzy types of rosbags (cached)."""
+    from rosbags.typesys import Stores, get_typestore
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def imu_cdr(t: float, gyro, accel, frame: str = "imu_link", little_endian: bool = True) -> bytes:
+    """A serialized sensor_msgs/Imu (rosbags' serializer; big-endian CDR if asked)."""
+    ts = bag_typestore()
+    Imu = ts.types[IMU_TYPE]
+    Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    Quaternion, Vector3 = ts.types["geometry_msgs/msg/Quaternion"], ts.types["geometry_msgs/msg/Vector3"]
+    ns = int(round(t * 1e9))
+    msg = Imu(header=Header(stamp=Time(sec=ns // 10 ** 9, nanosec=ns % 10 ** 9), frame_id=frame),
+              orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=np.r_[-1.0, np.zeros(8)],
+              angular_velocity=Vector3(x=gyro[0], y=gyro[1], z=gyro[2]), angular_velocity_covariance=np.eye(3).ravel(),
+              linear_acceleration=Vector3(x=accel[0], y=accel[1], z=accel[2]),
+              linear_acceleration_covariance=np.eye(3).ravel())
+    if little_endian:
+        return bytes(ts.serialize_cdr(msg, IMU_TYPE))
+    return bytes(ts.serialize_cdr(msg, IMU_TYPE, little_endian=False))
+
+
+def mag_cdr(t: float, field, frame: str = "imu_link") -> bytes:
+    """A serialized sensor_msgs/MagneticField (tesla), rosbags' serializer."""
+    ts = bag_typestore()
+    M = ts.types[MAG_TYPE]
+    Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    Vector3 = ts.types["geometry_msgs/msg/Vector3"]
+    ns = int(round(t * 1e9))
+    msg = M(header=Header(stamp=Time(sec=ns // 10 ** 9, nanosec=ns % 10 ** 9), frame_id=frame),
+            magnetic_field=Vector3(x=field[0], y=field[1], z=field[2]), magnetic_field_covariance=np.zeros(9))
+    return bytes(ts.serialize_cdr(msg, MAG_TYPE))
+
+
+def write_bag(path: Path, messages: list[tuple[str, str, int, bytes]], storage: str = "mcap") -> Path:
+    """A rosbag2 bag (rosbags Writer, as orientation_recorder writes them) of (topic, type, log time
+    ns, serialized bytes), written in the order given."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    ts = bag_typestore()
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        conns: dict[str, object] = {}
+        for topic, msgtype, log_ns, raw in messages:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
+            w.write(conns[topic], log_ns, raw)
+    return path
+
+
+# -- parameter files ------------------------------------------------------------------------------------
+#: A YAML alias bomb ("billion laughs"): a few hundred bytes that expand to 10^9 items.
+BILLION_LAUGHS = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"{chr(98 + i)}: &{chr(98 + i)} [*{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, "
+    f"*{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}, *{chr(97 + i)}]\n" for i in range(8))

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Rewrite the README's parameter table from ``ukf_orientation_node.parameters.markdown_table()``
+"""Rewrite the README's parameter table from ``ukf_orientation_node.core.parameters.markdown_table()``
 (``test_architecture`` checks that they agree)."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from ukf_orientation_node.parameters import markdown_table  # noqa: E402
+from ukf_orientation_node.core.parameters import markdown_table  # noqa: E402
 
 HEAD = "| parameter | default | unit | valid | runtime | meaning |"
 

@@ -60,16 +60,16 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from ukf_orientation_node.calibrate import align_log, fit_calibration  # noqa: E402
-from imu_replay_node.calibration import ImuCalibration, calibrated_samples  # noqa: E402
-from imu_replay_node.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
-from ukf_orientation_node.batch import self_calibrate_gyro_scale  # noqa: E402
-from imu_replay_node.logs import SiLog, load_broad_log  # noqa: E402
-from imu_replay_node import quaternion as quat  # noqa: E402
-from ukf_orientation_node.evaluation import (Accuracy, accuracy, benchmark_errors, broad_folds,  # noqa: E402
+from ukf_orientation_node.offline.calibrate import align_log, fit_calibration  # noqa: E402
+from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples  # noqa: E402
+from imu_replay_node.sensor.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
+from ukf_orientation_node.offline.batch import self_calibrate_gyro_scale  # noqa: E402
+from imu_replay_node.sensor.logs import SiLog, load_broad_log  # noqa: E402
+from imu_replay_node.sensor import quaternion as quat  # noqa: E402
+from ukf_orientation_node.offline.evaluation import (Accuracy, accuracy, benchmark_errors, broad_folds,  # noqa: E402
                                              consistency, inclination_consistency)
-from ukf_orientation_node.config import load_filter_config  # noqa: E402
-from ukf_orientation_node.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
+from ukf_orientation_node.core.profiles import load_filter_config  # noqa: E402
+from ukf_orientation_node.core.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
 
 #: (name, how to read it from a config, how to write it back) of each tuned scalar.
 VECTOR_KNOBS = {

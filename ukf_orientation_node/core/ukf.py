@@ -1,0 +1,332 @@
+"""Kraft's quaternion Unscented Kalman Filter for orientation (the seed's Appendix A): the Python API.
+
+State and frames (Hamilton quaternions, layout ``(w, x, y, z)``): the mean ``x = (q, omega)``, ``q``
+the body-to-world rotation (world ENU, z up, REP 103), ``omega`` the body angular velocity in
+rad/s; the 6 x 6 covariance ``P`` over the error ``(delta, d_omega)`` with the orientation error a
+body-frame rotation vector, ``q_true = q * exp(delta)``. With ``gyro_bias_estimation`` the state
+is ``(q, omega, b)`` (b: gyro bias, rad/s, body frame) and ``P`` is 9 x 9. The equations of one step are in
+:mod:`ukf_orientation_node.core.kernels`, which holds the compiled code; the parameters and their table
+are in :mod:`ukf_orientation_node.core.parameters`.
+
+:class:`QuaternionUKF` (what the ROS node calls per message) and :func:`run_filter` (the batch:
+the same compiled step looped over a log in compiled code) run one compiled function,
+``kernels.run_log`` (the node with stretches of one sample), so their outputs agree sample for
+sample; :func:`run_filters` runs many configurations at once.
+``NUMBA_DISABLE_JIT=1`` runs the very same code as plain numpy, for debugging.
+"""
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from collections.abc import Iterable
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ukf_orientation_node.core import kernels
+from ukf_orientation_node.core.kernels import (
+    A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_AT_REST,
+    C_CLAMPED, C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MAG_RECOVERIES, C_MAG_REJECTED, C_MAG_SAMPLES,
+    C_MAG_USED, C_MEAN_ITERATIONS, C_REST_SAMPLES, C_SAMPLES, C_SATURATED, DET_EPISODES, DET_SIZE, N_AUX, N_COUNTS,
+    pack_config, rotation_matrix, rts_smooth, run_log, world_covariance)
+from ukf_orientation_node.core.parameters import FilterConfig
+
+__all__ = ["FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "attitude_from_accel",
+           "initial_covariance", "rotation_matrix", "rts_smooth", "run_filter", "run_filters", "warm_up",
+           "world_covariance"]
+
+
+def initial_covariance(q: np.ndarray, diagonal: Iterable[float], state_size: int = 6,
+                       bias_std: float = 0.0) -> np.ndarray:
+    """P_0 (n x n, body-frame errors) from ``initial_covariance``: its orientation part is given
+    about the **world** axes (x, y: tilt, z: heading) and rotated into the body frame at ``q``;
+    with ``state_size`` 9 the gyro bias block is ``bias_std^2`` (rad/s)^2.
+
+    The start heading defines the world frame's yaw, so a tiny z variance pins that gauge (the
+    smoother then cannot shift the whole log's yaw)."""
+    return kernels.initial_covariance(np.asarray(q, dtype=float), np.asarray(tuple(diagonal), dtype=float),
+                               int(state_size), float(bias_std))
+
+
+def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
+    """Body-to-world quaternion (w, x, y, z) whose gravity matches the specific force ``accel``
+    (body frame, m/s^2; +z up when level): roll and pitch from gravity, the given yaw (rad)."""
+    return kernels.attitude_from_accel(np.asarray(accel, dtype=float), float(yaw))
+
+
+@dataclass
+class FilterStatus:
+    """What happened in the last :meth:`QuaternionUKF.step` and counters since the last reset."""
+
+    accel_used: bool = False
+    gyro_used: bool = False
+    accel_mahalanobis2: float = math.nan
+    mean_iterations: int = 0
+    samples: int = 0
+    accel_rejected: int = 0
+    gyro_frozen_samples: int = 0
+    frozen_episodes: int = 0
+    gyro_saturated_samples: int = 0
+    clamped_steps: int = 0
+    startup_done: bool = False
+    at_rest: bool = False
+    rest_samples: int = 0
+    mag_used: bool = False
+    mag_samples: int = 0
+    mag_rejected: int = 0
+    mag_recoveries: int = 0
+
+    @classmethod
+    def _from_state(cls, counts: np.ndarray, aux: np.ndarray) -> FilterStatus:
+        c = [int(v) for v in counts]
+        return cls(accel_used=bool(c[C_ACCEL_USED]), gyro_used=bool(c[C_GYRO_USED]),
+                   accel_mahalanobis2=float(aux[A_ACCEL_D2]), mean_iterations=c[C_MEAN_ITERATIONS],
+                   samples=c[C_SAMPLES], accel_rejected=c[C_ACCEL_REJECTED], gyro_frozen_samples=c[C_FROZEN_SAMPLES],
+                   frozen_episodes=c[C_FROZEN_EPISODES], gyro_saturated_samples=c[C_SATURATED],
+                   clamped_steps=c[C_CLAMPED], startup_done=bool(aux[A_STARTUP_DONE]), at_rest=bool(c[C_AT_REST]),
+                   rest_samples=c[C_REST_SAMPLES], mag_used=bool(c[C_MAG_USED]), mag_samples=c[C_MAG_SAMPLES],
+                   mag_rejected=c[C_MAG_REJECTED], mag_recoveries=c[C_MAG_RECOVERIES])
+
+
+_NO_MAG = np.empty((0, 3))      # the magnetometer argument of a 6-D stretch: no rows (never written)
+
+
+class _OneSample:
+    """Buffers of a one-sample stretch of ``run_log`` (what :meth:`QuaternionUKF.step` passes):
+    the inputs are copied in, so any 3-sequence works and the compiled signature is always the same."""
+
+    def __init__(self, n: int):
+        self.t = np.empty(1)
+        self.gyro = np.empty((1, 3))
+        self.accel = np.empty((1, 3))
+        self.mag = np.empty((1, 3))
+        self.out = (np.empty((1, 4)), np.empty((1, n - 3)), np.empty((1, n, n)), np.empty(1, dtype=bool),
+                    np.empty(1, dtype=bool), np.empty(1))
+        self.pred = (np.empty((1, 4)), np.empty((1, n - 3)), np.empty((1, n, n)), np.empty((1, n, n)))
+
+
+@dataclass(frozen=True)
+class FilterOutput:
+    """Result of :func:`run_filter` over a whole log (T samples).
+
+    Attributes:
+        t: (T,) sample times, s.
+        q: (T, 4) body-to-world quaternions (w, x, y, z).
+        omega: (T, 3) body angular velocity estimates, rad/s.
+        covariance: (T, n, n) body-frame error covariances (n = 6, or 9 with the bias state).
+        gyro_bias: (T, 3) gyro bias estimates, rad/s, with ``gyro_bias_estimation``; else None.
+        accel_used, gyro_used: (T,) bool, which measurements each step used.
+        accel_mahalanobis2: (T,) squared Mahalanobis distance of each accelerometer innovation
+            (NaN where the accelerometer was gated by its norm).
+        status: the filter's counters at the end.
+        predictions: with ``keep_predictions``, (q (T, 4), v (T, n - 3), covariance (T, n, n),
+            cross (T, n, n)): the prediction into each sample and Cov(x_k-1, x_k), ``v`` = omega
+            or (omega, bias); else None.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    omega: np.ndarray
+    covariance: np.ndarray
+    accel_used: np.ndarray
+    gyro_used: np.ndarray
+    accel_mahalanobis2: np.ndarray
+    status: FilterStatus = field(default_factory=FilterStatus)
+    gyro_bias: np.ndarray | None = None
+    predictions: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
+class QuaternionUKF:
+    """Quaternion UKF over (q, omega) (and the gyro bias with ``gyro_bias_estimation``), one sample
+    at a time.
+
+    >>> ukf = QuaternionUKF(FilterConfig())
+    >>> ukf.step(t, gyro_rad_s, accel_m_s2)   # first call initialises from the accelerometer
+    >>> ukf.q, ukf.omega, ukf.covariance     # (w, x, y, z) body-to-world, rad/s body, n x n body-frame
+
+    The step is the compiled ``kernels.run_log`` over one sample; the state lives in arrays it
+    updates in place (the properties return copies).
+    """
+
+    def __init__(self, config: FilterConfig | None = None):
+        self.config = config or FilterConfig()
+        self._params = pack_config(self.config)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state; the next :meth:`step` initialises from its accelerometer reading."""
+        n = self.config.state_size
+        self._q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._v = np.zeros(n - 3)            # omega, or (omega, gyro bias)
+        self._cov = initial_covariance(self._q, self.config.initial_covariance, n, self.config.initial_gyro_bias_std)
+        self._aux = np.zeros(N_AUX)
+        self._aux[A_ACCEL_D2] = math.nan
+        self._counts = np.zeros(N_COUNTS, dtype=np.int64)
+        self._new_detector(episodes=0)
+        self._one = _OneSample(n)
+
+    def _new_detector(self, episodes: int) -> None:
+        rows = max(self.config.frozen_gyro_samples, 1)
+        self._det = np.zeros(DET_SIZE)
+        self._det[DET_EPISODES] = episodes
+        self._det_gyro = np.zeros((rows, 3))
+        self._det_accel = np.zeros((rows, 3))
+
+    q = property(lambda self: self._q.copy(), doc="body-to-world orientation (w, x, y, z)")
+    omega = property(lambda self: self._v[:3].copy(), doc="body angular velocity, rad/s")
+    covariance = property(lambda self: self._cov.copy(), doc="n x n covariance of the body-frame error")
+    t = property(lambda self: float(self._aux[A_T]) if self.initialized else None, doc="time of the last sample, s")
+    initialized = property(lambda self: bool(self._aux[A_INITIALIZED]))
+    gyro_bias = property(lambda self: (self._v[3:6] if self._v.shape[0] > 3
+                                       else self._aux[A_GYRO_BIAS:A_GYRO_BIAS + 3]).copy(),
+                         doc="gyro bias, rad/s, body frame: the bias state's estimate, or without it the "
+                             "start-up stretch's mean (zero until it ends)")
+    status = property(lambda self: FilterStatus._from_state(self._counts, self._aux),
+                      doc="flags of the last step and counters since the last reset")
+
+    def set_config(self, config: FilterConfig) -> None:
+        """Use new tuning from the next sample on (the state is kept; a changed frozen-gyro
+        detector starts over, its episode count kept). ``gyro_bias_estimation`` (the state's size)
+        cannot change: build a new filter."""
+        old = self.config
+        if config.state_size != old.state_size:
+            raise ValueError("gyro_bias_estimation changes the state size; build a new QuaternionUKF")
+        self.config = config
+        self._params = pack_config(config)
+        if (config.frozen_gyro_samples, config.frozen_gyro_tolerance, config.frozen_accel_motion) != \
+                (old.frozen_gyro_samples, old.frozen_gyro_tolerance, old.frozen_accel_motion):
+            self._new_detector(episodes=int(self._det[DET_EPISODES]))
+
+    def run(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, smooth: bool = False,
+            keep_predictions: bool = False, mag: np.ndarray | None = None) -> FilterOutput:
+        """Process a stretch of samples in compiled code, continuing from the current state (call it
+        again with the next stretch to stream a long log in bounded memory): ``t`` (T,) s, ``gyro``
+        (T, 3) rad/s, ``accel`` (T, 3) m/s^2. Exactly :meth:`step` per sample. ``smooth``: RTS-smooth
+        the stretch afterwards (meaningful for a whole log from a fresh filter).
+        ``keep_predictions``: also return, in :attr:`FilterOutput.predictions`, each sample's
+        prediction and cross-covariance (what a smoother run over several stretches needs).
+        ``mag``: (T, 3) magnetometer samples, tesla, body frame, NaN rows where a step has none
+        (None: 6-D)."""
+        t, gyro, accel = _log_arrays(t, gyro, accel)
+        mag = _mag_array(mag, t.shape[0])
+        n = t.shape[0]
+        keep = smooth or keep_predictions
+        m = n if keep else 1        # predictions are kept only when asked for or smoothed
+        d = self._cov.shape[0]
+        out = (np.empty((n, 4)), np.empty((n, d - 3)), np.empty((n, d, d)), np.empty(n, dtype=bool),
+               np.empty(n, dtype=bool), np.empty(n))
+        pred = (np.empty((m, 4)), np.empty((m, d - 3)), np.empty((m, d, d)), np.empty((m, d, d)))
+        run_log(self._state(), self._params, t, gyro, accel, mag, out, pred, keep)
+        if smooth and n > 1:
+            rts_smooth(out[0], out[1], out[2], *pred)
+        v = out[1]
+        return FilterOutput(t=t, q=out[0], omega=v[:, :3], covariance=out[2], accel_used=out[3], gyro_used=out[4],
+                            accel_mahalanobis2=out[5], status=self.status,
+                            gyro_bias=v[:, 3:6] if d > 6 else None,
+                            predictions=pred if keep_predictions else None)
+
+    def step(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None) -> FilterStatus:
+        """Process one IMU sample.
+
+        Args:
+            t: sample time, s (any epoch; only differences are used).
+            gyro: body angular velocity, rad/s (x, y, z).
+            accel: body specific force, m/s^2 (x, y, z; +gravity on z when level).
+            mag: a magnetometer sample for this step, tesla, body frame (None: none).
+
+        The caller guarantees finite inputs and increasing ``t`` (the node and the batch check).
+        """
+        self.advance(t, gyro, accel, mag)
+        return self.status
+
+    def advance(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None) -> None:
+        """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path);
+        the inputs are copied (the caller may reuse them), ``mag`` NaN counts as no sample."""
+        one = self._one
+        one.t[0] = t
+        one.gyro[0] = gyro
+        one.accel[0] = accel
+        if mag is not None:
+            one.mag[0] = mag
+        run_log(self._state(), self._params, one.t, one.gyro, one.accel, _NO_MAG if mag is None else one.mag,
+                 one.out, one.pred, False)
+
+    def _state(self) -> tuple[np.ndarray, ...]:
+        """The arrays ``run_log`` updates in place: (q, v, cov, aux, counts, det, det_gyro, det_accel)."""
+        return (self._q, self._v, self._cov, self._aux, self._counts, self._det, self._det_gyro, self._det_accel)
+
+    def views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q, omega, covariance)``: the state arrays themselves, not copies (read them before
+        the next :meth:`step`, :meth:`advance` or :meth:`reset`, and do not write them); the
+        covariance is n x n (orientation, rate, bias)."""
+        return self._q, self._v[:3], self._cov
+
+
+def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+               config: FilterConfig | None = None, smooth: bool = False, mag: np.ndarray | None = None) -> FilterOutput:
+    """Run the filter over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s, ``accel`` (T, 3)
+    m/s^2, body frame; the same compiled step the ROS node runs, looped in compiled code.
+
+    With ``smooth=True`` the result is the unscented Rauch-Tung-Striebel smoother's
+    (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only),
+    with ``config.offline()`` (no accelerometer low-pass).
+    ``mag`` (T, 3), tesla, NaN rows where none: 9-D fusion (heading relative to magnetic north).
+    """
+    config = config or FilterConfig()
+    return QuaternionUKF(config.offline() if smooth else config).run(t, gyro, accel, smooth, mag=mag)
+
+
+def _log_arrays(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = np.ascontiguousarray(t, dtype=float)
+    gyro = np.ascontiguousarray(gyro, dtype=float)
+    accel = np.ascontiguousarray(accel, dtype=float)
+    n = t.shape[0]
+    if t.ndim != 1 or gyro.shape != (n, 3) or accel.shape != (n, 3):
+        raise ValueError(f"expected t of shape (T,) and gyro and accel of shape (T, 3), got "
+                         f"{t.shape}, {gyro.shape} and {accel.shape}")
+    return t, gyro, accel
+
+
+def _mag_array(mag: np.ndarray | None, n: int) -> np.ndarray:
+    """The magnetometer argument of the compiled loop: (T, 3) float64, or no rows (6-D)."""
+    if mag is None:
+        return np.empty((0, 3))
+    mag = np.ascontiguousarray(mag, dtype=float)
+    if mag.shape != (n, 3):
+        raise ValueError(f"expected mag of shape ({n}, 3) (NaN rows where none), got {mag.shape}")
+    return mag
+
+
+def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+                configs: Iterable[FilterConfig], smooth: bool = False,
+                threads: int | None = None, mag: np.ndarray | None = None) -> list[FilterOutput]:
+    """:func:`run_filter` for several configurations of one log, the filters run in parallel on
+    ``threads`` Python threads (default: one per CPU; the compiled loop releases the GIL); what a
+    tuner needs. Each result is what that configuration gives alone."""
+    t, gyro, accel = _log_arrays(t, gyro, accel)
+    configs = list(configs)
+    one = lambda config: QuaternionUKF(config.offline() if smooth else config).run(  # noqa: E731
+        t, gyro, accel, smooth, mag=mag)
+    workers = min(len(configs), threads or os.cpu_count() or 1)
+    if workers <= 1:
+        return [one(c) for c in configs]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(one, configs))
+
+
+def warm_up(batch: bool = True) -> None:
+    """Compile (or load from numba's cache) every kernel signature before real data arrives: the
+    filter loop (what the node runs per sample and the batch per log) and, with ``batch``, the
+    smoother (``ukf_orientation_node.core.compile`` does the same on two processes)."""
+    config = FilterConfig(frozen_gyro_samples=2, frozen_accel_motion=1.0, accel_norm_gate=1.0,
+                          accel_mahalanobis_gate=5.0)
+    level = np.array([0.0, 0.0, 9.81])
+    accel = np.array([level, level, level * 2.0, level])
+    ukf = QuaternionUKF(config)
+    for k in range(accel.shape[0]):
+        ukf.step(0.01 * k, np.zeros(3), accel[k], None if k < 2 else np.array([0.0, 2e-5, -4e-5]))
+    world_covariance(ukf._q, ukf._cov)      # the outputs' world-axes covariance (node and bags)
+    if batch:
+        run_filter(0.01 * np.arange(accel.shape[0]), np.zeros((accel.shape[0], 3)), accel, config, smooth=True)

@@ -1,0 +1,637 @@
+"""Reading a rosbag2 topic in chunks of numpy arrays: ``sensor_msgs/Imu`` (and ``MagneticField``)
+samples of a bag of any length in time and memory linear in the bag, with small constants.
+
+Why not rosbags' deserialiser: turning each message into a Python object and a row of a Python
+list cost the previous ``read_imu`` about 14 us and ``ukf_batch --input`` about 440 B per message
+(measured; README, Benchmarks). Here the serialized CDR bytes of many messages are read at once
+with numpy
+(:func:`ukf_orientation_node.io.cdr.parse_imu_rows`, the vectorised :func:`~ukf_orientation_node.io.cdr.parse_imu`):
+
+* **mcap** (a bag folder of ``.mcap`` files, or a bare ``.mcap``): the file's summary gives the
+  chunks; each chunk is read, decompressed (none, zstd, lz4) and checked against its CRC, and the
+  topic's message records are located in it (in one vectorised step when the chunk holds only
+  that topic's messages of one size, else by a walk over the record headers). Messages come in
+  the order rosbags' reader gives them (log time, stable).
+* **anything else** (sqlite3, compressed bags, mcap without a summary or with overlapping chunks):
+  rosbags' reader hands over the raw bytes (no deserialisation), in batches.
+
+Samples are then put in header-stamp order exactly as :func:`ukf_orientation_node.io.bags.read_imu`
+has always done for a whole bag: messages with a non-finite value dropped, stable-sorted by stamp,
+repeated stamps dropped (the first one kept). :func:`imu_chunks` does that on the fly with a
+window of :data:`REORDER_WINDOW` samples held back, which gives the whole-bag result exactly as
+long as no stamp is older than samples already handed on (else :class:`StampsOutOfOrder`;
+:func:`stream_imu` then falls back to reading the whole bag).
+"""
+from __future__ import annotations
+
+import contextlib
+import struct
+import zlib
+from collections.abc import Callable, Iterator
+from pathlib import Path, PurePath
+from typing import NamedTuple, TypeVar
+
+import numpy as np
+
+from imu_replay_node.common.errors import LogFormatError
+from imu_replay_node.sensor.logs import SiLog
+from imu_replay_node.sensor.stamps import quantize_to_stamps, seconds_from_stamp
+from ukf_orientation_node.io import cdr
+from ukf_orientation_node.io.streaming import read_ahead, si_chunks
+
+#: Samples per chunk handed on (as :data:`ukf_orientation_node.io.streaming.CHUNK`).
+CHUNK = 65_536
+#: Samples held back to put slightly out-of-order stamps in order while streaming.
+REORDER_WINDOW = 4096
+#: Messages per batch taken from rosbags' reader (the path for sqlite3 and unusual mcap files).
+RAW_BATCH = 16_384
+
+IMU_TYPE = "sensor_msgs/msg/Imu"
+MAGNETIC_FIELD_TYPE = "sensor_msgs/msg/MagneticField"
+
+#: Samples of a topic: header stamps t (n,) s first, then the value arrays (n, 3) of the message type.
+Columns = list[np.ndarray]
+R = TypeVar("R")
+
+
+class StampsOutOfOrder(LogFormatError):
+    """A header stamp older than samples :func:`imu_chunks` already handed on (by more than
+    :data:`REORDER_WINDOW` messages): the bag cannot be streamed in stamp order."""
+
+
+class _Kind(NamedTuple):
+    msgtype: str
+    what: str                                             # "IMU", "MagneticField": for messages
+    minimum: int                                          # samples a usable topic has at least
+    parse_rows: Callable[[np.ndarray], tuple | None]      # (n, size) uint8 -> (sec, nanosec, *values)
+    parse_one: Callable[[bytes], tuple]                   # raw -> (sec, nanosec, (values...))
+
+
+def _imu_one(raw: bytes) -> tuple:
+    s = cdr.parse_imu(raw)
+    return s.sec, s.nanosec, (s.gyro, s.accel)
+
+
+def _mag_one(raw: bytes) -> tuple:
+    sec, nanosec, field = cdr.parse_magnetic_field(raw)
+    return sec, nanosec, (field,)
+
+
+IMU = _Kind(IMU_TYPE, "IMU", 2, cdr.parse_imu_rows, _imu_one)
+MAGNETIC_FIELD = _Kind(MAGNETIC_FIELD_TYPE, "MagneticField", 1, cdr.parse_magnetic_field_rows, _mag_one)
+
+
+# -- mcap, read directly ------------------------------------------------------------------------------
+class _ChunkIndex(NamedTuple):
+    start_time: int
+    end_time: int
+    offset: int
+    length: int
+    compression: str
+    indexed: frozenset[int]          # channels with a message index for this chunk (empty: unknown)
+
+
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_FOOTER = struct.Struct("<BQQQI")        # opcode 0x02, length 20, summary start, summary offset start, crc
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+class _NotSimple(Exception):
+    """The mcap file needs rosbags' general reader (no summary, overlapping chunks, a compression
+    without its module)."""
+
+
+def _string(buf: bytes | memoryview, off: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, off)
+    return bytes(buf[off + 4:off + 4 + n]).decode("utf-8", "replace"), off + 4 + n
+
+
+def _mcap_plan(path: Path, topic: str) -> tuple[set[int], list[_ChunkIndex]]:
+    """Channel ids of ``topic`` and the chunks of an mcap file, in the order rosbags reads them
+    (message start time, then file offset), from the file's summary section."""
+    with open(path, "rb") as f:
+        size = f.seek(0, 2)
+        if size < 2 * len(_MAGIC) + _FOOTER.size:
+            raise _NotSimple
+        f.seek(size - len(_MAGIC) - _FOOTER.size)
+        tail = f.read(_FOOTER.size + len(_MAGIC))
+        op, length, summary_start, summary_offset_start, _ = _FOOTER.unpack_from(tail)
+        if op != 0x02 or length != 20 or tail[-8:] != _MAGIC or summary_start == 0:
+            raise _NotSimple
+        end = summary_offset_start or size - len(_MAGIC) - _FOOTER.size
+        f.seek(summary_start)
+        summary = f.read(end - summary_start)
+    channels: set[int] = set()
+    chunks: list[_ChunkIndex] = []
+    off = 0
+    while off + 9 <= len(summary):
+        op, (length,) = summary[off], _U64.unpack_from(summary, off + 1)
+        rec = memoryview(summary)[off + 9:off + 9 + length]
+        if op == 0x04:                                   # Channel: id, schema id, topic, ...
+            (cid,) = _U16.unpack_from(rec, 0)
+            if _string(rec, 4)[0] == topic:
+                channels.add(cid)
+        elif op == 0x08:                                 # ChunkIndex
+            start, stop, offset, chunk_length = struct.unpack_from("<QQQQ", rec, 0)
+            (index_bytes,) = _U32.unpack_from(rec, 32)
+            indexed = frozenset(cid for cid, _ in struct.iter_unpack("<HQ", rec[36:36 + index_bytes]))
+            compression, _ = _string(rec, 36 + index_bytes + 8)
+            chunks.append(_ChunkIndex(start, stop, offset, chunk_length, compression, indexed))
+        off += 9 + length
+    if not chunks:
+        raise _NotSimple
+    chunks.sort(key=lambda c: (c.start_time, c.offset))
+    for a, b in zip(chunks, chunks[1:]):
+        # rosbags merges chunks by log time: file order only when they do not overlap in time
+        if b.start_time < a.end_time or (b.start_time == a.end_time and b.offset < a.offset):
+            raise _NotSimple
+    return channels, chunks
+
+
+def _decompressor(compression: str) -> Callable[[bytes], bytes]:
+    """The decompression function of an mcap chunk compression (from the modules rosbags reads them
+    with); :class:`_NotSimple` if it is unknown or its module is missing."""
+    import importlib
+    modules = {"zstd": ("compression.zstd", "backports.zstd", "zstandard"), "lz4": ("lz4.frame",)}
+    for name in modules.get(compression, ()):
+        try:
+            return importlib.import_module(name).decompress
+        except ImportError:
+            continue
+    raise _NotSimple
+
+
+def _decompress(data: memoryview, compression: str) -> bytes | memoryview:
+    return data if compression == "" else _decompressor(compression)(bytes(data))
+
+
+def _chunk_messages(f, chunk: _ChunkIndex, channels: set[int], path: Path
+                    ) -> tuple[bytes | memoryview, np.ndarray, np.ndarray] | None:
+    """(records, data starts, data sizes) of the channels' messages in one chunk, in log-time order."""
+    f.seek(chunk.offset)
+    data = memoryview(f.read(chunk.length))
+    try:
+        if data[0] != 0x06:
+            raise ValueError(f"no chunk record at byte {chunk.offset}")
+        _, _, usize, crc = struct.unpack_from("<QQQI", data, 9)
+        compression, off = _string(data, 37)
+        (rlen,) = _U64.unpack_from(data, off)
+        records = _decompress(data[off + 8:off + 8 + rlen], compression)
+    except (ValueError, struct.error, IndexError) as exc:
+        raise LogFormatError(path, None, f"corrupt mcap chunk at byte {chunk.offset} ({exc})") from None
+    except _NotSimple:
+        raise
+    except Exception as exc:  # noqa: BLE001 - decompressors raise their own types
+        raise LogFormatError(path, None, f"corrupt mcap chunk at byte {chunk.offset} "
+                                         f"({type(exc).__name__}: {exc})") from None
+    if len(records) != usize or (crc and zlib.crc32(records) != crc):
+        raise LogFormatError(path, None, f"corrupt mcap chunk at byte {chunk.offset} (size or CRC mismatch)")
+    starts = _message_records(records, channels, chunk.offset, path)
+    if starts is None:
+        return None
+    rec, length, log_time = starts
+    if log_time.size > 1 and np.any(np.diff(log_time.view(np.int64)) < 0):
+        order = np.argsort(log_time.view(np.int64), kind="stable")     # rosbags sorts a chunk by log time
+        rec, length = rec[order], length[order]
+    return records, rec + 31, length - 22
+
+
+def _message_records(records: bytes | memoryview, channels: set[int], where: int, path: Path
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Record offsets, record lengths and log times of the channels' Message records (opcode 5:
+    channel u16, sequence u32, log time u64, publish time u64, data) in a chunk's records; None if
+    there are none."""
+    buf = np.frombuffer(records, np.uint8)
+    size = buf.size
+    unpack = _U64.unpack_from
+    corrupt = LogFormatError(path, None, f"corrupt mcap chunk at byte {where} (a record runs past its end)")
+    off = 0
+    try:
+        # up to the first message of the channels; if from there on the chunk is one run of
+        # messages of one channel and one length (an IMU-only bag), they are found in one step
+        while off < size:
+            (length,) = unpack(records, off + 1)
+            if buf[off] == 0x05 and length >= 22 and _U16.unpack_from(records, off + 9)[0] in channels:
+                stride = 9 + length
+                m = (size - off) // stride
+                if off + m * stride == size:
+                    grid = np.lib.stride_tricks.as_strided(buf[off:], shape=(m, 11), strides=(stride, 1),
+                                                           writeable=False)
+                    if np.all(grid == grid[0]):          # opcode, length and channel alike
+                        rec = off + stride * np.arange(m, dtype=np.int64)
+                        return rec, np.full(m, length, np.int64), _gather_u64(buf, rec + 15)
+                break
+            off += 9 + length
+        else:
+            if off != size:
+                raise corrupt
+            return None
+        starts = []                            # else walk every record header
+        off = 0
+        while off < size:
+            starts.append(off)
+            off += 9 + unpack(records, off + 1)[0]
+    except struct.error:
+        raise corrupt from None
+    if off != size:
+        raise corrupt
+    rec = np.asarray(starts, dtype=np.int64)
+    rec = rec[buf[rec] == 0x05]
+    length = _gather_u64(buf, rec + 1).astype(np.int64)
+    if np.any(length < 22):
+        raise LogFormatError(path, None, f"corrupt mcap chunk at byte {where} (a message record shorter than "
+                                         f"its header)")
+    channel = buf[rec + 9].astype(np.uint16) | (buf[rec + 10].astype(np.uint16) << 8)
+    mine = np.isin(channel, np.fromiter(channels, np.uint16, len(channels)))
+    rec, length = rec[mine], length[mine]
+    if rec.size == 0:
+        return None
+    return rec, length, _gather_u64(buf, rec + 15)
+
+
+def _gather_u64(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Little-endian uint64 at byte offsets ``at`` of ``buf``."""
+    return np.ascontiguousarray(buf[at[:, None] + np.arange(8)]).view("<u8")[:, 0]
+
+
+def _mcap_batches(files: list[Path], topic: str) -> Callable[[], Iterator[tuple]]:
+    """A generator of (records, data starts, data sizes) per chunk of the files; planned from their
+    summaries first, so :class:`_NotSimple` is raised before anything is read if one of them needs
+    rosbags' reader."""
+    plans = [(f, *_mcap_plan(f, topic)) for f in files]
+    for _, _, chunks in plans:
+        for c in chunks:
+            if c.compression:
+                _decompressor(c.compression)         # unknown or its module missing: rosbags' reader
+
+    def batches() -> Iterator[tuple]:
+        for f, channels, chunks in plans:
+            if not channels:
+                continue
+            with open(f, "rb") as fh:
+                for c in chunks:
+                    if c.indexed and not c.indexed & channels:
+                        continue                 # indexed, and none of the topic's messages in it
+                    got = _chunk_messages(fh, c, channels, f)
+                    if got is not None:
+                        yield got
+    return batches
+
+
+# -- any bag, through rosbags' reader (raw bytes) ---------------------------------------------------
+def _mcap_files(path: Path) -> list[Path] | None:
+    """The ``.mcap`` files of a bag in rosbags' reading order, or None if rosbags must read it
+    (another storage, compressed files or messages)."""
+    if path.is_file():
+        return [path] if path.suffix == ".mcap" else None
+    try:
+        import yaml
+        meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        if meta.get("storage_identifier") != "mcap" or (meta.get("compression_mode") or "").lower() not in ("", "none"):
+            return None
+        files = [path / PurePath(x).name for x in meta["relative_file_paths"]]
+    except Exception:  # noqa: BLE001 - rosbags opened it; anything odd goes through rosbags
+        return None
+    return files if files and all(f.suffix == ".mcap" and f.is_file() for f in files) else None
+
+
+def _rosbags_batches(reader, conns) -> Iterator[tuple]:
+    raws: list[bytes] = []
+    for _, _, raw in reader.messages(connections=conns):
+        raws.append(raw)
+        if len(raws) == RAW_BATCH:
+            yield _joined(raws)
+            raws = []
+    if raws:
+        yield _joined(raws)
+
+
+def _joined(raws: list[bytes]) -> tuple[bytes, np.ndarray, np.ndarray]:
+    sizes = np.fromiter(map(len, raws), np.int64, len(raws))
+    starts = np.zeros(len(raws), np.int64)
+    np.cumsum(sizes[:-1], out=starts[1:])
+    return b"".join(raws), starts, sizes
+
+
+def _raw_batches(path: Path, topic: str, kind: _Kind) -> Iterator[tuple]:
+    """(buffer, data starts, data sizes) of ``topic``'s serialized messages, batch by batch, in the
+    order rosbags' reader yields them; checks the topic exists with the expected type first."""
+    path = Path(path)
+    with open_reader(path) as r:
+        conns = [c for c in r.connections if c.topic == topic]
+        if not conns:
+            raise LogFormatError(path, topic, f"expected topic {topic} in the bag, found "
+                                              f"{sorted({c.topic for c in r.connections})}")
+        wrong = [c.msgtype for c in conns if c.msgtype != kind.msgtype]
+        if wrong:
+            raise LogFormatError(path, topic, f"expected {kind.msgtype}, got {wrong[0]}")
+        files = _mcap_files(path)
+        batches = None
+        if files is not None:
+            try:
+                batches = _mcap_batches(files, topic)
+            except _NotSimple:
+                batches = None
+            except (OSError, ValueError, struct.error):
+                batches = None              # rosbags opened it: let its reader say what is wrong
+        if batches is None:
+            yield from _rosbags_batches(r, conns)
+            return
+    yield from batches()
+
+
+# -- opening a bag --------------------------------------------------------------------------------------
+def typestore():
+    """The ROS 2 Jazzy message types (rosbags), as the bags this package writes use them."""
+    from rosbags.typesys import Stores, get_typestore
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def check_bag(path: Path) -> None:
+    """Raise one :class:`LogFormatError` line if ``path`` is not something AnyReader can open as a
+    bag: missing, a file that is not ``.mcap``, a folder without ``metadata.yaml`` (then the line
+    says which storage files it found and how to recover them)."""
+    path = Path(path)
+    if not path.exists():
+        raise LogFormatError(path, None, "bag not found (no such file or folder)")
+    if path.is_file():
+        if path.suffix != ".mcap":
+            raise LogFormatError(path, None, "is a file, not a rosbag2 bag; expected a bag folder (with "
+                                             "metadata.yaml) or a .mcap file")
+        return
+    if not path.is_dir():
+        raise LogFormatError(path, None, "is not a regular file or folder; expected a rosbag2 bag folder")
+    if (path / "metadata.yaml").is_file():
+        return
+    mcaps, db3s = sorted(path.glob("*.mcap")), sorted(path.glob("*.db3"))
+    if mcaps:
+        sizes = ", ".join(f"{p.name} ({p.stat().st_size} bytes)" for p in mcaps)
+        raise LogFormatError(path, None, f"no metadata.yaml (the recording did not finish: killed or disk "
+                                         f"full); found {sizes}; rebuild it with: ukf_bag reindex {path}")
+    if db3s:
+        raise LogFormatError(path, None, f"no metadata.yaml (the recording did not finish); found "
+                                         f"{', '.join(p.name for p in db3s)} (sqlite3; holds what was committed); "
+                                         f"rebuild it with: ukf_bag reindex {path}")
+    raise LogFormatError(path, None, "not a rosbag2 bag: no metadata.yaml and no .mcap or .db3 file in the folder")
+
+
+@contextlib.contextmanager
+def open_reader(path: Path):
+    """Open AnyReader on a checked bag; its open errors as one LogFormatError line."""
+    from rosbags.highlevel import AnyReader
+    check_bag(path)
+    reader = AnyReader([Path(path)], default_typestore=typestore())
+    try:
+        reader.open()
+    except Exception as exc:  # noqa: BLE001 - rosbags raises assorted types on broken bags
+        detail = " ".join(str(exc).split()) or type(exc).__name__
+        hint = f"; if it was cut off, try: ukf_bag reindex {path}" if Path(path).is_dir() else ""
+        raise LogFormatError(path, None, f"not a readable rosbag2 bag ({detail}){hint}") from None
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
+def bag_info(path: Path) -> str:
+    """Summary like ``ros2 bag info``: storage, duration, and per topic its type and count."""
+    path = Path(path)
+    with open_reader(path) as r:
+        lines = [f"bag:       {path}",
+                 f"duration:  {(r.end_time - r.start_time) * 1e-9:.3f} s" if r.message_count else "duration:  0 s",
+                 f"start:     {r.start_time * 1e-9:.3f} (unix s)" if r.message_count else "start:     -",
+                 f"messages:  {r.message_count}", "topics:"]
+        for c in sorted(r.connections, key=lambda c: c.topic):
+            lines.append(f"  {c.topic:<22} {c.msgtype:<42} {c.msgcount:8d} msgs")
+    return "\n".join(lines)
+
+
+def read_quaternions(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """Header stamps (s) and quaternions (w, x, y, z) of a QuaternionStamped topic in a bag."""
+    with open_reader(path) as r:
+        conns = [c for c in r.connections if c.topic == topic]
+        if not conns:
+            raise LogFormatError(path, topic, f"expected topic {topic} in the bag, found "
+                                              f"{sorted({c.topic for c in r.connections})}")
+        t, q = [], []
+        for conn, _, raw in r.messages(connections=conns):
+            m = r.deserialize(raw, conn.msgtype)
+            t.append(seconds_from_stamp(m.header.stamp.sec, m.header.stamp.nanosec))
+            q.append((m.quaternion.w, m.quaternion.x, m.quaternion.y, m.quaternion.z))
+    order = np.argsort(t, kind="stable")
+    return np.asarray(t)[order], np.asarray(q, dtype=float).reshape(-1, 4)[order]
+
+
+def read_imu(path: Path, topic: str) -> SiLog:
+    """The ``sensor_msgs/Imu`` samples of ``topic`` in a bag (a folder, or a bare ``.mcap``) as an
+    :class:`~imu_replay_node.sensor.logs.SiLog`: header stamps (s), angular velocity (rad/s) and linear
+    acceleration (m/s^2), in stamp order; the everyday case of filtering a recorded robot offline.
+    Samples with non-finite values or a repeated stamp are dropped (as the node drops them). The
+    whole topic in memory (56 B per sample); :func:`imu_chunks`
+    reads it in chunks."""
+    t, gyro, accel = read_imu_arrays(path, topic)
+    return SiLog(path=Path(path), t=t, gyro=gyro, accel=accel)
+
+
+# -- decoding ---------------------------------------------------------------------------------------------
+def _rows(buf: np.ndarray, blob, starts: np.ndarray, size: int) -> np.ndarray:
+    """(n, size) uint8 rows of the messages at ``starts``: a strided view where they are evenly
+    spaced (one topic per chunk, or joined raw bytes), else a copy."""
+    n = starts.size
+    if n == 1 or (n > 1 and np.all(np.diff(starts) == starts[1] - starts[0]) and starts[1] - starts[0] >= size):
+        stride = int(starts[1] - starts[0]) if n > 1 else size
+        return np.lib.stride_tricks.as_strided(buf[int(starts[0]):], shape=(n, size), strides=(stride, 1),
+                                               writeable=False)
+    mv = memoryview(blob)
+    return np.frombuffer(b"".join([mv[s:s + size] for s in starts.tolist()]), np.uint8).reshape(n, size)
+
+
+def _decode(kind: _Kind, blob, starts: np.ndarray, sizes: np.ndarray, first: int, path: Path, topic: str) -> Columns:
+    """Stamps (s, ``sec + nanosec * 1e-9`` as :func:`~imu_replay_node.sensor.stamps.seconds_from_stamp`)
+    and values of a batch of serialized messages; a message that is not one of ``kind`` is a
+    :class:`LogFormatError` naming its index (``first`` + position) in the topic."""
+    n = starts.size
+    buf = np.frombuffer(blob, np.uint8)
+    sec, nanosec = np.empty(n, np.int64), np.empty(n, np.int64)
+    values: list[np.ndarray] | None = None
+    if n and np.all(sizes == sizes[0]):
+        groups: list[tuple[slice | np.ndarray, int]] = [(slice(None), int(sizes[0]))]
+    else:
+        groups = [(np.flatnonzero(sizes == s), int(s)) for s in np.unique(sizes)]
+    for sel, size in groups:
+        st = starts[sel]
+        parsed = kind.parse_rows(_rows(buf, blob, st, size)) if size > 0 else None
+        if parsed is None:
+            parsed = _one_by_one(kind, blob, st, size, np.arange(n)[sel], first, path, topic)
+        if values is None:
+            values = [np.empty((n,) + p.shape[1:]) for p in parsed[2:]]
+        sec[sel], nanosec[sel] = parsed[0], parsed[1]
+        for v, p in zip(values, parsed[2:]):
+            v[sel] = p
+    t = sec.astype(float) + nanosec.astype(float) * 1e-9
+    return [t, *(values or [])]
+
+
+def _one_by_one(kind: _Kind, blob, starts: np.ndarray, size: int, index: np.ndarray, first: int, path: Path,
+                topic: str) -> tuple:
+    mv = memoryview(blob)
+    out = []
+    for k, s in zip(index.tolist(), starts.tolist()):
+        try:
+            out.append(kind.parse_one(bytes(mv[s:s + size])))
+        except (ValueError, struct.error) as exc:
+            raise LogFormatError(path, topic, f"message {first + k}: expected a serialized {kind.msgtype} "
+                                              f"(plain CDR), {exc}") from None
+    sec = np.array([o[0] for o in out], np.int64)
+    nanosec = np.array([o[1] for o in out], np.int64)
+    return (sec, nanosec, *(np.array([o[2][j] for o in out], float).reshape(-1, 3) for j in range(len(out[0][2]))))
+
+
+def _samples(path: Path, topic: str, kind: _Kind) -> Iterator[Columns]:
+    """Stamps and values of ``topic``'s messages, batch by batch, in the bag's (rosbags') order."""
+    first = 0
+    for blob, starts, sizes in _raw_batches(path, topic, kind):
+        if starts.size:
+            yield _decode(kind, blob, starts, sizes, first, path, topic)
+            first += starts.size
+
+
+# -- stamp order ----------------------------------------------------------------------------------------
+def _finite(cols: Columns) -> Columns:
+    ok = np.isfinite(cols[0])
+    for v in cols[1:]:
+        ok &= np.all(np.isfinite(v), axis=1)
+    return cols if ok.all() else [c[ok] for c in cols]
+
+
+def _sorted_unique(cols: Columns) -> Columns:
+    """Stable-sorted by stamp, repeated stamps dropped (the first kept)."""
+    t = cols[0]
+    d = np.diff(t)
+    if np.all(d > 0):
+        return cols
+    if np.any(d < 0):
+        order = np.argsort(t, kind="stable")
+        cols = [c[order] for c in cols]
+    keep = np.r_[True, np.diff(cols[0]) > 0]
+    return [c[keep] for c in cols]
+
+
+def _too_few(path: Path, topic: str, kind: _Kind, n: int) -> LogFormatError:
+    return LogFormatError(path, topic, f"expected at least {kind.minimum} {kind.what} message"
+                                       f"{'s' if kind.minimum > 1 else ''} with finite values, got {n}")
+
+
+def read_topic(path: Path, topic: str, kind: _Kind) -> Columns:
+    """Every sample of ``topic`` (whole bag in memory): stamps (s) and values, in stamp order."""
+    parts = [_finite(c) for c in _samples(Path(path), topic, kind)]
+    if parts:
+        cols = [np.concatenate(p) for p in zip(*parts)]
+    else:
+        cols = [np.empty(0)] + [np.empty((0, 3))] * (2 if kind is IMU else 1)
+    cols = _sorted_unique(cols) if cols[0].size else cols
+    if cols[0].size < kind.minimum:
+        raise _too_few(Path(path), topic, kind, cols[0].size)
+    return [np.ascontiguousarray(c) for c in cols]
+
+
+def topic_chunks(path: Path, topic: str, kind: _Kind, chunk: int = CHUNK, window: int = REORDER_WINDOW
+                 ) -> Iterator[Columns]:
+    """``topic``'s samples in chunks of ``chunk`` (the last one shorter), equal to
+    :func:`read_topic` cut into pieces, in memory independent of the bag's length (``window``
+    samples held back for reordering); raises :class:`StampsOutOfOrder` when it cannot be."""
+    path = Path(path)
+    window = max(int(window), 1)
+    parts: list[Columns] = []
+    held = 0
+    last = -np.inf           # stamp of the last sample handed on
+    handed = 0
+    for cols in _samples(path, topic, kind):
+        cols = _finite(cols)
+        if not cols[0].size:
+            continue
+        oldest = float(cols[0].min())
+        if oldest < last:
+            raise StampsOutOfOrder(path, topic, f"header stamp {oldest:.9f} s arrives after samples up to "
+                                                f"{last:.9f} s were handed on (more than {window} messages out "
+                                                f"of stamp order); read the whole bag instead")
+        parts.append(cols)
+        held += cols[0].size
+        if held < chunk + window:
+            continue
+        pending = _sorted_unique([np.concatenate(p) for p in zip(*parts)])
+        if handed:
+            pending = [c[pending[0] > last] for c in pending] if pending[0][0] <= last else pending
+        while pending[0].size >= chunk + window:
+            yield [np.ascontiguousarray(c[:chunk]) for c in pending]
+            last = float(pending[0][chunk - 1])
+            handed += chunk
+            pending = [c[chunk:] for c in pending]
+        parts, held = [pending], pending[0].size
+    if parts:
+        pending = _sorted_unique([np.concatenate(p) for p in zip(*parts)])
+        if handed and pending[0].size and pending[0][0] <= last:
+            pending = [c[pending[0] > last] for c in pending]
+    else:
+        pending = [np.empty(0)]
+    if handed + pending[0].size < kind.minimum:
+        raise _too_few(path, topic, kind, handed + pending[0].size)
+    for a in range(0, pending[0].size, chunk):
+        yield [np.ascontiguousarray(c[a:a + chunk]) for c in pending]
+
+
+# -- the public API -------------------------------------------------------------------------------------
+def read_imu_arrays(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A whole ``sensor_msgs/Imu`` topic: header stamps t (T,) s, angular velocity (T, 3) rad/s,
+    linear acceleration (T, 3) m/s^2, in stamp order (non-finite messages and repeated stamps
+    dropped); a :class:`LogFormatError` naming the bag and topic for anything else."""
+    t, gyro, accel = read_topic(path, topic, IMU)
+    return t, gyro, accel
+
+
+def imu_chunks(path: Path, topic: str, chunk: int = CHUNK, window: int = REORDER_WINDOW
+               ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`read_imu_arrays` in chunks of ``chunk`` samples (t s, gyro rad/s, accel m/s^2),
+    memory independent of the bag's length; :class:`StampsOutOfOrder` if the stamps are further
+    out of order than ``window`` messages (the chunks handed on until then were correct)."""
+    for cols in topic_chunks(path, topic, IMU, chunk, window):
+        yield cols[0], cols[1], cols[2]
+
+
+def read_magnetic_field(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """A whole ``sensor_msgs/MagneticField`` topic: header stamps t (T,) s and the field (T, 3) in
+    tesla (body frame), in stamp order, with the rules of :func:`read_imu_arrays`."""
+    t, field = read_topic(path, topic, MAGNETIC_FIELD)
+    return t, field
+
+
+def magnetic_field_chunks(path: Path, topic: str, chunk: int = CHUNK, window: int = REORDER_WINDOW
+                          ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """:func:`read_magnetic_field` in chunks of ``chunk`` samples (t s, field T), as :func:`imu_chunks`."""
+    for cols in topic_chunks(path, topic, MAGNETIC_FIELD, chunk, window):
+        yield cols[0], cols[1]
+
+
+def _stamped(path: Path, topic: str, chunks: Iterator[tuple[np.ndarray, ...]]
+             ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Times rounded through ROS stamps as the node reads them
+    (:func:`~imu_replay_node.sensor.stamps.quantize_to_stamps`, as ``batch.load_input`` does)."""
+    for t, gyro, accel in chunks:
+        try:
+            yield quantize_to_stamps(t), gyro, accel
+        except ValueError as exc:
+            raise LogFormatError(path, topic, f"header stamp: {exc}") from None
+
+
+def stream_imu(path: Path, topic: str, consume: Callable[[Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]], R],
+               chunk: int = CHUNK, window: int = REORDER_WINDOW) -> R:
+    """``consume(chunks)`` over the bag's IMU samples (t s through ROS stamps, gyro rad/s, accel
+    m/s^2) in stamp order, read ahead in a background thread. If the stamps turn out to be too far
+    out of order to stream, ``consume`` is called once more with the whole topic read and sorted
+    in memory (so ``consume`` must be restartable: the streamed outputs write to temporary files)."""
+    path = Path(path)
+    try:
+        return consume(read_ahead(_stamped(path, topic, imu_chunks(path, topic, chunk, window)), lambda c: c))
+    except StampsOutOfOrder:
+        t, gyro, accel = read_imu_arrays(path, topic)
+        return consume(read_ahead(_stamped(path, topic, si_chunks(t, gyro, accel, chunk)), lambda c: c))

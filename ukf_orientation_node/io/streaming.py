@@ -1,0 +1,252 @@
+"""``ukf_batch`` over logs of any length: the filter, the CSV and the evaluation in chunks.
+
+Memory is the log's input arrays plus a few chunks, whatever its length:
+
+* the filter runs chunk after chunk through :meth:`QuaternionUKF.run`, which continues from its
+  state, so the estimate equals one :func:`run_filter` over the whole log sample for sample;
+* each chunk's CSV rows are formatted at once (:mod:`ukf_orientation_node.io.csvfast`) and written
+  under a temporary name that is renamed when the file is complete;
+* observers (the evaluation against Vicon, :class:`~ukf_orientation_node.offline.evaluation.StreamingEvaluation`)
+  get each chunk's estimate and accumulate sums instead of keeping every quaternion and covariance;
+* the RTS smoother's backward pass needs, per sample, the filtered state and the prediction
+  into it with its cross-covariance (q, omega, P, q-, omega-, P-, C: 122 float64 = 976 B with t
+  and the two flags 986 B): they go to two binary files in a temporary folder next to the output
+  (9.9 GB at 10 M samples), are read back window by window from the end and the smoothed states
+  written over the filtered ones; the CSV is then written front to back. Float64 all the way, so
+  the smoothed CSV equals the in-memory smoother's.
+
+The filter runs in a worker thread (its compiled loop releases the GIL) while the main thread
+formats and writes the previous chunk.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import shutil
+import tempfile
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from imu_replay_node.sensor import quaternion as quat
+from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples
+from ukf_orientation_node.io import csvfast
+from ukf_orientation_node.core.ukf import FilterConfig, QuaternionUKF, rts_smooth
+
+#: Samples per chunk (about 50 MB of working arrays with the CSV text).
+CHUNK = 65_536
+
+#: A chunk of SI input: t (n,) s, gyro (n, 3) rad/s, accel (n, 3) m/s^2 (and optionally the
+#: magnetometer, (n, 3) tesla with NaN rows where none).
+Chunk = tuple[np.ndarray, ...]
+
+
+def imu_chunks(t: np.ndarray, counts: np.ndarray, calibration: ImuCalibration, chunk: int = CHUNK,
+               start: int = 0, stop: int | None = None) -> Iterator[Chunk]:
+    """Calibrated chunks of a raw log (``counts`` in any numeric dtype) through
+    :func:`calibrated_samples`, the one counts-to-SI conversion."""
+    stop = t.shape[0] if stop is None else stop
+    for a in range(start, stop, chunk):
+        b = min(a + chunk, stop)
+        s = calibrated_samples(t[a:b], counts[a:b], calibration)
+        yield s.t, s.gyro, s.accel
+
+
+def si_chunks(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, chunk: int = CHUNK, start: int = 0,
+              stop: int | None = None, mag: np.ndarray | None = None) -> Iterator[Chunk]:
+    """Chunks of a log already in SI units (with ``mag``, 4-tuples)."""
+    stop = t.shape[0] if stop is None else stop
+    for a in range(start, stop, chunk):
+        b = min(a + chunk, stop)
+        yield (t[a:b], gyro[a:b], accel[a:b]) + (() if mag is None else (mag[a:b],))
+
+
+def _run_chunk(ukf: QuaternionUKF, c: Chunk, keep_predictions: bool = False):
+    return ukf.run(c[0], c[1], c[2], keep_predictions=keep_predictions, mag=c[3] if len(c) > 3 else None)
+
+
+# -- CSV -------------------------------------------------------------------------------------------------
+class CsvStream:
+    """The batch CSV written chunk by chunk under ``.<name>.<random>.partial`` in the same folder and
+    renamed to ``path`` on a clean exit of the ``with`` block (removed on any exception, Ctrl-C)."""
+
+    def __init__(self, path: Path, columns: list[str]):
+        self.path = Path(path)
+        self.columns = columns
+        self.rows = 0
+
+    def __enter__(self) -> CsvStream:
+        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent)
+        self._f = os.fdopen(fd, "wb")
+        self._f.write(csvfast.header(self.columns))
+        return self
+
+    def write(self, t: np.ndarray, q: np.ndarray, omega: np.ndarray, cov_diag: np.ndarray, rpy: np.ndarray,
+              accel_used: np.ndarray, gyro_used: np.ndarray) -> None:
+        self._f.write(csv_rows(t, q, omega, cov_diag, rpy, accel_used, gyro_used))
+        self.rows += t.shape[0]
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self._f.close()
+            if exc_type is None:
+                os.chmod(self._tmp, 0o644)
+                os.replace(self._tmp, self.path)
+        finally:
+            if exc_type is not None:
+                Path(self._tmp).unlink(missing_ok=True)
+
+
+def csv_rows(t, q, omega, cov_diag, rpy, accel_used, gyro_used) -> bytes:
+    """The CSV text of a chunk (columns of ``batch.CSV_COLUMNS``)."""
+    table = np.column_stack([t, q, omega, cov_diag, rpy])
+    return csvfast.format_rows(table, np.column_stack([accel_used, gyro_used]))
+
+
+# -- the online filter -----------------------------------------------------------------------------------
+def read_ahead(chunks: Iterator[Chunk], work: Callable[[Chunk], tuple], depth: int = 2) -> Iterator[tuple]:
+    """``work(c)`` for each chunk in a worker thread, results yielded in order (at most ``depth``
+    waiting): the filter of chunk k+1 runs while the caller writes chunk k. An exception in the
+    worker is raised here; the worker stops when the caller stops."""
+    results: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def worker() -> None:
+        try:
+            for c in chunks:
+                item = work(c)
+                while not stop.is_set():
+                    try:
+                        results.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            results.put(done)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            results.put(exc)
+
+    thread = threading.Thread(target=worker, name="ukf-stream", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = results.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
+@dataclass(frozen=True)
+class StreamSummary:
+    """What a streamed run reports: samples written."""
+
+    samples: int
+
+
+def stream_filter(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
+                  observers: Sequence = ()) -> StreamSummary:
+    """The online filter over ``chunks`` into the CSV at ``csv_path``; each of ``observers`` (e.g.
+    :class:`~ukf_orientation_node.offline.evaluation.StreamingEvaluation`) gets ``add(start, t, q, cov)``
+    per chunk. Memory independent of
+    the log's length."""
+    ukf = QuaternionUKF(config)
+
+    def work(c: Chunk):
+        out = _run_chunk(ukf, c)
+        return out.t, out.q, out.omega, out.covariance, out.accel_used, out.gyro_used
+
+    with CsvStream(csv_path, columns) as w:
+        for t, q, omega, cov, a_used, g_used in read_ahead(chunks, work):
+            start = w.rows
+            w.write(t, q, omega, np.diagonal(cov, axis1=1, axis2=2)[:, :6], quat.to_euler_zyx(q), a_used, g_used)
+            for o in observers:
+                o.add(start, t, q, cov)
+    return StreamSummary(w.rows)
+
+
+# -- the smoother ----------------------------------------------------------------------------------------
+def smoother_records(n: int = 6) -> tuple[np.dtype, np.dtype]:
+    """Per-sample records of the smoother's temporary files for an n-state filter (6, or 9 with
+    the gyro bias): the filtered estimate and the prediction with its cross-covariance; ``v`` is
+    omega or (omega, bias)."""
+    filtered = np.dtype([("t", "<f8"), ("q", "<f8", (4,)), ("v", "<f8", (n - 3,)), ("cov", "<f8", (n, n)),
+                         ("accel_used", "u1"), ("gyro_used", "u1")])
+    predicted = np.dtype([("q", "<f8", (4,)), ("v", "<f8", (n - 3,)), ("cov", "<f8", (n, n)), ("cross", "<f8", (n, n))])
+    return filtered, predicted
+
+
+#: Temporary disk per sample of ``--smooth`` (bytes), 6-state filter (9 states: ``smoother_records(9)``).
+SMOOTH_BYTES_PER_SAMPLE = sum(d.itemsize for d in smoother_records(6))
+
+
+def _state_vectors(out) -> np.ndarray:
+    """The filter's vector state per sample: omega, or (omega, bias) with the bias state."""
+    return out.omega if out.gyro_bias is None else np.hstack([out.omega, out.gyro_bias])
+
+
+def _read(f, dtype: np.dtype, a: int, b: int) -> np.ndarray:
+    f.seek(a * dtype.itemsize)
+    return np.fromfile(f, dtype=dtype, count=b - a)
+
+
+def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
+                    observers: Sequence = (), chunk: int = CHUNK) -> StreamSummary:
+    """The RTS smoother over ``chunks`` (a whole log from a fresh filter) into the CSV, equal to
+    ``run_filter(..., smooth=True)``; temporary disk :data:`SMOOTH_BYTES_PER_SAMPLE` per sample in a
+    hidden folder next to ``csv_path`` (removed at the end, also on errors). Runs ``config.offline()``."""
+    config = config.offline()
+    ukf = QuaternionUKF(config)
+    filtered_dtype, predicted_dtype = smoother_records(config.state_size)
+    store = Path(tempfile.mkdtemp(prefix=f".{Path(csv_path).name}.", suffix=".smoother", dir=Path(csv_path).parent))
+    try:
+        n = 0
+        with open(store / "filtered.bin", "wb") as ff, open(store / "predicted.bin", "wb") as fp:
+            for c in chunks:
+                out = _run_chunk(ukf, c, keep_predictions=True)
+                pred = out.predictions
+                rec = np.empty(out.t.shape[0], filtered_dtype)
+                rec["t"], rec["q"], rec["v"], rec["cov"] = out.t, out.q, _state_vectors(out), out.covariance
+                rec["accel_used"], rec["gyro_used"] = out.accel_used, out.gyro_used
+                rec.tofile(ff)
+                prec = np.empty(out.t.shape[0], predicted_dtype)
+                prec["q"], prec["v"], prec["cov"], prec["cross"] = pred
+                prec.tofile(fp)
+                n += out.t.shape[0]
+        # backward: windows [a, b] from the end; row b is the (already smoothed) start of the later window
+        with open(store / "filtered.bin", "r+b") as ff, open(store / "predicted.bin", "rb") as fp:
+            last = None
+            for a in range(((n - 1) // chunk) * chunk, -1, -chunk):
+                b = min(a + chunk, n - 1)
+                rec = _read(ff, filtered_dtype, a, b + 1)
+                if last is not None:
+                    rec[-1] = last
+                prec = _read(fp, predicted_dtype, a, b + 1)
+                q, v, cov = (np.ascontiguousarray(rec[k]) for k in ("q", "v", "cov"))
+                if b > a:
+                    rts_smooth(q, v, cov, *(np.ascontiguousarray(prec[k]) for k in ("q", "v", "cov", "cross")))
+                rec["q"], rec["v"], rec["cov"] = q, v, cov
+                last = rec[0].copy()
+                if b > a:
+                    ff.seek(a * filtered_dtype.itemsize)
+                    rec[:-1].tofile(ff)
+        with open(store / "filtered.bin", "rb") as ff, CsvStream(csv_path, columns) as w:
+            for a in range(0, n, chunk):
+                rec = _read(ff, filtered_dtype, a, min(a + chunk, n))
+                q, cov = np.ascontiguousarray(rec["q"]), rec["cov"]
+                w.write(rec["t"], q, rec["v"][:, :3], np.diagonal(cov, axis1=1, axis2=2)[:, :6], quat.to_euler_zyx(q),
+                        rec["accel_used"], rec["gyro_used"])
+                for o in observers:
+                    o.add(a, rec["t"], q, cov)
+        return StreamSummary(w.rows)
+    finally:
+        shutil.rmtree(store, ignore_errors=True)

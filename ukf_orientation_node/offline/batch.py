@@ -1,0 +1,379 @@
+"""Offline batch and grading mode: ``estimate_rot`` and the ``ukf_batch`` console script.
+
+``estimate_rot(data_num, data_dir)`` is the seed's autograder contract: it reads only
+``<data_dir>/imu/imuRaw<data_num>.mat`` (no Vicon needed), applies the shipped calibration
+(``config/calibration.yaml``) and the rig profile (``config/penn_rig.yaml``), runs the same
+:class:`~ukf_orientation_node.core.ukf.QuaternionUKF` as the ROS node, RTS-smooths it and returns roll,
+pitch, yaw.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+from collections.abc import Sequence
+
+import numpy as np
+
+from imu_replay_node.ros import topics
+from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples
+from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
+from imu_replay_node.sensor.stamps import quantize_to_stamps
+from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, load_broad_log, load_imu_log,
+                                  load_mat, load_vicon_log, require_broad_layout, vicon_path)
+from imu_replay_node.sensor.calibration import load_calibration
+from ukf_orientation_node.io import csvfast
+from ukf_orientation_node.core.profiles import default_params_file, load_filter_config, rig_params_file
+from ukf_orientation_node.offline import evaluation
+from ukf_orientation_node.offline.evaluation import Accuracy, accuracy, consistency, markdown_table
+from ukf_orientation_node.core.ukf import FilterConfig, run_filter
+from ukf_orientation_node.offline.results import BatchResult
+
+
+def run_log(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig, smooth: bool = False,
+            self_calibrate: bool = False) -> BatchResult:
+    """Calibrate a raw log and filter it sample by sample (``smooth``: then RTS-smooth it;
+    ``self_calibrate``: first adapt the gyro sensitivities to this log, see
+    :func:`self_calibrate_gyro_scale`)."""
+    if self_calibrate:
+        calibration = self_calibrate_gyro_scale(imu, calibration, config)
+    s = calibrated_samples(imu.t, imu.counts, calibration)
+    return BatchResult(imu=imu, accel=s.accel, gyro=s.gyro,
+                       output=run_filter(s.t, s.gyro, s.accel, config, smooth=smooth))
+
+
+#: Relative gyro sensitivity factors tried per axis by :func:`self_calibrate_gyro_scale`.
+SCALE_FACTORS = tuple(np.round(np.arange(0.94, 1.0601, 0.02), 2))
+#: Relative drop of the mean innovation distance needed to change an axis' sensitivity.
+MIN_GAIN = 0.01
+
+
+def self_calibrate_gyro_scale(imu: ImuLog, calibration: ImuCalibration, config: FilterConfig,
+                              factors: Sequence[float] = SCALE_FACTORS, min_gain: float = MIN_GAIN
+                              ) -> ImuCalibration:
+    """Per-log gyro sensitivities by maximum likelihood of the accelerometer innovations (no Vicon).
+
+    The rig's logs differ in gyro sensitivity by a few per cent. A scale error turns into
+    orientation error that the accelerometer sees whenever the turn is not about gravity, so the
+    mean squared Mahalanobis distance of the accelerometer innovations (the innovation likelihood
+    with Q fixed) is smallest near the true scale. Per body axis (z, x, y), each factor of
+    ``factors`` times the current sensitivity is tried with the others fixed; the best one is taken
+    only if it lowers the mean distance by at least ``min_gain`` (relative), and then refined by a
+    parabola through its neighbours. On an axis the log hardly turns about, the cost is flat and
+    the calibration is kept.
+    """
+    samples = calibrated_samples(imu.t, imu.counts, calibration)
+    t, gyro_base, accel = samples.t, samples.gyro, samples.accel
+    base = np.array(calibration.gyro_sensitivity)
+    sens = base.copy()
+
+    def cost(s: np.ndarray) -> float:
+        return float(np.nanmean(run_filter(t, gyro_base * (base / s), accel, config).accel_mahalanobis2))
+
+    factors = np.asarray(factors, dtype=float)
+    for axis in (2, 0, 1):
+        costs = []
+        for f in factors:
+            s = sens.copy()
+            s[axis] *= f
+            costs.append(cost(s))
+        costs = np.asarray(costs)
+        k = int(np.argmin(costs))
+        reference = costs[int(np.argmin(np.abs(factors - 1.0)))]
+        if costs[k] > (1.0 - min_gain) * reference:
+            continue
+        f = factors[k]
+        if 0 < k < len(factors) - 1:
+            y0, y1, y2 = costs[k - 1:k + 2]
+            curvature = y0 - 2 * y1 + y2
+            if curvature > 0:
+                f = factors[k] + 0.5 * (factors[k + 1] - factors[k]) * (y0 - y2) / curvature
+        sens[axis] *= f
+    return ImuCalibration(accel_bias=calibration.accel_bias, accel_sensitivity=calibration.accel_sensitivity,
+                          gyro_bias=calibration.gyro_bias, gyro_sensitivity=sens)
+
+
+#: Grading is offline, so ``estimate_rot`` returns the RTS smoother's estimate. It does not
+#: self-calibrate the gyro scale: that won on three logs in leave-one-out but lost on unseen logs
+#: of the rig (5.59 vs 4.67 deg mean) and is 20-50x slower (README: why).
+ESTIMATE_ROT_SMOOTHS = True
+ESTIMATE_ROT_SELF_CALIBRATES = False
+
+
+def estimate_rot(data_num: int | str, data_dir: str | Path = ".") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Roll, pitch, yaw (rad, ZYX: R = Rz(yaw) Ry(pitch) Rx(roll)), each a (T,) array, one per IMU sample
+    of ``<data_dir>/imu/imuRaw<data_num>.mat``, with the shipped calibration and rig profile."""
+    result = run_log(load_imu_log(imu_path(data_dir, data_num)), load_calibration(),
+                     load_filter_config(rig_params_file()),
+                     smooth=ESTIMATE_ROT_SMOOTHS, self_calibrate=ESTIMATE_ROT_SELF_CALIBRATES)
+    rpy = result.rpy
+    return rpy[:, 0].copy(), rpy[:, 1].copy(), rpy[:, 2].copy()
+
+
+CSV_COLUMNS = (["t", "qw", "qx", "qy", "qz", "wx", "wy", "wz"]
+               + [f"P{i}{i}" for i in range(6)] + ["roll", "pitch", "yaw", "accel_used", "gyro_used"])
+
+
+def write_csv(path: Path, result: BatchResult) -> None:
+    """Per sample: t (s), quaternion (w, x, y, z), omega (rad/s), covariance diagonal, roll/pitch/yaw (rad).
+
+    Numbers are written with 17 significant digits (``'%.16e'``: they parse back to the very same
+    float64); the same text as the streamed CSV of ``ukf_batch`` (:mod:`~ukf_orientation_node.io.streaming`)."""
+    from ukf_orientation_node.io.streaming import csv_rows
+    out = result.output
+    diag = np.diagonal(out.covariance, axis1=1, axis2=2)[:, :6]
+    rpy = result.rpy
+    # written under a temporary name in the same folder and renamed when complete: an interrupted
+    # or failed write (Ctrl-C, full disk) never leaves a truncated CSV under the final name
+    import os
+    import tempfile
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(CSV_COLUMNS)
+            for a in range(0, len(out.t), 65_536):
+                b = a + 65_536
+                text = csv_rows(out.t[a:b], out.q[a:b], out.omega[a:b], diag[a:b], rpy[a:b],
+                                out.accel_used[a:b], out.gyro_used[a:b])
+                for row in csvfast.split_rows(text):
+                    w.writerow(row)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def check_output_dir(path: Path, what: str = "--out") -> None:
+    """Fail early, with one line, if ``path`` cannot be (or be made) a writable folder: an existing
+    file, a path under a file, a read-only file system or no permission. Creates the folder."""
+    import errno
+    import os
+    import tempfile
+    path = Path(path)
+    for parent in [path, *path.parents]:
+        if parent.exists() and not parent.is_dir():
+            where = "is an existing file" if parent == path else f"lies under {parent}, which is a file"
+            raise ParameterError(f"{what} {path}: {where}; expected a folder (existing or to be created)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        reason = "read-only file system" if exc.errno == errno.EROFS else (exc.strerror or str(exc))
+        raise ParameterError(f"{what} {path}: cannot write there ({reason}); expected a writable folder") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ParameterError(f"{what} {path}: cannot write there (permission denied); expected a writable folder")
+
+
+def check_bag_path(path: Path, what: str = "--bag") -> None:
+    """Fail early if a bag cannot be created at ``path`` (exists, or its folder is not writable);
+    creates nothing."""
+    check_new_path(path, what, "folder")
+
+
+def is_bag_input(path: Path) -> bool:
+    """Whether ``ukf_batch --input`` reads ``path`` as a rosbag2 bag (a folder, ``.mcap`` or ``.db3``)."""
+    path = Path(path)
+    return path.is_dir() or path.suffix in (".mcap", ".db3")
+
+
+def load_input(path: Path, imu_topic: str) -> SiLog:
+    """A foreign log for ``ukf_batch --input``: a BROAD-layout ``.mat`` (SI units, ``imu_gyr``,
+    ``imu_acc``, ``sampling_rate``) or a rosbag2 bag (folder or ``.mcap``) with ``sensor_msgs/Imu``
+    on ``imu_topic``. Times go through ROS stamps as the node would read them. Raises
+    :class:`LogFormatError` naming the file for anything else."""
+    path = Path(path)
+    if is_bag_input(path):
+        from ukf_orientation_node.io.bag_reader import read_imu
+        log = read_imu(path, imu_topic)
+    elif path.suffix == ".mat" or path.is_file():
+        data = load_mat(path)
+        require_broad_layout(path, data, "a BROAD-layout .mat (imu_gyr, imu_acc, sampling_rate) or a rosbag2 bag",
+                             "; it looks like the course rig's raw-count log: use --data-dir/--dataset")
+        log = load_broad_log(path, data)
+    else:
+        raise LogFormatError(path, None, "not found: expected a BROAD-layout .mat file or a rosbag2 bag")
+    return SiLog(path=log.path, t=quantize_to_stamps(log.t), gyro=log.gyro, accel=log.accel, truth=log.truth,
+                 movement=log.movement, mag=log.mag)
+
+
+def input_mag(log: SiLog, path: Path) -> np.ndarray:
+    """The magnetometer of a foreign log, one row per IMU sample (tesla, NaN where none), for
+    ``--mag``; a log without one is an error naming the file."""
+    if log.mag is None:
+        raise LogFormatError(path, "imu_mag", "--mag: expected a magnetometer in the log (BROAD's imu_mag, or "
+                                              "sensor_msgs/MagneticField on --mag-topic), found none")
+    return log.mag
+
+
+def with_mag(chunks, t_mag: np.ndarray, field: np.ndarray, max_age: float | None = None):
+    """IMU chunks (t, gyro, accel) with the magnetometer each sample fuses appended (T, 3, tesla,
+    NaN where none), matched by stamp as the node matches them (``match_to_imu``; ``max_age``:
+    the node's ``mag_max_age``)."""
+    from imu_replay_node.sensor.magnetometer import match_to_imu
+    from ukf_orientation_node.core.parameters import PARAMETERS
+    max_age = PARAMETERS["mag_max_age"].default if max_age is None else max_age
+    last = -np.inf
+    for t, gyro, accel in chunks:
+        sel = (t_mag > last) & (t_mag <= t[-1])
+        yield t, gyro, accel, match_to_imu(t, t_mag[sel], field[sel], max_age)
+        last = t[-1]
+
+
+def run_with_mag(chunks, run, mag: tuple[np.ndarray, np.ndarray]):
+    """``run`` (a streamed filter or smoother) over IMU ``chunks`` with the magnetometer samples
+    ``mag`` = (t, field) matched to them (:func:`with_mag`)."""
+    return run(with_mag(chunks, *mag))
+
+
+def run_input(log: SiLog, config: FilterConfig, smooth: bool = False) -> BatchResult:
+    """Filter (and with ``smooth`` RTS-smooth) a foreign log already in SI units."""
+    return BatchResult(imu=log, accel=log.accel, gyro=log.gyro,
+                       output=run_filter(log.t, log.gyro, log.accel, config, smooth=smooth))
+
+
+def evaluate(result: BatchResult, vicon: ViconLog) -> tuple[Accuracy, Accuracy]:
+    """(yaw aligned, raw) accuracy of a batch result against Vicon."""
+    return (accuracy(result.output.q, result.output.t, vicon, yaw_aligned=True),
+            accuracy(result.output.q, result.output.t, vicon, yaw_aligned=False))
+
+
+@one_line_errors
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ukf_batch", description="Run the quaternion UKF over logged IMU data "
+                                     "and grade it against Vicon where available.")
+    parser.add_argument("--data-dir", type=Path, help="the course rig's logs: folder with imu/ (and optionally vicon/)")
+    parser.add_argument("--dataset", action="append", default=[], help="rig dataset number (repeatable)")
+    parser.add_argument("--input", action="append", type=Path, default=[], help="a foreign log (repeatable): a "
+                        "BROAD-layout .mat or a rosbag2 bag (folder or .mcap); writes <out>/<stem>.csv")
+    parser.add_argument("--imu-topic", default="/" + topics.IMU_RAW, help="sensor_msgs/Imu topic of --input bags "
+                        "(default: the filter node's input, /imu/data_raw)")
+    parser.add_argument("--mag", action="store_true", help="9-D: also fuse the magnetometer of --input (imu_mag of "
+                        "BROAD-layout files, sensor_msgs/MagneticField on --mag-topic of bags)")
+    parser.add_argument("--mag-topic", default="/" + topics.IMU_MAG, help="sensor_msgs/MagneticField topic of --input "
+                        "bags with --mag (default: /imu/mag)")
+    parser.add_argument("--calibration", type=Path, help="calibration parameters file (default: shipped)")
+    parser.add_argument("--params", type=Path, help="filter parameters file (default: the generic "
+                        "config/ukf.yaml for --input, the rig profile config/penn_rig.yaml for --data-dir)")
+    parser.add_argument("--out", type=Path, default=Path("out/batch"), help="output folder (default: out/batch)")
+    parser.add_argument("--plots", action="store_true", help="write the analysis plots (PNG)")
+    parser.add_argument("--smooth", action="store_true", help="offline: RTS-smooth the filter's estimate "
+                        "(uses future samples; what estimate_rot returns)")
+    parser.add_argument("--self-calibrate", action="store_true", help="offline: first fit the gyro "
+                        "sensitivities to each log by innovation likelihood (no Vicon; what estimate_rot does)")
+    parser.add_argument("--bag", type=Path, help="also write the nodes' topics to this rosbag2 bag (mcap); "
+                        "with several datasets, one bag per dataset under PATH/datasetN")
+    args = parser.parse_args(argv)
+    if not args.input and not (args.data_dir and args.dataset):
+        parser.error("give --input FILE, or --data-dir DIR with --dataset N")
+    if bool(args.data_dir) != bool(args.dataset):
+        parser.error("--data-dir and --dataset go together")
+
+    calibration = load_calibration(args.calibration)
+    # without --params: the rig profile for the rig's logs, the generic defaults for foreign ones
+    config = load_filter_config(args.params or rig_params_file())
+    generic = config if args.params else load_filter_config(default_params_file())
+    # every output path is checked before anything is written (no half-done result)
+    if args.bag:
+        bags = [args.bag] if len(args.dataset) == 1 else [args.bag / f"dataset{n}" for n in args.dataset]
+        if len(args.dataset) > 1 and args.bag.exists() and not args.bag.is_dir():
+            raise ParameterError(f"--bag {args.bag}: is an existing file; expected a folder for one bag per dataset")
+        for bag in bags:
+            check_bag_path(bag)
+    check_output_dir(args.out)
+    rows: list[tuple[str, Accuracy]] = []
+    honesty: list[str] = []
+    bench_lines: list[str] = []
+    from ukf_orientation_node.io import streaming
+    # filter, CSV and evaluation in chunks (memory independent of the log's length) unless an
+    # output needs the whole result in memory (--plots, --bag) or --self-calibrate re-runs the log
+    stream = not (args.plots or args.bag or args.self_calibrate)
+    run_stream = streaming.stream_smoother if args.smooth else streaming.stream_filter
+    for path in args.input:
+        csv_path = args.out / f"{Path(path).stem or Path(path).name}.csv"
+        if is_bag_input(path):
+            # streamed from the bag in chunks (bag_reader): time and memory linear in the bag
+            from functools import partial
+
+            from ukf_orientation_node.io.bag_reader import read_magnetic_field, stream_imu
+            run = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS))
+            mag_samples = read_magnetic_field(path, args.mag_topic) if args.mag else None
+            written = stream_imu(path, args.imu_topic, run if mag_samples is None else
+                                 partial(run_with_mag, run=run, mag=mag_samples))
+            print(f"{path}: {written.samples} samples -> {csv_path}")
+            continue
+        log = load_input(path, args.imu_topic)
+        scorer = evaluation.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None
+        mag = input_mag(log, path) if args.mag else None
+        run_stream(streaming.si_chunks(log.t, log.gyro, log.accel, mag=mag), generic, csv_path, list(CSV_COLUMNS),
+                   observers=[scorer] if scorer else [])
+        print(f"{path}: {len(log)} samples -> {csv_path}")
+        if scorer is not None:
+            e = scorer.result()
+            line = (f"{Path(path).name}: inclination {e.inclination_rmse:.2f} deg, heading {e.heading_rmse:.2f} deg, "
+                    f"total {e.total_rmse:.2f} deg RMSE over {e.samples} samples (BROAD metric; "
+                    + ("9-D: heading relative to magnetic north)" if args.mag else "6-D: heading is not observable)"))
+            bench_lines.append(line)
+            print("  " + line)
+    for n in args.dataset:
+        imu = load_imu_log(imu_path(args.data_dir, n), float_counts=not stream)
+        if len(imu) < 2:
+            raise LogFormatError(imu.path, "ts", f"expected at least 2 samples to filter (the first one only "
+                                                 f"initialises the filter), got {len(imu)}")
+        csv_path = args.out / f"estimate{n}.csv"
+        vp = vicon_path(args.data_dir, n)
+        vicon = load_vicon_log(vp) if vp.exists() else None
+        if stream:
+            scores = evaluation.StreamingEvaluation(vicon) if vicon is not None else None
+            run_stream(streaming.imu_chunks(imu.t, imu.counts, calibration), config, csv_path, list(CSV_COLUMNS),
+                       observers=[scores] if scores else [])
+            print(f"dataset {n}: {len(imu)} samples -> {csv_path}")
+        else:
+            result = run_log(imu, calibration, config, smooth=args.smooth, self_calibrate=args.self_calibrate)
+            write_csv(csv_path, result)
+            print(f"dataset {n}: {len(result.imu)} samples -> {csv_path}")
+        if vicon is not None:
+            if stream:
+                assert scores is not None
+                ev = scores.result()
+                aligned, raw, inside, nees = ev.aligned, ev.raw, ev.inside, ev.nees
+            else:
+                aligned, raw = evaluate(result, vicon)
+                inside, nees = consistency(result.output.q, result.output.covariance, result.output.t, vicon)
+            rows += [(f"dataset {n}", aligned), (f"dataset {n}", raw)]
+            honesty.append(f"dataset {n}: {100 * inside:.1f} % of samples inside the 3-sigma orientation bound "
+                           f"(chi-square, 3 dof), mean NEES {nees:.2f} (3 = calibrated)")
+        if args.bag:
+            from ukf_orientation_node.io.bags import write_batch_bag
+            bag = args.bag if len(args.dataset) == 1 else args.bag / f"dataset{n}"
+            counts = write_batch_bag(bag, result.output, result.accel, result.gyro, vicon=vicon)
+            print(f"  bag {bag}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+        if args.plots:
+            from ukf_orientation_node.offline.plots import plot_result
+            for png in plot_result(result, vicon, args.out, name=f"dataset{n}"):
+                print(f"  plot {png}")
+    if bench_lines:
+        tmp = args.out / ".benchmark.md.partial"
+        tmp.write_text("\n".join(bench_lines) + "\n")
+        tmp.replace(args.out / "benchmark.md")
+    if rows:
+        table = markdown_table(rows)
+        aligned_rows = [acc for _, acc in rows if acc.yaw_aligned]
+        mean = float(np.mean([a.rotation_rmse for a in aligned_rows]))
+        text = ("Errors against Vicon (samples matched by time, Vicon slerped at IMU stamps). 'yaw aligned' "
+                "removes the initial yaw offset (mean over the first second) by a fixed rotation about world z.\n\n"
+                + table + f"\n\nmean rotation-angle RMSE (yaw aligned): {mean:.2f} deg\n\n"
+                + "\n".join(honesty) + "\n")
+        tmp = args.out / ".evaluation.md.partial"
+        tmp.write_text(text)
+        tmp.replace(args.out / "evaluation.md")
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
