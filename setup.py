@@ -19,6 +19,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
         ("share/" + package_name + "/data/imu", glob("data/imu/*.mat")),
         ("share/" + package_name + "/data/vicon", glob("data/vicon/*.mat")),
     ],

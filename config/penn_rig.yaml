@@ -51,13 +51,9 @@ ukf_orientation_node:
     declination: 0.0
     mag_hard_iron: [0.0, 0.0, 0.0]
     mag_soft_iron: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-    # node only
-    world_frame: world
-    qos_depth: 1000
-    # the replay pipeline (demo, tests) is lossless: reliable keep_all back-pressures the replay
-    input_reliability: reliable
-    output_reliability: reliable
-    qos_history: keep_all
-    # the board's ranges (gyro about 11 rad/s, accelerometer about 50 m/s^2)
+    # input rules: the board's ranges (gyro about 11 rad/s, accelerometer about 50 m/s^2); its
+    # stamps as they come, a restart after a jump
     max_angular_rate: 20.0
     max_acceleration: 80.0
+    constant_dt: 0.0
+    max_stamp_jump: 10.0

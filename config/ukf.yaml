@@ -50,10 +50,17 @@ ukf_orientation_node:
     # hard/soft iron from calibrate_mag (tesla; row-major 3 x 3)
     mag_hard_iron: [0.0, 0.0, 0.0]
     mag_soft_iron: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-    # node only
-    use_mag: false
-    mag_max_age: 0.1
-    world_frame: world
-    # message gates beyond any MEMS IMU's range (a corrupt message is dropped, never filtered)
+    # input rules (node and batch alike): gates beyond any MEMS IMU's range (a corrupt message is
+    # dropped, never filtered); the stamps as they come (constant_dt 0), a restart after a jump
     max_angular_rate: 100.0
     max_acceleration: 2000.0
+    constant_dt: 0.0
+    max_stamp_jump: 10.0
+    # node only: the outputs' world convention (REP 103) and frame (REP 105), live QoS
+    use_mag: false
+    mag_max_age: 0.1
+    world_frame: enu
+    fixed_frame: odom
+    publish_tf: false
+    qos_history: keep_last
+    qos_depth: 100

@@ -41,6 +41,7 @@ class ParameterSpec:
         required: the value may not be empty (a string, or a list of strings).
         default_doc: how the documentation states the default when it is not the value itself
             (a default taken from a shipped file).
+        hint: added to the error message of a wrong value (what the user probably meant).
     """
 
     name: str
@@ -57,6 +58,7 @@ class ParameterSpec:
     integer_text: bool = False
     required: bool = False
     default_doc: str = ""
+    hint: str = ""
 
     @property
     def kind(self) -> str:
@@ -126,7 +128,8 @@ class ParameterSpec:
         if not isinstance(value, str) or (self.choices and value not in self.choices) or (self.required and not value):
             expected = (f"one of {list(self.choices)}" if self.choices else
                         "a non-empty string" if self.required else "a string")
-            raise ParameterError(f"{where}expected {expected}, got {value!r}")
+            hint = f" ({self.hint})" if self.hint else ""
+            raise ParameterError(f"{where}expected {expected}, got {value!r}{hint}")
         return value
 
     def default_text(self) -> str:
@@ -148,8 +151,11 @@ class ParameterSpec:
 class ParameterTable(Mapping[str, ParameterSpec]):
     """The parameters of one node, by name, in declaration order (a read-only mapping)."""
 
-    def __init__(self, node: str, specs: Iterable[ParameterSpec]):
+    def __init__(self, node: str, specs: Iterable[ParameterSpec], refused: Mapping[str, str] | None = None):
+        """``refused``: names another package gives parameters that have no meaning here, each
+        with what to use instead (an imu_tools file moved over)."""
         self.node = node
+        self.refused = dict(refused or {})
         self._specs: dict[str, ParameterSpec] = {}
         for spec in specs:
             if spec.name in self._specs:
@@ -171,7 +177,13 @@ class ParameterTable(Mapping[str, ParameterSpec]):
 
     def check_known(self, names: Iterable[str], source: str) -> None:
         """Raise :class:`ParameterError` naming the first of ``names`` that is not in the table (a
-        typo such as ``proces_noise`` must not silently leave the default in place)."""
+        typo such as ``proces_noise`` must not silently leave the default in place); the
+        ``refused`` names among them all in one line, each with what to use instead."""
+        names = list(names)
+        refused = [name for name in names if name in self.refused]
+        if refused:
+            raise ParameterError(f"{source}: " + "; ".join(f"parameter '{name}' has no meaning in {self.node}: "
+                                                        f"{self.refused[name]}" for name in refused))
         for name in names:
             if name not in self._specs:
                 raise ParameterError(f"{source}: unknown parameter '{name}' of {self.node}; "

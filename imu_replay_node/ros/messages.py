@@ -25,11 +25,11 @@ def set_quaternion(msg_q, q_wxyz: np.ndarray) -> None:
     msg_q.w, msg_q.x, msg_q.y, msg_q.z = (float(v) for v in q_wxyz)
 
 
-def vicon_message(t: float, world_frame: str, q_wxyz: np.ndarray) -> QuaternionStamped:
+def vicon_message(t: float, fixed_frame: str, q_wxyz: np.ndarray) -> QuaternionStamped:
     """Vicon ground truth as published on ``vicon/orientation``: body-to-world at Vicon's stamp ``t``."""
     msg = QuaternionStamped()
     msg.header.stamp = stamp(t)
-    msg.header.frame_id = world_frame
+    msg.header.frame_id = fixed_frame
     set_quaternion(msg.quaternion, q_wxyz)
     return msg
 

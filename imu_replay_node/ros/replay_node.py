@@ -12,7 +12,7 @@ Publishes
   (a BROAD-layout file's ``imu_mag``, converted from uT to tesla): the same stamps and QoS as
   ``imu/data_raw``, each sample published right after its IMU message; covariance all zeros
   (unknown). The course rig has no magnetometer: its replay creates no ``imu/mag`` publisher;
-* ``vicon/orientation`` (geometry_msgs/QuaternionStamped, frame ``world_frame``): Vicon's
+* ``vicon/orientation`` (geometry_msgs/QuaternionStamped, frame ``fixed_frame``, world ENU): Vicon's
   body-to-world rotation at Vicon's own stamps, where the Vicon file exists (dropout frames are
   skipped);
 * ``/clock`` (rosgraph_msgs/Clock) with the log time, when ``publish_clock`` is true.
@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from geometry_msgs.msg import QuaternionStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, MagneticField
@@ -83,7 +84,8 @@ PARAMETERS = ParameterTable(REPLAY_NODE, (
     ParameterSpec("gyro_variance", (1e-4, 1e-4, 1e-4), "(rad/s)^2", "published angular_velocity_covariance diagonal",
                   0.0, 1e6, runtime=False),
     ParameterSpec("frame_id", "imu_link", "", "frame_id of the IMU messages (the body frame)", runtime=False),
-    ParameterSpec("world_frame", "world", "", "frame_id of the truth on vicon/orientation", runtime=False),
+    ParameterSpec("fixed_frame", "odom", "", "frame_id of the truth on vicon/orientation (an ENU world; the filter "
+                  "node's default fixed_frame too)", runtime=False, required=True),
     ParameterSpec("rate", 1.0, "", "playback speed: 1 real time, 0 as fast as possible", 0.0, 1e6, runtime=False),
     ParameterSpec("loop", False, "", "start over at the end of the log", runtime=False),
     ParameterSpec("stamp_now", False, "", "shift the stamps so that the first sample is stamped now", runtime=False),
@@ -144,7 +146,7 @@ class ImuReplayNode(Node):
             self.vicon_log = load_vicon_log(vicon_file) if vicon_file else None
         self.accel_variance = np.asarray(p["accel_variance"], float)
         self.gyro_variance = np.asarray(p["gyro_variance"], float)
-        self.frame_id, self.world_frame = p["frame_id"], p["world_frame"]
+        self.frame_id, self.fixed_frame = p["frame_id"], p["fixed_frame"]
         self.rate, self.loop = float(p["rate"]), bool(p["loop"])
         self.stamp_now, self.publish_clock = bool(p["stamp_now"]), bool(p["publish_clock"])
         self.wait_for, self.wait_timeout = int(p["wait_for_subscribers"]), float(p["wait_timeout"])
@@ -155,12 +157,15 @@ class ImuReplayNode(Node):
         self.stop_requested = lambda: False   # run_node sets this to its signal flag
         self._matched_at: float | None = None
 
-        qos = make_qos(p["qos_history"], int(p["qos_depth"]))
-        self.pub_imu = self.create_publisher(Imu, topics.IMU_RAW, qos)
+        qos = lambda: make_qos(p["qos_history"], int(p["qos_depth"]))
+        # qos_overrides./imu/data_raw...; a profile of its own for each (overrides change it in place)
+        overridable = QoSOverridingOptions.with_default_policies()
+        self.pub_imu = self.create_publisher(Imu, topics.IMU_RAW, qos(), qos_overriding_options=overridable)
         # only a log with a magnetometer gets an imu/mag publisher (no empty topic for the rig)
-        self.pub_mag = (self.create_publisher(MagneticField, topics.IMU_MAG, qos) if self.mag is not None
-                        else None)
-        self.pub_vicon = self.create_publisher(QuaternionStamped, topics.VICON, qos)
+        self.pub_mag = (self.create_publisher(MagneticField, topics.IMU_MAG, qos(),
+                                              qos_overriding_options=overridable) if self.mag is not None else None)
+        self.pub_vicon = self.create_publisher(QuaternionStamped, topics.VICON, qos(),
+                                               qos_overriding_options=overridable)
         self.pub_clock = self.create_publisher(Clock, topics.CLOCK, 10) if self.publish_clock else None
         if truth_t is not None:
             self.vicon_t, self.vicon_q = truth_t, truth_q
@@ -275,7 +280,7 @@ class ImuReplayNode(Node):
             self._send(self.pub_mag, magnetic_field_message(t, self.frame_id, self.mag[i]))
             self.published[topics.IMU_MAG] += 1
         else:
-            self._send(self.pub_vicon, vicon_message(t, self.world_frame, self.vicon_q[i]))
+            self._send(self.pub_vicon, vicon_message(t, self.fixed_frame, self.vicon_q[i]))
             self.published[topics.VICON] += 1
 
 

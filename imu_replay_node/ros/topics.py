@@ -16,6 +16,10 @@ IMU_FILTERED = "imu/data"
 ORIENTATION = "orientation"
 #: The filter's orientation as a pose with unknown position (geometry_msgs/PoseWithCovarianceStamped).
 POSE = "pose"
+#: Debug topics (``publish_debug_topics``), as imu_tools names them: roll, pitch, yaw of the filter's
+#: orientation and of the accelerometer alone (geometry_msgs/Vector3Stamped, rad).
+RPY_FILTERED = "imu/rpy/filtered"
+RPY_RAW = "imu/rpy/raw"
 #: Vicon ground truth (geometry_msgs/QuaternionStamped).
 VICON = "vicon/orientation"
 #: Simulated time from the replay (rosgraph_msgs/Clock).

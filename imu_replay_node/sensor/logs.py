@@ -191,13 +191,14 @@ class SiLog:
 
     Attributes:
         path: file or bag the log was read from.
-        t: (T,) sample times, s, strictly increasing.
+        t: (T,) sample times (stamps), s: increasing for a BROAD-layout file, as they came for a bag.
         gyro: (T, 3) angular velocity, rad/s, body x, y, z.
         accel: (T, 3) specific force, m/s^2, body x, y, z (+9.81 on z when level).
         truth: (T, 4) body-to-world truth quaternions (w, x, y, z), world ENU, NaN where lost, or None.
         movement: (T,) bool, the samples a benchmark scores (BROAD's ``movement``), or None.
         mag: (T, 3) magnetic field, **tesla** (SI, as in sensor_msgs/MagneticField), body frame, or
             None when the log has no magnetometer (the course rig's logs, bags without one).
+        received: (T,) receive times, s (a bag's log times), or None where unknown.
     """
 
     path: Path
@@ -207,6 +208,7 @@ class SiLog:
     truth: np.ndarray | None = None
     movement: np.ndarray | None = None
     mag: np.ndarray | None = None
+    received: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.t.shape[0]

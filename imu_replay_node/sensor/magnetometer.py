@@ -448,15 +448,22 @@ def fit_ellipsoid(m: np.ndarray, *, refine: bool = True, min_spread: float = MIN
 
 def match_to_imu(t_imu: np.ndarray, t_mag: np.ndarray, mag: np.ndarray, max_age: float) -> np.ndarray:
     """The magnetometer sample each IMU sample fuses, by stamp (the filter node's rule): a sample
-    of stamp ``s`` goes to the first IMU sample at or after ``s`` if that is at most ``max_age``
-    seconds later (else it is dropped); of several for one IMU sample the latest wins.
+    of stamp ``s`` goes to the first IMU sample stamped after ``s`` (in the IMU samples' order: one
+    stamped later than every IMU sample before it), if that is at most ``max_age`` seconds later
+    (else it is dropped); of several for one IMU sample the latest wins. A magnetometer sample
+    published right after the IMU sample of the same stamp is thus fused with the next one, which
+    is when the node has it whatever the order of arrival.
 
-    ``t_imu`` (T,) and ``t_mag`` (M,) s, increasing; ``mag`` (M, 3) tesla. Returns (T, 3) with NaN
-    rows for IMU samples without a magnetometer sample (what ``run_filter(mag=...)`` takes).
+    ``t_imu`` (T,) s in the order the samples come; ``t_mag`` (M,) s, increasing; ``mag`` (M, 3)
+    tesla. Returns (T, 3) with NaN rows for IMU samples without a magnetometer sample (what
+    ``run_filter(mag=...)`` takes).
     """
     t_imu, t_mag = np.asarray(t_imu, float), np.asarray(t_mag, float)
     out = np.full((t_imu.shape[0], 3), np.nan)
-    k = np.searchsorted(t_imu, t_mag, side="left")
+    if t_imu.shape[0] == 0:
+        return out
+    latest = np.maximum.accumulate(t_imu)          # a sample is taken where the stamps first pass it
+    k = np.searchsorted(latest, t_mag, side="right")
     ok = k < t_imu.shape[0]
     ok[ok] &= t_imu[k[ok]] - t_mag[ok] <= max_age
     j = np.flatnonzero(ok)

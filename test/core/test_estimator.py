@@ -270,15 +270,22 @@ def test_a_field_that_changes_for_good_becomes_the_reference():
 
 
 def test_match_to_imu_is_the_nodes_rule():
+    """A magnetometer sample goes to the first IMU sample stamped after it (one of equal stamp, sent
+    after its IMU sample, reaches the node in time for the next), within max_age, the latest of
+    several winning; out-of-order IMU stamps take none."""
     t_imu = np.array([0.0, 0.01, 0.02, 0.03, 0.04, 0.5])
     t_mag = np.array([-0.001, 0.005, 0.006, 0.02, 0.3])
     mag = np.arange(15, dtype=float).reshape(5, 3)
     out = match_to_imu(t_imu, t_mag, mag, max_age=0.1)
-    np.testing.assert_array_equal(out[0], mag[0])         # at or after its stamp
+    np.testing.assert_array_equal(out[0], mag[0])         # stamped after it
     np.testing.assert_array_equal(out[1], mag[2])         # two for one IMU sample: the latest
-    np.testing.assert_array_equal(out[2], mag[3])         # equal stamps
-    assert np.isnan(out[3]).all() and np.isnan(out[4]).all()
+    assert np.isnan(out[2]).all()                          # equal stamps: not yet ...
+    np.testing.assert_array_equal(out[3], mag[3])         # ... but at the next sample
+    assert np.isnan(out[4]).all()
     assert np.isnan(out[5]).all()                          # 0.2 s late: older than max_age, dropped
+    back = match_to_imu(np.array([0.0, 0.02, 0.01, 0.03]), np.array([0.015]), mag[:1], max_age=0.1)
+    np.testing.assert_array_equal(back[1], mag[0])        # 0.02 is the first stamp past 0.015
+    assert np.isnan(back[[0, 2, 3]]).all()
 
 
 @needs_broad

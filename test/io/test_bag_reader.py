@@ -1,10 +1,9 @@
-"""Long bags: ``ukf_batch --input BAG`` reads the bag chunk by chunk (``bag_reader``: the raw CDR
-bytes parsed with numpy) and streams it through the filter; its outputs equal those of the
-whole-bag path it replaced (rosbags' deserialiser per message, the whole topic in memory) exactly.
-Speed and memory: ``benchmarks/long_logs.py --input bag``."""
+"""Bags: ``ukf_batch --input BAG`` reads the bag chunk by chunk (``bag_reader``: the raw CDR bytes
+parsed with numpy), in order of arrival with the log times, and streams it through the filter;
+what it reads equals rosbags' deserialiser per message, and its CSV the in-memory run over those
+samples, exactly. Speed and memory: ``benchmarks/long_logs.py --input bag``."""
 from __future__ import annotations
 
-import re
 from functools import partial
 from pathlib import Path
 
@@ -15,7 +14,7 @@ from helpers import bag_typestore, imu_cdr, IMU_TYPE, mag_cdr, MAG_TYPE, write_b
 
 from imu_replay_node.sensor import simulator as sim
 from imu_replay_node.sensor.logs import SiLog
-from imu_replay_node.sensor.stamps import quantize_to_stamps, seconds_from_stamp
+from imu_replay_node.sensor.stamps import seconds_from_stamp
 from ukf_orientation_node.core.profiles import load_filter_config
 from ukf_orientation_node.core.ukf import run_filter
 from ukf_orientation_node.io import bag_reader, cdr, streaming
@@ -48,8 +47,8 @@ def _plain_messages(motion) -> list[tuple[str, str, int, bytes]]:
 
 def _messy_messages(motion) -> list[tuple[str, str, int, bytes]]:
     """What real recordings hold: a magnetometer topic interleaved, two frame_id lengths (two
-    message sizes), a NaN sample, a repeated stamp with other values (the first one counts),
-    neighbours swapped (header stamps out of order, receive times in order), a big-endian message."""
+    message sizes), a NaN sample, a repeated stamp with other values, neighbours swapped (header
+    stamps out of order, receive times in order), a big-endian message."""
     t, gyro, accel = motion
     stamps = t.copy()
     for k in (40, 700, 1900):
@@ -61,7 +60,7 @@ def _messy_messages(motion) -> list[tuple[str, str, int, bytes]]:
         big = k == 1234
         out.append((IMU, IMU_TYPE, log_ns, imu_cdr(stamps[k], g, accel[k], "imu" if k % 7 == 0 else "imu_link",
                                                     little_endian=not big)))
-        if k == 500:                                     # same stamp as sample 500, other values: dropped
+        if k == 500:                                     # same stamp as sample 500, other values
             out.append((IMU, IMU_TYPE, log_ns + 1, imu_cdr(stamps[k], gyro[k] + 1.0, accel[k])))
         if k % 3 == 0:
             out.append((MAG, MAG_TYPE, log_ns + 2, mag_cdr(t[k] + 0.001, 1e-6 * np.array([20.0, k % 11, -40.0]))))
@@ -79,31 +78,28 @@ def bag(request, motion, storage, tmp_path_factory):
     return write_bag(tmp_path_factory.mktemp("bags") / f"{request.param}_{storage}", messages, storage)
 
 
-# -- the whole-bag path as it was (the reference) ---------------------------------------------------------
+# -- the reference: rosbags' deserialiser, every message in the order it gives them ------------------------
 def _reference_arrays(path: Path, topic: str = IMU):
-    """``bags.read_imu`` before the chunked reader: rosbags deserialises every message, the whole
-    topic in a Python list, then non-finite rows dropped, stable-sorted, repeated stamps dropped."""
+    """Stamps, log times (s), gyro and accel of every ``topic`` message as rosbags deserialises
+    them, in its (log-time) order."""
     from rosbags.highlevel import AnyReader
     with AnyReader([Path(path)], default_typestore=bag_typestore()) as r:
         conns = [c for c in r.connections if c.topic == topic]
         rows = []
-        for conn, _, raw in r.messages(connections=conns):
+        for conn, log_time, raw in r.messages(connections=conns):
             m = r.deserialize(raw, conn.msgtype)
             w, a = m.angular_velocity, m.linear_acceleration
-            rows.append((seconds_from_stamp(m.header.stamp.sec, m.header.stamp.nanosec), w.x, w.y, w.z, a.x, a.y, a.z))
-    data = np.asarray(rows, dtype=float).reshape(-1, 7)
-    data = data[np.all(np.isfinite(data), axis=1)]
-    data = data[np.argsort(data[:, 0], kind="stable")]
-    data = data[np.r_[True, np.diff(data[:, 0]) > 0]]
-    return data[:, 0].copy(), np.ascontiguousarray(data[:, 1:4]), np.ascontiguousarray(data[:, 4:7])
+            rows.append((seconds_from_stamp(m.header.stamp.sec, m.header.stamp.nanosec), log_time * 1e-9,
+                         w.x, w.y, w.z, a.x, a.y, a.z))
+    data = np.asarray(rows, dtype=float).reshape(-1, 8)
+    return data[:, 0].copy(), data[:, 1].copy(), np.ascontiguousarray(data[:, 2:5]), np.ascontiguousarray(data[:, 5:8])
 
 
 def _reference_csv(path: Path, bag: Path, smooth: bool) -> bytes:
-    """The CSV ``ukf_batch --input`` wrote before: load_input (the times through ROS stamps), one
-    run_filter over the whole log, write_csv."""
-    t, gyro, accel = _reference_arrays(bag)
-    log = SiLog(path=bag, t=quantize_to_stamps(t), gyro=gyro, accel=accel)
-    out = run_filter(log.t, log.gyro, log.accel, load_filter_config(), smooth=smooth)
+    """The CSV of one in-memory run_filter over the reference samples (receive times included)."""
+    t, received, gyro, accel = _reference_arrays(bag)
+    log = SiLog(path=bag, t=t, gyro=gyro, accel=accel, received=received)
+    out = run_filter(log.t, log.gyro, log.accel, load_filter_config(), smooth=smooth, received=received)
     write_csv(path, BatchResult(imu=log, accel=log.accel, gyro=log.gyro, output=out))
     return path.read_bytes()
 
@@ -112,26 +108,28 @@ def _reference_csv(path: Path, bag: Path, smooth: bool) -> bytes:
 def test_read_imu_equals_the_rosbags_deserialiser(bag, motion):
     from ukf_orientation_node.io.bag_reader import read_imu
     want = _reference_arrays(bag)
-    # messy: the NaN sample and the repeated stamp are gone, the swapped stamps are sorted back
-    assert want[0].size == motion[0].size - bag.name.startswith("messy") and np.all(np.diff(want[0]) > 0)
+    assert want[0].size == motion[0].size + bag.name.startswith("messy")     # every message, the repeat too
     log = read_imu(bag, IMU)
-    for got, ref in zip((log.t, log.gyro, log.accel), want):
+    for got, ref in zip((log.t, log.received, log.gyro, log.accel), want):
         np.testing.assert_array_equal(got, ref)
-    chunks = list(bag_reader.imu_chunks(bag, IMU, chunk=300, window=16))
+    chunks = list(bag_reader.imu_chunks(bag, IMU, chunk=300))
     assert {c[0].size for c in chunks[:-1]} == {300}
     for got, ref in zip((np.concatenate(c) for c in zip(*chunks)), want):
         np.testing.assert_array_equal(got, ref)
 
 
 @pytest.mark.parametrize("smooth", [False, True])
-def test_ukf_batch_input_bag_writes_the_csv_of_the_whole_bag_path(bag, smooth, tmp_path, capsys):
+def test_ukf_batch_input_bag_writes_the_csv_of_the_in_memory_run(bag, smooth, tmp_path, capsys):
     want = _reference_csv(tmp_path / "reference.csv", bag, smooth)
     out = tmp_path / "out"
     assert batch_main(["--input", str(bag), "--out", str(out)] + (["--smooth"] if smooth else [])) == 0
     assert (out / f"{bag.name}.csv").read_bytes() == want
     assert sorted(p.name for p in out.iterdir()) == [f"{bag.name}.csv"]            # no temporaries left
     n = len(want.splitlines()) - 1
-    assert f"{bag}: {n} samples -> {out / bag.name}.csv" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"{bag}: {len(_reference_arrays(bag)[0])} samples, {n} used -> {out / bag.name}.csv" in printed
+    if bag.name.startswith("messy"):     # the input rules, said in the line: the NaN, a swapped stamp, the repeat
+        assert "1 non-finite" in printed and "out of stamp order" in printed and "stamp not advancing" in printed
 
 
 @pytest.mark.parametrize("smooth", [False, True])
@@ -140,36 +138,20 @@ def test_streamed_in_chunks_shorter_than_the_bag_gives_the_same_csv(bag, smooth,
     run = streaming.stream_smoother if smooth else streaming.stream_filter
     kw = {"chunk": 211} if smooth else {}
     summary = bag_reader.stream_imu(bag, IMU, partial(run, config=load_filter_config(), csv_path=tmp_path / "s.csv",
-                                                      columns=list(CSV_COLUMNS), **kw), chunk=257, window=8)
-    assert summary.samples == len(want.splitlines()) - 1 > 2000
+                                                      columns=list(CSV_COLUMNS), **kw), chunk=257)
+    assert summary.rows == len(want.splitlines()) - 1 > 2000
     assert (tmp_path / "s.csv").read_bytes() == want
 
 
-def test_stamps_too_far_out_of_order_fall_back_to_the_whole_bag(motion, tmp_path, monkeypatch):
-    """A message whose stamp is older than samples already handed on cannot be streamed in stamp
-    order: imu_chunks says so, and stream_imu starts again from the whole topic, sorted."""
-    t, gyro, accel = motion
-    monkeypatch.setattr(bag_reader, "RAW_BATCH", 100)     # sqlite3 bags come in batches of this many
-    late = 1500                                   # its stamp belongs near the start, it comes in late
-    order = list(range(t.size))
-    order.insert(late, order.pop(10))
-    log_ns = [int(round(t[j] * 1e9)) if j != 10 else int(round(t[late] * 1e9)) + 1 for j in order]
-    bag = write_bag(tmp_path / "late", [(IMU, IMU_TYPE, ns, imu_cdr(t[j], gyro[j], accel[j]))
-                                         for ns, j in zip(log_ns, order)], storage="sqlite3")
-    with pytest.raises(bag_reader.StampsOutOfOrder, match="out of stamp order"):
-        for _ in bag_reader.imu_chunks(bag, IMU, chunk=200, window=32):
-            pass
-    calls = []
-
-    def consume(chunks):
-        calls.append(1)
-        return streaming.stream_filter(chunks, load_filter_config(), tmp_path / "s.csv", list(CSV_COLUMNS))
-
-    summary = bag_reader.stream_imu(bag, IMU, consume, chunk=200, window=32)
-    assert len(calls) == 2 and summary.samples == t.size
-    assert (tmp_path / "s.csv").read_bytes() == _reference_csv(tmp_path / "reference.csv", bag, False)
-    # within the window the same bag streams at once
-    assert len(list(bag_reader.imu_chunks(bag, IMU, chunk=200, window=2000))) == -(-t.size // 200)
+def test_messy_bag_outcomes_are_the_input_rules(bag):
+    """What the rules make of the messy recording: the NaN sample dropped, of each swapped pair the
+    later-arriving older stamp dropped, the repeated stamp placed by its receive time."""
+    t, received, gyro, accel = _reference_arrays(bag)
+    st = run_filter(t, gyro, accel, load_filter_config(), received=received).status
+    messy = bag.name.startswith("messy")
+    counts = (st.dropped_nonfinite, st.dropped_out_of_order, st.stamps_not_advancing)
+    assert counts == ((1, 3, 1) if messy else (0, 0, 0))
+    assert st.dropped_out_of_range == st.dropped_repeated_stamp == st.time_jump_resets == 0
 
 
 def test_vectorised_cdr_rows_equal_parse_imu(motion):
@@ -187,8 +169,8 @@ def test_vectorised_cdr_rows_equal_parse_imu(motion):
 
 
 def test_magnetic_field_topic_beside_the_imu(motion, storage, tmp_path):
-    """The reader also returns a sensor_msgs/MagneticField topic (t, field in tesla), whole or in
-    chunks, from a bag holding both topics interleaved; the IMU topic reads as before."""
+    """The reader also returns a sensor_msgs/MagneticField topic (t, field in tesla, in stamp
+    order), from a bag holding both topics interleaved; the IMU topic reads as before."""
     bag = write_bag(tmp_path / "both", _messy_messages(motion), storage)
     from rosbags.highlevel import AnyReader
     with AnyReader([bag], default_typestore=bag_typestore()) as r:
@@ -201,9 +183,6 @@ def test_magnetic_field_topic_beside_the_imu(motion, storage, tmp_path):
     np.testing.assert_array_equal(t_mag, t_ref)
     np.testing.assert_array_equal(field, field_ref)
     assert 1e-5 < np.abs(field).max() < 1e-4                                  # tesla, as recorded
-    chunks = list(bag_reader.magnetic_field_chunks(bag, MAG, chunk=100, window=4))
-    assert len(chunks) == -(-t_ref.size // 100)
-    np.testing.assert_array_equal(np.concatenate([c[1] for c in chunks]), field_ref)
     for got, want in zip(bag_reader.read_imu_arrays(bag, IMU), _reference_arrays(bag)):
         np.testing.assert_array_equal(got, want)
     with pytest.raises(bag_reader.LogFormatError, match=f"expected {MAG_TYPE}, got {IMU_TYPE}"):
@@ -248,10 +227,10 @@ def test_mcap_compressions_and_layouts(motion, tmp_path, options):
 
 @pytest.mark.parametrize("layout", ["within-chunks", "across-chunks"])
 def test_messages_come_in_rosbags_log_time_order(motion, tmp_path, monkeypatch, layout):
-    """Which of two messages with one header stamp counts (the first one) depends on the bag's
-    message order, which rosbags gives by log time: a repeated stamp written after its original in
-    the file but logged before it is the one kept. Within a chunk the reader sorts by log time; where
-    chunks overlap in time (a writer that does not write in log-time order) it reads through rosbags."""
+    """Messages come in the bag's log-time order, as rosbags gives them (and as they arrived): a
+    copy written after its original in the file but logged before it comes first. Within a chunk
+    the reader sorts by log time; where chunks overlap in time (a writer that does not write in
+    log-time order) it reads through rosbags."""
     pytest.importorskip("mcap")
     t, gyro, accel = motion
     later = 0 if layout == "within-chunks" else 40
@@ -270,8 +249,9 @@ def test_messages_come_in_rosbags_log_time_order(motion, tmp_path, monkeypatch, 
     want = _reference_arrays(f)
     for g, w in zip(got, want):
         np.testing.assert_array_equal(g, w)
-    kept_dups = np.count_nonzero(np.all(np.isin(got[1], gyro + 1.0), axis=1))
-    assert kept_dups == len(range(50, t.size - later - 1, 37))             # every logged-first copy
+    assert np.all(np.diff(got[1]) >= 0)                                      # log times in order
+    copies = np.flatnonzero(np.all(np.isin(got[2], gyro + 1.0), axis=1))
+    assert copies.size == len(range(50, t.size - later - 1, 37)) and np.all(got[0][copies] == got[0][copies + 1])
 
 
 def test_corrupt_mcap_chunk_is_one_clear_error(motion, tmp_path):
@@ -304,7 +284,7 @@ def _bad_bags(motion, tmp_path: Path) -> list[tuple[Path, list[str], str]]:
     bag("wrong_type", [(IMU, MAG_TYPE, mag_cdr(t[k], [0, 0, 0])) for k in range(5)],
         phrase="expected sensor_msgs/msg/Imu, got sensor_msgs/msg/MagneticField")
     bag("one_finite", [(IMU, IMU_TYPE, good[0])] + [(IMU, IMU_TYPE, nan)] * 5,
-        phrase="expected at least 2 IMU messages with finite values, got 1")
+        phrase="expected at least 2 usable IMU messages, got 1 (5 non-finite)")
     bag("short", [(IMU, IMU_TYPE, r) for r in good[:3]] + [(IMU, IMU_TYPE, good[3][:100])] + [(IMU, IMU_TYPE, good[4])],
         phrase="message 3: expected a serialized sensor_msgs/msg/Imu (plain CDR)")
     bag("encapsulation", [(IMU, IMU_TYPE, r) for r in good[:5]] + [(IMU, IMU_TYPE, b"\x07\x07" + good[5][2:])],
@@ -328,50 +308,6 @@ def test_bad_bags_are_one_line_errors_and_leave_nothing(motion, tmp_path, capsys
             line = assert_one_line_error(err, phrase, str(bag))
             assert "Traceback" not in line
             assert list(out.iterdir()) == [], list(out.iterdir())       # no CSV, no temporaries
-
-
-def test_streaming_stamp_order_equals_the_whole_bag_sort_or_says_it_cannot(monkeypatch):
-    """The reordering window, on random batches (many repeated stamps, neighbours out of order,
-    NaN rows, a late straggler now and then): what imu_chunks hands on is exactly the whole-bag
-    sort (non-finite rows dropped, stable sort, first of each stamp kept) cut into chunks, or it
-    raises StampsOutOfOrder, and does so only if a stamp older than one handed on came in."""
-    rng = np.random.default_rng(7)
-    outcomes = {"streamed": 0, "reordered": 0, "refused": 0}
-    for _ in range(400):
-        n = int(rng.integers(2, 300))
-        t = np.round(np.sort(rng.uniform(0.0, n / 20.0, n)), 1)            # about half the stamps repeat
-        order = np.arange(n) + rng.integers(-3, 4, n) * (rng.random(n) < rng.choice([0.0, 0.2]))
-        if rng.random() < 0.3:
-            order[int(rng.integers(0, n))] += int(rng.integers(60, 300))     # a straggler, arriving late
-        t = t[np.argsort(order, kind="stable")]
-        gyro, accel = rng.standard_normal((n, 3)), rng.standard_normal((n, 3))
-        gyro[rng.random(n) < 0.05, 1] = np.nan
-        cuts = np.sort(rng.integers(0, n, int(rng.integers(0, 12))))
-        batches = [[c[a:b] for c in (t, gyro, accel)] for a, b in zip(np.r_[0, cuts], np.r_[cuts, n]) if b > a]
-        monkeypatch.setattr(bag_reader, "_samples", lambda *a, batches=batches: iter(batches))
-        chunk, window = int(rng.integers(1, 40)), int(rng.integers(1, 20))
-        try:
-            want = bag_reader.read_topic(Path("bag"), IMU, bag_reader.IMU)
-        except bag_reader.LogFormatError as exc:
-            with pytest.raises(bag_reader.LogFormatError, match=str(exc).split(": ", 2)[-1]):
-                list(bag_reader.imu_chunks(Path("bag"), IMU, chunk, window))
-            continue
-        handed = []
-        try:
-            for c in bag_reader.imu_chunks(Path("bag"), IMU, chunk, window):
-                assert 0 < c[0].size <= chunk
-                handed.append(c)
-        except bag_reader.StampsOutOfOrder as exc:
-            outcomes["refused"] += 1
-            seen = np.concatenate([c[0] for c in handed]) if handed else np.empty(0)
-            old, last = (float(x) for x in re.findall(r"(\d+\.\d+) s", str(exc)))
-            assert old < last == seen.max() and old in t        # a stamp older than one handed on came in
-            assert np.all(np.diff(seen) > 0) and np.all(np.isin(seen, want[0]))
-            continue
-        outcomes["reordered" if np.any(np.diff(t) < 0) else "streamed"] += 1
-        for got, w in zip((np.concatenate(c) for c in zip(*handed)), want):
-            np.testing.assert_array_equal(got, w)
-    assert min(outcomes.values()) > 30, outcomes
 
 
 def test_chunks_without_the_topic_are_not_read(motion, tmp_path, monkeypatch):

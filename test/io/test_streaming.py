@@ -82,7 +82,7 @@ def test_streaming_evaluation_equals_the_whole_log_functions(log):
     out = run_filter(s.t, s.gyro, s.accel, cfg)
     ev = evaluation.StreamingEvaluation(vicon)
     for a in range(0, len(imu), 400):
-        ev.add(a, out.t[a:a + 400], out.q[a:a + 400], out.covariance[a:a + 400])
+        ev.add(np.arange(a, min(a + 400, len(out.t))), out.t[a:a + 400], out.q[a:a + 400], out.covariance[a:a + 400])
     r = ev.result()
     for got, want in ((r.aligned, accuracy(out.q, out.t, vicon, True)), (r.raw, accuracy(out.q, out.t, vicon, False))):
         assert got.samples == want.samples and got.yaw_aligned == want.yaw_aligned
@@ -102,9 +102,9 @@ def test_streaming_benchmark_metric_equals_the_whole_log_one(log):
     movement = rng.random(len(imu)) > 0.3
     b = evaluation.StreamingBenchmark(truth, movement)
     for a in range(0, len(imu), 777):
-        b.add(a, out.t[a:a + 777], out.q[a:a + 777], out.covariance[a:a + 777])
+        b.add(np.arange(a, min(a + 777, len(imu))), out.t[a:a + 777], out.q[a:a + 777], out.covariance[a:a + 777])
     got, want = b.result(), benchmark_errors(out.q, truth, movement)
-    assert got.samples == want.samples
+    assert got.samples == want.samples and b.dropped == 0
     np.testing.assert_allclose([got.inclination_rmse, got.heading_rmse, got.total_rmse],
                                [want.inclination_rmse, want.heading_rmse, want.total_rmse], rtol=1e-9)
 
@@ -126,8 +126,8 @@ def test_an_error_mid_stream_leaves_no_csv_and_no_temporaries(tmp_path, log, smo
     imu, cal, cfg = log
 
     class Interrupt:
-        def add(self, start, t, q, cov):
-            if start > 1000:
+        def add(self, index, t, q, cov):
+            if index[0] > 1000:
                 raise KeyboardInterrupt
 
     run = streaming.stream_smoother if smooth else streaming.stream_filter

@@ -18,18 +18,17 @@ def test_csv_interrupted_mid_write_leaves_no_file(tmp_path, monkeypatch):
     imu = load_imu_log(write_imu_mat(tmp_path / "imuRaw1.mat", **good_imu_fields(50)))
     result = batch.run_log(imu, load_calibration(), load_filter_config())
     target = tmp_path / "estimate1.csv"
-    rows = []
+    from ukf_orientation_node.io import streaming
+    original = streaming.CsvStream.write
+    calls = []
 
-    class Writer:                      # the csv writer, interrupted (Ctrl-C) after 10 rows
-        def __init__(self, f):
-            self.f = f
-
-        def writerow(self, row):
-            rows.append(row)
-            if len(rows) > 10:
-                raise KeyboardInterrupt
-            self.f.write(",".join(map(str, row)) + "\n")
-    monkeypatch.setattr(batch.csv, "writer", Writer)
+    def interrupted(self, *args):      # the CSV writer, interrupted (Ctrl-C) after its first rows
+        calls.append(1)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        original(self, *args)
+    monkeypatch.setattr(streaming.CsvStream, "write", interrupted)
+    monkeypatch.setattr(batch, "CHUNK", 10)
     with pytest.raises(KeyboardInterrupt):
         batch.write_csv(target, result)
     assert list(tmp_path.iterdir()) == [tmp_path / "imuRaw1.mat"]      # no CSV, no temporary file

@@ -48,13 +48,14 @@ def test_out_of_range_and_gaps_are_counted_and_filtering_goes_on(ros_context):
         node._on_imu(_msg(1.01, (50.0, 0, 0), (0, 0, 9.81)))        # beyond max_angular_rate (20 rad/s)
         node._on_imu(_msg(1.02, (0, 0, 0), (0, 0, 500.0)))          # beyond max_acceleration (80 m/s^2)
         node._on_imu(_msg(1.03, (0, 0, 0), (0, 0, 9.81)))
-        node._on_imu(_msg(31.03, (0, 0, 0), (0, 0, 9.81)))          # a 30 s gap: bridged with max_dt
-        assert node.counters["dropped_out_of_range"] == 2 and node.counters["published"] == 3
-        assert node.ukf.status.clamped_steps == 1
+        node._on_imu(_msg(6.03, (0, 0, 0), (0, 0, 9.81)))           # a 5 s gap: bridged
+        st = node.ukf.status
+        assert st.dropped_out_of_range == 2 and node.counters["published"] == 3
+        assert st.clamped_steps == 1 and st.time_jump_resets == 0
         assert _state_ok(node)
-        node._on_imu(_msg(0.0, (0, 0, 0), (0, 0, 0.0)))             # zero accel, stamp back: reset
+        node._on_imu(_msg(0.0, (0, 0, 0), (0, 0, 0.0)))             # zero accel, stamp 6 s back: a restart
         node._on_imu(_msg(0.01, (0.1, 0, 0), (0, 0, 9.81)))
-        assert node.counters["time_jump_resets"] == 1 and _state_ok(node)
+        assert node.ukf.status.time_jump_resets == 1 and node.counters["published"] == 5 and _state_ok(node)
     finally:
         node.destroy_node()
 

@@ -61,7 +61,7 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout=60.0) -> str:
 @pytest.mark.parametrize("executor", ["events", "single_threaded"])
 def test_filter_node_process_params_file_and_cli_override(ros_context, executor_with, executor):
     proc = _start(console_script("ukf_orientation_node") + [
-        "--executor", executor, "--ros-args", "--params-file", str(CONFIG / "ukf.yaml"), "-p", "world_frame:=odom_test",
+        "--executor", executor, "--ros-args", "--params-file", str(CONFIG / "ukf.yaml"), "-p", "fixed_frame:=odom_test",
         "-p", "measurement_noise:=[3.0, 3.0, 3.0, 0.02, 0.02, 0.02]"])
     try:
         probe = Node("probe", context=ros_context)

@@ -8,7 +8,7 @@ import pytest
 from helpers import DEMO_DATA, spin_until
 
 rclpy = pytest.importorskip("rclpy")
-from ros_helpers import DEEP, Probe, msg_quaternion# noqa: E402
+from ros_helpers import DEEP, Probe, msg_quaternion  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
@@ -77,7 +77,7 @@ def test_message_contents_frames_and_conventions(ros_context, executor_with):
     assert 9.3 < raw.linear_acceleration.z < 10.3 and abs(raw.linear_acceleration.x) < 1.0
     assert list(raw.angular_velocity_covariance) == pytest.approx(list(np.diag([1e-4] * 3).ravel()))
     out_imu, pose, ori = probe.got["imu/data"][10], probe.got["pose"][10], probe.got["orientation"][10]
-    assert ori.header.frame_id == "world" and pose.header.frame_id == "world"
+    assert ori.header.frame_id == "odom" and pose.header.frame_id == "odom"
     assert out_imu.header.frame_id == "imu_test"
     assert _t(out_imu.header) == _t(ori.header) == _t(pose.header)
     q = msg_quaternion(out_imu.orientation)
@@ -116,26 +116,29 @@ def test_bad_messages_are_dropped_counted_and_publishing_goes_on(ros_context, ex
     assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=120)
     good = _level(5)
     bad = [(100.05, (math.nan, 0.0, 0.0), (0.0, 0.0, 9.81)), (100.06, (0.0, 0.0, 0.0), (0.0, math.inf, 9.81)),
-           (100.04, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81))]          # the last repeats the previous stamp
-    assert _feed(probe, ex, good + bad + _level(5, t0=100.07), wait_for=10)
-    assert spin_until(ex, lambda: ukf.counters["received"] == 13, timeout=120)
-    assert ukf.counters["dropped_nonfinite"] == 2 and ukf.counters["dropped_duplicate_stamp"] == 1
-    assert ukf.counters["published"] == 10 and len(probe.got["orientation"]) == 10
+           (100.04, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)),          # the previous stamp again: placed by receive time
+           (100.035, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81))]         # a little older: dropped
+    assert _feed(probe, ex, good + bad + _level(5, t0=100.07), wait_for=11)
+    assert spin_until(ex, lambda: ukf.counters["received"] == 14, timeout=120)
+    st = ukf.ukf.status
+    assert (st.dropped_nonfinite, st.stamps_not_advancing, st.dropped_out_of_order) == (2, 1, 1)
+    assert ukf.counters["published"] == 11 and len(probe.got["orientation"]) == 11
     assert np.all(np.isfinite(ukf.ukf.q)) and np.all(np.linalg.eigvalsh(ukf.ukf.covariance) > 0)
 
 
 @pytest.mark.timeout(300)
-def test_backwards_stamp_resets_the_filter(ros_context, executor_with):
+def test_backwards_stamp_restarts_the_filter(ros_context, executor_with):
+    """A looped replay (stamps 100 s back) restarts the filter at once; stamps a little older than
+    the last (neighbours swapped) are dropped, not taken for a restart."""
     ukf, probe = _filter(ros_context), Probe(ros_context)
     ex = executor_with(ukf, probe)
     assert spin_until(ex, lambda: probe.raw_pub.get_subscription_count() >= 2, timeout=120)
     assert _feed(probe, ex, _level(10, t0=200.0) + _level(3, t0=100.0), wait_for=13)
-    assert ukf.counters["time_jump_resets"] == 1 and ukf.counters["resets"] == 1
+    assert ukf.ukf.status.time_jump_resets == 1
     assert ukf.ukf.t == pytest.approx(100.02)
-    assert ukf.set_parameters([Parameter("reset_on_time_jump", value=False)])[0].successful
-    assert _feed(probe, ex, _level(2, t0=50.0), wait_for=13)
+    assert _feed(probe, ex, _level(2, t0=100.0), wait_for=13)
     assert spin_until(ex, lambda: ukf.counters["received"] == 15, timeout=120)
-    assert ukf.counters["dropped_old_stamp"] == 2 and ukf.counters["time_jump_resets"] == 1
+    assert ukf.ukf.status.dropped_out_of_order == 2 and ukf.ukf.status.time_jump_resets == 1
 
 
 @pytest.mark.timeout(300)
@@ -155,7 +158,7 @@ def test_parameters_validated_runtime_changes_and_read_only(ros_context, executo
     assert ukf.set_parameters([Parameter("measurement_noise", value=new)])[0].successful
     assert ukf.ukf.config.measurement_noise == tuple(new)      # applies from the next sample
     ro = ukf.set_parameters([Parameter("world_frame", value="map")])[0]
-    assert not ro.successful and ukf.get_parameter("world_frame").value == "world"
+    assert not ro.successful and ukf.get_parameter("world_frame").value == "enu"
     with pytest.raises(ParameterError, match="parameter 'initial_covariance': element 2"):
         _filter(ros_context, initial_covariance=[0.1, 0.1, 0.0, 0.1, 0.1, 0.1])
     ukf.destroy_node()

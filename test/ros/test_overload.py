@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import spin_until
+from helpers import spin_until
 
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
@@ -64,10 +64,10 @@ def _record_batches(node: UkfOrientationNode) -> list[list[int]]:
         batches.append([taken, 0])
         on_batch(taken)
 
-    def proc(raw):
+    def proc(raw, received):
         if batches:
             batches[-1][1] += 1
-        process(raw)
+        process(raw, received)
     node.diagnostics.on_batch, node._process = batch, proc
     return batches
 
@@ -151,7 +151,7 @@ def test_decimated_outputs_and_cached_parameters_follow_changes(ros_context, exe
     for m in msgs[10:]:
         probe.pub.publish(m)
     assert spin_until(ex, lambda: node.counters["received"] == 20, timeout=30)
-    dropped = node.counters["dropped_out_of_range"]       # every accel z is 9.81 m/s^2 > 5
+    dropped = node.ukf.status.dropped_out_of_range       # every accel z is 9.81 m/s^2 > 5
     assert dropped == 10 and node.counters["published"] == 10
 
 

@@ -61,11 +61,13 @@ def _stamp(m) -> float:
 
 @pytest.fixture(scope="module")
 def pipeline_bag(tmp_path_factory):
-    """A whole log replayed at 20x real time through filter and recorder (separate processes)."""
+    """A whole log replayed at 20x real time through filter and recorder (separate processes), the
+    lossless pipeline's QoS (config/replay_pipeline.yaml) on replay and filter."""
     bag = tmp_path_factory.mktemp("pipeline") / "bag"
+    pipeline = str(REPO / "config/replay_pipeline.yaml")
     recorder = _proc("orientation_recorder", "-p", f"output:={bag}", "-p", "stop_after_idle:=3.0")
     filt = _proc("ukf_orientation_node", "--params-file", str(REPO / "config/ukf.yaml"),
-                 "-p", "input_reliability:=reliable")
+                 "--params-file", pipeline)
     try:
         # wait until the recorder has subscribed to the filter's outputs
         import rclpy as r
@@ -84,8 +86,8 @@ def pipeline_bag(tmp_path_factory):
         if not ready:
             pytest.fail("filter and recorder did not become ready: " + _finish(filt) + _finish(recorder))
         replay = _proc("imu_replay_node", "--params-file", str(REPO / "config/calibration.yaml"),
-                       "-p", f"data_dir:={DATA_DIR}", "-p", f"dataset:={DATASET}", "-p", "rate:=20.0",
-                       "-p", "wait_for_subscribers:=2")
+                       "--params-file", pipeline, "-p", f"data_dir:={DATA_DIR}", "-p", f"dataset:={DATASET}",
+                       "-p", "rate:=20.0", "-p", "wait_for_subscribers:=2")
         replay_out = replay.communicate(timeout=600)[0]
         recorder_out = recorder.communicate(timeout=300)[0]
     finally:

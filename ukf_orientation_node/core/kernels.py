@@ -120,7 +120,8 @@ CONFIG = Layout(
     ("rest_gyro_threshold", 1), ("rest_accel_threshold", 1), ("rest_rate_std", 1), ("mag_heading_noise", 1),
     ("mag_norm_tolerance", 1), ("mag_dip_tolerance", 1), ("mag_rejection_seconds", 1),
     ("mag_reference_seconds", 1), ("declination", 1), ("mag_hard_iron", 3), ("mag_soft_iron", 9),
-    ("mag_heading_gate", 1),
+    ("mag_heading_gate", 1), ("max_angular_rate", 1), ("max_acceleration", 1), ("constant_dt", 1),
+    ("max_stamp_jump", 1),
 )
 #: Fields of FilterConfig that are not packed, and where they act instead.
 UNPACKED = {"gyro_bias_estimation": "the state's size (QuaternionUKF)",
@@ -159,6 +160,10 @@ P_DECLINATION = CONFIG.offset("declination")
 P_MAG_HARD = CONFIG.offset("mag_hard_iron")
 P_MAG_SOFT = CONFIG.offset("mag_soft_iron")
 P_MAG_GATE = CONFIG.offset("mag_heading_gate")
+P_MAX_RATE = CONFIG.offset("max_angular_rate")
+P_MAX_ACCEL = CONFIG.offset("max_acceleration")
+P_CONSTANT_DT = CONFIG.offset("constant_dt")
+P_MAX_STAMP_JUMP = CONFIG.offset("max_stamp_jump")
 N_PARAMS = CONFIG.size
 
 #: The filter's scalar state (besides q, v and the covariance).
@@ -188,6 +193,10 @@ STATE = Layout(
     ("mag_cand_seconds", 1),            # time the candidate has been steady, s
     ("lp_seconds", 1),                  # accelerometer low-pass: time since it (re)started, s
     ("mag_gated_seconds", 1),           # magnetometer: the heading gate's account, s
+    ("last_stamp", 1),                  # input rules: the last used sample's stamp, s
+    ("last_received", 1),               # its receive time, s (NaN: unknown)
+    ("time_offset", 1),                 # filter time minus stamp (non-zero after stamps that did not advance)
+    ("typical_dt", 1),                  # the typical step, s (what a gap is longer than)
 )
 A_T = STATE.offset("t")
 A_T0 = STATE.offset("t0")
@@ -214,6 +223,10 @@ A_MAG_CAND_DIP = STATE.offset("mag_cand_dip")
 A_MAG_CAND_SECONDS = STATE.offset("mag_cand_seconds")
 A_LP_SECONDS = STATE.offset("lp_seconds")
 A_MAG_GATED_SECONDS = STATE.offset("mag_gated_seconds")
+A_LAST_STAMP = STATE.offset("last_stamp")
+A_LAST_RECEIVED = STATE.offset("last_received")
+A_TIME_OFFSET = STATE.offset("time_offset")
+A_TYPICAL_DT = STATE.offset("typical_dt")
 N_AUX = STATE.size
 
 #: The counters (int64), the last step's flags included.
@@ -221,6 +234,8 @@ COUNTERS = Layout(
     ("samples", 1), ("accel_rejected", 1), ("frozen_samples", 1), ("frozen_episodes", 1), ("saturated", 1),
     ("clamped", 1), ("mean_iterations", 1), ("accel_used", 1), ("gyro_used", 1), ("rest_samples", 1),
     ("at_rest", 1), ("mag_samples", 1), ("mag_used", 1), ("mag_rejected", 1), ("mag_recoveries", 1),
+    ("outcome", 1), ("dropped_nonfinite", 1), ("dropped_out_of_range", 1), ("dropped_out_of_order", 1),
+    ("dropped_repeated_stamp", 1), ("stamps_not_advancing", 1), ("time_jump_resets", 1),
 )
 C_SAMPLES = COUNTERS.offset("samples")
 C_ACCEL_REJECTED = COUNTERS.offset("accel_rejected")
@@ -237,7 +252,25 @@ C_MAG_SAMPLES = COUNTERS.offset("mag_samples")
 C_MAG_USED = COUNTERS.offset("mag_used")
 C_MAG_REJECTED = COUNTERS.offset("mag_rejected")
 C_MAG_RECOVERIES = COUNTERS.offset("mag_recoveries")
+C_OUTCOME = COUNTERS.offset("outcome")
+C_DROPPED_NONFINITE = COUNTERS.offset("dropped_nonfinite")
+C_DROPPED_RANGE = COUNTERS.offset("dropped_out_of_range")
+C_DROPPED_ORDER = COUNTERS.offset("dropped_out_of_order")
+C_DROPPED_REPEATED = COUNTERS.offset("dropped_repeated_stamp")
+C_NOT_ADVANCING = COUNTERS.offset("stamps_not_advancing")
+C_TIME_JUMPS = COUNTERS.offset("time_jump_resets")
 N_COUNTS = COUNTERS.size
+
+#: What the input rules (:func:`_admit`) did with a sample: used (its stamp; the receive time's
+#: spacing, its stamp not having advanced; first after the filter restarted on a time jump), or
+#: dropped (a non-finite value; a value beyond max_angular_rate / max_acceleration; a stamp older
+#: than the last; a repeated stamp without a receive time that advanced).
+(USED, USED_RECEIVE_SPACING, USED_AFTER_RESTART, DROPPED_NONFINITE, DROPPED_OUT_OF_RANGE, DROPPED_OUT_OF_ORDER,
+ DROPPED_REPEATED_STAMP) = range(7)
+#: A step longer than this many typical steps (and than max_dt) is a gap in the input.
+GAP_STEPS = 5.0
+#: How fast the typical step follows longer steps (it follows shorter ones at once).
+TYPICAL_DT_GAIN = 0.01
 
 #: The detector's scalar state (one float array, so the compiled filter step can own it): the sample
 #: count, the frozen flag, the episode count and the stuck value (x, y, z).
@@ -1230,15 +1263,92 @@ def _initialise(q, v, cov, aux, params, t, accel):
 
 @njit(**JIT)
 def _time_step(aux, counts, t, max_dt):
-    """Seconds since the last sample and whether it was a gap: a gap longer than ``max_dt`` is
-    bridged with ``max_dt``."""
+    """Seconds since the last sample and whether it was a gap: a step longer than
+    :func:`_gap_bound` is bridged with that bound (counted as clamped). The typical step follows
+    shorter steps at once and longer ones slowly (``TYPICAL_DT_GAIN``), gaps not at all, so an IMU
+    at any rate (5 Hz as well as 1 kHz) is integrated whole."""
     dt = t - aux[A_T]
-    gap = dt > max_dt
+    typical = aux[A_TYPICAL_DT]
+    if dt > 0.0 and (typical == 0.0 or dt < typical):
+        aux[A_TYPICAL_DT] = dt
+    bound = _gap_bound(aux, max_dt)
+    gap = dt > bound
     if gap:
-        dt = max_dt
+        dt = bound
         counts[C_CLAMPED] += 1
+    elif dt > typical > 0.0:
+        aux[A_TYPICAL_DT] += TYPICAL_DT_GAIN * (dt - typical)
     aux[A_T] = t
     return dt, gap
+
+
+@njit(**JIT)
+def _gap_bound(aux, max_dt):
+    """The longest step that is no gap, s: ``max_dt``, or ``GAP_STEPS`` typical steps of a slower IMU."""
+    return max(max_dt, GAP_STEPS * aux[A_TYPICAL_DT])
+
+
+@njit(**JIT)
+def _admit(aux, counts, params, stamp, received, gyro, accel):
+    """The input rules, the same for the node and the batch: whether this sample (``stamp`` and
+    ``received`` s, NaN: receive time unknown; ``gyro`` rad/s, ``accel`` m/s^2) is used, and at
+    which filter time. Returns (outcome, t): ``outcome`` one of ``USED``.. ``DROPPED_*`` (counted).
+
+    * a non-finite value, or a component beyond ``max_angular_rate`` / ``max_acceleration``: dropped;
+    * ``constant_dt`` > 0: the stamps are ignored, every step is ``constant_dt`` (imu_tools' rule);
+    * a stamp more than ``max_stamp_jump`` ahead of the last, or behind it by more than a gap
+      (:func:`_gap_bound`): the source's clock jumped (set after boot, a looped replay, a restart):
+      the filter restarts from this sample;
+    * a stamp a little behind the last: dropped (out of order);
+    * a stamp equal to the last (a driver that sends zero or repeated stamps): the receive time's
+      spacing is used where it advanced, else the sample is dropped;
+    * else: used at its stamp (plus the offset that stamps which did not advance left)."""
+    for k in range(3):
+        if not (math.isfinite(gyro[k]) and math.isfinite(accel[k])):
+            counts[C_DROPPED_NONFINITE] += 1
+            return DROPPED_NONFINITE, 0.0
+    if max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > params[P_MAX_RATE] or \
+            max(abs(accel[0]), abs(accel[1]), abs(accel[2])) > params[P_MAX_ACCEL]:
+        counts[C_DROPPED_RANGE] += 1
+        return DROPPED_OUT_OF_RANGE, 0.0
+    if aux[A_INITIALIZED] == 0.0:
+        aux[A_LAST_STAMP], aux[A_LAST_RECEIVED], aux[A_TIME_OFFSET] = stamp, received, 0.0
+        return USED, stamp
+    if params[P_CONSTANT_DT] > 0.0:
+        aux[A_LAST_STAMP], aux[A_LAST_RECEIVED] = stamp, received
+        return USED, aux[A_T] + params[P_CONSTANT_DT]
+    step = stamp - aux[A_LAST_STAMP]
+    if step > params[P_MAX_STAMP_JUMP] or step < -_gap_bound(aux, params[P_MAX_DT]):
+        counts[C_TIME_JUMPS] += 1
+        return USED_AFTER_RESTART, stamp
+    if step < 0.0:
+        counts[C_DROPPED_ORDER] += 1
+        return DROPPED_OUT_OF_ORDER, 0.0
+    if step == 0.0:
+        if received > aux[A_LAST_RECEIVED]:       # False for NaN: no receive time to go by
+            t = aux[A_T] + (received - aux[A_LAST_RECEIVED])
+            aux[A_TIME_OFFSET] = t - stamp
+            aux[A_LAST_RECEIVED] = received
+            counts[C_NOT_ADVANCING] += 1
+            return USED_RECEIVE_SPACING, t
+        counts[C_DROPPED_REPEATED] += 1
+        return DROPPED_REPEATED_STAMP, 0.0
+    aux[A_LAST_STAMP], aux[A_LAST_RECEIVED] = stamp, received
+    return USED, stamp + aux[A_TIME_OFFSET]
+
+
+@njit(**JIT)
+def _restart(aux, counts, det, stamp, received):
+    """Forget the estimate (a time jump): the next step initialises from its accelerometer; the
+    counters and the frozen-gyro detector's episode count are kept."""
+    for i in range(aux.shape[0]):
+        aux[i] = 0.0
+    aux[A_ACCEL_D2] = math.nan
+    aux[A_LAST_STAMP], aux[A_LAST_RECEIVED] = stamp, received
+    episodes = det[DET_EPISODES]
+    for i in range(det.shape[0]):
+        det[i] = 0.0
+    det[DET_EPISODES] = episodes
 
 
 @njit(**JIT)
@@ -1271,7 +1381,7 @@ def _startup_stretch(q, v, aux, params, t, gyro, accel, accel_norm):
 
 
 @njit(**INLINED)
-def _step(state, prediction, params, t, gyro, accel, mag):
+def _step(state, prediction, params, stamp, received, gyro, accel, mag):
     """Process one IMU sample in place (see ``QuaternionUKF.step``); inlined into :func:`run_log`
     (never called from Python: that would compile it a second time).
 
@@ -1279,21 +1389,31 @@ def _step(state, prediction, params, t, gyro, accel, mag):
     len(v), aux (:data:`STATE`), counts (:data:`COUNTERS`), and the frozen-gyro detector's det
     (:data:`DETECTOR`), gyro and accel windows); ``prediction`` = (q, v, cov, cross), written for
     the smoother: the prediction into this sample and Cov(x_k-1, x_k). ``params``:
-    :func:`pack_config`. ``t`` s, ``gyro`` rad/s, ``accel`` m/s^2 (body frame), ``mag`` the
-    magnetometer sample of this step (tesla, body frame) or NaN (none: 6-D).
+    :func:`pack_config`. ``stamp`` and ``received`` s (NaN: receive time unknown), ``gyro``
+    rad/s, ``accel`` m/s^2 (body frame), ``mag`` the magnetometer sample of this step (tesla, body
+    frame) or NaN (none: 6-D). The outcome (:func:`_admit`) is left in ``counts[C_OUTCOME]``.
 
-    Order: start-up (first sample, time step, the start-up bias stretch), the sensors' conditioning
+    Order: the input rules (a dropped sample changes nothing else), start-up (first sample, time
+    step, the start-up bias stretch), the sensors' conditioning
     and measurement rows (gyroscope: frozen, saturated; rest; accelerometer: low-pass, norm gate),
     predict, the joint update of the rows in use, then the magnetometer's heading update.
     """
     q, v, cov, aux, counts, det, det_gyro, det_accel = state
     pred_q, pred_v, pred_cov, cross = prediction
     n = cov.shape[0]
-    if aux[A_INITIALIZED] == 0.0:
+    outcome, t = _admit(aux, counts, params, stamp, received, gyro, accel)
+    counts[C_OUTCOME] = outcome
+    if outcome > USED_AFTER_RESTART:
+        counts[C_ACCEL_USED] = counts[C_GYRO_USED] = counts[C_MAG_USED] = 0
+        return
+    if outcome == USED_AFTER_RESTART:
+        _restart(aux, counts, det, stamp, received)
+    first = aux[A_INITIALIZED] == 0.0
+    if first:
         _initialise(q, v, cov, aux, params, t, accel)
     dt, gap = _time_step(aux, counts, t, params[P_MAX_DT])
     dt_noise = max(dt, NOISE_MIN_DT)
-    restart = gap or counts[C_SAMPLES] == 0
+    restart = gap or first
     z = np.empty(N_Z)
     noise = np.empty(N_Z)
     rows = np.empty(3, dtype=np.bool_)
@@ -1346,32 +1466,37 @@ def _step(state, prediction, params, t, gyro, accel, mag):
 
 
 @njit(**JIT)
-def run_log(state, params, t, gyro, accel, mag, out, pred, keep_predictions):
+def run_log(state, params, t, received, gyro, accel, mag, out, pred, keep_predictions):
     """:func:`_step` over a stretch of samples (T >= 1), continuing from ``state``, writing each
     sample's results (``mag``: (T, 3) magnetometer samples, NaN rows where none, or no rows for a
     6-D run); with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``
     (what :func:`rts_smooth` needs).
 
-    ``state`` = (q, v, cov, aux, counts, det, det_gyro, det_accel), updated in place (what
-    ``QuaternionUKF`` holds); ``out`` = (q, v, cov, accel_used, gyro_used, accel_d2) with T
-    rows; ``pred`` = (q, v, cov, cross) with T rows when kept (else any).
+    ``t`` (T,) stamps and ``received`` (T,) receive times (no rows: unknown), s: the input rules'
+    times (:func:`_admit`). ``state`` = (q, v, cov, aux, counts, det, det_gyro, det_accel), updated
+    in place (what ``QuaternionUKF`` holds); ``out`` = (q, v, cov, accel_used, gyro_used, accel_d2,
+    outcome) with T rows (a dropped sample's row holds the state as it was); ``pred`` = (q, v, cov,
+    cross) with T rows when kept (else any).
     """
     q, v, cov, aux, counts = state[0], state[1], state[2], state[3], state[4]
-    q_out, v_out, cov_out, accel_used, gyro_used, accel_d2 = out
+    q_out, v_out, cov_out, accel_used, gyro_used, accel_d2, outcome = out
     q_pred, v_pred, cov_pred, cross = pred
     n = cov.shape[0]
     prediction = (np.empty(4), np.empty(n - 3), np.empty((n, n)), np.empty((n, n)))
     pq, pv, pc, cr = prediction
     no_mag = np.full(3, np.nan)
     with_mag = mag.shape[0] == t.shape[0]
+    with_received = received.shape[0] == t.shape[0]
     for k in range(t.shape[0]):
-        _step(state, prediction, params, t[k], gyro[k], accel[k], mag[k] if with_mag else no_mag)
+        _step(state, prediction, params, t[k], received[k] if with_received else math.nan, gyro[k], accel[k],
+              mag[k] if with_mag else no_mag)
         _set1(q_out[k], q)
         _set1(v_out[k], v)
         _set2(cov_out[k], cov)
         accel_used[k] = counts[C_ACCEL_USED] != 0
         gyro_used[k] = counts[C_GYRO_USED] != 0
         accel_d2[k] = aux[A_ACCEL_D2]
+        outcome[k] = counts[C_OUTCOME]
         if keep_predictions:
             _set1(q_pred[k], pq)
             _set1(v_pred[k], pv)

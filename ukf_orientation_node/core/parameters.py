@@ -20,6 +20,8 @@ from imu_replay_node.common.parameter_table import ParameterSpec, ParameterTable
 
 #: The filter node's name: its section in parameter files.
 FILTER_NODE = "ukf_orientation_node"
+#: The world conventions of the outputs (``world_frame``): ENU (REP 103), NED, NWU (imu_tools' names).
+WORLD_FRAMES = ("enu", "ned", "nwu")
 
 
 def _diag(rot: float, rate: float) -> tuple[float, ...]:
@@ -64,7 +66,8 @@ _FILTER = (
                   1e-4, 100.0),
     ParameterSpec("static_accel_threshold", 0.5, "m/s^2",
                   "static (start-up bias) if | |a| - gravity | is below this", 1e-3, 100.0),
-    ParameterSpec("max_dt", 0.1, "s", "a longer time step (a gap in the input) is clamped to this", 1e-4, 10.0),
+    ParameterSpec("max_dt", 0.1, "s", "a step longer than this and than 5 typical steps is a gap in the input, "
+                  "bridged with the longer of the two", 1e-4, 10.0),
     ParameterSpec("gyro_bias_estimation", True, "",
                   "estimate the gyro bias as a state (n = 9: orientation, rate, bias; false: the seed's 6-state UKF "
                   "with the start-up bias held fixed)", runtime=False),
@@ -116,6 +119,20 @@ _FILTER = (
     ParameterSpec("mag_soft_iron", (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), "",
                   "soft-iron matrix (row-major 3 x 3) applied after the offset (calibrate_mag writes it)",
                   -100.0, 100.0),
+    # the input rules (kernels._admit), the same for the node and the batch
+    ParameterSpec("max_angular_rate", 100.0, "rad/s",
+                  "a sample with a |gyro| component above this is dropped (default: beyond any MEMS gyro's "
+                  "range, 2000-4000 deg/s; set your sensor's; inf: off)", 0.1, 1000.0, inf_allowed=True),
+    ParameterSpec("max_acceleration", 2000.0, "m/s^2",
+                  "a sample with an |accel| component above this is dropped (default: beyond any MEMS "
+                  "accelerometer's range, 16-200 g; set your sensor's; inf: off)", 1.0, 10000.0, inf_allowed=True),
+    ParameterSpec("constant_dt", 0.0, "s",
+                  "> 0: every step is this long and the stamps are ignored (imu_tools' constant_dt); 0: the stamps, "
+                  "or the receive times' spacing where the stamps do not advance", 0.0, 10.0),
+    ParameterSpec("max_stamp_jump", 10.0, "s",
+                  "a stamp this much ahead of the last (a clock set after boot), or behind it by more than a gap "
+                  "(a looped replay, a restarted driver), restarts the filter from that sample", 1e-3, 1e9,
+                  inf_allowed=True),
 )
 
 _NODE = (
@@ -125,10 +142,34 @@ _NODE = (
     ParameterSpec("mag_max_age", 0.1, "s",
                   "a magnetometer sample is used at the first IMU sample at or after its stamp, and only within "
                   "this long of it", 1e-4, 10.0, in_filter=False),
-    ParameterSpec("world_frame", "world", "", "frame_id of orientation and pose (the fixed ENU world)",
+    ParameterSpec("world_frame", "enu", "",
+                  "the world convention of the published orientation (REP 103: enu; ned; nwu, as imu_tools); the "
+                  "filter runs in ENU and converts at the outputs", runtime=False, in_filter=False,
+                  choices=WORLD_FRAMES, hint="world_frame names a convention; the frame id is fixed_frame"),
+    ParameterSpec("fixed_frame", "odom", "",
+                  "frame_id of orientation, pose and the tf parent (REP 105: odom, as imu_tools)", runtime=False,
+                  in_filter=False, required=True),
+    ParameterSpec("publish_tf", False, "",
+                  "broadcast the orientation on tf: fixed_frame -> the IMU message's frame_id (needs tf2_ros)",
                   runtime=False, in_filter=False),
-    ParameterSpec("qos_depth", 1000, "messages", "history depth of the subscription and publishers", 1, 100000,
+    ParameterSpec("reverse_tf", False, "",
+                  "with publish_tf: broadcast the inverse, the IMU's frame_id -> fixed_frame (imu_tools' reverse_tf)",
                   runtime=False, in_filter=False),
+    ParameterSpec("publish_debug_topics", False, "",
+                  "also publish imu/rpy/filtered (geometry_msgs/Vector3Stamped: roll, pitch, yaw in rad, ZYX, as "
+                  "imu_tools) and imu/rpy/raw (the accelerometer's roll and pitch)", runtime=False, in_filter=False),
+    ParameterSpec("mag_bias_x", 0.0, "T", "imu_tools' name for mag_hard_iron[0] (x); give one or the other",
+                  -1.0, 1.0, runtime=False, in_filter=False),
+    ParameterSpec("mag_bias_y", 0.0, "T", "imu_tools' name for mag_hard_iron[1] (y)", -1.0, 1.0, runtime=False,
+                  in_filter=False),
+    ParameterSpec("mag_bias_z", 0.0, "T", "imu_tools' name for mag_hard_iron[2] (z)", -1.0, 1.0, runtime=False,
+                  in_filter=False),
+    ParameterSpec("no_input_warning", 5.0, "s",
+                  "no message within this long of ready: one warning naming the topic and its QoS (0: never)",
+                  0.0, 3600.0, runtime=False, in_filter=False),
+    ParameterSpec("qos_depth", 100, "messages",
+                  "history depth of the subscriptions and publishers (with keep_last: what a slow subscriber can "
+                  "fall behind before it loses its own oldest messages)", 1, 100000, runtime=False, in_filter=False),
     ParameterSpec("input_reliability", "best_effort", "",
                   "reliability of the imu/data_raw subscription: best_effort takes both sensor-data (best-effort) "
                   "and reliable publishers but may drop under overload; reliable is lossless with reliable "
@@ -138,21 +179,12 @@ _NODE = (
                   "reliability of orientation, imu/data and pose: reliable serves every subscriber "
                   "(best-effort ones too); best_effort serves only best-effort subscribers",
                   runtime=False, in_filter=False, choices=("reliable", "best_effort")),
-    ParameterSpec("qos_history", "keep_all", "",
-                  "keep_all (reliable back-pressure: nothing dropped) or keep_last (qos_depth)",
-                  runtime=False, in_filter=False, choices=("keep_all", "keep_last")),
+    ParameterSpec("qos_history", "keep_last", "",
+                  "keep_last (live: a slow subscriber loses only its own old messages) or keep_all (lossless: a "
+                  "slow reliable subscriber back-pressures the node; the replay pipeline's choice)",
+                  runtime=False, in_filter=False, choices=("keep_last", "keep_all")),
     ParameterSpec("position_variance", 1.0e6, "m^2", "variance of the (unknown, zero) position in pose",
                   0.0, 1e12, runtime=False, in_filter=False),
-    ParameterSpec("reset_on_time_jump", True, "", "reset the filter when a stamp goes backwards (looped replay)",
-                  in_filter=False),
-    ParameterSpec("max_angular_rate", 100.0, "rad/s",
-                  "messages with a |gyro| component above this are dropped (default: beyond any MEMS gyro's "
-                  "range, 2000-4000 deg/s; set your sensor's; inf: off)",
-                  0.1, 1000.0, inf_allowed=True, in_filter=False),
-    ParameterSpec("max_acceleration", 2000.0, "m/s^2",
-                  "messages with an |accel| component above this are dropped (default: beyond any MEMS "
-                  "accelerometer's range, 16-200 g; set your sensor's; inf: off)",
-                  1.0, 10000.0, inf_allowed=True, in_filter=False),
     ParameterSpec("imu_data_every", 1, "inputs",
                   "publish imu/data for every N-th filtered input (1: each, 0: off; orientation: always each)",
                   0, 1000000, in_filter=False),
@@ -171,8 +203,19 @@ _NODE = (
                   0.01, 3600.0, in_filter=False),
 )
 
+#: imu_filter_madgwick's parameters that have no meaning here, and what to use instead (a file
+#: moved over from imu_tools gets one line naming each; every other of its keys is accepted).
+IMU_TOOLS_REFUSED = {
+    "gain": "there is no Madgwick gain: the noise parameters (measurement_noise, process_noise) set the weighting",
+    "zeta": "the gyro bias is a filter state: gyro_bias_estimation and gyro_bias_noise",
+    "stateless": "the filter always integrates the gyro; for orientation from the accelerometer alone use "
+                 "imu_replay_node.sensor.quaternion.roll_pitch_from_accel offline",
+    "orientation_stddev": "the published covariance is the filter's own (from its state covariance); "
+                          "see noise_scaled in the docs to change its level",
+}
+
 #: Every parameter of ``ukf_orientation_node``, by name (filter parameters first).
-PARAMETERS = ParameterTable(FILTER_NODE, _FILTER + _NODE)
+PARAMETERS = ParameterTable(FILTER_NODE, _FILTER + _NODE, refused=IMU_TOOLS_REFUSED)
 #: The names of the :class:`FilterConfig` fields.
 FILTER_PARAMETER_NAMES: tuple[str, ...] = tuple(p.name for p in _FILTER)
 
@@ -235,6 +278,10 @@ class FilterConfig:
     declination: float = _D["declination"]
     mag_hard_iron: tuple[float, ...] = _D["mag_hard_iron"]
     mag_soft_iron: tuple[float, ...] = _D["mag_soft_iron"]
+    max_angular_rate: float = _D["max_angular_rate"]
+    max_acceleration: float = _D["max_acceleration"]
+    constant_dt: float = _D["constant_dt"]
+    max_stamp_jump: float = _D["max_stamp_jump"]
 
     @classmethod
     def appendix(cls, **changes: Value) -> FilterConfig:

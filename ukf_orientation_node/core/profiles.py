@@ -25,6 +25,11 @@ def rig_params_file() -> Path:
     return config_dir() / "penn_rig.yaml"
 
 
+def pipeline_params_file() -> Path:
+    """``config/replay_pipeline.yaml``: the lossless replay pipeline's QoS (demo, launch/replay_demo.launch.py)."""
+    return config_dir() / "replay_pipeline.yaml"
+
+
 def load_filter_parameters(path: str | Path | None = None) -> dict:
     """All ``ros__parameters`` of ``ukf_orientation_node`` in a parameters file."""
     return read_node_parameters(path or default_params_file(), FILTER_NODE)

@@ -30,10 +30,16 @@ from ukf_orientation_node.core.kernels import (
     A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_AT_REST,
     C_CLAMPED, C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MAG_RECOVERIES, C_MAG_REJECTED, C_MAG_SAMPLES,
     C_MAG_USED, C_MEAN_ITERATIONS, C_REST_SAMPLES, C_SAMPLES, C_SATURATED, DET_EPISODES, DET_SIZE, N_AUX, N_COUNTS,
-    pack_config, rotation_matrix, rts_smooth, run_log, world_covariance)
+    USED_AFTER_RESTART, pack_config, rotation_matrix, rts_smooth, run_log, world_covariance)
+from ukf_orientation_node.core.kernels import (  # noqa: F401 - the input rules' outcomes, public here
+    C_DROPPED_NONFINITE, C_DROPPED_ORDER, C_DROPPED_RANGE, C_DROPPED_REPEATED, C_NOT_ADVANCING, C_OUTCOME,
+    C_TIME_JUMPS, DROPPED_NONFINITE, DROPPED_OUT_OF_ORDER, DROPPED_OUT_OF_RANGE, DROPPED_REPEATED_STAMP, USED,
+    USED_RECEIVE_SPACING)
 from ukf_orientation_node.core.parameters import FilterConfig
 
-__all__ = ["FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "attitude_from_accel",
+__all__ = ["DROPPED_NONFINITE", "DROPPED_OUT_OF_ORDER", "DROPPED_OUT_OF_RANGE", "DROPPED_REPEATED_STAMP",
+           "USED", "USED_AFTER_RESTART", "USED_RECEIVE_SPACING", "OUTCOMES",
+           "FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "attitude_from_accel",
            "initial_covariance", "rotation_matrix", "rts_smooth", "run_filter", "run_filters", "warm_up",
            "world_covariance"]
 
@@ -54,6 +60,16 @@ def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
     """Body-to-world quaternion (w, x, y, z) whose gravity matches the specific force ``accel``
     (body frame, m/s^2; +z up when level): roll and pitch from gravity, the given yaw (rad)."""
     return kernels.attitude_from_accel(np.asarray(accel, dtype=float), float(yaw))
+
+
+#: What the input rules did with a sample (``FilterOutput.outcome``, :meth:`QuaternionUKF.advance`),
+#: by code: a short text for logs and diagnostics. Codes up to ``USED_AFTER_RESTART`` are used samples.
+OUTCOMES = {USED: "used", USED_RECEIVE_SPACING: "used at the receive time's spacing (stamp not advancing)",
+            USED_AFTER_RESTART: "used, the filter restarted (the stamps jumped)",
+            DROPPED_NONFINITE: "dropped: a non-finite value", DROPPED_OUT_OF_RANGE:
+            "dropped: beyond max_angular_rate or max_acceleration",
+            DROPPED_OUT_OF_ORDER: "dropped: stamp older than the last",
+            DROPPED_REPEATED_STAMP: "dropped: stamps not advancing (and no receive time)"}
 
 
 @dataclass
@@ -77,6 +93,13 @@ class FilterStatus:
     mag_samples: int = 0
     mag_rejected: int = 0
     mag_recoveries: int = 0
+    outcome: int = USED
+    dropped_nonfinite: int = 0
+    dropped_out_of_range: int = 0
+    dropped_out_of_order: int = 0
+    dropped_repeated_stamp: int = 0
+    stamps_not_advancing: int = 0
+    time_jump_resets: int = 0
 
     @classmethod
     def _from_state(cls, counts: np.ndarray, aux: np.ndarray) -> FilterStatus:
@@ -87,10 +110,14 @@ class FilterStatus:
                    frozen_episodes=c[C_FROZEN_EPISODES], gyro_saturated_samples=c[C_SATURATED],
                    clamped_steps=c[C_CLAMPED], startup_done=bool(aux[A_STARTUP_DONE]), at_rest=bool(c[C_AT_REST]),
                    rest_samples=c[C_REST_SAMPLES], mag_used=bool(c[C_MAG_USED]), mag_samples=c[C_MAG_SAMPLES],
-                   mag_rejected=c[C_MAG_REJECTED], mag_recoveries=c[C_MAG_RECOVERIES])
+                   mag_rejected=c[C_MAG_REJECTED], mag_recoveries=c[C_MAG_RECOVERIES], outcome=c[C_OUTCOME],
+                   dropped_nonfinite=c[C_DROPPED_NONFINITE], dropped_out_of_range=c[C_DROPPED_RANGE],
+                   dropped_out_of_order=c[C_DROPPED_ORDER], dropped_repeated_stamp=c[C_DROPPED_REPEATED],
+                   stamps_not_advancing=c[C_NOT_ADVANCING], time_jump_resets=c[C_TIME_JUMPS])
 
 
 _NO_MAG = np.empty((0, 3))      # the magnetometer argument of a 6-D stretch: no rows (never written)
+_NO_TIMES = np.empty(0)          # the receive times of a stretch without them
 
 
 class _OneSample:
@@ -99,12 +126,18 @@ class _OneSample:
 
     def __init__(self, n: int):
         self.t = np.empty(1)
+        self.received = np.empty(1)
         self.gyro = np.empty((1, 3))
         self.accel = np.empty((1, 3))
         self.mag = np.empty((1, 3))
-        self.out = (np.empty((1, 4)), np.empty((1, n - 3)), np.empty((1, n, n)), np.empty(1, dtype=bool),
-                    np.empty(1, dtype=bool), np.empty(1))
+        self.out = _outputs(1, n)
         self.pred = (np.empty((1, 4)), np.empty((1, n - 3)), np.empty((1, n, n)), np.empty((1, n, n)))
+
+
+def _outputs(n: int, d: int) -> tuple[np.ndarray, ...]:
+    """``run_log``'s ``out`` arrays for n samples of a d-state filter."""
+    return (np.empty((n, 4)), np.empty((n, d - 3)), np.empty((n, d, d)), np.empty(n, dtype=bool),
+            np.empty(n, dtype=bool), np.empty(n), np.empty(n, dtype=np.int8))
 
 
 @dataclass(frozen=True)
@@ -120,6 +153,8 @@ class FilterOutput:
         accel_used, gyro_used: (T,) bool, which measurements each step used.
         accel_mahalanobis2: (T,) squared Mahalanobis distance of each accelerometer innovation
             (NaN where the accelerometer was gated by its norm).
+        outcome: (T,) int8, what the input rules did with each sample (:data:`OUTCOMES`); a
+            dropped sample's row holds the estimate as it was (``used`` is the mask of the others).
         status: the filter's counters at the end.
         predictions: with ``keep_predictions``, (q (T, 4), v (T, n - 3), covariance (T, n, n),
             cross (T, n, n)): the prediction into each sample and Cov(x_k-1, x_k), ``v`` = omega
@@ -133,9 +168,15 @@ class FilterOutput:
     accel_used: np.ndarray
     gyro_used: np.ndarray
     accel_mahalanobis2: np.ndarray
+    outcome: np.ndarray
     status: FilterStatus = field(default_factory=FilterStatus)
     gyro_bias: np.ndarray | None = None
     predictions: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    @property
+    def used(self) -> np.ndarray:
+        """(T,) bool: the samples the input rules used."""
+        return self.outcome <= USED_AFTER_RESTART
 
 
 class QuaternionUKF:
@@ -155,16 +196,18 @@ class QuaternionUKF:
         self._params = pack_config(self.config)
         self.reset()
 
-    def reset(self) -> None:
-        """Forget the state; the next :meth:`step` initialises from its accelerometer reading."""
+    def reset(self, keep_counters: bool = False) -> None:
+        """Forget the state; the next :meth:`step` initialises from its accelerometer reading
+        (``keep_counters``: the input and fault counters go on, as the node's diagnostics want)."""
+        counts = getattr(self, "_counts", None) if keep_counters else None
         n = self.config.state_size
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
         self._v = np.zeros(n - 3)            # omega, or (omega, gyro bias)
         self._cov = initial_covariance(self._q, self.config.initial_covariance, n, self.config.initial_gyro_bias_std)
         self._aux = np.zeros(N_AUX)
         self._aux[A_ACCEL_D2] = math.nan
-        self._counts = np.zeros(N_COUNTS, dtype=np.int64)
-        self._new_detector(episodes=0)
+        self._counts = counts if counts is not None else np.zeros(N_COUNTS, dtype=np.int64)
+        self._new_detector(episodes=int(self._counts[C_FROZEN_EPISODES]) if counts is not None else 0)
         self._one = _OneSample(n)
 
     def _new_detector(self, episodes: int) -> None:
@@ -200,7 +243,8 @@ class QuaternionUKF:
             self._new_detector(episodes=int(self._det[DET_EPISODES]))
 
     def run(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, smooth: bool = False,
-            keep_predictions: bool = False, mag: np.ndarray | None = None) -> FilterOutput:
+            keep_predictions: bool = False, mag: np.ndarray | None = None,
+            received: np.ndarray | None = None) -> FilterOutput:
         """Process a stretch of samples in compiled code, continuing from the current state (call it
         again with the next stretch to stream a long log in bounded memory): ``t`` (T,) s, ``gyro``
         (T, 3) rad/s, ``accel`` (T, 3) m/s^2. Exactly :meth:`step` per sample. ``smooth``: RTS-smooth
@@ -208,50 +252,60 @@ class QuaternionUKF:
         ``keep_predictions``: also return, in :attr:`FilterOutput.predictions`, each sample's
         prediction and cross-covariance (what a smoother run over several stretches needs).
         ``mag``: (T, 3) magnetometer samples, tesla, body frame, NaN rows where a step has none
-        (None: 6-D)."""
+        (None: 6-D). ``received``: (T,) receive times, s (None: unknown), what the input rules go
+        by where stamps do not advance. ``t`` are the samples' stamps: the input rules
+        (:data:`OUTCOMES`) decide which are used and at which time."""
         t, gyro, accel = _log_arrays(t, gyro, accel)
         mag = _mag_array(mag, t.shape[0])
+        received = _received_array(received, t.shape[0])
         n = t.shape[0]
         keep = smooth or keep_predictions
         m = n if keep else 1        # predictions are kept only when asked for or smoothed
         d = self._cov.shape[0]
-        out = (np.empty((n, 4)), np.empty((n, d - 3)), np.empty((n, d, d)), np.empty(n, dtype=bool),
-               np.empty(n, dtype=bool), np.empty(n))
+        out = _outputs(n, d)
         pred = (np.empty((m, 4)), np.empty((m, d - 3)), np.empty((m, d, d)), np.empty((m, d, d)))
-        run_log(self._state(), self._params, t, gyro, accel, mag, out, pred, keep)
+        run_log(self._state(), self._params, t, received, gyro, accel, mag, out, pred, keep)
         if smooth and n > 1:
-            rts_smooth(out[0], out[1], out[2], *pred)
+            smooth_segments(out, pred)
         v = out[1]
         return FilterOutput(t=t, q=out[0], omega=v[:, :3], covariance=out[2], accel_used=out[3], gyro_used=out[4],
-                            accel_mahalanobis2=out[5], status=self.status,
+                            accel_mahalanobis2=out[5], outcome=out[6], status=self.status,
                             gyro_bias=v[:, 3:6] if d > 6 else None,
                             predictions=pred if keep_predictions else None)
 
-    def step(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None) -> FilterStatus:
+    def step(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None,
+             received: float = math.nan) -> FilterStatus:
         """Process one IMU sample.
 
         Args:
-            t: sample time, s (any epoch; only differences are used).
+            t: the sample's stamp, s (any epoch; only differences are used).
             gyro: body angular velocity, rad/s (x, y, z).
             accel: body specific force, m/s^2 (x, y, z; +gravity on z when level).
             mag: a magnetometer sample for this step, tesla, body frame (None: none).
+            received: the sample's receive time, s (NaN: unknown): where stamps do not advance,
+                its spacing is used.
 
-        The caller guarantees finite inputs and increasing ``t`` (the node and the batch check).
+        The input rules decide whether and when the sample is used (``status.outcome``,
+        :data:`OUTCOMES`): bad values and stamps are dropped and counted, never fed to the filter.
         """
-        self.advance(t, gyro, accel, mag)
+        self.advance(t, gyro, accel, mag, received)
         return self.status
 
-    def advance(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None) -> None:
-        """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path);
-        the inputs are copied (the caller may reuse them), ``mag`` NaN counts as no sample."""
+    def advance(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None,
+                received: float = math.nan) -> int:
+        """:meth:`step` without building its :class:`FilterStatus` (the node's per-message path):
+        returns the sample's outcome (:data:`OUTCOMES`; ``<= USED_AFTER_RESTART``: used). The inputs
+        are copied (the caller may reuse them), ``mag`` NaN counts as no sample."""
         one = self._one
         one.t[0] = t
+        one.received[0] = received
         one.gyro[0] = gyro
         one.accel[0] = accel
         if mag is not None:
             one.mag[0] = mag
-        run_log(self._state(), self._params, one.t, one.gyro, one.accel, _NO_MAG if mag is None else one.mag,
-                 one.out, one.pred, False)
+        run_log(self._state(), self._params, one.t, one.received, one.gyro, one.accel,
+                _NO_MAG if mag is None else one.mag, one.out, one.pred, False)
+        return int(self._counts[C_OUTCOME])
 
     def _state(self) -> tuple[np.ndarray, ...]:
         """The arrays ``run_log`` updates in place: (q, v, cov, aux, counts, det, det_gyro, det_accel)."""
@@ -264,8 +318,8 @@ class QuaternionUKF:
         return self._q, self._v[:3], self._cov
 
 
-def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-               config: FilterConfig | None = None, smooth: bool = False, mag: np.ndarray | None = None) -> FilterOutput:
+def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, config: FilterConfig | None = None,
+               smooth: bool = False, mag: np.ndarray | None = None, received: np.ndarray | None = None) -> FilterOutput:
     """Run the filter over a whole log: ``t`` (T,) s, ``gyro`` (T, 3) rad/s, ``accel`` (T, 3)
     m/s^2, body frame; the same compiled step the ROS node runs, looped in compiled code.
 
@@ -273,9 +327,34 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only),
     with ``config.offline()`` (no accelerometer low-pass).
     ``mag`` (T, 3), tesla, NaN rows where none: 9-D fusion (heading relative to magnetic north).
+    ``received`` (T,) s: the samples' receive times (a bag's log times), for stamps that do not advance.
     """
     config = config or FilterConfig()
-    return QuaternionUKF(config.offline() if smooth else config).run(t, gyro, accel, smooth, mag=mag)
+    return QuaternionUKF(config.offline() if smooth else config).run(t, gyro, accel, smooth, mag=mag,
+                                                                     received=received)
+
+
+def smooth_segments(out: tuple[np.ndarray, ...], pred: tuple[np.ndarray, ...]) -> None:
+    """RTS-smooth a filtered run in place (``run_log``'s ``out`` and ``pred``): over the used
+    samples only, each stretch between filter restarts (time jumps) on its own; a dropped sample's
+    row then holds the smoothed estimate of the used sample before it."""
+    outcome = out[6]
+    used = np.flatnonzero(outcome <= USED_AFTER_RESTART)
+    if used.size == outcome.size and not np.any(outcome == USED_AFTER_RESTART):
+        rts_smooth(out[0], out[1], out[2], *pred)      # every sample used: in place, no copies
+        return
+    starts = [0] + [i for i in range(1, used.size) if outcome[used[i]] == USED_AFTER_RESTART] + [used.size]
+    for a, b in zip(starts[:-1], starts[1:]):
+        rows = used[a:b]
+        if rows.size > 1:
+            state = [np.ascontiguousarray(x[rows]) for x in out[:3]]
+            rts_smooth(*state, *(np.ascontiguousarray(x[rows]) for x in pred))
+            for x, smoothed in zip(out[:3], state):
+                x[rows] = smoothed
+    if used.size:
+        fill = np.maximum.accumulate(np.where(outcome <= USED_AFTER_RESTART, np.arange(outcome.size), 0))
+        for x in out[:3]:
+            x[:] = x[fill]
 
 
 def _log_arrays(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -287,6 +366,16 @@ def _log_arrays(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.
         raise ValueError(f"expected t of shape (T,) and gyro and accel of shape (T, 3), got "
                          f"{t.shape}, {gyro.shape} and {accel.shape}")
     return t, gyro, accel
+
+
+def _received_array(received: np.ndarray | None, n: int) -> np.ndarray:
+    """The receive-time argument of the compiled loop: (T,) float64, or no rows (unknown)."""
+    if received is None:
+        return _NO_TIMES
+    received = np.ascontiguousarray(received, dtype=float)
+    if received.shape != (n,):
+        raise ValueError(f"expected received of shape ({n},), got {received.shape}")
+    return received
 
 
 def _mag_array(mag: np.ndarray | None, n: int) -> np.ndarray:

@@ -1,10 +1,10 @@
-"""Reading a rosbag2 topic in chunks of numpy arrays: ``sensor_msgs/Imu`` (and ``MagneticField``)
-samples of a bag of any length in time and memory linear in the bag, with small constants.
+"""Reading rosbag2 bags: opening and summarising them, and a topic in chunks of numpy arrays:
+``sensor_msgs/Imu`` (and ``MagneticField``) samples of a bag of any length in time and memory
+linear in the bag, with small constants.
 
 Why not rosbags' deserialiser: turning each message into a Python object and a row of a Python
-list cost the previous ``read_imu`` about 14 us and ``ukf_batch --input`` about 440 B per message
-(measured; README, Benchmarks). Here the serialized CDR bytes of many messages are read at once
-with numpy
+list costs about 14 us and 440 B per message (``benchmarks/results.md``, long_logs). Here the
+serialized CDR bytes of many messages are read at once with numpy
 (:func:`ukf_orientation_node.io.cdr.parse_imu_rows`, the vectorised :func:`~ukf_orientation_node.io.cdr.parse_imu`):
 
 * **mcap** (a bag folder of ``.mcap`` files, or a bare ``.mcap``): the file's summary gives the
@@ -15,12 +15,10 @@ with numpy
 * **anything else** (sqlite3, compressed bags, mcap without a summary or with overlapping chunks):
   rosbags' reader hands over the raw bytes (no deserialisation), in batches.
 
-Samples are then put in header-stamp order exactly as :func:`ukf_orientation_node.io.bags.read_imu`
-has always done for a whole bag: messages with a non-finite value dropped, stable-sorted by stamp,
-repeated stamps dropped (the first one kept). :func:`imu_chunks` does that on the fly with a
-window of :data:`REORDER_WINDOW` samples held back, which gives the whole-bag result exactly as
-long as no stamp is older than samples already handed on (else :class:`StampsOutOfOrder`;
-:func:`stream_imu` then falls back to reading the whole bag).
+Samples come as the bag holds them, in order of arrival (log time), each with its header stamp and
+its log (receive) time, nothing dropped or reordered: what to do with a bad value or stamp is the
+input rules' business (``kernels._admit``), the same for the batch as for the node, which sees the
+messages in that order too.
 """
 from __future__ import annotations
 
@@ -37,26 +35,20 @@ from imu_replay_node.common.errors import LogFormatError
 from imu_replay_node.sensor.logs import SiLog
 from imu_replay_node.sensor.stamps import quantize_to_stamps, seconds_from_stamp
 from ukf_orientation_node.io import cdr
-from ukf_orientation_node.io.streaming import read_ahead, si_chunks
+from ukf_orientation_node.io.streaming import Chunk, read_ahead
 
 #: Samples per chunk handed on (as :data:`ukf_orientation_node.io.streaming.CHUNK`).
 CHUNK = 65_536
-#: Samples held back to put slightly out-of-order stamps in order while streaming.
-REORDER_WINDOW = 4096
 #: Messages per batch taken from rosbags' reader (the path for sqlite3 and unusual mcap files).
 RAW_BATCH = 16_384
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 MAGNETIC_FIELD_TYPE = "sensor_msgs/msg/MagneticField"
 
-#: Samples of a topic: header stamps t (n,) s first, then the value arrays (n, 3) of the message type.
+#: Samples of a topic: header stamps (n,) s and log (receive) times (n,) s first, then the value
+#: arrays (n, 3) of the message type.
 Columns = list[np.ndarray]
 R = TypeVar("R")
-
-
-class StampsOutOfOrder(LogFormatError):
-    """A header stamp older than samples :func:`imu_chunks` already handed on (by more than
-    :data:`REORDER_WINDOW` messages): the bag cannot be streamed in stamp order."""
 
 
 class _Kind(NamedTuple):
@@ -166,8 +158,9 @@ def _decompress(data: memoryview, compression: str) -> bytes | memoryview:
 
 
 def _chunk_messages(f, chunk: _ChunkIndex, channels: set[int], path: Path
-                    ) -> tuple[bytes | memoryview, np.ndarray, np.ndarray] | None:
-    """(records, data starts, data sizes) of the channels' messages in one chunk, in log-time order."""
+                    ) -> tuple[bytes | memoryview, np.ndarray, np.ndarray, np.ndarray] | None:
+    """(records, data starts, data sizes, log times in ns) of the channels' messages in one chunk,
+    in log-time order."""
     f.seek(chunk.offset)
     data = memoryview(f.read(chunk.length))
     try:
@@ -190,10 +183,11 @@ def _chunk_messages(f, chunk: _ChunkIndex, channels: set[int], path: Path
     if starts is None:
         return None
     rec, length, log_time = starts
-    if log_time.size > 1 and np.any(np.diff(log_time.view(np.int64)) < 0):
-        order = np.argsort(log_time.view(np.int64), kind="stable")     # rosbags sorts a chunk by log time
-        rec, length = rec[order], length[order]
-    return records, rec + 31, length - 22
+    log_time = log_time.view(np.int64)
+    if log_time.size > 1 and np.any(np.diff(log_time) < 0):
+        order = np.argsort(log_time, kind="stable")     # rosbags sorts a chunk by log time
+        rec, length, log_time = rec[order], length[order], log_time[order]
+    return records, rec + 31, length - 22, log_time
 
 
 def _message_records(records: bytes | memoryview, channels: set[int], where: int, path: Path
@@ -255,7 +249,7 @@ def _gather_u64(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
 
 
 def _mcap_batches(files: list[Path], topic: str) -> Callable[[], Iterator[tuple]]:
-    """A generator of (records, data starts, data sizes) per chunk of the files; planned from their
+    """A generator of (records, data starts, data sizes, log times) per chunk of the files; planned from their
     summaries first, so :class:`_NotSimple` is raised before anything is read if one of them needs
     rosbags' reader."""
     plans = [(f, *_mcap_plan(f, topic)) for f in files]
@@ -297,25 +291,27 @@ def _mcap_files(path: Path) -> list[Path] | None:
 
 def _rosbags_batches(reader, conns) -> Iterator[tuple]:
     raws: list[bytes] = []
-    for _, _, raw in reader.messages(connections=conns):
+    times: list[int] = []
+    for _, log_time, raw in reader.messages(connections=conns):
         raws.append(raw)
+        times.append(log_time)
         if len(raws) == RAW_BATCH:
-            yield _joined(raws)
-            raws = []
+            yield _joined(raws, times)
+            raws, times = [], []
     if raws:
-        yield _joined(raws)
+        yield _joined(raws, times)
 
 
-def _joined(raws: list[bytes]) -> tuple[bytes, np.ndarray, np.ndarray]:
+def _joined(raws: list[bytes], times: list[int]) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray]:
     sizes = np.fromiter(map(len, raws), np.int64, len(raws))
     starts = np.zeros(len(raws), np.int64)
     np.cumsum(sizes[:-1], out=starts[1:])
-    return b"".join(raws), starts, sizes
+    return b"".join(raws), starts, sizes, np.asarray(times, np.int64)
 
 
 def _raw_batches(path: Path, topic: str, kind: _Kind) -> Iterator[tuple]:
-    """(buffer, data starts, data sizes) of ``topic``'s serialized messages, batch by batch, in the
-    order rosbags' reader yields them; checks the topic exists with the expected type first."""
+    """(buffer, data starts, data sizes, log times ns) of ``topic``'s serialized messages, batch by
+    batch, in the order rosbags' reader yields them; checks the topic exists with the expected type first."""
     path = Path(path)
     with open_reader(path) as r:
         conns = [c for c in r.connections if c.topic == topic]
@@ -424,13 +420,12 @@ def read_quaternions(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
 
 def read_imu(path: Path, topic: str) -> SiLog:
     """The ``sensor_msgs/Imu`` samples of ``topic`` in a bag (a folder, or a bare ``.mcap``) as an
-    :class:`~imu_replay_node.sensor.logs.SiLog`: header stamps (s), angular velocity (rad/s) and linear
-    acceleration (m/s^2), in stamp order; the everyday case of filtering a recorded robot offline.
-    Samples with non-finite values or a repeated stamp are dropped (as the node drops them). The
-    whole topic in memory (56 B per sample); :func:`imu_chunks`
-    reads it in chunks."""
-    t, gyro, accel = read_imu_arrays(path, topic)
-    return SiLog(path=Path(path), t=t, gyro=gyro, accel=accel)
+    :class:`~imu_replay_node.sensor.logs.SiLog`: header stamps (s), log (receive) times (s), angular
+    velocity (rad/s) and linear acceleration (m/s^2), in order of arrival; the everyday case of
+    filtering a recorded robot offline. The whole topic in memory (64 B per sample);
+    :func:`imu_chunks` reads it in chunks."""
+    t, received, gyro, accel = read_imu_arrays(path, topic)
+    return SiLog(path=Path(path), t=t, gyro=gyro, accel=accel, received=received)
 
 
 # -- decoding ---------------------------------------------------------------------------------------------
@@ -446,10 +441,11 @@ def _rows(buf: np.ndarray, blob, starts: np.ndarray, size: int) -> np.ndarray:
     return np.frombuffer(b"".join([mv[s:s + size] for s in starts.tolist()]), np.uint8).reshape(n, size)
 
 
-def _decode(kind: _Kind, blob, starts: np.ndarray, sizes: np.ndarray, first: int, path: Path, topic: str) -> Columns:
-    """Stamps (s, ``sec + nanosec * 1e-9`` as :func:`~imu_replay_node.sensor.stamps.seconds_from_stamp`)
-    and values of a batch of serialized messages; a message that is not one of ``kind`` is a
-    :class:`LogFormatError` naming its index (``first`` + position) in the topic."""
+def _decode(kind: _Kind, blob, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray, first: int,
+            path: Path, topic: str) -> Columns:
+    """Stamps (s, ``sec + nanosec * 1e-9`` as :func:`~imu_replay_node.sensor.stamps.seconds_from_stamp`),
+    log times (s) and values of a batch of serialized messages; a message that is not one of
+    ``kind`` is a :class:`LogFormatError` naming its index (``first`` + position) in the topic."""
     n = starts.size
     buf = np.frombuffer(blob, np.uint8)
     sec, nanosec = np.empty(n, np.int64), np.empty(n, np.int64)
@@ -469,7 +465,7 @@ def _decode(kind: _Kind, blob, starts: np.ndarray, sizes: np.ndarray, first: int
         for v, p in zip(values, parsed[2:]):
             v[sel] = p
     t = sec.astype(float) + nanosec.astype(float) * 1e-9
-    return [t, *(values or [])]
+    return [t, log_times * 1e-9, *(values or [])]
 
 
 def _one_by_one(kind: _Kind, blob, starts: np.ndarray, size: int, index: np.ndarray, first: int, path: Path,
@@ -488,150 +484,93 @@ def _one_by_one(kind: _Kind, blob, starts: np.ndarray, size: int, index: np.ndar
 
 
 def _samples(path: Path, topic: str, kind: _Kind) -> Iterator[Columns]:
-    """Stamps and values of ``topic``'s messages, batch by batch, in the bag's (rosbags') order."""
+    """Stamps, log times and values of ``topic``'s messages, batch by batch, in the bag's (rosbags') order."""
     first = 0
-    for blob, starts, sizes in _raw_batches(path, topic, kind):
+    for blob, starts, sizes, log_times in _raw_batches(path, topic, kind):
         if starts.size:
-            yield _decode(kind, blob, starts, sizes, first, path, topic)
+            yield _decode(kind, blob, starts, sizes, log_times, first, path, topic)
             first += starts.size
 
 
-# -- stamp order ----------------------------------------------------------------------------------------
-def _finite(cols: Columns) -> Columns:
-    ok = np.isfinite(cols[0])
-    for v in cols[1:]:
-        ok &= np.all(np.isfinite(v), axis=1)
-    return cols if ok.all() else [c[ok] for c in cols]
-
-
-def _sorted_unique(cols: Columns) -> Columns:
-    """Stable-sorted by stamp, repeated stamps dropped (the first kept)."""
-    t = cols[0]
-    d = np.diff(t)
-    if np.all(d > 0):
-        return cols
-    if np.any(d < 0):
-        order = np.argsort(t, kind="stable")
-        cols = [c[order] for c in cols]
-    keep = np.r_[True, np.diff(cols[0]) > 0]
-    return [c[keep] for c in cols]
-
-
+# -- whole topics and chunks ----------------------------------------------------------------------------------
 def _too_few(path: Path, topic: str, kind: _Kind, n: int) -> LogFormatError:
     return LogFormatError(path, topic, f"expected at least {kind.minimum} {kind.what} message"
-                                       f"{'s' if kind.minimum > 1 else ''} with finite values, got {n}")
+                                       f"{'s' if kind.minimum > 1 else ''}, got {n}")
 
 
 def read_topic(path: Path, topic: str, kind: _Kind) -> Columns:
-    """Every sample of ``topic`` (whole bag in memory): stamps (s) and values, in stamp order."""
-    parts = [_finite(c) for c in _samples(Path(path), topic, kind)]
+    """Every sample of ``topic`` (whole bag in memory): stamps (s), log times (s) and values, in
+    order of arrival."""
+    parts = list(_samples(Path(path), topic, kind))
     if parts:
         cols = [np.concatenate(p) for p in zip(*parts)]
     else:
-        cols = [np.empty(0)] + [np.empty((0, 3))] * (2 if kind is IMU else 1)
-    cols = _sorted_unique(cols) if cols[0].size else cols
+        cols = [np.empty(0), np.empty(0)] + [np.empty((0, 3))] * (2 if kind is IMU else 1)
     if cols[0].size < kind.minimum:
         raise _too_few(Path(path), topic, kind, cols[0].size)
     return [np.ascontiguousarray(c) for c in cols]
 
 
-def topic_chunks(path: Path, topic: str, kind: _Kind, chunk: int = CHUNK, window: int = REORDER_WINDOW
-                 ) -> Iterator[Columns]:
-    """``topic``'s samples in chunks of ``chunk`` (the last one shorter), equal to
-    :func:`read_topic` cut into pieces, in memory independent of the bag's length (``window``
-    samples held back for reordering); raises :class:`StampsOutOfOrder` when it cannot be."""
+def topic_chunks(path: Path, topic: str, kind: _Kind, chunk: int = CHUNK) -> Iterator[Columns]:
+    """``topic``'s samples in chunks of ``chunk`` (the last one shorter): :func:`read_topic` cut
+    into pieces, in memory independent of the bag's length."""
     path = Path(path)
-    window = max(int(window), 1)
-    parts: list[Columns] = []
-    held = 0
-    last = -np.inf           # stamp of the last sample handed on
+    pending: Columns = []
     handed = 0
     for cols in _samples(path, topic, kind):
-        cols = _finite(cols)
-        if not cols[0].size:
-            continue
-        oldest = float(cols[0].min())
-        if oldest < last:
-            raise StampsOutOfOrder(path, topic, f"header stamp {oldest:.9f} s arrives after samples up to "
-                                                f"{last:.9f} s were handed on (more than {window} messages out "
-                                                f"of stamp order); read the whole bag instead")
-        parts.append(cols)
-        held += cols[0].size
-        if held < chunk + window:
-            continue
-        pending = _sorted_unique([np.concatenate(p) for p in zip(*parts)])
-        if handed:
-            pending = [c[pending[0] > last] for c in pending] if pending[0][0] <= last else pending
-        while pending[0].size >= chunk + window:
+        pending = [np.concatenate(p) for p in zip(pending, cols)] if pending else cols
+        while pending[0].size >= chunk:
             yield [np.ascontiguousarray(c[:chunk]) for c in pending]
-            last = float(pending[0][chunk - 1])
             handed += chunk
             pending = [c[chunk:] for c in pending]
-        parts, held = [pending], pending[0].size
-    if parts:
-        pending = _sorted_unique([np.concatenate(p) for p in zip(*parts)])
-        if handed and pending[0].size and pending[0][0] <= last:
-            pending = [c[pending[0] > last] for c in pending]
-    else:
-        pending = [np.empty(0)]
-    if handed + pending[0].size < kind.minimum:
-        raise _too_few(path, topic, kind, handed + pending[0].size)
-    for a in range(0, pending[0].size, chunk):
-        yield [np.ascontiguousarray(c[a:a + chunk]) for c in pending]
+    n = pending[0].size if pending else 0
+    if handed + n < kind.minimum:
+        raise _too_few(path, topic, kind, handed + n)
+    if n:
+        yield [np.ascontiguousarray(c) for c in pending]
 
 
 # -- the public API -------------------------------------------------------------------------------------
-def read_imu_arrays(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A whole ``sensor_msgs/Imu`` topic: header stamps t (T,) s, angular velocity (T, 3) rad/s,
-    linear acceleration (T, 3) m/s^2, in stamp order (non-finite messages and repeated stamps
-    dropped); a :class:`LogFormatError` naming the bag and topic for anything else."""
-    t, gyro, accel = read_topic(path, topic, IMU)
-    return t, gyro, accel
+def read_imu_arrays(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A whole ``sensor_msgs/Imu`` topic in order of arrival: header stamps (T,) s, log (receive)
+    times (T,) s, angular velocity (T, 3) rad/s, linear acceleration (T, 3) m/s^2; a
+    :class:`LogFormatError` naming the bag and topic for anything else."""
+    t, received, gyro, accel = read_topic(path, topic, IMU)
+    return t, received, gyro, accel
 
 
-def imu_chunks(path: Path, topic: str, chunk: int = CHUNK, window: int = REORDER_WINDOW
-               ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """:func:`read_imu_arrays` in chunks of ``chunk`` samples (t s, gyro rad/s, accel m/s^2),
-    memory independent of the bag's length; :class:`StampsOutOfOrder` if the stamps are further
-    out of order than ``window`` messages (the chunks handed on until then were correct)."""
-    for cols in topic_chunks(path, topic, IMU, chunk, window):
-        yield cols[0], cols[1], cols[2]
+def imu_chunks(path: Path, topic: str, chunk: int = CHUNK
+               ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`read_imu_arrays` in chunks of ``chunk`` samples (stamps s, log times s, gyro rad/s,
+    accel m/s^2), memory independent of the bag's length."""
+    for cols in topic_chunks(path, topic, IMU, chunk):
+        yield cols[0], cols[1], cols[2], cols[3]
 
 
 def read_magnetic_field(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
     """A whole ``sensor_msgs/MagneticField`` topic: header stamps t (T,) s and the field (T, 3) in
-    tesla (body frame), in stamp order, with the rules of :func:`read_imu_arrays`."""
-    t, field = read_topic(path, topic, MAGNETIC_FIELD)
-    return t, field
+    tesla (body frame), in stamp order, non-finite samples left out (as the node leaves them out:
+    they match no IMU sample)."""
+    t, _, field = read_topic(path, topic, MAGNETIC_FIELD)
+    ok = np.all(np.isfinite(field), axis=1)
+    order = np.argsort(t[ok], kind="stable")
+    if not ok.any():
+        raise _too_few(Path(path), topic, MAGNETIC_FIELD, 0)
+    return t[ok][order], field[ok][order]
 
 
-def magnetic_field_chunks(path: Path, topic: str, chunk: int = CHUNK, window: int = REORDER_WINDOW
-                          ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """:func:`read_magnetic_field` in chunks of ``chunk`` samples (t s, field T), as :func:`imu_chunks`."""
-    for cols in topic_chunks(path, topic, MAGNETIC_FIELD, chunk, window):
-        yield cols[0], cols[1]
-
-
-def _stamped(path: Path, topic: str, chunks: Iterator[tuple[np.ndarray, ...]]
-             ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Times rounded through ROS stamps as the node reads them
-    (:func:`~imu_replay_node.sensor.stamps.quantize_to_stamps`, as ``batch.load_input`` does)."""
-    for t, gyro, accel in chunks:
+def _as_chunks(path: Path, topic: str, chunks: Iterator[tuple[np.ndarray, ...]]) -> Iterator[Chunk]:
+    """The filter's chunks, their stamps checked for what a ROS stamp holds
+    (:func:`~imu_replay_node.sensor.stamps.quantize_to_stamps`, a no-op on stamps read from messages)."""
+    for t, received, gyro, accel in chunks:
         try:
-            yield quantize_to_stamps(t), gyro, accel
+            yield Chunk(quantize_to_stamps(t), gyro, accel, received=received)
         except ValueError as exc:
             raise LogFormatError(path, topic, f"header stamp: {exc}") from None
 
 
-def stream_imu(path: Path, topic: str, consume: Callable[[Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]], R],
-               chunk: int = CHUNK, window: int = REORDER_WINDOW) -> R:
-    """``consume(chunks)`` over the bag's IMU samples (t s through ROS stamps, gyro rad/s, accel
-    m/s^2) in stamp order, read ahead in a background thread. If the stamps turn out to be too far
-    out of order to stream, ``consume`` is called once more with the whole topic read and sorted
-    in memory (so ``consume`` must be restartable: the streamed outputs write to temporary files)."""
+def stream_imu(path: Path, topic: str, consume: Callable[[Iterator[Chunk]], R], chunk: int = CHUNK) -> R:
+    """``consume(chunks)`` over the bag's IMU samples in order of arrival (stamps s, receive times
+    s, gyro rad/s, accel m/s^2), read ahead in a background thread."""
     path = Path(path)
-    try:
-        return consume(read_ahead(_stamped(path, topic, imu_chunks(path, topic, chunk, window)), lambda c: c))
-    except StampsOutOfOrder:
-        t, gyro, accel = read_imu_arrays(path, topic)
-        return consume(read_ahead(_stamped(path, topic, si_chunks(t, gyro, accel, chunk)), lambda c: c))
+    return consume(read_ahead(_as_chunks(path, topic, imu_chunks(path, topic, chunk)), lambda c: c))

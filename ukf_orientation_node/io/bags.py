@@ -37,10 +37,10 @@ def qos_from_rclpy(p):
 @dataclass(frozen=True)
 class BagFrames:
     """How :func:`write_batch_bag` fills what the nodes take from their parameters: the frame ids
-    (``world_frame`` of orientation, pose and Vicon; ``frame_id`` of the IMU messages), the pose's
+    (``fixed_frame`` of orientation, pose and Vicon; ``frame_id`` of the IMU messages), the pose's
     position variance (m^2) and the raw IMU messages' covariance diagonals ((m/s^2)^2, (rad/s)^2)."""
 
-    world_frame: str = "world"
+    fixed_frame: str = "odom"
     frame_id: str = "imu_link"
     position_variance: float = 1.0e6
     accel_variance: tuple[float, float, float] = (0.01, 0.01, 0.01)
@@ -106,9 +106,9 @@ def _write_messages(writer, output: FilterOutput, accel: np.ndarray, gyro: np.nd
             msgs = ((RAW, raw),) + tuple(zip(
                 (ORIENTATION, FILTERED, POSE),
                 filter_messages(raw.header, output.q[k], output.omega[k], output.covariance[k], raw,
-                                frames.world_frame, frames.position_variance)))
+                                frames.fixed_frame, frames.position_variance)))
         else:
-            msgs = ((VICON, vicon_message(t, frames.world_frame, vq[k])),)
+            msgs = ((VICON, vicon_message(t, frames.fixed_frame, vq[k])),)
         for name, msg in msgs:
             writer.write(conns[name], ns, serialize_message(msg))
             counts[name] += 1

@@ -49,6 +49,12 @@ class ImuSample:
         self.raw, self.sec, self.nanosec, self.body = raw, sec, nanosec, body
         self.gyro, self.accel, self.endian = gyro, accel, endian
 
+    @property
+    def frame_id(self) -> str:
+        """``header.frame_id`` (the body frame), decoded from the bytes."""
+        n = _HEAD[self.endian].unpack_from(self.raw, 4)[2]
+        return self.raw[16:16 + max(n - 1, 0)].decode("utf-8", "replace")
+
 
 def _stamped_header(raw: bytes, body_size: int, what: str) -> tuple[bytes, int, int, int]:
     """(endian, sec, nanosec, body offset) of a serialized message that starts with a
@@ -84,8 +90,8 @@ class OutputWriter:
     """Serialized ``orientation``, ``imu/data`` and ``pose`` of one estimate, as
     :func:`~ukf_orientation_node.io.messages.filter_messages` builds them as messages."""
 
-    def __init__(self, world_frame: str, position_variance: float):
-        frame = _frame_block(world_frame)
+    def __init__(self, fixed_frame: str, position_variance: float):
+        frame = _frame_block(fixed_frame)
         # encapsulation, stamp, frame_id block, then quaternion x y z w
         self._orientation = struct.Struct(f"<4siI{len(frame)}s4d")
         # ... then position (0, 0, 0), quaternion x y z w; the 36 covariance doubles follow

@@ -3,17 +3,19 @@
 Memory is the log's input arrays plus a few chunks, whatever its length:
 
 * the filter runs chunk after chunk through :meth:`QuaternionUKF.run`, which continues from its
-  state, so the estimate equals one :func:`run_filter` over the whole log sample for sample;
+  state, so the estimate equals one :func:`run_filter` over the whole log sample for sample; the
+  CSV holds the samples the input rules used (what the node publishes), the summary counts the rest;
 * each chunk's CSV rows are formatted at once (:mod:`ukf_orientation_node.io.csvfast`) and written
   under a temporary name that is renamed when the file is complete;
 * observers (the evaluation against Vicon, :class:`~ukf_orientation_node.offline.evaluation.StreamingEvaluation`)
   get each chunk's estimate and accumulate sums instead of keeping every quaternion and covariance;
 * the RTS smoother's backward pass needs, per sample, the filtered state and the prediction
-  into it with its cross-covariance (q, omega, P, q-, omega-, P-, C: 122 float64 = 976 B with t
-  and the two flags 986 B): they go to two binary files in a temporary folder next to the output
-  (9.9 GB at 10 M samples), are read back window by window from the end and the smoothed states
-  written over the filtered ones; the CSV is then written front to back. Float64 all the way, so
-  the smoothed CSV equals the in-memory smoother's.
+  into it with its cross-covariance (q, omega, P, q-, omega-, P-, C: 122 float64 = 976 B with t,
+  the sample's index, its outcome and the two flags 995 B; used samples only): they go to two
+  binary files in a temporary folder next to the output (10 GB at 10 M samples), are read back
+  window by window from the end and the smoothed states written over the filtered ones (each
+  stretch between filter restarts on its own); the CSV is then written front to back. Float64 all
+  the way, so the smoothed CSV equals the in-memory smoother's.
 
 The filter runs in a worker thread (its compiled loop releases the GIL) while the main thread
 formats and writes the previous chunk.
@@ -28,20 +30,28 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples
 from ukf_orientation_node.io import csvfast
-from ukf_orientation_node.core.ukf import FilterConfig, QuaternionUKF, rts_smooth
+from ukf_orientation_node.core.ukf import USED_AFTER_RESTART, FilterConfig, FilterStatus, QuaternionUKF, rts_smooth
 
 #: Samples per chunk (about 50 MB of working arrays with the CSV text).
 CHUNK = 65_536
 
-#: A chunk of SI input: t (n,) s, gyro (n, 3) rad/s, accel (n, 3) m/s^2 (and optionally the
-#: magnetometer, (n, 3) tesla with NaN rows where none).
-Chunk = tuple[np.ndarray, ...]
+class Chunk(NamedTuple):
+    """A stretch of SI input: stamps ``t`` (n,) s, ``gyro`` (n, 3) rad/s, ``accel`` (n, 3) m/s^2,
+    body frame; optionally the magnetometer ``mag`` (n, 3) tesla with NaN rows where none, and the
+    receive times ``received`` (n,) s (a bag's log times)."""
+
+    t: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    mag: np.ndarray | None = None
+    received: np.ndarray | None = None
 
 
 def imu_chunks(t: np.ndarray, counts: np.ndarray, calibration: ImuCalibration, chunk: int = CHUNK,
@@ -52,20 +62,22 @@ def imu_chunks(t: np.ndarray, counts: np.ndarray, calibration: ImuCalibration, c
     for a in range(start, stop, chunk):
         b = min(a + chunk, stop)
         s = calibrated_samples(t[a:b], counts[a:b], calibration)
-        yield s.t, s.gyro, s.accel
+        yield Chunk(s.t, s.gyro, s.accel)
 
 
 def si_chunks(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, chunk: int = CHUNK, start: int = 0,
-              stop: int | None = None, mag: np.ndarray | None = None) -> Iterator[Chunk]:
-    """Chunks of a log already in SI units (with ``mag``, 4-tuples)."""
+              stop: int | None = None, mag: np.ndarray | None = None,
+              received: np.ndarray | None = None) -> Iterator[Chunk]:
+    """Chunks of a log already in SI units."""
     stop = t.shape[0] if stop is None else stop
     for a in range(start, stop, chunk):
         b = min(a + chunk, stop)
-        yield (t[a:b], gyro[a:b], accel[a:b]) + (() if mag is None else (mag[a:b],))
+        yield Chunk(t[a:b], gyro[a:b], accel[a:b], None if mag is None else mag[a:b],
+                    None if received is None else received[a:b])
 
 
 def _run_chunk(ukf: QuaternionUKF, c: Chunk, keep_predictions: bool = False):
-    return ukf.run(c[0], c[1], c[2], keep_predictions=keep_predictions, mag=c[3] if len(c) > 3 else None)
+    return ukf.run(c.t, c.gyro, c.accel, keep_predictions=keep_predictions, mag=c.mag, received=c.received)
 
 
 # -- CSV -------------------------------------------------------------------------------------------------
@@ -148,39 +160,45 @@ def read_ahead(chunks: Iterator[Chunk], work: Callable[[Chunk], tuple], depth: i
 
 @dataclass(frozen=True)
 class StreamSummary:
-    """What a streamed run reports: samples written."""
+    """What a streamed run reports: samples read, rows written (the used samples) and the filter's
+    counters at the end (the input rules' drops among them)."""
 
     samples: int
+    rows: int
+    status: FilterStatus
 
 
 def stream_filter(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
                   observers: Sequence = ()) -> StreamSummary:
-    """The online filter over ``chunks`` into the CSV at ``csv_path``; each of ``observers`` (e.g.
-    :class:`~ukf_orientation_node.offline.evaluation.StreamingEvaluation`) gets ``add(start, t, q, cov)``
-    per chunk. Memory independent of
-    the log's length."""
+    """The online filter over ``chunks`` into the CSV at ``csv_path`` (the used samples); each of
+    ``observers`` (e.g. :class:`~ukf_orientation_node.offline.evaluation.StreamingEvaluation`) gets
+    ``add(index, t, q, cov)`` per chunk: the used samples' input indices, stamps, quaternions and
+    covariances. Memory independent of the log's length."""
     ukf = QuaternionUKF(config)
+    read = [0]
 
     def work(c: Chunk):
         out = _run_chunk(ukf, c)
-        return out.t, out.q, out.omega, out.covariance, out.accel_used, out.gyro_used
+        used = out.used
+        index = read[0] + np.flatnonzero(used)
+        read[0] += out.t.shape[0]
+        return (index, *(x[used] for x in (out.t, out.q, out.omega, out.covariance, out.accel_used, out.gyro_used)))
 
     with CsvStream(csv_path, columns) as w:
-        for t, q, omega, cov, a_used, g_used in read_ahead(chunks, work):
-            start = w.rows
+        for index, t, q, omega, cov, a_used, g_used in read_ahead(chunks, work):
             w.write(t, q, omega, np.diagonal(cov, axis1=1, axis2=2)[:, :6], quat.to_euler_zyx(q), a_used, g_used)
             for o in observers:
-                o.add(start, t, q, cov)
-    return StreamSummary(w.rows)
+                o.add(index, t, q, cov)
+    return StreamSummary(read[0], w.rows, ukf.status)
 
 
 # -- the smoother ----------------------------------------------------------------------------------------
 def smoother_records(n: int = 6) -> tuple[np.dtype, np.dtype]:
     """Per-sample records of the smoother's temporary files for an n-state filter (6, or 9 with
-    the gyro bias): the filtered estimate and the prediction with its cross-covariance; ``v`` is
-    omega or (omega, bias)."""
-    filtered = np.dtype([("t", "<f8"), ("q", "<f8", (4,)), ("v", "<f8", (n - 3,)), ("cov", "<f8", (n, n)),
-                         ("accel_used", "u1"), ("gyro_used", "u1")])
+    the gyro bias): the filtered estimate (with the sample's input index and outcome) and the
+    prediction with its cross-covariance; ``v`` is omega or (omega, bias)."""
+    filtered = np.dtype([("t", "<f8"), ("index", "<i8"), ("q", "<f8", (4,)), ("v", "<f8", (n - 3,)),
+                         ("cov", "<f8", (n, n)), ("accel_used", "u1"), ("gyro_used", "u1"), ("outcome", "i1")])
     predicted = np.dtype([("q", "<f8", (4,)), ("v", "<f8", (n - 3,)), ("cov", "<f8", (n, n)), ("cross", "<f8", (n, n))])
     return filtered, predicted
 
@@ -199,46 +217,64 @@ def _read(f, dtype: np.dtype, a: int, b: int) -> np.ndarray:
     return np.fromfile(f, dtype=dtype, count=b - a)
 
 
+def _smooth_window(rec: np.ndarray, prec: np.ndarray) -> None:
+    """The backward pass over one window of records, in place, each stretch between filter
+    restarts on its own (a restart's row starts a stretch: the row before it ends the previous)."""
+    q, v, cov = (np.ascontiguousarray(rec[k]) for k in ("q", "v", "cov"))
+    pred = [np.ascontiguousarray(prec[k]) for k in ("q", "v", "cov", "cross")]
+    cuts = [0, *(np.flatnonzero(rec["outcome"][1:] == USED_AFTER_RESTART) + 1).tolist(), len(rec)]
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        if b - a > 1:
+            part = [np.ascontiguousarray(x[a:b]) for x in (q, v, cov)]
+            rts_smooth(*part, *(np.ascontiguousarray(x[a:b]) for x in pred))
+            for x, y in zip((q, v, cov), part):
+                x[a:b] = y
+    rec["q"], rec["v"], rec["cov"] = q, v, cov
+
+
 def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
                     observers: Sequence = (), chunk: int = CHUNK) -> StreamSummary:
     """The RTS smoother over ``chunks`` (a whole log from a fresh filter) into the CSV, equal to
-    ``run_filter(..., smooth=True)``; temporary disk :data:`SMOOTH_BYTES_PER_SAMPLE` per sample in a
-    hidden folder next to ``csv_path`` (removed at the end, also on errors). Runs ``config.offline()``."""
+    ``run_filter(..., smooth=True)`` on the used samples; temporary disk
+    :data:`SMOOTH_BYTES_PER_SAMPLE` per used sample in a hidden folder next to ``csv_path``
+    (removed at the end, also on errors). Runs ``config.offline()``."""
     config = config.offline()
     ukf = QuaternionUKF(config)
     filtered_dtype, predicted_dtype = smoother_records(config.state_size)
     store = Path(tempfile.mkdtemp(prefix=f".{Path(csv_path).name}.", suffix=".smoother", dir=Path(csv_path).parent))
     try:
-        n = 0
+        n = read = 0
         with open(store / "filtered.bin", "wb") as ff, open(store / "predicted.bin", "wb") as fp:
             for c in chunks:
                 out = _run_chunk(ukf, c, keep_predictions=True)
-                pred = out.predictions
-                rec = np.empty(out.t.shape[0], filtered_dtype)
-                rec["t"], rec["q"], rec["v"], rec["cov"] = out.t, out.q, _state_vectors(out), out.covariance
-                rec["accel_used"], rec["gyro_used"] = out.accel_used, out.gyro_used
+                used = out.used
+                k = int(used.sum())
+                rec = np.empty(k, filtered_dtype)
+                rec["t"], rec["index"], rec["q"] = out.t[used], read + np.flatnonzero(used), out.q[used]
+                rec["v"], rec["cov"] = _state_vectors(out)[used], out.covariance[used]
+                rec["accel_used"], rec["gyro_used"], rec["outcome"] = out.accel_used[used], out.gyro_used[used], \
+                    out.outcome[used]
                 rec.tofile(ff)
-                prec = np.empty(out.t.shape[0], predicted_dtype)
-                prec["q"], prec["v"], prec["cov"], prec["cross"] = pred
+                prec = np.empty(k, predicted_dtype)
+                prec["q"], prec["v"], prec["cov"], prec["cross"] = (x[used] for x in out.predictions)
                 prec.tofile(fp)
-                n += out.t.shape[0]
+                n += k
+                read += out.t.shape[0]
         # backward: windows [a, b] from the end; row b is the (already smoothed) start of the later window
         with open(store / "filtered.bin", "r+b") as ff, open(store / "predicted.bin", "rb") as fp:
             last = None
-            for a in range(((n - 1) // chunk) * chunk, -1, -chunk):
+            for a in range(((max(n, 1) - 1) // chunk) * chunk, -1, -chunk):
                 b = min(a + chunk, n - 1)
+                if b <= a:
+                    last = _read(ff, filtered_dtype, a, a + 1)[0].copy() if n else None
+                    continue
                 rec = _read(ff, filtered_dtype, a, b + 1)
                 if last is not None:
                     rec[-1] = last
-                prec = _read(fp, predicted_dtype, a, b + 1)
-                q, v, cov = (np.ascontiguousarray(rec[k]) for k in ("q", "v", "cov"))
-                if b > a:
-                    rts_smooth(q, v, cov, *(np.ascontiguousarray(prec[k]) for k in ("q", "v", "cov", "cross")))
-                rec["q"], rec["v"], rec["cov"] = q, v, cov
+                _smooth_window(rec, _read(fp, predicted_dtype, a, b + 1))
                 last = rec[0].copy()
-                if b > a:
-                    ff.seek(a * filtered_dtype.itemsize)
-                    rec[:-1].tofile(ff)
+                ff.seek(a * filtered_dtype.itemsize)
+                rec[:-1].tofile(ff)
         with open(store / "filtered.bin", "rb") as ff, CsvStream(csv_path, columns) as w:
             for a in range(0, n, chunk):
                 rec = _read(ff, filtered_dtype, a, min(a + chunk, n))
@@ -246,7 +282,7 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
                 w.write(rec["t"], q, rec["v"][:, :3], np.diagonal(cov, axis1=1, axis2=2)[:, :6], quat.to_euler_zyx(q),
                         rec["accel_used"], rec["gyro_used"])
                 for o in observers:
-                    o.add(a, rec["t"], q, cov)
-        return StreamSummary(w.rows)
+                    o.add(rec["index"], rec["t"], q, cov)
+        return StreamSummary(read, w.rows, ukf.status)
     finally:
         shutil.rmtree(store, ignore_errors=True)

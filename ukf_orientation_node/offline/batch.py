@@ -9,25 +9,26 @@ pitch, yaw.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
 from imu_replay_node.ros import topics
 from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples
 from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
+from imu_replay_node.sensor.magnetometer import match_to_imu
 from imu_replay_node.sensor.stamps import quantize_to_stamps
 from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, load_broad_log, load_imu_log,
                                   load_mat, load_vicon_log, require_broad_layout, vicon_path)
 from imu_replay_node.sensor.calibration import load_calibration
-from ukf_orientation_node.io import csvfast
 from ukf_orientation_node.core.profiles import default_params_file, load_filter_config, rig_params_file
 from ukf_orientation_node.offline import evaluation
 from ukf_orientation_node.offline.evaluation import Accuracy, accuracy, consistency, markdown_table
-from ukf_orientation_node.core.ukf import FilterConfig, run_filter
+from ukf_orientation_node.core.parameters import PARAMETERS
+from ukf_orientation_node.core.ukf import FilterConfig, FilterStatus, run_filter
+from ukf_orientation_node.io.streaming import CHUNK, Chunk, CsvStream
 from ukf_orientation_node.offline.results import BatchResult
 
 
@@ -116,35 +117,19 @@ CSV_COLUMNS = (["t", "qw", "qx", "qy", "qz", "wx", "wy", "wz"]
 
 
 def write_csv(path: Path, result: BatchResult) -> None:
-    """Per sample: t (s), quaternion (w, x, y, z), omega (rad/s), covariance diagonal, roll/pitch/yaw (rad).
-
-    Numbers are written with 17 significant digits (``'%.16e'``: they parse back to the very same
-    float64); the same text as the streamed CSV of ``ukf_batch`` (:mod:`~ukf_orientation_node.io.streaming`)."""
-    from ukf_orientation_node.io.streaming import csv_rows
+    """Per used sample: t (s), quaternion (w, x, y, z), omega (rad/s), covariance diagonal,
+    roll/pitch/yaw (rad), the accelerometer and gyro flags: the streamed CSV's text
+    (:class:`~ukf_orientation_node.io.streaming.CsvStream`: 17 significant digits, written under a
+    temporary name and renamed when complete)."""
     out = result.output
-    diag = np.diagonal(out.covariance, axis1=1, axis2=2)[:, :6]
+    used = out.used
     rpy = result.rpy
-    # written under a temporary name in the same folder and renamed when complete: an interrupted
-    # or failed write (Ctrl-C, full disk) never leaves a truncated CSV under the final name
-    import os
-    import tempfile
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(CSV_COLUMNS)
-            for a in range(0, len(out.t), 65_536):
-                b = a + 65_536
-                text = csv_rows(out.t[a:b], out.q[a:b], out.omega[a:b], diag[a:b], rpy[a:b],
-                                out.accel_used[a:b], out.gyro_used[a:b])
-                for row in csvfast.split_rows(text):
-                    w.writerow(row)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with CsvStream(Path(path), list(CSV_COLUMNS)) as w:
+        for a in range(0, len(out.t), CHUNK):
+            rows = np.flatnonzero(used[a:a + CHUNK]) + a
+            w.write(out.t[rows], out.q[rows], out.omega[rows],
+                    np.diagonal(out.covariance[rows], axis1=1, axis2=2)[:, :6], rpy[rows], out.accel_used[rows],
+                    out.gyro_used[rows])
 
 
 def check_output_dir(path: Path, what: str = "--out") -> None:
@@ -198,7 +183,7 @@ def load_input(path: Path, imu_topic: str) -> SiLog:
     else:
         raise LogFormatError(path, None, "not found: expected a BROAD-layout .mat file or a rosbag2 bag")
     return SiLog(path=log.path, t=quantize_to_stamps(log.t), gyro=log.gyro, accel=log.accel, truth=log.truth,
-                 movement=log.movement, mag=log.mag)
+                 movement=log.movement, mag=log.mag, received=log.received)
 
 
 def input_mag(log: SiLog, path: Path) -> np.ndarray:
@@ -210,18 +195,19 @@ def input_mag(log: SiLog, path: Path) -> np.ndarray:
     return log.mag
 
 
-def with_mag(chunks, t_mag: np.ndarray, field: np.ndarray, max_age: float | None = None):
-    """IMU chunks (t, gyro, accel) with the magnetometer each sample fuses appended (T, 3, tesla,
-    NaN where none), matched by stamp as the node matches them (``match_to_imu``; ``max_age``:
-    the node's ``mag_max_age``)."""
-    from imu_replay_node.sensor.magnetometer import match_to_imu
-    from ukf_orientation_node.core.parameters import PARAMETERS
+def with_mag(chunks: Iterator[Chunk], t_mag: np.ndarray, field: np.ndarray,
+             max_age: float | None = None) -> Iterator[Chunk]:
+    """IMU chunks with the magnetometer sample each IMU sample fuses (T, 3, tesla, NaN where none),
+    matched by stamp as the node matches them (``match_to_imu``; ``max_age``: the node's
+    ``mag_max_age``): the magnetometer samples stamped after the previous chunk's last IMU stamp
+    and before this chunk's last go with this chunk."""
     max_age = PARAMETERS["mag_max_age"].default if max_age is None else max_age
     last = -np.inf
-    for t, gyro, accel in chunks:
-        sel = (t_mag > last) & (t_mag <= t[-1])
-        yield t, gyro, accel, match_to_imu(t, t_mag[sel], field[sel], max_age)
-        last = t[-1]
+    for c in chunks:
+        end = float(np.max(c.t)) if c.t.size else last
+        sel = (t_mag >= last) & (t_mag < end)
+        yield c._replace(mag=match_to_imu(c.t, t_mag[sel], field[sel], max_age))
+        last = max(last, end)
 
 
 def run_with_mag(chunks, run, mag: tuple[np.ndarray, np.ndarray]):
@@ -233,13 +219,34 @@ def run_with_mag(chunks, run, mag: tuple[np.ndarray, np.ndarray]):
 def run_input(log: SiLog, config: FilterConfig, smooth: bool = False) -> BatchResult:
     """Filter (and with ``smooth`` RTS-smooth) a foreign log already in SI units."""
     return BatchResult(imu=log, accel=log.accel, gyro=log.gyro,
-                       output=run_filter(log.t, log.gyro, log.accel, config, smooth=smooth))
+                       output=run_filter(log.t, log.gyro, log.accel, config, smooth=smooth, received=log.received))
+
+
+def dropped_text(status: FilterStatus) -> str:
+    """The input rules' drops and stamp fixes of a run, for the summary line ("" when none)."""
+    parts = [f"{n} {what}" for n, what in (
+        (status.dropped_nonfinite, "non-finite"), (status.dropped_out_of_range, "beyond max_angular_rate or "
+                                                   "max_acceleration"),
+        (status.dropped_out_of_order, "out of stamp order"), (status.dropped_repeated_stamp, "repeated stamp"),
+        (status.stamps_not_advancing, "placed by receive time (stamp not advancing)"),
+        (status.time_jump_resets, "filter restarts (stamp jumps)")) if n]
+    return f" ({'; '.join(parts)})" if parts else ""
+
+
+def _require_usable(written, csv_path: Path, path: Path, field: str) -> None:
+    """A run that used fewer than 2 samples is no estimate: its CSV is removed and the one line says
+    what the input rules dropped."""
+    if written.rows < 2:
+        csv_path.unlink(missing_ok=True)
+        raise LogFormatError(path, field, f"expected at least 2 usable IMU messages, got {written.rows}"
+                                          f"{dropped_text(written.status)}")
 
 
 def evaluate(result: BatchResult, vicon: ViconLog) -> tuple[Accuracy, Accuracy]:
-    """(yaw aligned, raw) accuracy of a batch result against Vicon."""
-    return (accuracy(result.output.q, result.output.t, vicon, yaw_aligned=True),
-            accuracy(result.output.q, result.output.t, vicon, yaw_aligned=False))
+    """(yaw aligned, raw) accuracy of a batch result's used samples against Vicon."""
+    used = result.output.used
+    q, t = result.output.q[used], result.output.t[used]
+    return accuracy(q, t, vicon, yaw_aligned=True), accuracy(q, t, vicon, yaw_aligned=False)
 
 
 @one_line_errors
@@ -304,18 +311,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             mag_samples = read_magnetic_field(path, args.mag_topic) if args.mag else None
             written = stream_imu(path, args.imu_topic, run if mag_samples is None else
                                  partial(run_with_mag, run=run, mag=mag_samples))
-            print(f"{path}: {written.samples} samples -> {csv_path}")
+            _require_usable(written, csv_path, path, args.imu_topic)
+            print(f"{path}: {written.samples} samples, {written.rows} used -> {csv_path}{dropped_text(written.status)}")
             continue
         log = load_input(path, args.imu_topic)
         scorer = evaluation.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None
         mag = input_mag(log, path) if args.mag else None
-        run_stream(streaming.si_chunks(log.t, log.gyro, log.accel, mag=mag), generic, csv_path, list(CSV_COLUMNS),
-                   observers=[scorer] if scorer else [])
-        print(f"{path}: {len(log)} samples -> {csv_path}")
+        written = run_stream(streaming.si_chunks(log.t, log.gyro, log.accel, mag=mag, received=log.received), generic,
+                             csv_path, list(CSV_COLUMNS), observers=[scorer] if scorer else [])
+        _require_usable(written, csv_path, path, "imu_gyr")
+        print(f"{path}: {written.samples} samples, {written.rows} used -> {csv_path}{dropped_text(written.status)}")
         if scorer is not None:
-            e = scorer.result()
+            try:
+                e = scorer.result()
+            except ValueError as exc:
+                raise LogFormatError(path, None, f"no BROAD score: {exc}") from None
+            dropped = f", {scorer.dropped} scored samples dropped by the input rules" if scorer.dropped else ""
             line = (f"{Path(path).name}: inclination {e.inclination_rmse:.2f} deg, heading {e.heading_rmse:.2f} deg, "
-                    f"total {e.total_rmse:.2f} deg RMSE over {e.samples} samples (BROAD metric; "
+                    f"total {e.total_rmse:.2f} deg RMSE over {e.samples} samples{dropped} (BROAD metric; "
                     + ("9-D: heading relative to magnetic north)" if args.mag else "6-D: heading is not observable)"))
             bench_lines.append(line)
             print("  " + line)
@@ -329,13 +342,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         vicon = load_vicon_log(vp) if vp.exists() else None
         if stream:
             scores = evaluation.StreamingEvaluation(vicon) if vicon is not None else None
-            run_stream(streaming.imu_chunks(imu.t, imu.counts, calibration), config, csv_path, list(CSV_COLUMNS),
-                       observers=[scores] if scores else [])
-            print(f"dataset {n}: {len(imu)} samples -> {csv_path}")
+            written = run_stream(streaming.imu_chunks(imu.t, imu.counts, calibration), config, csv_path,
+                                 list(CSV_COLUMNS), observers=[scores] if scores else [])
+            status = written.status
         else:
             result = run_log(imu, calibration, config, smooth=args.smooth, self_calibrate=args.self_calibrate)
             write_csv(csv_path, result)
-            print(f"dataset {n}: {len(result.imu)} samples -> {csv_path}")
+            status = result.output.status
+        print(f"dataset {n}: {len(imu)} samples -> {csv_path}{dropped_text(status)}")
         if vicon is not None:
             if stream:
                 assert scores is not None

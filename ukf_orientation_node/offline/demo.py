@@ -27,7 +27,7 @@ from imu_replay_node.ros import topics
 from imu_replay_node.common.errors import one_line_errors
 from ukf_orientation_node.io.bag_reader import bag_info
 from ukf_orientation_node.offline.bag_tool import evaluate_bag
-from ukf_orientation_node.core.profiles import rig_params_file
+from ukf_orientation_node.core.profiles import pipeline_params_file, rig_params_file
 from ukf_orientation_node.offline.evaluation import markdown_table
 
 
@@ -143,10 +143,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         recorder = start("orientation_recorder", "-p", f"output:={bag}", "-p", "stop_after_idle:=2.0")
-        filt = start("ukf_orientation_node", "--params-file", str(rig_params_file()))
+        filt = start("ukf_orientation_node", "--params-file", str(rig_params_file()),
+                     "--params-file", str(pipeline_params_file()))
         wait_for_graph({"orientation_recorder": recorder, "ukf_orientation_node": filt}, args.ready_timeout, log_dir)
         print("   filter and recorder ready; starting the replay", flush=True)
-        replay = start("imu_replay_node", "--params-file", str(cal_file), "-p", f"data_dir:={args.data_dir}",
+        replay = start("imu_replay_node", "--params-file", str(cal_file), "--params-file", str(pipeline_params_file()),
+                       "-p", f"data_dir:={args.data_dir}",
                        "-p", f"dataset:={args.dataset}", "-p", f"rate:={args.rate}", "-p", "wait_for_subscribers:=2")
         if replay.wait(args.timeout) != 0:
             raise NotReady(f"imu_replay_node exited with {replay.returncode}; see {log_dir}")

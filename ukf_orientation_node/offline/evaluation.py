@@ -237,9 +237,9 @@ class StreamingEvaluation:
         self._inside = 0
         self._d2 = 0.0
 
-    def add(self, start: int, t: np.ndarray, q: np.ndarray, cov: np.ndarray) -> None:
-        """A chunk of the estimate from sample ``start`` on: stamps (n,), quaternions (n, 4),
-        covariances (n, 6, 6)."""
+    def add(self, index: np.ndarray, t: np.ndarray, q: np.ndarray, cov: np.ndarray) -> None:
+        """A chunk of the estimate: the samples' input indices (n,) (unused here: Vicon is matched
+        by time), stamps (n,), quaternions (n, 4), covariances (n, 6, 6)."""
         q_true, ok = quat.interpolate(*self._src[:2], t, self._src[2], MAX_VICON_GAP)
         if not ok.any():
             return
@@ -294,21 +294,37 @@ class StreamingEvaluation:
 
 class StreamingBenchmark:
     """:func:`~ukf_orientation_node.offline.evaluation.benchmark_errors` (the BROAD metric) accumulated
-    chunk by chunk against ``truth`` (T, 4) and ``movement`` (T,) of the whole log."""
+    chunk by chunk against ``truth`` (T, 4) and ``movement`` (T,) of the whole log. A score is never
+    taken over a silently shrunken set: :meth:`result` counts the scored samples that the input
+    rules dropped (``dropped``) and raises on a non-finite estimate."""
 
     def __init__(self, truth: np.ndarray, movement: np.ndarray | None = None):
         self.truth, self.movement = truth, movement
         self._sums = np.zeros(3)
         self._n = 0
+        self._covered = 0
+        self._nonfinite = 0
 
-    def add(self, start: int, t: np.ndarray, q: np.ndarray, cov: np.ndarray) -> None:
-        b = start + q.shape[0]
-        inclination, heading, total, ok = benchmark_error_angles(q, self.truth[start:b])
-        if self.movement is not None:
-            ok &= np.asarray(self.movement[start:b], bool)
+    def add(self, index: np.ndarray, t: np.ndarray, q: np.ndarray, cov: np.ndarray) -> None:
+        """A chunk of the estimate: the used samples' input indices (n,), stamps, quaternions (n, 4)."""
+        scored = np.ones(index.shape[0], bool) if self.movement is None else np.asarray(self.movement[index], bool)
+        self._nonfinite += int(np.count_nonzero(scored & ~np.all(np.isfinite(q), axis=1)))
+        inclination, heading, total, ok = benchmark_error_angles(q, self.truth[index])
+        self._covered += int(scored.sum())
+        ok &= scored
         self._sums += [np.sum(inclination[ok] ** 2), np.sum(heading[ok] ** 2), np.sum(total[ok] ** 2)]
         self._n += int(ok.sum())
 
+    @property
+    def dropped(self) -> int:
+        """Scored samples (``movement``) the estimate does not cover: dropped by the input rules."""
+        total = self.truth.shape[0] if self.movement is None else int(np.count_nonzero(self.movement))
+        return total - self._covered
+
     def result(self) -> BenchmarkErrors:
+        """The metric over the scored samples that have truth; ``LogFormatError``-free, but a
+        ``ValueError`` if an estimate of a scored sample is not finite (a score must not skip it)."""
+        if self._nonfinite:
+            raise ValueError(f"{self._nonfinite} scored samples have a non-finite estimate")
         rms = np.degrees(np.sqrt(self._sums / self._n)) if self._n else np.full(3, np.nan)
         return BenchmarkErrors(float(rms[0]), float(rms[1]), float(rms[2]), self._n)

@@ -1,37 +1,47 @@
-"""``ukf_orientation_node``: the quaternion UKF as a ROS 2 node.
+"""``ukf_orientation_node``: the quaternion UKF as a ROS 2 node, a drop-in behind any IMU driver.
 
 Subscribes ``imu/data_raw`` (sensor_msgs/Imu: specific force in m/s^2, body rate in rad/s, body
-frame ``header.frame_id``) and, per message, runs :meth:`QuaternionUKF.step` (the same code as
-the batch mode) with the time of ``header.stamp``. With ``use_mag`` it also subscribes ``imu/mag``
-(sensor_msgs/MagneticField, tesla): a sample is fused at the first IMU sample at or after its
-stamp, within ``mag_max_age`` (``imu_replay_node.sensor.magnetometer.match_to_imu`` is the batch's copy
-of the rule). Publishes, with the input's stamp:
+frame ``header.frame_id``) and, per message, runs :meth:`QuaternionUKF.advance` (the same compiled
+code as the batch mode, input rules included) with the stamp of ``header.stamp`` and the message's
+receive time. With ``use_mag`` it also subscribes ``imu/mag`` (sensor_msgs/MagneticField, tesla):
+a sample is fused at the first IMU sample stamped after it, within ``mag_max_age``
+(``imu_replay_node.sensor.magnetometer.match_to_imu`` is the batch's copy of the rule). Publishes,
+with the input's stamp, the orientation in the ``world_frame`` convention (``enu``: REP 103,
+``ned``, ``nwu``; the filter runs in ENU and converts here) and frame ``fixed_frame`` (REP 105):
 
-* ``orientation`` (geometry_msgs/QuaternionStamped, frame ``world_frame``): body-to-world;
+* ``orientation`` (geometry_msgs/QuaternionStamped): body-to-world;
 * ``imu/data`` (sensor_msgs/Imu): the input plus orientation, ``orientation_covariance`` (about the
   world axes), the filter's angular velocity and its covariance;
 * ``pose`` (geometry_msgs/PoseWithCovarianceStamped): zero position with variance
-  ``position_variance`` (unknown position), orientation and its covariance.
+  ``position_variance`` (unknown position), orientation and its covariance;
+* with ``publish_tf``: tf ``fixed_frame`` -> the input's frame_id (``reverse_tf``: the inverse),
+  through ``tf2_ros.TransformBroadcaster`` (where tf2_ros is installed; elsewhere one line says
+  so and the node goes on without tf);
+* with ``publish_debug_topics``: ``imu/rpy/filtered`` and ``imu/rpy/raw`` (Vector3Stamped roll,
+  pitch, yaw in rad, as imu_tools publishes them; raw: the accelerometer's roll and pitch, yaw 0).
 
 ``imu_data_every`` / ``pose_every`` publish those two for every N-th input only (0: off);
-``orientation`` is published for every filtered input. The data path works on the serialized
+``orientation`` is published for every used input. The data path works on the serialized
 messages (``raw=True`` subscription, outputs published as bytes: :mod:`ukf_orientation_node.io.cdr`).
 
-Service ``~/reset`` (std_srvs/Trigger) re-initialises the filter from the next message.
+QoS: the input is best effort (it takes sensor-data drivers and reliable publishers alike), the
+outputs reliable, both ``qos_history`` keep_last with ``qos_depth`` (live: a slow subscriber loses
+only its own old messages); the lossless replay pipeline asks for keep_all
+(``config/replay_pipeline.yaml``). Every publisher and subscription takes ``qos_overrides`` (rclpy's
+QoSOverridingOptions), e.g. ``qos_overrides./orientation.publisher.reliability: best_effort``.
 
-Input handling (every case counted, see ``/diagnostics``): a message with a non-finite field, or
-a component beyond ``max_angular_rate``/``max_acceleration``, is dropped; a stamp equal to the
-previous one is dropped; an older stamp (a looped replay, a restarted source) resets the filter
-when ``reset_on_time_jump`` is true and is dropped otherwise; a gap longer than ``max_dt`` is
-bridged with a step of ``max_dt`` (counted as ``clamped_steps``). ``/diagnostics`` reports the
-input stale after ``stale_timeout`` s without messages.
+Input rules (``kernels._admit``, counted on ``/diagnostics``, the first of each kind with one
+warning line, throttled afterwards): a non-finite message or one beyond ``max_angular_rate`` /
+``max_acceleration`` is dropped; with ``constant_dt`` > 0 the stamps are ignored; a stamp that does
+not advance (zero or repeated: cheap drivers) is placed by the receive times' spacing; a stamp
+a little older than the last is dropped; a jump of more than ``max_stamp_jump`` ahead (or of more
+than a gap back: a looped replay) restarts the filter. Service ``~/reset`` (std_srvs/Trigger)
+re-initialises the filter from the next message.
 
-Overload: each callback takes every input already waiting and filters them in order (batched). With
-``input_queue_size`` 0 (default) nothing is dropped: the queue is the subscription's, bounded by
-its QoS (Fast DDS keeps at most 5000 samples with keep_all, then the reliable publisher is
-back-pressured; keep_last keeps ``qos_depth``). With ``input_queue_size`` N > 0 the node keeps the
-N newest waiting inputs and drops older ones (``dropped_queue_full``), bounding its lag.
-``/diagnostics`` shows ``input_queue`` (most inputs waiting at once) and ``lag_ms``.
+Overload: each callback takes every input already waiting and filters them in order (batched).
+With ``input_queue_size`` N > 0 the node keeps the N newest waiting inputs and drops older ones
+(``dropped_queue_full``), bounding its lag. ``/diagnostics`` shows ``input_queue`` (most inputs
+waiting at once) and ``lag_ms``.
 """
 from __future__ import annotations
 
@@ -43,27 +53,30 @@ from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
-
-from rclpy.node import Node
-from rclpy.serialization import deserialize_message, serialize_message
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, QuaternionStamped, Vector3Stamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Imu, MagneticField
 from std_srvs.srv import Trigger
 
-from imu_replay_node.ros import topics
 from imu_replay_node.common.errors import ParameterError
-from imu_replay_node.sensor.stamps import seconds_from_stamp
-from ukf_orientation_node.io.cdr import OutputWriter, parse_imu
-from ukf_orientation_node.core.compile import TYPICAL_COMPILE_SECONDS, compile_kernels, kernels_cached
-from ukf_orientation_node.core.profiles import load_filter_config
-from imu_replay_node.ros.publishing import PublishAborted, PublishTimeoutError, publish_with_retry
-from imu_replay_node.ros.qos import make_qos
+from imu_replay_node.ros import topics
 from imu_replay_node.ros.parameters import declare_table, python_value
+from imu_replay_node.ros.publishing import PublishAborted, PublishTimeoutError, publish_with_retry
+from imu_replay_node.ros.qos import describe_qos, make_qos
 from imu_replay_node.ros.runtime import RCLError, run_node
-from ukf_orientation_node.core.parameters import FILTER_NODE, FILTER_PARAMETER_NAMES, PARAMETERS
-from ukf_orientation_node.core.ukf import FilterConfig, QuaternionUKF, warm_up, world_covariance
+from imu_replay_node.sensor import quaternion as quat
+from imu_replay_node.sensor.stamps import seconds_from_stamp
+from ukf_orientation_node.core.compile import TYPICAL_COMPILE_SECONDS, compile_kernels, kernels_cached
+from ukf_orientation_node.core.parameters import FILTER_NODE, FILTER_PARAMETER_NAMES, PARAMETERS, FilterConfig
+from ukf_orientation_node.core.profiles import load_filter_config
+from ukf_orientation_node.core.ukf import OUTCOMES, USED, USED_AFTER_RESTART, USED_RECEIVE_SPACING, QuaternionUKF
+from ukf_orientation_node.core.ukf import warm_up, world_covariance
+from ukf_orientation_node.io.cdr import OutputWriter, parse_imu
+from ukf_orientation_node.io.messages import in_world, rpy_message, transform_message
 
 #: Inputs filtered per callback at most when none are dropped (``input_queue_size`` 0): the rest
 #: wait in the subscription's queue for the next callback, so timers and services run in between.
@@ -73,15 +86,29 @@ MAX_BATCH = 1000
 MAX_TAKE = 100000
 #: Node parameters the data path reads per message: cached as attributes ``_<name>``, updated by
 #: the set-parameters callback (``get_parameter`` per message costs microseconds each).
-_CACHED = ("max_angular_rate", "max_acceleration", "reset_on_time_jump", "imu_data_every", "pose_every",
-           "input_queue_size", "mag_max_age")
+_CACHED = ("imu_data_every", "pose_every", "input_queue_size", "mag_max_age")
+#: Seconds between repeats of one kind of input warning (the first is logged at once).
+WARNING_PERIOD = 30.0
+
+
+def _mag_bias(values: dict) -> tuple[float, float, float] | None:
+    """imu_tools' ``mag_bias_x/y/z`` as a hard-iron offset (None: not given); giving them and
+    ``mag_hard_iron`` both is an error."""
+    bias = (values["mag_bias_x"], values["mag_bias_y"], values["mag_bias_z"])
+    if not any(bias):
+        return None
+    if any(values["mag_hard_iron"]):
+        raise ParameterError("parameters 'mag_bias_x/y/z' and 'mag_hard_iron' both given: they are one offset "
+                             "(imu_tools' name and this package's); give one")
+    return bias
 
 
 class Diagnostics:
     """``/diagnostics`` (diagnostic_msgs/DiagnosticArray) of the filter node, every ``period`` s:
-    input rate, drop and reject counters, frozen-gyro episodes, resets, covariance trace, processing
-    time per sample (mean and max since the last report); WARN when no input arrived for
-    ``stale_timeout`` s (stale), ERROR when the filter state is not finite.
+    input rate, the input rules' counters, frozen-gyro episodes, resets, covariance trace,
+    processing time per sample (mean and max since the last report); WARN when no input arrived
+    for ``stale_timeout`` s (stale) or inputs arrived but none was used (dropped, with the reason),
+    ERROR when the filter state is not finite.
 
     Overload (input faster than the node filters): ``input_queue`` is the most inputs found waiting
     at once since the last report (each callback takes every waiting input and filters them in
@@ -93,10 +120,13 @@ class Diagnostics:
 
     def __init__(self, node: UkfOrientationNode, period: float):
         self.node = node
-        self.pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        self.pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10,
+                                         qos_overriding_options=QoSOverridingOptions.with_default_policies())
         self.timer = node.create_timer(period, self.publish)
         self._window_start = time.monotonic()
         self._inputs = 0
+        self._used = 0
+        self._last_drop = USED
         self._proc_sum = 0.0
         self._proc_max = 0.0
         self._processed = 0
@@ -110,6 +140,12 @@ class Diagnostics:
     def on_input(self) -> None:
         self._inputs += 1
         self.last_input = time.monotonic()
+
+    def on_outcome(self, outcome: int) -> None:
+        if outcome <= USED_AFTER_RESTART:
+            self._used += 1
+        else:
+            self._last_drop = outcome
 
     def on_processed(self, seconds: float) -> None:
         self._processed += 1
@@ -139,14 +175,20 @@ class Diagnostics:
             status.level, status.message = DiagnosticStatus.ERROR, "filter state not finite"
         elif self.last_input is None:
             status.level, status.message = DiagnosticStatus.WARN, "no input yet"
+        elif self._inputs and not self._used:
+            status.level, status.message = DiagnosticStatus.WARN, f"input {OUTCOMES[self._last_drop]}"
         elif now - self.last_input > stale_after:
             status.level, status.message = DiagnosticStatus.WARN, f"stale input: none for {now - self.last_input:.1f} s"
         else:
             status.level, status.message = DiagnosticStatus.OK, "ok"
         st = ukf.status
-        values = {"input_rate_hz": f"{self._inputs / span:.1f}",
+        values = {"input_rate_hz": f"{self._inputs / span:.1f}", "used_rate_hz": f"{self._used / span:.1f}",
                   "seconds_since_input": "inf" if self.last_input is None else f"{now - self.last_input:.3f}",
                   **{k: str(v) for k, v in node.counters.items()},
+                  "dropped_nonfinite": str(st.dropped_nonfinite), "dropped_out_of_range": str(st.dropped_out_of_range),
+                  "dropped_out_of_order": str(st.dropped_out_of_order),
+                  "dropped_repeated_stamp": str(st.dropped_repeated_stamp),
+                  "stamps_not_advancing": str(st.stamps_not_advancing), "time_jump_resets": str(st.time_jump_resets),
                   "accel_rejected": str(st.accel_rejected), "frozen_gyro_episodes": str(st.frozen_episodes),
                   "frozen_gyro_samples": str(st.gyro_frozen_samples),
                   "saturated_gyro_samples": str(st.gyro_saturated_samples), "clamped_steps": str(st.clamped_steps),
@@ -168,12 +210,14 @@ class Diagnostics:
         msg.header.stamp = node.get_clock().now().to_msg()
         self.pub.publish(msg)
         self.last_status = status
-        self._window_start, self._inputs, self._proc_sum, self._proc_max, self._processed = now, 0, 0.0, 0.0, 0
-        self._queue_max = self._lag_sum = self._lag_max = self._lagged = 0
+        self._window_start, self._inputs, self._used, self._proc_sum, self._proc_max = now, 0, 0, 0.0, 0.0
+        self._processed = self._queue_max = self._lag_sum = self._lag_max = self._lagged = 0
 
 
 class UkfOrientationNode(Node):
-    """The filter node (see module docstring); ``parameter_overrides`` as for any rclpy Node."""
+    """The filter node (see module docstring); ``parameter_overrides`` as for any rclpy Node;
+    ``params_files``: the parameter files the process was started with (their ``/**`` keys meant
+    for other nodes are ignored with one info line)."""
 
     def __init__(self, params_files: Sequence[str] = (), **kwargs):
         super().__init__(FILTER_NODE, **kwargs)
@@ -184,7 +228,9 @@ class UkfOrientationNode(Node):
         values = declare_table(self, PARAMETERS, load_filter_config().as_parameters(), params_files)
         for name in _CACHED:
             setattr(self, "_" + name, values[name])
-        self._config = FilterConfig.from_parameters({name: values[name] for name in FILTER_PARAMETER_NAMES})
+        config = FilterConfig.from_parameters({name: values[name] for name in FILTER_PARAMETER_NAMES})
+        bias = _mag_bias(values)
+        self._config = config.replace(mag_hard_iron=bias) if bias else config
         self.ukf = QuaternionUKF(self._config)
         # Ready before subscribing: the subscription (and so this node, for the replay and any
         # driver waiting for subscribers) appears only once the filter can take messages at full
@@ -196,36 +242,71 @@ class UkfOrientationNode(Node):
                 "filter kernels are not compiled on this machine yet: compiling them now (about "
                 f"{TYPICAL_COMPILE_SECONDS} s on 2 cores; `ukf_compile` does it once at set-up)")
             compile_kernels(batch=False)
-        self.world_frame = self.get_parameter("world_frame").value
-        self.position_variance = float(self.get_parameter("position_variance").value)
-        history, depth = self.get_parameter("qos_history").value, int(self.get_parameter("qos_depth").value)
-        out_qos = make_qos(history, depth, self.get_parameter("output_reliability").value)
-        in_qos = make_qos(history, depth, self.get_parameter("input_reliability").value)
-        self.pub_orientation = self.create_publisher(QuaternionStamped, topics.ORIENTATION, out_qos)
-        self.pub_imu = self.create_publisher(Imu, topics.IMU_FILTERED, out_qos)
-        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.POSE, out_qos)
+        self.world_frame, self.fixed_frame = values["world_frame"], values["fixed_frame"]
+        self.position_variance = float(values["position_variance"])
+        history, depth = values["qos_history"], int(values["qos_depth"])
+        # a profile of its own for each: qos_overrides change the profile they are given in place
+        out_qos = lambda: make_qos(history, depth, values["output_reliability"])
+        in_qos = lambda: make_qos(history, depth, values["input_reliability"])
+        overridable = QoSOverridingOptions.with_default_policies()
+        self.pub_orientation = self.create_publisher(QuaternionStamped, topics.ORIENTATION, out_qos(),
+                                                     qos_overriding_options=overridable)
+        self.pub_imu = self.create_publisher(Imu, topics.IMU_FILTERED, out_qos(), qos_overriding_options=overridable)
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, topics.POSE, out_qos(),
+                                              qos_overriding_options=overridable)
+        self.debug = bool(values["publish_debug_topics"])
+        if self.debug:
+            self.pub_rpy = self.create_publisher(Vector3Stamped, topics.RPY_FILTERED, out_qos(),
+                                                 qos_overriding_options=overridable)
+            self.pub_rpy_raw = self.create_publisher(Vector3Stamped, topics.RPY_RAW, out_qos(),
+                                                     qos_overriding_options=overridable)
+        self.tf = self._tf_broadcaster() if values["publish_tf"] else None
+        self.reverse_tf = bool(values["reverse_tf"])
         # raw: the callback gets the CDR bytes and writes the outputs' bytes (ukf_orientation_node.io.cdr)
-        self.sub = self.create_subscription(Imu, topics.IMU_RAW, self._on_raw, in_qos, raw=True)
-        # magnetometer samples wait here (stamp, x, y, z; tesla) for the IMU sample at or after their stamp
-        self._use_mag = bool(self.get_parameter("use_mag").value)
+        self.sub = self.create_subscription(Imu, topics.IMU_RAW, self._on_raw, in_qos(), raw=True,
+                                            qos_overriding_options=overridable)
+        # magnetometer samples wait here (stamp, x, y, z; tesla) for the IMU sample stamped after them
+        self._use_mag = bool(values["use_mag"])
         self._mag_queue: deque = deque(maxlen=10000)
         self._mag = np.full(3, np.nan)
         self._last_mag: float | None = None
-        self.mag_sub = (self.create_subscription(MagneticField, topics.IMU_MAG, self._on_mag, in_qos)
-                        if self._use_mag else None)
+        self.mag_sub = (self.create_subscription(MagneticField, topics.IMU_MAG, self._on_mag, in_qos(),
+                                                 qos_overriding_options=overridable) if self._use_mag else None)
         self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
-        self.counters = {"received": 0, "published": 0, "dropped_nonfinite": 0, "dropped_out_of_range": 0,
-                         "dropped_duplicate_stamp": 0, "dropped_old_stamp": 0, "dropped_queue_full": 0,
-                         "resets": 0, "time_jump_resets": 0, "publish_waits": 0, "dropped_outputs": 0,
-                         "mag_received": 0, "mag_dropped_nonfinite": 0, "mag_dropped_late": 0}
-        self._publish_timeout = float(self.get_parameter("publish_timeout").value)
+        self.counters = {"received": 0, "published": 0, "dropped_queue_full": 0, "resets": 0, "publish_waits": 0,
+                         "dropped_outputs": 0, "mag_received": 0, "mag_dropped_nonfinite": 0, "mag_dropped_late": 0}
+        self._publish_timeout = float(values["publish_timeout"])
         self.stop_requested = lambda: False   # run_node sets this to its signal flag
-        self._last_t: float | None = None
-        self._writer = OutputWriter(self.world_frame, self.position_variance)
-        self.diagnostics = Diagnostics(self, float(self.get_parameter("diagnostics_period").value))
+        self._warned: dict[int, float] = {}
+        self._writer = OutputWriter(self.fixed_frame, self.position_variance)
+        self.diagnostics = Diagnostics(self, float(values["diagnostics_period"]))
+        if values["no_input_warning"] > 0:
+            self._waiting = self.create_timer(float(values["no_input_warning"]), self._warn_if_no_input)
         self.get_logger().info(f"ready: {self.sub.topic_name} -> {self.pub_orientation.topic_name}, "
                                f"{self.pub_imu.topic_name}, {self.pub_pose.topic_name} "
-                               f"({time.monotonic() - self._started:.1f} s after start)")
+                               f"(world {self.world_frame}, frame {self.fixed_frame}; "
+                               f"{time.monotonic() - self._started:.1f} s after start)")
+
+    def _tf_broadcaster(self):
+        """A ``tf2_ros.TransformBroadcaster``, or None with one line where tf2_ros is not installed."""
+        try:
+            from tf2_ros import TransformBroadcaster
+        except ImportError:
+            self.get_logger().warning("publish_tf needs tf2_ros, which is not installed here (the pip wheels "
+                                      "have none; every ROS 2 machine has it): going on without tf")
+            return None
+        return TransformBroadcaster(self)
+
+    def _warn_if_no_input(self) -> None:
+        """One warning per topic that has had no message since ready (a remap or QoS mismatch)."""
+        self._waiting.cancel()
+        for sub, received in ((self.sub, self.counters["received"]),
+                              (self.mag_sub, self.counters["mag_received"])):
+            if sub is not None and not received:
+                self.get_logger().warning(
+                    f"no message on {sub.topic_name} yet (subscribed {describe_qos(sub.qos_profile)}): check the "
+                    f"driver's topic name (remap: -r {sub.topic_name.lstrip('/')}:=<driver topic>) and that its "
+                    f"QoS is compatible (a reliable subscription gets nothing from a best-effort publisher)")
 
     # -- parameters -------------------------------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -269,40 +350,40 @@ class UkfOrientationNode(Node):
         return "ok: 9-D"
 
     def reset_filter(self) -> None:
-        self.ukf.reset()
-        self._last_t = None
+        self.ukf.reset(keep_counters=True)
         self.counters["resets"] += 1
 
     # -- data -----------------------------------------------------------------------------------------
     def _on_raw(self, raw: bytes) -> None:
         """Subscription callback (a serialized Imu): filters this input and every other one already
         waiting, in order of arrival (see :class:`Diagnostics`: overload). rclpy's EventsExecutor
-        (7.1.6) cannot pass the DDS message info to a callback, so only the inputs taken here have it."""
+        (7.1.6) cannot pass the DDS message info to a callback, so only the inputs taken here have
+        it: their receive time is the DDS one, the first input's the callback's (or, when others
+        waited behind it, just before theirs: it arrived first)."""
         handle = self.sub.handle
         limit = self._input_queue_size
-        if limit:
-            batch: deque | list = deque(((raw, None),), maxlen=limit)     # the newest ``limit``
-            cap = MAX_TAKE
-        else:
-            batch = [(raw, None)]
-            cap = MAX_BATCH
-        taken = 1
+        cap = MAX_TAKE if limit else MAX_BATCH
+        received = time.time()
+        batch: list = [(raw, None)]
         with handle:
-            while taken < cap:
+            while len(batch) < cap:
                 item = handle.take_message(Imu, True)
                 if item is None:
                     break
                 batch.append(item)
-                taken += 1
+        taken = len(batch)
         self.diagnostics.on_batch(taken)
-        dropped = taken - len(batch)
-        if dropped:
-            self.counters["received"] += dropped
-            self.counters["dropped_queue_full"] += dropped
+        if taken > 1:
+            received = min(received, batch[1][1]["received_timestamp"] * 1e-9 - 1e-6)
+        if limit and taken > limit:          # the node is behind: keep the newest ``limit``
+            self.counters["received"] += taken - limit
+            self.counters["dropped_queue_full"] += taken - limit
+            batch = batch[taken - limit:]
         for raw, info in batch:
             if info is not None:
                 self.diagnostics.on_lag(time.time_ns() - info["source_timestamp"])
-            self._process(raw)
+                received = info["received_timestamp"] * 1e-9
+            self._process(raw, received)
 
     def _publish(self, publisher, data: bytes) -> None:
         """Publish one output; under back-pressure (a reliable keep_all subscriber that does not keep
@@ -322,7 +403,7 @@ class UkfOrientationNode(Node):
                 self.counters["dropped_outputs"] += 1
 
     def _on_mag(self, msg: MagneticField) -> None:
-        """A magnetometer sample (tesla): queued for the IMU sample at or after its stamp."""
+        """A magnetometer sample (tesla): queued for the IMU sample stamped after it."""
         self.counters["mag_received"] += 1
         f = msg.magnetic_field
         if not (math.isfinite(f.x) and math.isfinite(f.y) and math.isfinite(f.z)):
@@ -332,16 +413,17 @@ class UkfOrientationNode(Node):
         self._mag_queue.append((seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec), f.x, f.y, f.z))
 
     def _mag_for(self, t: float) -> np.ndarray:
-        """The magnetometer sample of the IMU sample at ``t`` (NaN: none): those waiting are taken
-        first, then the latest with a stamp at or before ``t`` and at most ``mag_max_age`` older is
-        used (``imu_replay_node.sensor.magnetometer.match_to_imu`` is the same rule for the batch)."""
+        """The magnetometer sample of the IMU sample stamped ``t`` (NaN: none): those waiting are
+        taken first, then the latest stamped before ``t`` and at most ``mag_max_age`` older is used
+        (``imu_replay_node.sensor.magnetometer.match_to_imu`` is the same rule for the batch: a
+        sample published right after its IMU sample has arrived by the next one)."""
         handle = self.mag_sub.handle
         with handle:
             while (item := handle.take_message(MagneticField, False)) is not None:
                 self._on_mag(item[0])
         m, queue = self._mag, self._mag_queue
         m[0] = m[1] = m[2] = math.nan
-        while queue and queue[0][0] <= t:
+        while queue and queue[0][0] < t:
             stamp, x, y, z = queue.popleft()
             if t - stamp <= self._mag_max_age:
                 m[0], m[1], m[2] = x, y, z
@@ -349,11 +431,33 @@ class UkfOrientationNode(Node):
                 self.counters["mag_dropped_late"] += 1
         return m
 
-    def _on_imu(self, msg: Imu) -> None:
+    def _on_imu(self, msg: Imu, received: float = math.nan) -> None:
         """One input as a message object (in-process callers, tests): the subscription's path."""
-        self._process(serialize_message(msg))
+        self._process(serialize_message(msg), time.time() if math.isnan(received) else received)
 
-    def _process(self, raw: bytes) -> None:
+    def _warn(self, outcome: int, text: str) -> None:
+        """One warning line for the first input of this kind, then at most every ``WARNING_PERIOD`` s."""
+        now = time.monotonic()
+        if now - self._warned.get(outcome, -math.inf) >= WARNING_PERIOD:
+            first = outcome not in self._warned
+            self._warned[outcome] = now
+            self.get_logger().warning(f"{self.sub.topic_name}: {text}" + (
+                "" if first else f" (again; repeats throttled to one line per {WARNING_PERIOD:g} s)"))
+
+    def _on_outcome(self, outcome: int, sample) -> None:
+        """Say what the input rules did with an input that was not simply used (see ``_warn``)."""
+        st = self.ukf.status
+        if outcome == USED_RECEIVE_SPACING:
+            self._warn(outcome, f"stamps not advancing (this one {sample.sec}.{sample.nanosec:09d} s): placed by "
+                                f"the receive times' spacing ({st.stamps_not_advancing} so far; constant_dt sets a "
+                                f"fixed step instead)")
+        elif outcome == USED_AFTER_RESTART:
+            self._warn(outcome, f"the stamps jumped (to {sample.sec}.{sample.nanosec:09d} s): filter restarted "
+                                f"({st.time_jump_resets} so far; max_stamp_jump {self._config.max_stamp_jump:g} s)")
+        else:
+            self._warn(outcome, f"input {OUTCOMES[outcome]} (counted on /diagnostics)")
+
+    def _process(self, raw: bytes, received: float) -> None:
         self.counters["received"] += 1
         self.diagnostics.on_input()
         try:
@@ -361,31 +465,17 @@ class UkfOrientationNode(Node):
         except ValueError:          # not plain CDR (another encoding): rclpy decodes, we re-encode
             sample = parse_imu(serialize_message(deserialize_message(raw, Imu)))
         gyro, accel = sample.gyro, sample.accel
-        # one sum is finite iff every component is (or one is beyond any range: checked next)
-        if not math.isfinite(gyro[0] + gyro[1] + gyro[2] + accel[0] + accel[1] + accel[2]) \
-                and not all(math.isfinite(v) for v in accel + gyro):
-            self.counters["dropped_nonfinite"] += 1
-            return
-        if (max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > self._max_angular_rate
-                or max(abs(accel[0]), abs(accel[1]), abs(accel[2])) > self._max_acceleration):
-            self.counters["dropped_out_of_range"] += 1
-            return
         t = seconds_from_stamp(sample.sec, sample.nanosec)
-        if self._last_t is not None:
-            if t == self._last_t:
-                self.counters["dropped_duplicate_stamp"] += 1
-                return
-            if t < self._last_t:
-                if not self._reset_on_time_jump:
-                    self.counters["dropped_old_stamp"] += 1
-                    return
-                self.get_logger().warning(f"stamp went back by {self._last_t - t:.3f} s: filter reset")
-                self.reset_filter()
-                self.counters["time_jump_resets"] += 1
-        self._last_t = t
         started = time.perf_counter()
-        self.ukf.advance(t, gyro, accel, self._mag_for(t) if self._use_mag else None)
+        outcome = self.ukf.advance(t, gyro, accel, self._mag_for(t) if self._use_mag else None, received)
+        self.diagnostics.on_outcome(outcome)
+        if outcome != USED:
+            self._on_outcome(outcome, sample)
+            if outcome > USED_AFTER_RESTART:
+                return
         q, omega, cov = self.ukf.views()
+        if self.world_frame != "enu":
+            q = in_world(q, self.world_frame)
         writer = self._writer
         self._publish(self.pub_orientation, writer.orientation(sample.sec, sample.nanosec, q))
         n = self.counters["published"]
@@ -398,14 +488,30 @@ class UkfOrientationNode(Node):
                 self._publish(self.pub_imu, writer.imu(sample, q, omega, cov_world, cov[3:6, 3:6]))
             if pose:
                 self._publish(self.pub_pose, writer.pose(sample.sec, sample.nanosec, q, cov_world))
+        if self.tf is not None or self.debug:
+            self._publish_extras(sample, q)
         self.counters["published"] = n + 1
         self.diagnostics.on_processed(time.perf_counter() - started)
+
+    def _publish_extras(self, sample, q: np.ndarray) -> None:
+        """tf and the debug topics of one estimate (message objects: these are the optional outputs)."""
+        header = deserialize_message(sample.raw, Imu).header
+        if self.tf is not None:
+            self.tf.sendTransform(transform_message(header, self.fixed_frame, header.frame_id, q, self.reverse_tf))
+        if self.debug:
+            self.pub_rpy.publish(rpy_message(header, header.frame_id, q))
+            level = quat.roll_pitch_from_accel(np.asarray(sample.accel))
+            self.pub_rpy_raw.publish(rpy_message(header, header.frame_id, in_world(
+                quat.from_euler_zyx([level[0], level[1], 0.0]), self.world_frame)))
 
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``ukf_orientation_node`` (``ros2 run ukf_orientation ukf_orientation_node``)."""
     def finish(node: UkfOrientationNode) -> None:
-        print(f"ukf_orientation_node: shutting down: {node.counters}", file=sys.stderr, flush=True)
+        st = node.ukf.status
+        inputs = {k: getattr(st, k) for k in ("dropped_nonfinite", "dropped_out_of_range", "dropped_out_of_order",
+                                              "dropped_repeated_stamp", "stamps_not_advancing", "time_jump_resets")}
+        print(f"ukf_orientation_node: shutting down: {node.counters} {inputs}", file=sys.stderr, flush=True)
 
     def make(params_files: list[str]) -> UkfOrientationNode:
         node = UkfOrientationNode(params_files)
@@ -416,6 +522,7 @@ def main(args: list[str] | None = None) -> int:
         return node
     return run_node("ukf_orientation_node", make, args, finish=finish,
                     progress=lambda node: node.counters["received"])
+
 
 if __name__ == "__main__":
     sys.exit(main())
