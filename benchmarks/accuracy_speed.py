@@ -4,25 +4,36 @@
 Command (from the project root)::
 
     .venv/bin/python benchmarks/accuracy_speed.py --data-dir ../shared/data/hw2_p2 [--datasets 1 2 3] [--out benchmarks]
+        [--in-sample]
 
-All filters get the same input: the raw logs calibrated with the shipped ``config/calibration.yaml``
-(``load_calibration()``), sample times as the node sees them (through ROS stamps), the real,
-non-uniform time step of every sample, and the same start attitude (roll and pitch from the first
-accelerometer sample, yaw 0: ``ukf.attitude_from_accel``). No magnetometer (the rig has none).
+**Protocol: the same for every filter, and written on the figure and in every table.**
+
+* default, **leave-one-out** (about 6-7 min on 2 cores: ours' nine tunings about 1 min, the
+  baselines' 648 grid runs about 3.5 min on 2 processes, ``--jobs``): for every scored log L, ours is
+  calibrated and tuned on the *other* logs with the project's own procedure, ``tools/tune.py``
+  imported as a module (step 1: ``calibrate_imu``'s fit on the other logs; step 2: coordinate
+  descent from ``RIG_START``; step 3: the covariance level from nested out-of-sample NEES), i.e.
+  what ``tools/tuning.md`` reports (there 3.06 deg online). Every baseline gets, for L, the very
+  same input: all logs calibrated with that fold's calibration (fitted without L); its gain is
+  chosen on the other logs and L is scored with it.
+* ``--in-sample`` (quicker, about 4 min): ours runs the shipped rig profile ``config/penn_rig.yaml``
+  with the shipped ``config/calibration.yaml``, both fitted on these same logs; the baselines get
+  that calibration too and the gain with the lowest mean over *all* logs, the scored one
+  included. Nothing is held out, for any filter; labelled so.
+* with a single dataset there is nothing to leave out: both are in-sample (flagged).
+
+All filters get the same calibrated input for a scored log (above), sample times as the node sees
+them (through ROS stamps), the real, non-uniform time step of every sample, and the same start
+attitude (roll and pitch from the first accelerometer sample, yaw 0: ``ukf.attitude_from_accel``).
+No magnetometer (the rig has none).
 
 Filters:
 
-* ours: ``ukf.run_filter`` with the shipped ``config/ukf.yaml`` (tuned elsewhere, by ``tools/tune``;
-  *not* re-tuned here, so its figures are not held-out figures);
+* ours: ``ukf.run_filter`` with the configuration above;
 * ``ahrs`` 0.4.0 Madgwick (gain beta), Mahony (k_P, k_I = 0), EKF (accelerometer noise std, gyro
   noise std left at the library's 0.3 rad/s), ``imufusion`` 1.3.3 ``Ahrs`` (gain; acceleration
   rejection off as in the binding's defaults, plus a variant with the C library's recommended
-  10 deg rejection / 5 s recovery).
-
-Tuning protocol of the baselines: a 1-D log-spaced grid over the gain; for every held-out log the
-gain with the lowest mean rotation-angle RMSE on the *other* logs is chosen and the held-out log
-is scored with it (leave-one-out). With a single dataset there is nothing to leave out and the
-gain is tuned in-sample (flagged in the output).
+  10 deg rejection / 5 s recovery); each with a 1-D log-spaced grid over its gain.
 
 Metrics: ``evaluation.accuracy(..., yaw_aligned=True)``: RMSE of the rotation angle of
 ``R_vicon^T R_est`` and of ZYX roll, pitch, yaw (deg), after removing the initial yaw offset.
@@ -61,7 +72,10 @@ from dataclasses import asdict, dataclass  # noqa: E402
 import numpy as np  # noqa: E402
 
 from imu_replay_node.sensor import quaternion as quat  # noqa: E402
-from ukf_orientation_node.core.profiles import default_params_file, load_filter_config  # noqa: E402
+from imu_replay_node.sensor.calibration import (ImuCalibration, calibrated_samples,  # noqa: E402
+                                                default_calibration_file, load_calibration)
+from imu_replay_node.sensor.logs import ImuLog, ViconLog, load_dataset  # noqa: E402
+from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file  # noqa: E402
 from ukf_orientation_node.offline.evaluation import Accuracy, accuracy  # noqa: E402
 from ukf_orientation_node.core.ukf import (  # noqa: E402
     FilterConfig,
@@ -175,6 +189,114 @@ def baselines() -> list[Baseline]:
     ]
 
 
+# ---------------------------------------------------------------------------------------------
+# What ours runs with, and the calibrated input of every filter
+# ---------------------------------------------------------------------------------------------
+LOO = "leave-one-out"
+IN_SAMPLE_OURS = "in-sample (shipped profile; not held out)"
+IN_SAMPLE_BASE = "in-sample (gain tuned on all logs; not held out)"
+
+
+@dataclass
+class OursSetup:
+    """What ours runs with on one scored log, and where it comes from."""
+
+    config: FilterConfig
+    calibration: ImuCalibration
+    protocol: str                       # LOO or IN_SAMPLE_OURS
+    source: str                         # e.g. "tools/tune.py on logs 2, 3" or "config/penn_rig.yaml"
+    train_logs: list[str]
+    train_rmse: float | None = None     # tools/tune.py's training objective (deg)
+    level: float | None = None          # step 3's covariance level (None: not done)
+    seconds: float = 0.0
+
+    def as_json(self) -> dict:
+        return {"config": self.config.as_parameters(), "calibration": self.calibration.as_parameters(),
+                "protocol": self.protocol, "source": self.source, "train_logs": self.train_logs,
+                "train_rmse": self.train_rmse, "level": self.level, "seconds": self.seconds}
+
+
+def shipped_setup(datasets: list[str]) -> OursSetup:
+    """The shipped rig profile and calibration (both fitted on all of ``datasets``: in-sample)."""
+    return OursSetup(load_filter_config(rig_params_file()), load_calibration(), IN_SAMPLE_OURS,
+                     "config/penn_rig.yaml + config/calibration.yaml", list(datasets))
+
+
+def import_tune_tool():
+    """``tools/tune.py`` as a module (the tools folder put on ``sys.path``)."""
+    tools = str(_common.REPO / "tools")
+    if tools not in sys.path:
+        sys.path.insert(0, tools)
+    import tune
+    if Path(tune.__file__).resolve() != _common.REPO / "tools" / "tune.py":
+        raise RuntimeError(f"'import tune' found {tune.__file__}, not tools/tune.py")
+    return tune
+
+
+def leave_one_out_setups(raw: dict[str, tuple[ImuLog, ViconLog]]) -> dict[str, OursSetup]:
+    """Per scored log, ours calibrated and tuned without it by ``tools/tune.py``'s rig procedure
+    (its ``main``: steps 1-3; the smoother and the all-log tuning are not needed here). tune.py's
+    ``tuned_without`` is a closure inside its ``main``, so its three lines are repeated below with
+    the module's own functions (``calibrate_on``, ``tune``, ``rig_objective``, ``RIG_START``,
+    ``calibrate_levels``, ``unseen_nees``)."""
+    tt = import_tune_tool()
+    datasets = list(raw)
+    logs = {n: tt.Log(f"dataset {n}", imu, vicon) for n, (imu, vicon) in raw.items()}
+    aligned = {n: tt.align_log(imu, vicon, name=f"dataset {n}") for n, (imu, vicon) in raw.items()}
+
+    def tuned_without(names: list[str], held: str):
+        """Steps 1-2 on ``names`` (calibration, tuning) for a run on the log ``held``; and the
+        training objective (as ``tools/tune.py``'s ``main``)."""
+        cal = tt.calibrate_on(logs, names, aligned)
+        cfg, score_ = tt.tune(tt.RIG_START, tt.rig_objective(cal, [logs[n] for n in names], False))
+        return (cfg, cal, logs[held]), score_
+
+    setups = {}
+    for held in datasets:
+        t0 = time.monotonic()
+        train = [n for n in datasets if n != held]
+        (cfg, cal, _log), train_rmse = tuned_without(train, held)
+        level = None
+        if len(train) >= 2:     # step 3 from the training logs' out-of-sample errors (nested)
+            inner = [tuned_without([n for n in train if n != t], t)[0] for t in train]
+            cfg, level = tt.calibrate_levels(cfg, tt.unseen_nees(inner), tt.NEES_EXPECTED_RIG)
+        setups[held] = OursSetup(cfg, cal, LOO, f"tools/tune.py on logs {', '.join(train)}", train,
+                                 float(train_rmse), level, time.monotonic() - t0)
+        print(f"ours without log {held}: train {train_rmse:.2f} deg, level "
+              f"{'-' if level is None else f'{level:.2g}'}; {tt.describe(cfg)}  "
+              f"[{setups[held].seconds:.0f} s]", flush=True)
+    return setups
+
+
+def signals(imu: ImuLog, vicon: ViconLog | None, cal: ImuCalibration) -> dict:
+    """One log's input as every filter gets it: calibrated with ``cal``, times through ROS stamps
+    (``calibrated_samples``, as ``batch.run_log`` and tools/tune.py), Vicon, start attitude."""
+    s = calibrated_samples(imu.t, imu.counts, cal)
+    return {"t": s.t, "gyro": s.gyro, "accel": s.accel, "vicon": vicon, "q0": attitude_from_accel(s.accel[0])}
+
+
+def write_setup(path: Path, setup: OursSetup) -> None:
+    """A setup for a subprocess worker (json: configuration and calibration parameters)."""
+    path.write_text(json.dumps({"config": setup.config.as_parameters(),
+                                "calibration": setup.calibration.as_parameters()}))
+
+
+def read_setup(path: str | None) -> tuple[FilterConfig, ImuCalibration]:
+    """A worker's configuration and calibration: from :func:`write_setup`'s file, or (no file) the
+    shipped rig profile and calibration."""
+    if not path:
+        return load_filter_config(rig_params_file()), load_calibration()
+    d = json.loads(Path(path).read_text())
+    return FilterConfig.from_parameters(d["config"]), ImuCalibration.from_parameters(d["calibration"])
+
+
+def worker_signals(data_dir: str, dataset: str, cal: ImuCalibration) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, gyro, accel) of a dataset calibrated with ``cal`` (the workers' input)."""
+    imu, vicon = load_dataset(data_dir, dataset)
+    s = signals(imu, vicon, cal)
+    return s["t"], s["gyro"], s["accel"]
+
+
 def run_ours(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, q0: np.ndarray,
              config: FilterConfig) -> np.ndarray:
     """Ours (``run_filter``; it finds its own start attitude, ``q0`` is unused)."""
@@ -247,18 +369,20 @@ def run_ours_no_gravity_axis(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     return q
 
 
-def no_heading_worker(data_dir: str, dataset: str, out: str) -> None:
+def no_heading_worker(data_dir: str, dataset: str, out: str, setup: str | None) -> None:
     """Subprocess body (NUMBA_DISABLE_JIT=1): :func:`run_ours_no_gravity_axis` on one log, q to ``out``."""
-    t, gyro, accel, _imu, _vic = _common.load_signals(data_dir, dataset)
-    np.save(out, run_ours_no_gravity_axis(t, gyro, accel, load_filter_config()))
+    config, cal = read_setup(setup)
+    t, gyro, accel = worker_signals(data_dir, dataset, cal)
+    np.save(out, run_ours_no_gravity_axis(t, gyro, accel, config))
 
 
-def no_heading_in_subprocess(data_dir: str, dataset: str) -> np.ndarray:
+def no_heading_in_subprocess(data_dir: str, dataset: str, setup: OursSetup) -> np.ndarray:
     """:func:`no_heading_worker` in a subprocess with NUMBA_DISABLE_JIT=1; its q."""
     with tempfile.TemporaryDirectory() as tmp:
         out = str(Path(tmp) / "q.npy")
+        write_setup(Path(tmp) / "setup.json", setup)
         cmd = [sys.executable, str(Path(__file__).resolve()), "--data-dir", str(data_dir),
-               "--no-heading-worker", str(dataset), out]
+               "--no-heading-worker", str(dataset), out, "--setup", str(Path(tmp) / "setup.json")]
         subprocess.run(cmd, env=dict(os.environ, NUMBA_DISABLE_JIT="1"), capture_output=True, text=True,
                        timeout=900, check=True)
         return np.load(out)
@@ -348,11 +472,11 @@ def best_rate(fn: Callable[[], object], n: int, repeats: int = SPEED_REPEATS) ->
     return n / min(times), times
 
 
-def numpy_worker(data_dir: str, dataset: str, samples: int) -> None:
+def numpy_worker(data_dir: str, dataset: str, samples: int, setup: str | None) -> None:
     """Subprocess body: ours with NUMBA_DISABLE_JIT=1 on the first ``samples`` samples."""
-    t, gyro, accel, _imu, _vic = _common.load_signals(data_dir, dataset)
+    config, cal = read_setup(setup)
+    t, gyro, accel = worker_signals(data_dir, dataset, cal)
     n = min(samples, t.size)
-    config = load_filter_config()
     import numba
 
     from ukf_orientation_node.core import ukf as ukf_mod
@@ -377,51 +501,64 @@ def _worker_json(args: list[str], env: dict[str, str], timeout: float) -> dict:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
 
-def filters_worker(data_dir: str, dataset: str, k: int) -> None:
-    """Subprocess body: ``run_filters`` with ``k`` configurations of one log (the shipped one with
-    the accelerometer noise scaled 0.1 .. 10, log-spaced), best of 3; prints json."""
+def filters_worker(data_dir: str, dataset: str, k: int, setup: str | None) -> None:
+    """Subprocess body: ``run_filters`` with ``k`` configurations of one log (ours' with the
+    accelerometer noise scaled 0.1 .. 10, log-spaced) on ``UKF_BENCH_NUMBA_THREADS`` threads
+    (numba's and ``run_filters``' Python threads alike), best of 3; prints json."""
     import numba
 
     from ukf_orientation_node.core.ukf import run_filters
-    t, gyro, accel, _imu, _vic = _common.load_signals(data_dir, dataset)
-    config = load_filter_config()
+    config, cal = read_setup(setup)
+    t, gyro, accel = worker_signals(data_dir, dataset, cal)
+    threads = int(os.environ.get("UKF_BENCH_NUMBA_THREADS", "1"))
     noise = np.asarray(config.measurement_noise)
     configs = [config.replace(measurement_noise=tuple(np.r_[noise[:3] * s, noise[3:]]))
                for s in (np.logspace(-1, 1, k) if k > 1 else [1.0])]
-    run_filters(t[:50], gyro[:50], accel[:50], configs)        # compile or load from cache
-    rate, times = best_rate(lambda: run_filters(t, gyro, accel, configs), t.size * k, 3)
-    print(json.dumps({"filters": k, "threads": numba.get_num_threads(), "filter_samples_per_s": rate, "times": times}))
+    run_filters(t[:50], gyro[:50], accel[:50], configs, threads=threads)        # compile or load from cache
+    rate, times = best_rate(lambda: run_filters(t, gyro, accel, configs, threads=threads), t.size * k, 3)
+    print(json.dumps({"filters": k, "threads": threads, "numba_threads": numba.get_num_threads(),
+                      "filter_samples_per_s": rate, "times": times}))
 
 
-def filters_speed(data_dir: str, dataset: str) -> list[dict]:
-    """``run_filters`` throughput for :data:`FILTER_COUNTS` filters on 1 and all numba threads."""
+def filters_speed(data_dir: str, dataset: str, setup: OursSetup) -> list[dict]:
+    """``run_filters`` throughput for :data:`FILTER_COUNTS` filters on 1 and all threads."""
     rows = []
-    for threads in sorted({1, os.cpu_count() or 1}):
-        for k in FILTER_COUNTS:
-            rows.append({"filters": k, "threads": threads, **_worker_json(
-                ["--data-dir", str(data_dir), "--filters-worker", str(dataset), str(k)],
-                {"UKF_BENCH_NUMBA_THREADS": str(threads)}, timeout=600)})
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "setup.json"
+        write_setup(path, setup)
+        for threads in sorted({1, os.cpu_count() or 1}):
+            for k in FILTER_COUNTS:
+                rows.append({"filters": k, "threads": threads, **_worker_json(
+                    ["--data-dir", str(data_dir), "--filters-worker", str(dataset), str(k), "--setup", str(path)],
+                    {"UKF_BENCH_NUMBA_THREADS": str(threads)}, timeout=600)})
     return rows
 
 
-def numpy_speed(data_dir: str, dataset: str) -> dict:
+def numpy_speed(data_dir: str, dataset: str, setup: OursSetup) -> dict:
     """Ours with NUMBA_DISABLE_JIT=1 on :data:`NUMPY_SAMPLES` samples, in a subprocess."""
-    return _worker_json(["--data-dir", str(data_dir), "--numpy-worker", str(dataset), str(NUMPY_SAMPLES)],
-                        {"NUMBA_DISABLE_JIT": "1"}, timeout=300)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "setup.json"
+        write_setup(path, setup)
+        return _worker_json(["--data-dir", str(data_dir), "--numpy-worker", str(dataset), str(NUMPY_SAMPLES),
+                             "--setup", str(path)], {"NUMBA_DISABLE_JIT": "1"}, timeout=300)
 
 
 # ---------------------------------------------------------------------------------------------
 # Measurements
 # ---------------------------------------------------------------------------------------------
-def leave_one_out(table: dict[tuple[float, str], Accuracy], grid: np.ndarray,
-                  datasets: list[str]) -> dict[str, tuple[float, Accuracy, bool]]:
-    """Per held-out log: (chosen gain, its Accuracy, in_sample flag)."""
+def choose_gains(acc_of: Callable[[float, str, str], Accuracy], grid: np.ndarray, folds: dict[str, str],
+                 datasets: list[str], in_sample: bool) -> dict[str, tuple[float, Accuracy, bool]]:
+    """Per scored log ``d``: (chosen gain, its Accuracy on ``d``, in_sample flag). ``acc_of(gain,
+    key, log)`` scores a gain on a log calibrated with calibration ``key``; ``folds[d]`` is the key
+    of ``d``'s calibration, used for its training logs too. The gain is the one with the lowest mean
+    rotation-angle RMSE over the other logs (leave-one-out) or, ``in_sample``, over all of them."""
     chosen = {}
     for d in datasets:
-        train = [x for x in datasets if x != d] or [d]
-        scores = [np.mean([table[(g, x)].rotation_rmse for x in train]) for g in grid]
+        train = list(datasets) if in_sample else ([x for x in datasets if x != d] or [d])
+        key = folds[d]
+        scores = [np.mean([acc_of(float(g), key, x).rotation_rmse for x in train]) for g in grid]
         g = float(grid[int(np.nanargmin(scores))])
-        chosen[d] = (g, table[(g, d)], train == [d])
+        chosen[d] = (g, acc_of(g, key, d), d in train)
     return chosen
 
 
@@ -435,18 +572,27 @@ class Measurements:
     """Everything :func:`measure` found; the report is made from this alone."""
 
     datasets: list[str]
-    data: dict[str, dict]                            # dataset -> t, gyro, accel, vicon, q0
-    config: FilterConfig
-    params_sha: str                                  # sha256 (first 12 hex digits) of config/ukf.yaml
+    in_sample: bool                                  # True: nothing held out (--in-sample or one dataset)
+    why_in_sample: str                               # "--in-sample" / "one dataset" / ""
+    setups: dict[str, OursSetup]                     # scored log -> what ours ran with
+    inputs: dict[str, dict[str, dict]]               # calibration key -> dataset -> t, gyro, accel, vicon, q0
+    folds: dict[str, str]                            # scored log -> calibration key of its input
+    shas: dict[str, str]                             # file -> sha256 (first 12 hex digits)
     items: list[Baseline]
     conv: list[dict]                                 # convention_check rows
     ours: dict[str, Accuracy]
     ours_status: dict[str, FilterStatus]
+    in_sample_reference: dict[str, Accuracy]         # LOO mode: the shipped profile, in-sample (json only)
     diagnostics: dict[str, dict[str, Accuracy]]      # dataset -> label -> Accuracy
     results: dict[str, dict]                         # baseline name -> baseline, table, chosen, edge
     speed: dict[str, tuple[float, list[float]]]      # label -> (samples/s, run times)
     numpy_res: dict
     many_res: list[dict]
+    seconds: dict[str, float]                        # phase -> wall time
+
+    def data(self, d: str) -> dict:
+        """Scored log ``d``'s input (with its own fold's calibration)."""
+        return self.inputs[self.folds[d]][d]
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -455,22 +601,28 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--data-dir", type=Path, required=True, help="folder with imu/ and vicon/ (hw2_p2)")
     ap.add_argument("--datasets", nargs="+", default=["1", "2", "3"], help="dataset numbers (default 1 2 3)")
     ap.add_argument("--out", type=Path, default=_common.BENCH_DIR, help="output folder (default benchmarks/)")
+    ap.add_argument("--in-sample", action="store_true",
+                    help="quick run: ours with the shipped rig profile and calibration (fitted on these logs), "
+                         "baselines with the best gain on all logs; nothing held out (labelled so)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                    help="processes for the baselines' gain grids (default: one per CPU)")
     ap.add_argument("--numpy-worker", nargs=2, metavar=("DATASET", "SAMPLES"), help=argparse.SUPPRESS)
     ap.add_argument("--no-heading-worker", nargs=2, metavar=("DATASET", "OUT"), help=argparse.SUPPRESS)
     ap.add_argument("--filters-worker", nargs=2, metavar=("DATASET", "K"), help=argparse.SUPPRESS)
+    ap.add_argument("--setup", help=argparse.SUPPRESS)
     return ap.parse_args(argv)
 
 
 def run_worker(args: argparse.Namespace) -> bool:
     """Run the subprocess worker that ``args`` asks for, if any; True if one ran."""
     if args.filters_worker:
-        filters_worker(str(args.data_dir), args.filters_worker[0], int(args.filters_worker[1]))
+        filters_worker(str(args.data_dir), args.filters_worker[0], int(args.filters_worker[1]), args.setup)
         return True
     if args.no_heading_worker:
-        no_heading_worker(str(args.data_dir), *args.no_heading_worker)
+        no_heading_worker(str(args.data_dir), args.no_heading_worker[0], args.no_heading_worker[1], args.setup)
         return True
     if args.numpy_worker:
-        numpy_worker(str(args.data_dir), args.numpy_worker[0], int(args.numpy_worker[1]))
+        numpy_worker(str(args.data_dir), args.numpy_worker[0], int(args.numpy_worker[1]), args.setup)
         return True
     return False
 
@@ -483,20 +635,35 @@ def check_baseline_packages() -> None:
                          f"{sys.executable} -m pip install -r requirements-bench.txt")
 
 
-def params_digest() -> str:
-    """First 12 hex digits of the sha256 of the shipped ``config/ukf.yaml``."""
-    return hashlib.sha256(default_params_file().read_bytes()).hexdigest()[:12]
+def file_digests() -> dict[str, str]:
+    """First 12 hex digits of the sha256 of the files that set ours (profile, calibration, tuner)."""
+    files = {"config/penn_rig.yaml": rig_params_file(), "config/calibration.yaml": default_calibration_file(),
+             "tools/tune.py": _common.REPO / "tools" / "tune.py"}
+    return {k: hashlib.sha256(p.read_bytes()).hexdigest()[:12] for k, p in files.items() if p.exists()}
 
 
-def load_data(data_dir: Path, datasets: list[str]) -> dict[str, dict]:
-    """Calibrated signals, Vicon and start attitude of every dataset; exits if one has no Vicon file."""
-    data = {}
+def load_raw(data_dir: Path, datasets: list[str]) -> dict[str, tuple[ImuLog, ViconLog]]:
+    """Raw IMU log and Vicon of every dataset; exits if one has no Vicon file."""
+    raw = {}
     for d in datasets:
-        t, gyro, accel, _imu, vicon = _common.load_signals(data_dir, d)
+        imu, vicon = load_dataset(data_dir, d)
         if vicon is None:
             raise SystemExit(f"dataset {d}: no Vicon file under {data_dir}/vicon")
-        data[d] = {"t": t, "gyro": gyro, "accel": accel, "vicon": vicon, "q0": attitude_from_accel(accel[0])}
-    return data
+        raw[d] = (imu, vicon)
+    return raw
+
+
+def calibrated_inputs(raw: dict[str, tuple[ImuLog, ViconLog]], setups: dict[str, OursSetup],
+                      in_sample: bool) -> tuple[dict[str, dict[str, dict]], dict[str, str]]:
+    """Every filter's input: per calibration key, every dataset calibrated with it; and per scored
+    log the key of its calibration. Leave-one-out: one key per scored log (its fold's calibration,
+    fitted without it, applied to all logs: the baselines choose their gain on the training logs
+    calibrated exactly as ours was tuned on them). In-sample: one key, the shipped calibration."""
+    if in_sample:
+        cal = next(iter(setups.values())).calibration
+        return {"shipped": {d: signals(*raw[d], cal) for d in raw}}, {d: "shipped" for d in raw}
+    inputs = {f"without {d}": {x: signals(*raw[x], setups[d].calibration) for x in raw} for d in raw}
+    return inputs, {d: f"without {d}" for d in raw}
 
 
 def score(q: np.ndarray, dd: dict) -> Accuracy:
@@ -504,19 +671,32 @@ def score(q: np.ndarray, dd: dict) -> Accuracy:
     return accuracy(q, dd["t"], dd["vicon"], yaw_aligned=True)
 
 
-def score_ours(data: dict[str, dict], config: FilterConfig) -> dict[str, Accuracy]:
-    """Ours with the shipped parameters, on every dataset."""
-    return {d: score(run_ours(dd["t"], dd["gyro"], dd["accel"], dd["q0"], config), dd) for d, dd in data.items()}
+def score_ours(m_data: Callable[[str], dict], setups: dict[str, OursSetup]) -> dict[str, Accuracy]:
+    """Ours on every scored log, with that log's setup and input."""
+    return {d: score(run_ours(m_data(d)["t"], m_data(d)["gyro"], m_data(d)["accel"], m_data(d)["q0"], s.config),
+                     m_data(d)) for d, s in setups.items()}
 
 
-def ours_statuses(data: dict[str, dict], config: FilterConfig) -> dict[str, FilterStatus]:
-    """The filter's counters (frozen-gyro episodes etc.) at the end of every dataset, shipped parameters."""
-    return {d: run_filter(dd["t"], dd["gyro"], dd["accel"], config).status for d, dd in data.items()}
+def ours_statuses(m_data: Callable[[str], dict], setups: dict[str, OursSetup]) -> dict[str, FilterStatus]:
+    """The filter's counters (frozen-gyro episodes etc.) at the end of every scored log."""
+    return {d: run_filter(m_data(d)["t"], m_data(d)["gyro"], m_data(d)["accel"], s.config).status
+            for d, s in setups.items()}
 
 
-def diagnostics_of(data_dir: str, d: str, dd: dict, config: FilterConfig) -> dict[str, Accuracy]:
+def in_sample_reference(raw: dict[str, tuple[ImuLog, ViconLog]]) -> dict[str, Accuracy]:
+    """The shipped rig profile with the shipped calibration on every log (in-sample; json only)."""
+    setup = shipped_setup(list(raw))
+    out = {}
+    for d, (imu, vicon) in raw.items():
+        dd = signals(imu, vicon, setup.calibration)
+        out[d] = score(run_ours(dd["t"], dd["gyro"], dd["accel"], dd["q0"], setup.config), dd)
+    return out
+
+
+def diagnostics_of(data_dir: str, d: str, dd: dict, setup: OursSetup) -> dict[str, Accuracy]:
     """Diagnostic runs on one dataset: the ablations, ours without the heading part of the updates,
     and gyro integration only; a run that fails is reported and left out."""
+    config = setup.config
     row = {}
     for label, change in ablations(config):
         try:
@@ -524,7 +704,7 @@ def diagnostics_of(data_dir: str, d: str, dd: dict, config: FilterConfig) -> dic
         except Exception as exc:  # noqa: BLE001 - the source may have renamed a parameter
             print(f"diagnostic '{label}' skipped: {type(exc).__name__}: {exc}", flush=True)
     try:
-        row["ours, heading part of every update removed"] = score(no_heading_in_subprocess(data_dir, d), dd)
+        row["ours, heading part of every update removed"] = score(no_heading_in_subprocess(data_dir, d, setup), dd)
     except (Exception, subprocess.SubprocessError) as exc:  # noqa: BLE001 - e.g. kernels' signature changed
         print(f"diagnostic skipped: {type(exc).__name__}: {exc}", flush=True)
     row["gyro integration only (no accelerometer)"] = score(
@@ -532,23 +712,69 @@ def diagnostics_of(data_dir: str, d: str, dd: dict, config: FilterConfig) -> dic
     return row
 
 
-def tune_baseline(b: Baseline, data: dict[str, dict]) -> dict:
-    """One baseline over its whole gain grid on every dataset, then the leave-one-out choice:
-    ``{baseline, table: {(gain, dataset): Accuracy}, chosen, edge}`` (``edge``: the held-out logs
-    whose chosen gain is at an end of the grid)."""
-    datasets = list(data)
-    table = {}
-    for g in b.grid:
-        for d in datasets:
-            dd = data[d]
-            q = b.run(dd["t"], dd["gyro"], dd["accel"], dd["q0"], g)
-            if b.conjugate:
-                q = quat.conjugate(q)
-            try:
-                table[(float(g), d)] = score(q, dd)
-            except (ValueError, FloatingPointError):
-                table[(float(g), d)] = Accuracy(math.nan, math.nan, math.nan, math.nan, 0, True, 0.0)
-    chosen = leave_one_out(table, b.grid.astype(float), datasets)
+def baseline_accuracy(b: Baseline, g: float, dd: dict) -> Accuracy:
+    """Baseline ``b`` at gain ``g`` on the input ``dd``, scored (NaN if it blew up)."""
+    q = b.run(dd["t"], dd["gyro"], dd["accel"], dd["q0"], g)
+    if b.conjugate:
+        q = quat.conjugate(q)
+    try:
+        return score(q, dd)
+    except (ValueError, FloatingPointError):
+        return Accuracy(math.nan, math.nan, math.nan, math.nan, 0, True, 0.0)
+
+
+#: The inputs of the grid runs, set before the worker processes are forked (they inherit it).
+_GRID_INPUTS: dict[str, dict[str, dict]] = {}
+
+
+def _grid_job(job: tuple[int, bool, float, str, str]) -> Accuracy:
+    """Worker process: (index into :func:`baselines`, conjugate, gain, calibration key, log)."""
+    i, conjugate, g, key, d = job
+    b = baselines()[i]
+    b.conjugate = conjugate
+    return baseline_accuracy(b, g, _GRID_INPUTS[key][d])
+
+
+def grid_runs(items: list[Baseline], inputs: dict[str, dict[str, dict]], folds: dict[str, str], in_sample: bool,
+              jobs: int) -> dict[str, dict[tuple[float, str, str], Accuracy]]:
+    """Per baseline, every (gain, calibration key, training log) run the gain choice needs, on
+    ``jobs`` forked processes (the per-sample Python loops of ``ahrs`` use one core each); the
+    scored log's own run at the chosen gain is left to :func:`tune_baseline`."""
+    names = [b.name for b in baselines()]
+    todo = []
+    for b in items:
+        for d, key in folds.items():
+            train = list(folds) if in_sample else ([x for x in folds if x != d] or [d])
+            todo += [(names.index(b.name), b.conjugate, float(g), key, x) for g in b.grid for x in train]
+    todo = list(dict.fromkeys(todo))
+    _GRID_INPUTS.clear()
+    _GRID_INPUTS.update(inputs)
+    if jobs > 1:
+        import multiprocessing
+        with multiprocessing.get_context("fork").Pool(jobs) as pool:
+            accs = pool.map(_grid_job, todo, chunksize=1)
+    else:
+        accs = [_grid_job(j) for j in todo]
+    tables: dict[str, dict[tuple[float, str, str], Accuracy]] = {b.name: {} for b in items}
+    for (i, _c, g, key, x), a in zip(todo, accs):
+        tables[names[i]][(g, key, x)] = a
+    return tables
+
+
+def tune_baseline(b: Baseline, inputs: dict[str, dict[str, dict]], folds: dict[str, str], in_sample: bool,
+                  table: dict[tuple[float, str, str], Accuracy] | None = None) -> dict:
+    """One baseline's gain choice for every scored log (:func:`choose_gains`) from the runs in
+    ``table`` (:func:`grid_runs`), running any (gain, calibration, log) triple still missing (the
+    scored log at its chosen gain): ``{baseline, table: {(gain, key, dataset): Accuracy}, chosen,
+    edge}`` (``edge``: the scored logs whose chosen gain is at an end of the grid)."""
+    table = {} if table is None else table
+
+    def acc_of(g: float, key: str, d: str) -> Accuracy:
+        if (g, key, d) not in table:
+            table[(g, key, d)] = baseline_accuracy(b, g, inputs[key][d])
+        return table[(g, key, d)]
+
+    chosen = choose_gains(acc_of, b.grid.astype(float), folds, list(folds), in_sample)
     edge = sorted({d for d, (g, _a, _i) in chosen.items() if g in (float(b.grid[0]), float(b.grid[-1]))})
     return {"baseline": b, "table": table, "chosen": chosen, "edge": edge}
 
@@ -575,10 +801,10 @@ def measure_speed(dd: dict, config: FilterConfig, items: list[Baseline], results
 # ---------------------------------------------------------------------------------------------
 # Progress output
 # ---------------------------------------------------------------------------------------------
-def print_datasets(data: dict[str, dict]) -> None:
+def print_datasets(raw: dict[str, tuple[ImuLog, ViconLog]]) -> None:
     """The datasets and their lengths."""
-    datasets = list(data)
-    print(f"datasets {datasets}: " + ", ".join(f"{d}: {data[d]['t'].size} samples" for d in datasets), flush=True)
+    print(f"datasets {list(raw)}: " + ", ".join(f"{d}: {imu.t.size} samples" for d, (imu, _v) in raw.items()),
+          flush=True)
 
 
 def print_convention(conv: list[dict]) -> None:
@@ -588,16 +814,17 @@ def print_convention(conv: list[dict]) -> None:
               f"rotation {r['rot_err']:.3f} (conj {r['rot_err_conj']:.1f}) deg -> {r['verdict']}", flush=True)
 
 
-def print_ours(ours: dict[str, Accuracy]) -> None:
+def print_ours(ours: dict[str, Accuracy], protocol: str) -> None:
     """Ours' rotation-angle RMSE per dataset."""
-    print("ours: " + ", ".join(f"{d}: {a.rotation_rmse:.2f} deg" for d, a in ours.items()), flush=True)
+    print(f"ours ({protocol}): " + ", ".join(f"{d}: {a.rotation_rmse:.2f} deg" for d, a in ours.items())
+          + f"; mean {np.mean([a.rotation_rmse for a in ours.values()]):.2f} deg", flush=True)
 
 
 def print_tuning(b: Baseline, res: dict, seconds: float) -> None:
-    """A baseline's leave-one-out result per dataset and the time its grid took."""
+    """A baseline's result per scored log and the time its grid took."""
     print(f"{b.name}: " + ", ".join(f"{d}: {a.rotation_rmse:.2f} deg ({b.param}={fmt_gain(g)})"
                                     for d, (g, a, _i) in res["chosen"].items())
-          + f"  [{seconds:.1f} s]", flush=True)
+          + f"  [{len(res['table'])} runs, {seconds:.1f} s]", flush=True)
 
 
 def print_speed(speed: dict[str, tuple[float, list[float]]]) -> None:
@@ -623,60 +850,138 @@ def print_filters_speed(many_res: list[dict]) -> None:
 def measure(args: argparse.Namespace) -> Measurements:
     """All measurements, in order, with a progress line after each."""
     datasets = [str(d) for d in args.datasets]
-    config = load_filter_config()
-    params_sha = params_digest()
+    in_sample = bool(args.in_sample) or len(datasets) < 2
+    why = "--in-sample" if args.in_sample else ("one dataset: nothing to leave out" if in_sample else "")
+    seconds: dict[str, float] = {}
+    shas = file_digests()
     warm_up()
-    data = load_data(args.data_dir, datasets)
-    print_datasets(data)
+    raw = load_raw(args.data_dir, datasets)
+    print_datasets(raw)
+    print(f"protocol: {'in-sample (' + why + ')' if in_sample else LOO}", flush=True)
 
     items = baselines()
     print("convention check ...", flush=True)
     conv = convention_check(items)
     print_convention(conv)
 
-    ours = score_ours(data, config)
-    print_ours(ours)
-    ours_status = ours_statuses(data, config)
-    diagnostics = {d: diagnostics_of(str(args.data_dir), d, dd, config) for d, dd in data.items()}
+    t0 = time.monotonic()
+    if in_sample:
+        setups = {d: shipped_setup(datasets) for d in datasets}
+        reference: dict[str, Accuracy] = {}
+    else:
+        print("ours: leave-one-out calibration and tuning (tools/tune.py) ...", flush=True)
+        setups = leave_one_out_setups(raw)
+        reference = in_sample_reference(raw)
+    seconds["ours: calibration and tuning"] = time.monotonic() - t0
+    inputs, folds = calibrated_inputs(raw, setups, in_sample)
+
+    def data(d: str) -> dict:
+        return inputs[folds[d]][d]
+
+
+    ours = score_ours(data, setups)
+    print_ours(ours, setups[datasets[0]].protocol)
+    if reference:
+        print_ours(reference, "for reference only: shipped profile, " + IN_SAMPLE_OURS)
+    ours_status = ours_statuses(data, setups)
+    t0 = time.monotonic()
+    diagnostics = {d: diagnostics_of(str(args.data_dir), d, data(d), setups[d]) for d in datasets}
+    seconds["diagnostics"] = time.monotonic() - t0
 
     results = {}
+    t0 = time.monotonic()
+    tables = grid_runs(items, inputs, folds, in_sample, args.jobs)
+    print(f"baselines: {sum(len(t) for t in tables.values())} grid runs on {args.jobs} process(es) "
+          f"[{time.monotonic() - t0:.0f} s]", flush=True)
     for b in items:
-        t0 = time.monotonic()
-        results[b.name] = tune_baseline(b, data)
-        print_tuning(b, results[b.name], time.monotonic() - t0)
+        t1 = time.monotonic()
+        results[b.name] = tune_baseline(b, inputs, folds, in_sample, tables[b.name])
+        print_tuning(b, results[b.name], time.monotonic() - t1)
+    seconds[f"baselines: gain grids on {args.jobs} process(es)"] = time.monotonic() - t0
 
     d0 = datasets[0]
-    speed = measure_speed(data[d0], config, items, results, d0)
+    t0 = time.monotonic()
+    speed = measure_speed(data(d0), setups[d0].config, items, results, d0)
     print_speed(speed)
-    numpy_res = numpy_speed(str(args.data_dir), d0)
+    numpy_res = numpy_speed(str(args.data_dir), d0, setups[d0])
     print_numpy_speed(numpy_res)
-    many_res = filters_speed(str(args.data_dir), d0)
+    many_res = filters_speed(str(args.data_dir), d0, setups[d0])
     print_filters_speed(many_res)
-    return Measurements(datasets=datasets, data=data, config=config, params_sha=params_sha, items=items, conv=conv,
-                        ours=ours, ours_status=ours_status, diagnostics=diagnostics, results=results, speed=speed,
-                        numpy_res=numpy_res, many_res=many_res)
+    seconds["speed"] = time.monotonic() - t0
+    return Measurements(datasets=datasets, in_sample=in_sample, why_in_sample=why, setups=setups, inputs=inputs,
+                        folds=folds, shas=shas, items=items, conv=conv, ours=ours, ours_status=ours_status,
+                        in_sample_reference=reference, diagnostics=diagnostics, results=results, speed=speed,
+                        numpy_res=numpy_res, many_res=many_res, seconds=seconds)
 
 
 # ---------------------------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------------------------
-OURS_NAME = "ours (UKF, shipped config/ukf.yaml)"
+OURS_LOO_NAME = "ours (UKF, leave-one-out: tools/tune.py)"
+OURS_SHIPPED_NAME = "ours (UKF, shipped config/penn_rig.yaml)"
+
+
+def ours_name(m: Measurements) -> str:
+    """Ours' name in every table: says which configuration it ran."""
+    return OURS_SHIPPED_NAME if m.in_sample else OURS_LOO_NAME
 
 
 def filter_names(m: Measurements) -> list[str]:
     """Ours, then the baselines, in the order of every table."""
-    return [OURS_NAME] + [b.name for b in m.items]
+    return [ours_name(m)] + [b.name for b in m.items]
+
+
+def protocol_of(m: Measurements, name: str) -> str:
+    """The protocol of filter ``name``'s accuracy, from what was run (not assumed)."""
+    if name.startswith("ours"):
+        protocols = {s.protocol for s in m.setups.values()}
+        return protocols.pop() if len(protocols) == 1 else " / ".join(sorted(protocols))
+    flags = {ins for (_g, _a, ins) in m.results[name]["chosen"].values()}
+    return IN_SAMPLE_BASE if any(flags) else LOO
+
+
+def protocol_kind(protocol: str) -> str:
+    """"leave-one-out" or "in-sample" (ours' and the baselines' in-sample labels differ in detail)."""
+    return LOO if protocol == LOO else "in-sample"
+
+
+def protocol_summary(m: Measurements) -> str:
+    """One phrase: the protocol of every entry (for the figure and the section's headings)."""
+    kinds = {protocol_kind(protocol_of(m, n)) for n in filter_names(m)}
+    if kinds == {LOO}:
+        return "every filter leave-one-out"
+    if kinds == {"in-sample"}:
+        return "every filter IN-SAMPLE, not held out"
+    return "MIXED protocols: " + "; ".join(f"{n}: {protocol_of(m, n)}" for n in filter_names(m))
+
+
+def same_protocol_phrase(m: Measurements, a: str, b: str) -> str:
+    """"leave-one-out" / "in-sample" if filters ``a`` and ``b`` share the protocol, else a warning."""
+    ka, kb = protocol_kind(protocol_of(m, a)), protocol_kind(protocol_of(m, b))
+    return ka if ka == kb else f"NOT the same protocol ({ka} vs {kb})"
 
 
 def accuracy_of(m: Measurements, name: str, d: str) -> Accuracy:
-    """The accuracy of filter ``name`` on held-out dataset ``d`` (ours: shipped parameters)."""
+    """The accuracy of filter ``name`` on scored dataset ``d``."""
     return m.ours[d] if name.startswith("ours") else m.results[name]["chosen"][d][1]
 
 
+def calibration_of(m: Measurements, d: str) -> str:
+    """Which calibration every filter's input for scored log ``d`` had."""
+    s = m.setups[d]
+    if s.protocol == LOO:
+        return f"calibrate_imu on logs {', '.join(s.train_logs)}"
+    return "shipped config/calibration.yaml (all logs)"
+
+
 def gain_of(m: Measurements, name: str, d: str) -> str:
-    """The 'gain used' cell of filter ``name`` on dataset ``d``."""
+    """The 'gain / tuning used' cell of filter ``name`` on dataset ``d``."""
     if name.startswith("ours"):
-        return "shipped"
+        s = m.setups[d]
+        if s.protocol == LOO:
+            return (f"tools/tune.py on logs {', '.join(s.train_logs)} (train {s.train_rmse:.2f} deg"
+                    + ("" if s.level is None else f", level {s.level:.2g}") + ")")
+        return "shipped config/penn_rig.yaml (tuned on all logs)"
     b = m.results[name]["baseline"]
     g, _a, ins = m.results[name]["chosen"][d]
     return f"{b.param} = {fmt_gain(g)}" + (" (in-sample)" if ins else "")
@@ -688,8 +993,8 @@ def per_dataset_rows(m: Measurements, names: list[str]) -> list[list[str]]:
     for d in m.datasets:
         for name in names:
             a = accuracy_of(m, name, d)
-            per_rows.append([d, name, f"{a.rotation_rmse:.2f}", f"{a.roll_rmse:.2f}", f"{a.pitch_rmse:.2f}",
-                             f"{a.yaw_rmse:.2f}", gain_of(m, name, d)])
+            per_rows.append([d, name, protocol_of(m, name), f"{a.rotation_rmse:.2f}", f"{a.roll_rmse:.2f}",
+                             f"{a.pitch_rmse:.2f}", f"{a.yaw_rmse:.2f}", calibration_of(m, d), gain_of(m, name, d)])
     return per_rows
 
 
@@ -703,9 +1008,9 @@ def mean_accuracy(m: Measurements, names: list[str]) -> dict[str, list[float]]:
     return means
 
 
-def mean_rows(means: dict[str, list[float]]) -> list[list[str]]:
+def mean_rows(m: Measurements, means: dict[str, list[float]]) -> list[list[str]]:
     """Rows of the mean accuracy table."""
-    return [[name] + [f"{x:.2f}" for x in m] for name, m in means.items()]
+    return [[name, protocol_of(m, name)] + [f"{x:.2f}" for x in v] for name, v in means.items()]
 
 
 def best_baseline(names: list[str], means: dict[str, list[float]]) -> str:
@@ -729,7 +1034,7 @@ def speed_rows(m: Measurements) -> list[list[str]]:
 
 def chart_speeds(m: Measurements) -> dict[str, float]:
     """Samples/s per bar of the speed chart (ours' run_filter under ours' table name)."""
-    chart_speed = {(OURS_NAME if k == "ours (numba, run_filter)" else k): r for k, (r, _t) in m.speed.items()}
+    chart_speed = {(ours_name(m) if k == "ours (numba, run_filter)" else k): r for k, (r, _t) in m.speed.items()}
     if "samples_per_s" in m.numpy_res:
         chart_speed["ours, numpy (JIT off)"] = m.numpy_res["samples_per_s"]
     return chart_speed
@@ -751,27 +1056,36 @@ def convention_rows(conv: list[dict]) -> list[list[str]]:
 
 
 def tuning_rows(m: Measurements) -> list[list[str]]:
-    """Rows of the baselines' tuning table: grid, chosen gains, whether at a grid edge."""
+    """Rows of the baselines' tuning table: grid, protocol, chosen gains, whether at a grid edge."""
     grid_rows = []
     for b in m.items:
         res = m.results[b.name]
         grid = f"{fmt_gain(b.grid[0])} .. {fmt_gain(b.grid[-1])} ({b.grid.size} log-spaced)"
-        grid_rows.append([b.name, b.param, grid,
+        grid_rows.append([b.name, b.param, grid, protocol_of(m, b.name),
                           ", ".join(f"{d}: {fmt_gain(g)}" for d, (g, _a, _i) in res["chosen"].items()),
                           ("at grid edge for " + ", ".join(res["edge"])) if res["edge"] else "interior",
                           b.note])
     return grid_rows
 
 
+def ours_setup_rows(m: Measurements) -> list[list[str]]:
+    """Rows of ours' leave-one-out table: per scored log, what tools/tune.py chose without it."""
+    describe = import_tune_tool().describe
+    return [[d, ", ".join(s.train_logs), f"{s.train_rmse:.2f}", f"{m.ours[d].rotation_rmse:.2f}",
+             "-" if s.level is None else f"{s.level:.2g}", describe(s.config), f"{s.seconds:.0f}"]
+            for d, s in m.setups.items()]
+
+
 def diagnostic_rows(m: Measurements, best_base: str) -> list[list[str]]:
     """Rows of the diagnostic table (a run missing on some dataset is left out)."""
     diag_rows = []
-    diag_labels = ["ours (shipped)"] + list(m.diagnostics[m.datasets[0]]) + [f"best baseline ({best_base})"]
+    ours_label = "ours (as scored above)"
+    diag_labels = [ours_label] + list(m.diagnostics[m.datasets[0]]) + [f"best baseline ({best_base})"]
     for label in diag_labels:
         vals: list[Accuracy | None] = []
         for d in m.datasets:
             a: Accuracy | None
-            if label == "ours (shipped)":
+            if label == ours_label:
                 a = m.ours[d]
             elif label.startswith("best baseline"):
                 a = m.results[best_base]["chosen"][d][1]
@@ -795,76 +1109,117 @@ def frozen_note(m: Measurements) -> str:
 
 def cross_check_note(results: dict[str, dict]) -> str:
     """Mahony (k_I = 0) and Fusion without rejection implement the same update: their largest RMSE
-    difference at the gain/log pairs both grids share ("" if either is missing)."""
+    difference at the (gain, calibration, log) runs both grids share ("" if either is missing)."""
     if "ahrs Mahony" not in results or "imufusion Ahrs" not in results:
         return ""
     tm, tf = results["ahrs Mahony"]["table"], results["imufusion Ahrs"]["table"]
-    common = [k for k in tm if any(abs(k[0] - g) < 1e-9 * k[0] and k[1] == d for (g, d) in tf)]
     diffs = []
-    for (g, d) in common:
-        kf = next(k for k in tf if abs(k[0] - g) < 1e-9 * g and k[1] == d)
-        if np.isfinite(tm[(g, d)].rotation_rmse) and np.isfinite(tf[kf].rotation_rmse):
-            diffs.append(abs(tm[(g, d)].rotation_rmse - tf[kf].rotation_rmse))
+    for (g, key, d), am in tm.items():
+        kf = next((k for k in tf if abs(k[0] - g) < 1e-9 * g and k[1:] == (key, d)), None)
+        if kf is not None and np.isfinite(am.rotation_rmse) and np.isfinite(tf[kf].rotation_rmse):
+            diffs.append(abs(am.rotation_rmse - tf[kf].rotation_rmse))
     if not diffs:
         return ""
     return (f"Cross-check: `ahrs` Mahony with k_I = 0 and `imufusion` without rejection are the same "
-            f"complementary update (gyro + gain * (a x g_est)); at the {len(diffs)} gain/log pairs "
+            f"complementary update (gyro + gain * (a x g_est)); at the {len(diffs)} gain/input runs "
             f"both grids share, their RMSEs differ by at most {max(diffs):.3f} deg (float32 vs "
             f"float64), two independent implementations agreeing.")
+
+
+def protocol_text(m: Measurements) -> str:
+    """The section's protocol paragraph."""
+    datasets = ", ".join(m.datasets)
+    if not m.in_sample:
+        level_step = ("" if any(s.level is None for s in m.setups.values()) else
+                      ",\n  then the covariance level from nested out-of-sample NEES (step 3)")
+        return f"""**Protocol: leave-one-out for every filter** (datasets {datasets}). For each scored log L:
+
+* **calibration**: `calibrate_imu`'s fit (`tools/tune.py` `calibrate_on`) on the *other* logs only.
+  Every filter, ours and each baseline, gets the logs calibrated with that fold's calibration, for
+  training and for scoring L (the shipped `config/calibration.yaml` is fitted on all three logs,
+  L included, so no filter uses it here).
+* **ours**: `tools/tune.py`'s rig procedure, the module imported, on the other logs: coordinate
+  descent from `RIG_START` (mean rotation-angle RMSE, online filter){level_step}; the shipped
+  `config/penn_rig.yaml` (tuned on all logs) is not used. This is what `tools/tuning.md` reports
+  (held-out online mean 3.06 deg there; this section's metric and scoring times are the same
+  `evaluation.accuracy`, yaw aligned, on the ROS-stamp sample times).
+* **baselines**: the gain of the 1-D grid with the lowest mean rotation-angle RMSE on the other
+  logs (same calibrated input as ours), then L scored with it.
+
+Files: `tools/tune.py` sha256 `{m.shas.get('tools/tune.py', '?')}`."""
+    return f"""**Protocol: in-sample for every filter; nothing is held out** ({m.why_in_sample}; the
+default run is leave-one-out). Every filter gets the logs calibrated with the shipped
+`config/calibration.yaml` (fitted on datasets {datasets}, the scored ones).
+
+* **ours**: {IN_SAMPLE_OURS}: `config/penn_rig.yaml` as shipped (sha256
+  `{m.shas.get('config/penn_rig.yaml', '?')}`), tuned by `tools/tune.py` on all of these logs.
+* **baselines**: {IN_SAMPLE_BASE}: the gain of the 1-D grid with the lowest mean rotation-angle
+  RMSE over all datasets {datasets}, the scored one included."""
 
 
 def results_section(m: Measurements, elapsed: float) -> str:
     """The ``accuracy_speed`` section of results.md (markdown)."""
     datasets = m.datasets
-    params_sha = m.params_sha
     names = filter_names(m)
     per_rows = per_dataset_rows(m, names)
     means = mean_accuracy(m, names)
     best_base = best_baseline(names, means)
     d0 = datasets[0]
-    n0 = m.data[d0]["t"].size
-    loo_note = ("leave-one-out over datasets " + ", ".join(datasets) if len(datasets) > 1
-                else "only one dataset: baselines tuned IN-SAMPLE")
-    mean_table = _common.md_table(['filter', 'rotation angle', 'roll', 'pitch', 'yaw'], mean_rows(means))
-    per_table = _common.md_table(['dataset', 'filter', 'rotation angle', 'roll', 'pitch', 'yaw', 'gain used'],
-                                 per_rows)
-    tuning_table = _common.md_table(['filter', 'parameter', 'grid', 'chosen per held-out log', 'optimum',
-                                     'settings'], tuning_rows(m))
+    n0 = m.data(d0)["t"].size
+    summary = protocol_summary(m)
+    mean_table = _common.md_table(['filter', 'protocol', 'rotation angle', 'roll', 'pitch', 'yaw'],
+                                  mean_rows(m, means))
+    per_table = _common.md_table(['dataset', 'filter', 'protocol', 'rotation angle', 'roll', 'pitch', 'yaw',
+                                  'input calibration', 'gain / tuning used'], per_rows)
+    tuning_table = _common.md_table(['filter', 'parameter', 'grid', 'protocol', 'chosen per scored log',
+                                     'optimum', 'settings'], tuning_rows(m))
     speed_table = _common.md_table(['filter', 'samples/s', 'us/sample', 'best run [ms]'], speed_rows(m))
-    many_table = _common.md_table(['filters', 'numba threads', 'filter-samples/s', 'us per filter-sample',
+    many_table = _common.md_table(['filters', 'threads', 'filter-samples/s', 'us per filter-sample',
                                    'vs. one run_filter above'], run_filters_rows(m))
     diag_table = _common.md_table(['run'] + [f'dataset {d}' for d in datasets] + ['mean', 'mean yaw RMSE'],
                                   diagnostic_rows(m, best_base))
     conv_table = _common.md_table(['filter', 'static tilt err [deg]', 'conj', 'rotation err [deg]', 'conj',
                                    'verdict'], convention_rows(m.conv))
+    timing = ", ".join(f"{k} {v:.0f} s" for k, v in m.seconds.items())
+    ours_block = ""
+    if not m.in_sample:
+        ours_table = _common.md_table(['scored log', 'calibrated and tuned on', 'train RMSE [deg]',
+                                       'scored RMSE [deg]', 'covariance level', 'tuned values', 'time [s]'],
+                                      ours_setup_rows(m))
+        ref = np.mean([a.rotation_rmse for a in m.in_sample_reference.values()]) if m.in_sample_reference else None
+        ours_block = f"""### Ours, leave-one-out (`tools/tune.py` imported; one tuning per fold plus the nested ones of step 3)
+
+{ours_table}
+""" + ("" if ref is None else f"""
+For reference only, *not comparable with the peers above*: the shipped profile with the shipped
+calibration, both fitted on these same logs, scores {ref:.2f} deg in-sample (`--in-sample` runs
+that mode, for every filter).
+""")
     return f"""## Accuracy and speed against baselines (`benchmarks/accuracy_speed.py`)
 
-Command: `{_common.command_line()}` (run time {elapsed:.0f} s).
+Command: `{_common.command_line()}` (run time {elapsed:.0f} s: {timing}).
 
-Same calibrated input for every filter (shipped `config/calibration.yaml`, sample times through ROS
+{protocol_text(m)}
+
+Same input for every filter on a scored log (the calibration above, sample times through ROS
 stamps, the real per-sample dt), same start attitude (roll/pitch from the first accelerometer
 sample, yaw 0), no magnetometer. Errors are `evaluation.accuracy(..., yaw_aligned=True)`: RMSE in
 degrees of the rotation angle of `R_vicon^T R_est` and of ZYX roll/pitch/yaw, after removing the
 initial yaw offset (mean over the first second). Roll and yaw RMSE are inflated on logs that pass
 near pitch = +-90 deg (Euler singularity); the rotation angle is the metric to compare.
 
-* **ours**: `config/ukf.yaml` as shipped (sha256 `{params_sha}`), tuned elsewhere (`tools/tune`),
-  not re-tuned here. The shipped tuning (and `config/calibration.yaml`, which every filter here
-  uses) is fitted on these same logs, so ours is an **in-sample** figure while the baselines' are
-  held-out; `tools/tune` reports ours' own leave-one-out figure (`tools/tuning.md`).
-* **baselines**: gain chosen by {loo_note} (1-D grid; criterion: mean rotation-angle RMSE on the
-  training logs), scored on the held-out log.
-
-### Accuracy, mean over datasets {', '.join(datasets)} [deg]
+### Accuracy, mean over datasets {', '.join(datasets)} [deg] ({summary})
 
 {mean_table}
 
-Best baseline: **{best_base}** ({means[best_base][0]:.2f} deg); ours {means[names[0]][0]:.2f} deg.
+Best baseline: **{best_base}** ({means[best_base][0]:.2f} deg); ours {means[names[0]][0]:.2f} deg; both
+{same_protocol_phrase(m, names[0], best_base)}.
 
 ### Accuracy per dataset [deg]
 
 {per_table}
 
+{ours_block}
 ### Tuning of the baselines
 
 {tuning_table}
@@ -881,33 +1236,34 @@ refuses 0), Fusion `imufusion` 1.3.3 convention NWU, `skip_startup()` after `set
 {speed_table}
 
 Ours: `ukf.run_filter` loops the compiled filter step (`kernels._step`: input checks, predict,
-update) over the log in compiled code; "QuaternionUKF.step per sample" calls that same step once
-per sample from Python, as the ROS node does. Kernels compiled/loaded from cache before timing.
-Baselines: a per-sample Python loop over the libraries' update methods (`ahrs` is pure numpy;
-`imufusion` is C).
+update) over the log in compiled code, with the configuration scored on dataset {d0} above;
+"QuaternionUKF.step per sample" calls that same step once per sample from Python, as the ROS node
+does. Kernels compiled/loaded from cache before timing. Baselines: a per-sample Python loop over
+the libraries' update methods (`ahrs` is pure numpy; `imufusion` is C), at the gain chosen for
+dataset {d0}. Speed does not depend on the accuracy protocol.
 
 ### Many filters at once (`ukf.run_filters`, dataset {d0}, best of 3, one subprocess per row)
 
 {many_table}
 
-`run_filters(t, gyro, accel, configs)` runs K configurations of one log (here the shipped one with
-the accelerometer noise scaled 0.1 .. 10) in one compiled call, the filters spread over numba's
-threads (`NUMBA_NUM_THREADS`); each result equals `run_filter` with that configuration (tested).
-It is what a tuner needs. Per filter the work is the same as `run_filter`'s, so the gain comes
-from the threads (this machine: {os.cpu_count()} cores), not from sharing work between filters.
+`run_filters(t, gyro, accel, configs, threads=N)` runs K configurations of one log (here ours'
+with the accelerometer noise scaled 0.1 .. 10) on N Python threads (the compiled loop releases the
+GIL; `NUMBA_NUM_THREADS` = N too); each result equals `run_filter` with that configuration
+(tested). It is what a tuner needs. Per filter the work is the same as `run_filter`'s, so the gain
+comes from the threads (this machine: {os.cpu_count()} cores), not from sharing work between filters.
 
-### Where the difference comes from (diagnostic): rotation-angle RMSE [deg]
+### Where the difference comes from (diagnostic): rotation-angle RMSE [deg] (ours and the best baseline as scored above: {summary})
 
 {diag_table}
 
-Rows: ours with one feature of the shipped configuration switched off at a time
-(`FilterConfig.replace`); ours with the component of every measurement update's correction about
-the gravity axis removed (the heading part, which an accelerometer cannot observe directly; a
-wrapper around `kernels._update`, run with `NUMBA_DISABLE_JIT=1` in a subprocess so that the wrapper
-is what the step calls); plain integration of the calibrated gyro from the start attitude.
+Rows: ours with one feature of its configuration switched off at a time
+(`FilterConfig.replace`, same configuration and input as scored above, not re-tuned); ours with
+the component of every measurement update's correction about the gravity axis removed (the heading
+part, which an accelerometer cannot observe directly; a wrapper around `kernels._update`, run with
+`NUMBA_DISABLE_JIT=1` in a subprocess so that the wrapper is what the step calls); plain
+integration of the calibrated gyro from the start attitude (nothing tuned).
 The baselines have none of ours' input checks: a frozen gyro (see `shared/data/README.md`) is
-integrated as if it were real. Frozen-gyro detections by ours with the shipped configuration:
-{frozen_note(m)}.
+integrated as if it were real. Frozen-gyro detections by ours as scored: {frozen_note(m)}.
 
 ### Frame-convention check (synthetic data, before scoring)
 
@@ -944,19 +1300,26 @@ def write_results(out: Path, body: str) -> None:
 
 def write_json(path: Path, m: Measurements, elapsed: float) -> None:
     """All numbers of the run as json."""
-    means = mean_accuracy(m, filter_names(m))
+    names = filter_names(m)
+    means = mean_accuracy(m, names)
     dump = {
-        "command": _common.command_line(), "datasets": m.datasets, "params_sha256": m.params_sha,
+        "command": _common.command_line(), "datasets": m.datasets,
+        "protocol": {"in_sample": m.in_sample, "why": m.why_in_sample, "summary": protocol_summary(m),
+                     "per_filter": {n: protocol_of(m, n) for n in names}},
+        "sha256": m.shas,
         "ours": {d: asdict(a) for d, a in m.ours.items()},
+        "ours_setup": {d: s.as_json() for d, s in m.setups.items()},
+        "ours_in_sample_reference_not_comparable": {d: asdict(a) for d, a in m.in_sample_reference.items()},
+        "input_calibration": {d: calibration_of(m, d) for d in m.datasets},
         "baselines": {n: {"param": r["baseline"].param, "grid": [float(g) for g in r["baseline"].grid],
                           "chosen": {d: {"gain": g, "accuracy": asdict(a), "in_sample": i}
                                      for d, (g, a, i) in r["chosen"].items()},
-                          "grid_rotation_rmse": {f"{g:.6g}@{d}": a.rotation_rmse
-                                                 for (g, d), a in r["table"].items()}}
+                          "grid_rotation_rmse": {f"{g:.6g}@{key}@{d}": a.rotation_rmse
+                                                 for (g, key, d), a in r["table"].items()}}
                       for n, r in m.results.items()},
         "means": means, "speed": {k: {"samples_per_s": r, "times": t} for k, (r, t) in m.speed.items()},
         "numpy_speed": m.numpy_res, "run_filters_speed": m.many_res, "convention": m.conv,
-        "machine": _common.machine_info(), "elapsed_s": elapsed,
+        "machine": _common.machine_info(), "elapsed_s": elapsed, "phase_seconds": m.seconds,
         "diagnostics": {d: {k: asdict(a) for k, a in row.items()} for d, row in m.diagnostics.items()},
     }
     path.write_text(json.dumps(dump, indent=1))
@@ -967,7 +1330,7 @@ def write_report(out: Path, m: Measurements, started: float) -> None:
     out.mkdir(parents=True, exist_ok=True)
     names = filter_names(m)
     png = out / "accuracy_speed.png"
-    plot(png, names, mean_accuracy(m, names), chart_speeds(m))
+    plot(png, m, names, mean_accuracy(m, names), chart_speeds(m))
     elapsed = time.monotonic() - started
     write_results(out, results_section(m, elapsed))
     write_json(out / "accuracy_speed.json", m, elapsed)
@@ -985,32 +1348,65 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def plot(path: Path, names: list[str], means: dict, speed: dict) -> None:
-    """Bar charts: mean rotation-angle RMSE per filter, samples/s per filter (log scale)."""
+def short_name(n: str) -> str:
+    """A filter's name on the figure."""
+    for long in (OURS_LOO_NAME, OURS_SHIPPED_NAME):
+        n = n.replace(long, "ours (UKF)")
+    n = n.replace("QuaternionUKF.step per sample (the node's call)", "step() per sample (node)")
+    return n.replace("imufusion Ahrs", "Fusion").replace("ahrs ", "")
+
+
+def plot(path: Path, m: Measurements, names: list[str], means: dict, speed: dict) -> None:
+    """Bar charts: mean rotation-angle RMSE per filter (each bar's protocol in the legend and the
+    title), samples/s per filter (log scale)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.8))
-    short = {n: n.replace("ours (UKF, shipped config/ukf.yaml)", "ours (UKF)").replace("imufusion Ahrs", "Fusion")
-             .replace("ahrs ", "") for n in list(names) + list(speed)}
+    from matplotlib.patches import Patch
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.6))
+    protocols = {n: protocol_of(m, n) for n in names}
+    all_loo = {protocol_kind(p) for p in protocols.values()} == {LOO}
+    all_in = {protocol_kind(p) for p in protocols.values()} == {"in-sample"}
     colors = ["tab:red" if n.startswith("ours") else "tab:blue" for n in names]
+    hatches = ["" if protocols[n] == LOO else "//" for n in names]
     vals = [means[n][0] for n in names]
-    ax1.bar(range(len(names)), vals, color=colors)
-    ax1.set_xticks(range(len(names)), [short[n] for n in names], rotation=30, ha="right")
+    ax1.bar(range(len(names)), vals, color=colors, hatch=hatches, edgecolor="white")
+    ax1.set_xticks(range(len(names)), [short_name(n) for n in names], rotation=30, ha="right")
     ax1.set_ylabel("mean rotation-angle RMSE [deg]")
-    ax1.set_title("Accuracy (yaw aligned; baselines leave-one-out tuned)")
+    ax1.set_title("Accuracy, all filters leave-one-out (held-out log)" if all_loo
+                  else "Accuracy, all filters IN-SAMPLE (not held out)" if all_in
+                  else "Accuracy, MIXED protocols (see legend)", fontsize=11)
     for i, v in enumerate(vals):
         ax1.text(i, v, f"{v:.2f}", ha="center", va="bottom", fontsize=8)
+    ours_p, base_p = protocols[names[0]], sorted({protocols[n] for n in names[1:]})
+    legend = [Patch(facecolor="tab:red", hatch="" if ours_p == LOO else "//", edgecolor="white",
+                    label=f"ours: {ours_p}" + (" (tools/tune.py: calibration, tuning,\n  covariance level on the "
+                                               "other logs)" if ours_p == LOO else ""))]
+    legend += [Patch(facecolor="tab:blue", hatch="" if p == LOO else "//", edgecolor="white",
+                     label=f"baselines: {p}" + (" (gain chosen on the other\n  logs, same calibrated input as ours)"
+                                                if p == LOO else "")) for p in base_p]
+    ax1.legend(handles=legend, loc="upper left", fontsize=8, framealpha=0.9)
+    ax1.set_ylim(0, max(vals) * 1.35)
     keys = list(speed)
     sv = [speed[k] for k in keys]
     ax2.bar(range(len(keys)), sv, color=["tab:red" if k.startswith("ours") else "tab:blue" for k in keys])
     ax2.set_yscale("log")
-    ax2.set_xticks(range(len(keys)), [short[k] for k in keys], rotation=30, ha="right")
+    ax2.set_xticks(range(len(keys)), [short_name(k) for k in keys], rotation=30, ha="right")
     ax2.set_ylabel("samples / s (log scale)")
-    ax2.set_title("Speed (best of 5, one thread)")
+    ax2.set_title("Speed (best of 5, one thread)", fontsize=11)
     for i, v in enumerate(sv):
         ax2.text(i, v, f"{v:,.0f}", ha="center", va="bottom", fontsize=8)
-    fig.tight_layout()
+    if not (all_loo or all_in):
+        note = "Protocols differ between entries: " + "; ".join(f"{short_name(n)}: {p}" for n, p in protocols.items())
+    elif all_loo:
+        note = (f"Protocol: leave-one-out over datasets {', '.join(m.datasets)} for every filter: each log is scored "
+                "with a calibration and a tuning/gain fitted on the other logs only.")
+    else:
+        note = (f"Protocol: in-sample for every filter ({m.why_in_sample}): calibration (config/calibration.yaml), "
+                "ours' profile (config/penn_rig.yaml) and the baselines' gains are all fitted on the scored logs; "
+                "not held out.")
+    fig.text(0.01, 0.01, note, fontsize=8, ha="left", va="bottom", wrap=True)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -31,6 +31,22 @@ REAL_DATASETS = (1, 2, 3)
 needs_real_data = pytest.mark.skipif(
     not all((REAL_DATA / "imu" / f"imuRaw{n}.mat").is_file() and (REAL_DATA / "vicon" / f"viconRot{n}.mat").is_file()
             for n in REAL_DATASETS), reason=f"real logs not found in {REAL_DATA}")
+#: The real BROAD trials (outside the repo; tests that need them skip when absent).
+REAL_BROAD = REPO.parent / "shared" / "data" / "broad"
+needs_real_broad = pytest.mark.skipif(not any(REAL_BROAD.glob("01_*.mat")),
+                                      reason=f"BROAD trials not found in {REAL_BROAD}")
+
+
+def real_broad_excerpt(path: Path, trial: str = "01", seconds: float = 30.0) -> Path:
+    """The first ``seconds`` of real BROAD trial ``trial`` (every field, cut), written to ``path``."""
+    from scipy import io
+    (source,) = REAL_BROAD.glob(f"{trial}_*.mat")
+    data = {k: v for k, v in io.loadmat(str(source)).items() if not k.startswith("__")}
+    n = int(seconds * float(np.ravel(data["sampling_rate"])[0]))
+    io.savemat(str(path), {k: (v[:n] if k != "sampling_rate" else v) for k, v in data.items()})
+    return path
+
+
 #: Demo data shipped with the package (simulated log 0).
 DEMO_DATA = REPO / "data"
 
@@ -284,14 +300,17 @@ def bag_typestore():
     return get_typestore(Stores.ROS2_JAZZY)
 
 
-def imu_cdr(t: float, gyro, accel, frame: str = "imu_link", little_endian: bool = True) -> bytes:
-    """A serialized sensor_msgs/Imu (rosbags' serializer; big-endian CDR if asked)."""
+def imu_cdr(t: float, gyro, accel, frame: str = "imu_link", little_endian: bool = True,
+            stamp: tuple[int, int] | None = None) -> bytes:
+    """A serialized sensor_msgs/Imu (rosbags' serializer; big-endian CDR if asked); ``stamp``
+    (sec, nanosec) as given instead of ``t``'s (e.g. an invalid nanosec)."""
     ts = bag_typestore()
     Imu = ts.types[IMU_TYPE]
     Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
     Quaternion, Vector3 = ts.types["geometry_msgs/msg/Quaternion"], ts.types["geometry_msgs/msg/Vector3"]
     ns = int(round(t * 1e9))
-    msg = Imu(header=Header(stamp=Time(sec=ns // 10 ** 9, nanosec=ns % 10 ** 9), frame_id=frame),
+    sec, nanosec = stamp if stamp is not None else (ns // 10 ** 9, ns % 10 ** 9)
+    msg = Imu(header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame),
               orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=np.r_[-1.0, np.zeros(8)],
               angular_velocity=Vector3(x=gyro[0], y=gyro[1], z=gyro[2]), angular_velocity_covariance=np.eye(3).ravel(),
               linear_acceleration=Vector3(x=accel[0], y=accel[1], z=accel[2]),

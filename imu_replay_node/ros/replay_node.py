@@ -135,8 +135,8 @@ class ImuReplayNode(Node):
             log = load_broad_log(imu_file, data)
             self.imu_t, self.accel, self.gyro, self.mag = log.t, log.accel, log.gyro, log.mag
             if log.truth is not None:
-                ok = np.all(np.isfinite(log.truth), axis=1)
-                truth_t, truth_q = log.t[ok], log.truth[ok] / np.linalg.norm(log.truth[ok], axis=1, keepdims=True)
+                ok = np.all(np.isfinite(log.truth), axis=1)            # normalised; NaN = no truth
+                truth_t, truth_q = log.t[ok], log.truth[ok]
             self.vicon_log = None
         else:                           # the course rig: raw counts through the calibration, Vicon apart
             imu_log = load_imu_log(imu_file)

@@ -227,12 +227,56 @@ def is_broad_layout(data: dict) -> bool:
     return all(name in data for name in BROAD_FIELDS)
 
 
+#: Units of the BROAD layout's measurement fields (SI, as floating-point numbers).
+BROAD_UNITS = {"imu_gyr": "rad/s", "imu_acc": "m/s^2", "imu_mag": "uT", "opt_quat": "unit quaternions (w, x, y, z)"}
+
+
+def _floats(path: Path, data: dict, name: str) -> np.ndarray:
+    """Field ``name`` as float64, refusing what is not real floating point: text, complex, boolean or
+    integer arrays (integers would be raw counts, e.g. int16 mrad/s, not the layout's SI units)."""
+    value = _field(path, data, name)
+    if not np.issubdtype(value.dtype, np.floating):
+        raise LogFormatError(path, name, f"expected floating-point {BROAD_UNITS[name]}, got dtype {value.dtype}"
+                             + (" (raw counts? convert to SI units first)" if np.issubdtype(value.dtype, np.integer)
+                                else ""))
+    return value.astype(np.float64)
+
+
 def _columns3(path: Path, data: dict, name: str, n: int | None) -> np.ndarray:
-    value = _field(path, data, name).astype(np.float64)
+    value = _floats(path, data, name)
     if value.ndim != 2 or value.shape[1] != 3 or (n is not None and value.shape[0] != n):
         expected = f"({n if n is not None else 'T'}, 3)"
         raise LogFormatError(path, name, f"expected shape {expected}, got {value.shape}")
     return np.ascontiguousarray(value)
+
+
+def _truth(path: Path, data: dict, n: int) -> np.ndarray:
+    """``opt_quat`` (T, 4) w-first, normalised; rows that are no rotation (non-finite, or a norm
+    outside 0.9-1.1, e.g. the zeros some exporters write for lost frames) become NaN: missing truth,
+    as BROAD marks it."""
+    truth = _floats(path, data, "opt_quat")
+    if truth.shape != (n, 4):
+        raise LogFormatError(path, "opt_quat", f"expected shape ({n}, 4) quaternions (w, x, y, z), got {truth.shape}")
+    with np.errstate(invalid="ignore", over="ignore"):
+        norm = np.sqrt(np.sum(truth * truth, axis=1))
+        ok = np.isfinite(norm) & (np.abs(norm - 1.0) <= 0.1)
+    out = np.full_like(truth, np.nan)
+    out[ok] = truth[ok] / norm[ok, None]
+    return out
+
+
+def _movement(path: Path, data: dict, n: int) -> np.ndarray:
+    """``movement`` (T,) flags: finite numbers or booleans, non-zero = moving."""
+    value = _field(path, data, "movement")
+    if not (np.issubdtype(value.dtype, np.number) or value.dtype == bool) or np.iscomplexobj(value):
+        raise LogFormatError(path, "movement", f"expected 0/1 flags, got dtype {value.dtype}")
+    flags = value.ravel()
+    if flags.shape != (n,):
+        raise LogFormatError(path, "movement", f"expected {n} flags, got {value.shape}")
+    bad = np.flatnonzero(~np.isfinite(flags.astype(np.float64)))
+    if bad.size:
+        raise LogFormatError(path, "movement", f"expected 0/1 flags, got {flags[bad[0]]} at row {bad[0]}")
+    return flags != 0
 
 
 def _magnetometer(path: Path, data: dict, n: int) -> np.ndarray:
@@ -269,9 +313,11 @@ def load_broad_log(path: str | Path, data: dict | None = None) -> SiLog:
     sample k is at ``k / sampling_rate``. Raises :class:`LogFormatError`.
 
     ``imu_mag`` becomes :attr:`SiLog.mag` in tesla. BROAD marks missing data only in its optical
-    truth (``opt_quat`` NaN where the cameras lost the body, kept here); its IMU channels are always
-    finite, so a non-finite gyro, accelerometer or magnetometer sample is a corrupt file and an error,
-    as is a median ``|imu_mag|`` outside :data:`BROAD_MAG_MEDIAN_RANGE_UT` (a file in another unit)."""
+    truth (``opt_quat`` NaN where the cameras lost the body, kept here; other rows that are no
+    rotation become NaN too); its IMU channels are always finite, so a non-finite gyro,
+    accelerometer or magnetometer sample is a corrupt file and an error, as are measurement fields
+    that are not floating point and a median ``|imu_mag|`` outside
+    :data:`BROAD_MAG_MEDIAN_RANGE_UT` (a file in another unit)."""
     path = Path(path)
     data = _load_mat(path) if data is None else data
     missing = [name for name in BROAD_FIELDS if name not in data]
@@ -282,7 +328,10 @@ def load_broad_log(path: str | Path, data: dict | None = None) -> SiLog:
     gyro = _columns3(path, data, "imu_gyr", None)
     n = gyro.shape[0]
     accel = _columns3(path, data, "imu_acc", n)
-    rate = _field(path, data, "sampling_rate").astype(np.float64).ravel()
+    rate = _field(path, data, "sampling_rate")
+    if not np.issubdtype(rate.dtype, np.number) or np.iscomplexobj(rate):
+        raise LogFormatError(path, "sampling_rate", f"expected one rate in Hz, got dtype {rate.dtype}")
+    rate = rate.astype(np.float64).ravel()
     if rate.size != 1 or not np.isfinite(rate[0]) or not 0.1 <= rate[0] <= 1e5:
         raise LogFormatError(path, "sampling_rate", f"expected one rate in [0.1, 1e5] Hz, got {rate.tolist()}")
     if n < 2:
@@ -292,16 +341,8 @@ def load_broad_log(path: str | Path, data: dict | None = None) -> SiLog:
         if bad.size:
             raise LogFormatError(path, name, f"expected finite values, got {arr[bad[0]].tolist()} at row {bad[0]}")
     mag = _magnetometer(path, data, n) if "imu_mag" in data else None
-    truth = movement = None
-    if "opt_quat" in data:
-        truth = _field(path, data, "opt_quat").astype(np.float64)
-        if truth.shape != (n, 4):
-            raise LogFormatError(path, "opt_quat", f"expected shape ({n}, 4) quaternions (w, x, y, z), "
-                                                   f"got {truth.shape}")
-    if "movement" in data:
-        movement = _field(path, data, "movement").ravel() != 0
-        if movement.shape != (n,):
-            raise LogFormatError(path, "movement", f"expected {n} flags, got {movement.shape}")
+    truth = _truth(path, data, n) if "opt_quat" in data else None
+    movement = _movement(path, data, n) if "movement" in data else None
     t = np.arange(n, dtype=np.float64) / rate[0]
     return SiLog(path=path, t=t, gyro=gyro, accel=accel, truth=truth, movement=movement, mag=mag)
 

@@ -454,7 +454,7 @@ def match_to_imu(t_imu: np.ndarray, t_mag: np.ndarray, mag: np.ndarray, max_age:
     published right after the IMU sample of the same stamp is thus fused with the next one, which
     is when the node has it whatever the order of arrival.
 
-    ``t_imu`` (T,) s in the order the samples come; ``t_mag`` (M,) s, increasing; ``mag`` (M, 3)
+    ``t_imu`` (T,) s in the order the samples come (NaN: invalid); ``t_mag`` (M,) s, increasing; ``mag`` (M, 3)
     tesla. Returns (T, 3) with NaN rows for IMU samples without a magnetometer sample (what
     ``run_filter(mag=...)`` takes).
     """
@@ -462,7 +462,8 @@ def match_to_imu(t_imu: np.ndarray, t_mag: np.ndarray, mag: np.ndarray, max_age:
     out = np.full((t_imu.shape[0], 3), np.nan)
     if t_imu.shape[0] == 0:
         return out
-    latest = np.maximum.accumulate(t_imu)          # a sample is taken where the stamps first pass it
+    # a sample is taken where the stamps first pass it (an invalid, NaN stamp passes nothing)
+    latest = np.maximum.accumulate(np.where(np.isnan(t_imu), -np.inf, t_imu))
     k = np.searchsorted(latest, t_mag, side="right")
     ok = k < t_imu.shape[0]
     ok[ok] &= t_imu[k[ok]] - t_mag[ok] <= max_age

@@ -5,6 +5,8 @@ the node reads from the replayed message headers, so both compute the same dt to
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -30,8 +32,17 @@ def stamp_from_seconds(t: float) -> tuple[int, int]:
 
 
 def seconds_from_stamp(sec: int, nanosec: int) -> float:
-    """Float seconds of a stamp (the one conversion used everywhere)."""
-    return sec + nanosec * 1e-9
+    """Float seconds of a stamp (the one conversion used everywhere); NaN for a stamp no ROS time
+    can be (``sec`` negative, ``nanosec`` outside [0, 1e9)), which the filter's input rules then drop."""
+    return sec + nanosec * 1e-9 if sec >= 0 and 0 <= nanosec < 1_000_000_000 else math.nan
+
+
+def seconds_from_stamps(sec: np.ndarray, nanosec: np.ndarray) -> np.ndarray:
+    """:func:`seconds_from_stamp` element-wise (int arrays in, float seconds out, the same operations)."""
+    with np.errstate(invalid="ignore"):
+        t = sec.astype(float) + nanosec.astype(float) * 1e-9
+    t[(sec < 0) | (nanosec < 0) | (nanosec >= 1_000_000_000)] = math.nan
+    return t
 
 
 def quantize_to_stamps(t: np.ndarray) -> np.ndarray:

@@ -49,3 +49,46 @@ def test_the_inlined_step_is_called_from_the_loop_only():
                     if getattr(call.func, "id", getattr(call.func, "attr", "")) == "_step":
                         callers.append(f"{path.relative_to(REPO)}:{node.name}")
     assert callers == ["ukf_orientation_node/core/kernels.py:run_log"]
+
+
+_CACHED_KERNEL = '''
+import sys
+sys.path.insert(0, {repo!r})
+from ukf_orientation_node.core._jit import njit
+
+@njit(cache=True)
+def twice(x):
+    return 2.0 * x
+
+print(twice(21.0))
+'''
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("damage", ["truncate .nbc", "truncate .nbi", "garbage .nbc"])
+def test_a_damaged_cache_file_is_recompiled_with_one_line(tmp_path, damage):
+    """A cut-off or corrupt numba cache file (full disk, killed write) is a cache miss: one line
+    names it, the kernel is compiled again and re-cached (issue 27, item 7)."""
+    script = tmp_path / "cached_kernel.py"
+    script.write_text(_CACHED_KERNEL.format(repo=str(REPO)))
+
+    def run() -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240,
+                              env={**os.environ, "NUMBA_CACHE_DIR": ""})
+    first = run()
+    assert first.returncode == 0 and first.stdout.strip() == "42.0", first.stderr
+    cache = tmp_path / "__pycache__"
+    suffix = ".nbi" if "nbi" in damage else ".nbc"
+    (victim,) = cache.glob(f"cached_kernel.twice-*{suffix}")
+    if damage.startswith("truncate"):
+        os.truncate(victim, 10)
+    else:
+        victim.write_bytes(b"\x80\x04" + os.urandom(200))
+    second = run()
+    assert second.returncode == 0 and second.stdout.strip() == "42.0", second.stderr
+    assert "Traceback" not in second.stderr
+    if suffix == ".nbc":         # a damaged index is simply stale to numba: recompiled without a word
+        lines = [ln for ln in second.stderr.splitlines() if "damaged kernel cache entry" in ln]
+        assert len(lines) == 1 and "compiling it again" in lines[0], second.stderr
+    third = run()                # re-cached: loads cleanly
+    assert third.returncode == 0 and third.stdout.strip() == "42.0" and "damaged" not in third.stderr, third.stderr

@@ -264,7 +264,7 @@ def test_corrupt_mcap_chunk_is_one_clear_error(motion, tmp_path):
     assert at > 0
     data[at + 200] ^= 0xFF                                                 # inside message 1000's gyro
     f.write_bytes(bytes(data))
-    with pytest.raises(bag_reader.LogFormatError, match="corrupt mcap chunk at byte .* CRC"):
+    with pytest.raises(bag_reader.LogFormatError, match=r"damaged mcap chunk at byte \d+ \(CRC mismatch\)"):
         bag_reader.read_imu_arrays(f, IMU)
 
 
@@ -289,10 +289,6 @@ def _bad_bags(motion, tmp_path: Path) -> list[tuple[Path, list[str], str]]:
         phrase="message 3: expected a serialized sensor_msgs/msg/Imu (plain CDR)")
     bag("encapsulation", [(IMU, IMU_TYPE, r) for r in good[:5]] + [(IMU, IMU_TYPE, b"\x07\x07" + good[5][2:])],
         phrase="message 5: expected a serialized sensor_msgs/msg/Imu (plain CDR), not plain CDR")
-    negative = bytearray(good[6])
-    negative[4:12] = np.array([-5, 0], "<i4").tobytes()
-    bag("negative_stamp", [(IMU, IMU_TYPE, r) for r in good[:5]] + [(IMU, IMU_TYPE, bytes(negative))],
-        phrase="header stamp: time -5.0")
     cases.append((tmp_path / "no_topic", ["--imu-topic", "/nope"], "expected topic /nope in the bag"))
     return cases
 

@@ -163,8 +163,8 @@ def test_full_disk_stops_recording_with_one_line_and_no_false_metadata(ros_conte
     assert not (bag / "metadata.yaml").exists()            # nothing claims messages that are not there
     if storage == "mcap":
         from ukf_orientation_node.io.bags import reindex_bag
-        counts, complete = reindex_bag(bag)
-        assert not complete and counts == {"/full_disk/imu": 100}
+        done = reindex_bag(bag)
+        assert not done.complete and done.counts == {"/full_disk/imu": 100} and done.damaged_chunks == 0
         got = [deserialize_message(raw, Imu).angular_velocity.x for raw in _raw_messages(bag)]
         assert got == [float(k) for k in range(100)]
     else:
@@ -172,7 +172,9 @@ def test_full_disk_stops_recording_with_one_line_and_no_false_metadata(ros_conte
         with sqlite3.connect(db) as conn:
             assert conn.execute("select count(*) from messages").fetchone()[0] == 100
         from ukf_orientation_node.io.bags import reindex_bag
-        assert reindex_bag(bag) == ({"/full_disk/imu": 100}, True)
+        done = reindex_bag(bag)
+        assert (done.counts, done.complete, done.kept_as.name) == ({"/full_disk/imu": 100}, True, db.name + ".orig")
+        assert not db.with_name(db.name + "-journal").exists()
         got = [deserialize_message(raw, Imu).angular_velocity.x for raw in _raw_messages(bag)]
         assert got == [float(k) for k in range(100)]
 

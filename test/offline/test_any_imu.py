@@ -4,8 +4,7 @@ from __future__ import annotations
 import csv
 import numpy as np
 import pytest
-from helpers import REPO, assert_one_line_error, run_module
-from helpers import broad_trial_file
+from helpers import REAL_BROAD, REPO, assert_one_line_error, broad_trial_file, run_module
 from scipy import io
 from imu_replay_node.sensor.logs import load_broad_log
 from ukf_orientation_node.offline.batch import load_input, run_input
@@ -14,14 +13,8 @@ from ukf_orientation_node.offline.evaluation import benchmark_errors
 from ukf_orientation_node.core.parameters import FilterConfig
 
 
-BROAD = REPO.parent / "shared" / "data" / "broad"
-
-
+BROAD = REAL_BROAD
 needs_broad = pytest.mark.skipif(not any(BROAD.glob("*.mat")), reason=f"no BROAD trials in {BROAD}")
-
-
-
-
 
 
 def test_generic_defaults_are_the_table_and_have_no_rig_checks():
@@ -56,6 +49,40 @@ def test_ukf_batch_input_broad_file_writes_the_csv_and_the_benchmark_metric(tmp_
     assert "inclination" in res.stdout and (out / "benchmark.md").is_file()
     expected = run_input(load_input(f, "/imu/data_raw"), load_filter_config()).output.q
     np.testing.assert_allclose(q, expected, atol=1e-12)       # the CSV is the filter's output
+
+
+def test_broad_truth_rows_that_are_no_rotation_are_missing_truth_without_warnings(tmp_path, recwarn):
+    """``opt_quat`` rows of zeros (some exporters' lost frames), Inf or far from unit norm become NaN
+    (missing truth, as BROAD marks it): not published by the replay, not scored (issue 27, 13)."""
+    path = broad_trial_file(tmp_path / "t.mat", seconds=8.0)
+    data = {k: v for k, v in io.loadmat(str(path)).items() if not k.startswith("__")}
+    truth = data["opt_quat"].astype(float)
+    truth[10] = 0.0
+    truth[11] = np.inf
+    truth[12] *= 3.0
+    truth[13] *= 1.05                                   # slightly off: normalised, kept
+    io.savemat(str(path), {**data, "opt_quat": truth})
+    log = load_broad_log(path)
+    assert np.isnan(log.truth[10:13]).all() and np.isfinite(log.truth[13]).all()
+    np.testing.assert_allclose(np.linalg.norm(log.truth[np.isfinite(log.truth[:, 0])], axis=1), 1.0, atol=1e-12)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_ned_style_axes_get_one_hint_and_the_filter_runs(tmp_path):
+    """An IMU whose axes are NED-style reads about -g on z when level: roll near 180 deg, so the
+    batch (like the node) adds one note line that says why and what to do (issue 27, 13)."""
+    from ukf_orientation_node.core.faults import axes_hint
+    assert axes_hint([0.0, 0.0, 9.81]) is None and axes_hint([0.0, 9.81, 0.0]) is None
+    assert axes_hint([0.3, 0.0, 30.0]) is None and "NED-style" in axes_hint([0.1, -0.2, -9.8])
+    path = broad_trial_file(tmp_path / "ned.mat", seconds=8.0)
+    data = {k: v for k, v in io.loadmat(str(path)).items() if not k.startswith("__")}
+    flip = np.array([1.0, -1.0, -1.0])                   # ENU/FLU body axes -> FRD
+    io.savemat(str(path), {**data, "imu_gyr": data["imu_gyr"] * flip, "imu_acc": data["imu_acc"] * flip})
+    res = run_module("ukf_orientation_node.offline.batch", "--input", str(path), "--out", str(tmp_path / "o"),
+                     timeout=300)
+    assert res.returncode == 0, res.stderr
+    notes = [ln for ln in res.stderr.splitlines() if "NED-style" in ln]
+    assert len(notes) == 1 and notes[0].startswith(f"{path}: note: ") and "REP 145" in notes[0], res.stderr
 
 
 def test_ukf_batch_input_rejects_unknown_layouts_in_one_line(tmp_path):

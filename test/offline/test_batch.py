@@ -2,6 +2,8 @@
 functions against Vicon."""
 from __future__ import annotations
 
+import re
+
 import csv
 import shutil
 from pathlib import Path
@@ -120,7 +122,8 @@ def test_ukf_batch_writes_the_evaluation_and_plots(batch_out):
         cells = [c.strip() for c in row.strip("|").split("|")]
         values = [float(c) for c in cells[2:6]]
         assert all(np.isfinite(v) and 0.0 <= v <= 180.0 for v in values)
-        assert int(cells[6]) > 3000
+        samples = re.fullmatch(r"(\d+)(?: \((\d+) Euler\))?", cells[6])     # "N" or "N (M Euler)"
+        assert samples and int(samples[1]) > 3000 and int(samples[2] or samples[1]) <= int(samples[1])
     assert "mean rotation-angle RMSE (yaw aligned):" in md
     assert md in stdout or md.strip() in stdout
     for name in ("dataset0_filter.png", "dataset0_euler.png"):
@@ -194,6 +197,31 @@ def test_align_yaw_and_rotation_errors():
     aligned, offset = align_yaw(q_est, q_true, t)
     assert abs(offset + 0.4) < 1e-9
     np.testing.assert_allclose(rotation_errors(aligned, q_true), 0.0, atol=1e-7)
+
+
+def test_euler_columns_leave_out_gimbal_lock_and_say_so():
+    """Near pitch +-90 deg roll and yaw are undefined (issue 27, item 14): a 1-degree error there
+    would read as tens of degrees of roll and yaw; those samples leave the Euler columns (the rotation
+    angle keeps them) and the table says so. The streamed evaluation applies the same rule."""
+    from imu_replay_node.sensor.logs import ViconLog
+    from ukf_orientation_node.offline.evaluation import StreamingEvaluation
+    t = np.linspace(0.0, 20.0, 2001)
+    pitch = np.radians(np.minimum(t / 10.0, 1.0) * 89.5)
+    q_true = np.array([quat.from_euler_zyx([0.0, p, 0.3]) for p in pitch])
+    q_est = quat.multiply(q_true, quat.exp([np.radians(1.0), 0.0, 0.0])[None, :])       # 1 deg about body x
+    vicon = ViconLog(path=Path("truth"), rotations=quat.to_matrix(q_true), t=t, valid=np.ones(t.size, bool))
+    acc = accuracy(q_est, t, vicon, yaw_aligned=False)
+    matched = match_vicon(vicon, t)[1]
+    kept = int(np.count_nonzero(matched & (np.abs(np.degrees(pitch)) <= 80.0)))
+    assert acc.samples == matched.sum() and 0 < acc.euler_samples == kept < acc.samples
+    assert abs(acc.rotation_rmse - 1.0) < 0.01 and acc.roll_rmse < 1.5 and acc.yaw_rmse < 1.5
+    assert f"({kept} Euler)" in acc.row()[-1] and "gimbal lock" in markdown_table([("x", acc)])
+    streamed = StreamingEvaluation(vicon)
+    streamed.add(np.arange(t.size), t, q_est, np.tile(np.eye(6) * 1e-4, (t.size, 1, 1)))
+    raw = streamed.result().raw
+    assert raw.euler_samples == kept
+    np.testing.assert_allclose([raw.rotation_rmse, raw.roll_rmse, raw.pitch_rmse, raw.yaw_rmse],
+                               [acc.rotation_rmse, acc.roll_rmse, acc.pitch_rmse, acc.yaw_rmse], rtol=1e-9)
 
 
 def test_accuracy_without_overlap_raises(sim_vicon):

@@ -26,6 +26,7 @@ from helpers import imu_log_case
 
 BATCH = "ukf_batch --data-dir {data} --dataset 1 --out {tmp}/out"
 GOOD = "--data-dir {demo} --dataset 0"
+INPUT = "ukf_batch --input {bad} --out {tmp}/out"
 
 # fmt: off
 CASES = [
@@ -61,6 +62,17 @@ CASES = [
     ("imu truncated",             "mat:truncated",             BATCH, 2, "not a readable MATLAB .mat file"),
     ("imu text file",             "mat:text",                  BATCH, 2, "not a readable MATLAB .mat file"),
     ("imu missing file",          "mat:missing",               BATCH, 2, "file not found"),
+    # --- foreign logs (ukf_batch --input; the same loader serves the replay node) ---
+    ("broad gyr text",            "broad:gyr text",            INPUT, 2, "field 'imu_gyr': expected floating-point rad/s, got dtype <U"),
+    ("broad gyr complex",         "broad:gyr complex",         INPUT, 2, "field 'imu_gyr': expected floating-point rad/s, got dtype complex128"),
+    ("broad gyr bool",            "broad:gyr bool",            INPUT, 2, "field 'imu_gyr': expected floating-point rad/s, got dtype uint8"),  # .mat stores bool as uint8
+    ("broad gyr int16",           "broad:gyr int16",           INPUT, 2, "got dtype int16 (raw counts? convert to SI units first)"),
+    ("broad acc int",             "broad:acc int",             INPUT, 2, "field 'imu_acc': expected floating-point m/s^2"),
+    ("broad rate text",           "broad:rate text",           INPUT, 2, "field 'sampling_rate': expected one rate in Hz"),
+    ("broad movement NaN",        "broad:movement nan",        INPUT, 2, "field 'movement': expected 0/1 flags, got nan at row 7"),
+    ("broad opt_quat text",       "broad:opt_quat text",       INPUT, 2, "field 'opt_quat': expected floating-point unit quaternions"),
+    ("two inputs one stem",       "broad:two stems",           "ukf_batch --input {bad}/a/good.mat --input {bad}/b/good.mat --out {tmp}/out", 2, "writes good.csv, as --input"),
+    ("--mag-topic without --mag", "broad:ok",                  "ukf_batch --input {bad} --mag-topic /imu/mag --out {tmp}/out", 2, "expected --mag with it"),
     # --- parameter files (--params: filter, --calibration: sensor) ---
     ("params not UTF-8",          "params:latin1",             "ukf_batch " + GOOD + " --params {bad} --out {tmp}/out", 2, "not UTF-8 text"),
     ("params /dev/zero",          "path:/dev/zero",            "ukf_batch " + GOOD + " --params {bad} --out {tmp}/out", 2, "is not a regular file (a device)"),
@@ -102,6 +114,12 @@ CASES = [
     ("reindex plain file",        "file",                      "ukf_bag reindex {bad}", 2, "is not a folder"),
     ("reindex empty folder",      "dir",                       "ukf_bag reindex {bad}", 2, "expected one .mcap or .db3 file, found 0"),
     ("reindex complete bag",      "bag:complete",              "ukf_bag reindex {bad}", 2, "already has a metadata.yaml"),
+    ("evaluate flipped byte",     "bag:flipped",               "ukf_bag evaluate {bad}", 2, "damaged record after"),
+    ("evaluate bad record",       "bag:bad-record",            "ukf_bag evaluate {bad}", 2, "ukf_bag reindex --force"),
+    ("batch flipped byte",        "bag:flipped",               INPUT, 2, "CRC mismatch"),
+    ("batch bad record",          "bag:bad-record",            INPUT, 2, "damaged mcap chunk at byte"),
+    ("reindex cut, metadata kept", "bag:cut-with-metadata",    "ukf_bag reindex {bad}", 2, "ukf_bag reindex --force"),
+    ("evaluate cut, metadata kept", "bag:cut-with-metadata",   "ukf_bag evaluate {bad}", 2, "ukf_bag reindex --force"),
     # --- node start-up: ROS arguments and parameters (processes) ---
     ("replay params-file missing", "params:missing",           "imu_replay_node --ros-args --params-file {bad}", 2, "file not found"),
     ("filter params-file missing", "params:missing",           "ukf_orientation_node --ros-args --params-file {bad}", 2, "file not found"),
@@ -200,8 +218,56 @@ def _readonly(tmp: Path, name: str) -> Path:
     return mnt / name
 
 
+def _graded_bag(tmp: Path, kind: str) -> Path:
+    """A bag as the project writes it (chunk CRCs), three chunks of /imu/data_raw, /orientation and
+    /vicon/orientation; spoiled by ``kind``: a flipped byte in the second chunk (``flipped``), the
+    file cut in its second chunk with metadata.yaml kept (``cut-with-metadata``), or written with
+    CRC 0 (as other tools write) and a message record's length spoiled (``bad-record``)."""
+    from rclpy.serialization import serialize_message
+
+    from imu_replay_node.ros.messages import raw_imu_message, vicon_message
+    from ukf_orientation_node.io.bag_reader import typestore
+    from ukf_orientation_node.io.bags import bag_writer
+    bag = tmp / "graded"
+    if kind == "bad-record":
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        w = Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP)
+    else:
+        w = bag_writer(bag)
+    ts = typestore()
+    with w:
+        conns = {t: w.add_connection(t, m, typestore=ts) for t, m in (
+            ("/imu/data_raw", "sensor_msgs/msg/Imu"), ("/orientation", "geometry_msgs/msg/QuaternionStamped"),
+            ("/vicon/orientation", "geometry_msgs/msg/QuaternionStamped"))}
+        for k in range(300):
+            t = 1.0 + 0.01 * k
+            q = np.array([np.cos(0.001 * k), 0.0, 0.0, np.sin(0.001 * k)])
+            for topic, msg in (("/imu/data_raw", raw_imu_message(t, "imu", np.array([0.0, 0.0, 9.81]), np.zeros(3),
+                                                                 np.ones(3), np.ones(3))),
+                               ("/orientation", vicon_message(t, "odom", q)), ("/vicon/orientation", vicon_message(t, "odom", q))):
+                w.write(conns[topic], int(t * 1e9), serialize_message(msg))
+            if k % 100 == 99:
+                w.storage.close_chunk()
+    mcap = next(bag.glob("*.mcap"))
+    data = bytearray(mcap.read_bytes())
+    second = data.find(b"\x06", data.find(b"\x06", 8) + 1000)     # roughly: a byte inside the second chunk
+    middle = len(data) // 2
+    if kind == "flipped":
+        data[middle] ^= 0x40
+    elif kind == "cut-with-metadata":
+        data = data[:middle]
+    elif kind == "bad-record":
+        at = data.find(b"\x05", middle)                            # a message record: its length -> huge
+        data[at + 1:at + 9] = (2 ** 62).to_bytes(8, "little")
+    assert second > 0
+    mcap.write_bytes(bytes(data))
+    return bag
+
+
 def _bag(tmp: Path, kind: str) -> Path:
     bag = tmp / "bag"
+    if kind in ("flipped", "cut-with-metadata", "bad-record"):
+        return _graded_bag(tmp, kind)
     if kind == "garbage-mcap":
         bag = tmp / "x.mcap"
         bag.write_bytes(b"\x89MCAP0\r\n" + bytes(100))
@@ -227,6 +293,41 @@ def _bag(tmp: Path, kind: str) -> Path:
     return bag
 
 
+def _broad(tmp: Path, kind: str) -> Path:
+    """A small BROAD-layout file with one field spoiled (``kind``)."""
+    from scipy import io
+    n = 40
+    rng = np.random.default_rng(1)
+    fields = {"imu_gyr": rng.normal(0, 0.01, (n, 3)), "imu_acc": np.tile([0.0, 0.0, 9.81], (n, 1)),
+              "sampling_rate": np.array([[100.0]]), "opt_quat": np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+              "movement": np.ones((n, 1))}
+    if kind == "gyr text":
+        fields["imu_gyr"] = np.array([["0.1"] * 3] * n)
+    elif kind == "gyr complex":
+        fields["imu_gyr"] = fields["imu_gyr"].astype(complex)
+    elif kind == "gyr bool":
+        fields["imu_gyr"] = fields["imu_gyr"] > 0
+    elif kind == "gyr int16":
+        fields["imu_gyr"] = (1000 * fields["imu_gyr"]).astype(np.int16)          # mrad/s counts
+    elif kind == "acc int":
+        fields["imu_acc"] = fields["imu_acc"].astype(np.int32)
+    elif kind == "rate text":
+        fields["sampling_rate"] = np.array(["100 Hz"])
+    elif kind == "movement nan":
+        fields["movement"][7] = np.nan
+    elif kind == "opt_quat text":
+        fields["opt_quat"] = np.array([["1"] * 4] * n)
+    elif kind == "two stems":
+        for sub in ("a", "b"):
+            (tmp / "two" / sub).mkdir(parents=True)
+            io.savemat(str(tmp / "two" / sub / "good.mat"), fields)
+        return tmp / "two"
+    elif kind != "ok":
+        raise AssertionError(kind)
+    io.savemat(str(tmp / "trial.mat"), fields)
+    return tmp / "trial.mat"
+
+
 _MOUNTS: list[Path] = []
 
 BUILD = {
@@ -243,6 +344,7 @@ BUILD = {
     "under-file": lambda tmp, arg: (tmp / "plain.txt", (tmp / "plain.txt").write_text("x"))[0] / "sub" / "out",
     "readonly": _readonly,
     "bag": _bag,
+    "broad": _broad,
 }
 
 IN_PROCESS = {"ukf_batch": "ukf_orientation_node.offline.batch", "calibrate_imu": "ukf_orientation_node.offline.calibrate",
@@ -291,7 +393,7 @@ def test_error_corpus(tmp_path, capsys, unmount, case_id, build, command, code, 
 
 def test_corpus_counts():
     """The README's reliability section quotes these counts."""
-    kinds = {"imu": 0, "params": 0, "out": 0, "bag": 0, "node": 0}
+    kinds = {"imu": 0, "input": 0, "params": 0, "out": 0, "bag": 0, "node": 0}
     for _case_id, build, command, _, _ in CASES:
         tool = command.split(" ")[0]
         if tool not in IN_PROCESS:
@@ -302,7 +404,9 @@ def test_corpus_counts():
             kinds["params"] += 1
         elif build.split(":")[0] in ("imu", "ts", "samples", "mat"):
             kinds["imu"] += 1
+        elif "--input" in command:
+            kinds["input"] += 1
         else:
             kinds["out"] += 1
     assert len(CASES) == len({c[0] for c in CASES})
-    assert kinds == {"imu": 31, "params": 17, "out": 8, "bag": 13, "node": 17}, kinds
+    assert kinds == {"imu": 31, "input": 12, "params": 17, "out": 8, "bag": 17, "node": 17}, kinds

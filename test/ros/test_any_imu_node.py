@@ -3,33 +3,10 @@ the node with no parameters takes a best-effort driver and serves a default reli
 from __future__ import annotations
 import numpy as np
 import pytest
-from helpers import knock_until_answered, spin_until
+from helpers import broad_trial_file, knock_until_answered, needs_real_broad, real_broad_excerpt, spin_until
 from ros_helpers import msg_quaternion  # noqa: E402
-from scipy import io
-from imu_replay_node.sensor import quaternion as quat
-from imu_replay_node.sensor import simulator as sim
 from ukf_orientation_node.offline.batch import load_input, run_input
 from ukf_orientation_node.core.profiles import load_filter_config
-
-
-RATE = 285.714285714
-
-
-def broad_trial_file(path, seconds: float = 20.0, seed: int = 3, rate: float = RATE):
-    """A BROAD-layout file of simulated motion in SI units at ``rate`` Hz (truth = the simulator's)."""
-    log = sim.simulate(seed=seed, duration=seconds, frozen_gyro_episodes=0)
-    t_sim = log.t_imu - log.t_imu[0]
-    n = int(t_sim[-1] * rate)
-    t = np.arange(n) / rate
-    q_true = quat.interpolate(t_sim, log.q_true, t)[0]
-    omega = np.column_stack([np.interp(t, t_sim, log.omega_true[:, k]) for k in range(3)])
-    force = np.column_stack([np.interp(t, t_sim, log.specific_force_true[:, k]) for k in range(3)])
-    rng = np.random.default_rng(seed)
-    io.savemat(str(path), {"imu_gyr": omega + rng.normal(0, 0.01, omega.shape) + [0.01, -0.005, 0.003],
-                           "imu_acc": force + rng.normal(0, 0.05, force.shape), "opt_quat": q_true,
-                           "movement": np.ones((n, 1), np.uint8), "sampling_rate": np.array([[rate]]),
-                           "imu_mag": np.tile([20.0, 0.0, -40.0], (n, 1))})
-    return path
 
 
 @pytest.mark.timeout(600)
@@ -53,6 +30,40 @@ def test_broad_file_through_replay_and_node_equals_the_batch(ros_context, execut
     q_node = np.array([msg_quaternion(m.quaternion) for m in probe.got["orientation"]])
     np.testing.assert_allclose(q_node, batch.q, rtol=0, atol=1e-12)
     assert len(probe.got["vicon/orientation"]) == n          # the truth rides on the ground-truth topic
+
+
+@pytest.mark.timeout(600)
+@needs_real_broad
+def test_real_broad_trial_with_magnetometer_through_replay_and_node_equals_the_batch(ros_context, executor_with,
+                                                                                     tmp_path):
+    """Issue 27, item 4: BROAD trial 01 (its first 12 s) replayed with ``imu/mag`` into the node with
+    ``use_mag``: every quaternion equals ``ukf_batch --input --mag``'s (one rule for matching the
+    magnetometer to the IMU: a sample goes to the first IMU sample stamped after it)."""
+    from rclpy.parameter import Parameter
+
+    from imu_replay_node.ros.replay_node import ImuReplayNode
+    from ukf_orientation_node.offline.batch import input_mag
+    from ukf_orientation_node.ros.filter_node import UkfOrientationNode
+    from ros_helpers import Probe
+    # 12 s: 3,428 messages, under the 5,000 samples a DDS reader holds by default (the probe reads
+    # only between the node's callbacks in this one executor)
+    f = real_broad_excerpt(tmp_path / "trial01.mat", "01", seconds=12.0)
+    replay = ImuReplayNode(context=ros_context, parameter_overrides=[
+        Parameter("imu_file", value=str(f)), Parameter("rate", value=0.0), Parameter("qos_history", value="keep_last"),
+        Parameter("qos_depth", value=10000), Parameter("wait_for_subscribers", value=2)])   # the probe and the node
+    ukf = UkfOrientationNode(context=ros_context, parameter_overrides=[
+        Parameter("use_mag", value=True), Parameter("qos_depth", value=10000),
+        Parameter("input_reliability", value="reliable")])
+    probe = Probe(ros_context)
+    ex = executor_with(replay, ukf, probe)
+    n = len(replay.imu_t)
+    assert spin_until(ex, lambda: replay.done and len(probe.got["orientation"]) == n, timeout=300), \
+        (replay.done, n, len(probe.got["orientation"]), ukf.counters, ukf.ukf.status)
+    log = load_input(f, "/imu/data_raw")
+    batch = run_input(log, load_filter_config(), mag=input_mag(log, f, 0.1)).output
+    q_node = np.array([msg_quaternion(m.quaternion) for m in probe.got["orientation"]])
+    assert ukf.ukf.status.mag_samples > 0.9 * n
+    np.testing.assert_allclose(q_node, batch.q, rtol=0, atol=1e-12)
 
 
 @pytest.mark.timeout(600)

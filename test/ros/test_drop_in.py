@@ -195,6 +195,20 @@ def test_a_driver_with_all_zero_stamps_gets_an_orientation_for_every_message(ros
     assert 0.5 < quat.to_euler_zyx(ukf.ukf.q)[2] < 1.5          # 0.5 rad/s for about 2 s: integrated
 
 
+def test_ned_style_axes_get_one_warning(ros_context, capfd):
+    """A level IMU reading z = -g (NED-style body axes): one warning that names REP 145 and the fix;
+    the node goes on filtering (issue 27, item 13)."""
+    ukf = _filter(ros_context)
+    try:
+        for k in range(5):
+            ukf._on_imu(raw_imu_message(1.0 + 0.01 * k, "imu_link", -LEVEL[0], np.zeros(3), np.ones(3), np.ones(3)))
+        assert ukf.counters["published"] == 5
+        err = capfd.readouterr().err
+        assert err.count("NED-style") == 1 and "REP 145" in err, err
+    finally:
+        ukf.destroy_node()
+
+
 def test_outputs_are_live_by_default_and_qos_overrides_apply(ros_context):
     ukf = _filter(ros_context)
     try:

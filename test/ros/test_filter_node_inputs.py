@@ -107,6 +107,25 @@ def test_diagnostics_report_counters_and_stale_input(ros_context, executor_with)
     assert stale.level == DiagnosticStatus.WARN
 
 
+def test_diagnostics_name_why_arriving_input_is_dropped(ros_context, executor_with):
+    """Messages that keep arriving but are all dropped are not "stale input": /diagnostics says why
+    (issue 27, item 6), here a stamp that never advances with no receive time to go by."""
+    node = UkfOrientationNode(context=ros_context, parameter_overrides=[
+        Parameter("diagnostics_period", value=0.1), Parameter("stale_timeout", value=0.3)])
+    probe = Node("probe", context=ros_context)
+    got = []
+    probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
+    ex = executor_with(node, probe)
+    node._on_imu(_msg(5.0, (0, 0, 0), (0, 0, 9.81)), 100.0)
+
+    def dropped_said() -> bool:
+        node._on_imu(_msg(5.0, (0, 0, 0), (0, 0, 9.81)), 100.0)    # the same stamp, the same receive time
+        return any("input dropped: stamps not advancing" in s.message for m in got for s in m.status)
+    assert spin_until(ex, dropped_said, timeout=120)
+    assert not any("stale" in s.message for m in got for s in m.status)
+    assert node.ukf.status.dropped_repeated_stamp > 0 and node.counters["published"] == 1
+
+
 def test_filter_node_retries_a_blocked_output_and_never_dies(ros_context):
     """A reliable keep_all subscriber that does not keep up makes publish raise after its blocking
     time: the node publishes the same bytes again (counted), and drops a message only after

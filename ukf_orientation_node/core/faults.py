@@ -1,7 +1,9 @@
-"""Sensor faults of the rig, detected causally (no look-ahead) so the filter can use them online."""
+"""Sensor faults, detected causally (no look-ahead) so the filter can use them online, and set-up
+mistakes worth one hint line (axes in another convention)."""
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ukf_orientation_node.core.kernels import DET_EPISODES, DET_FROZEN, DET_SIZE, frozen_gyro_update
 
@@ -39,3 +41,18 @@ class FrozenGyroDetector:
         return bool(frozen_gyro_update(self._det, self._gyro, self._accel, np.asarray(gyro, dtype=float),
                                        np.asarray(accel, dtype=float), self.window, self.tolerance,
                                        self.accel_motion))
+
+
+def axes_hint(accel: ArrayLike, gravity: float = 9.80665) -> str | None:
+    """A hint when the first accelerometer sample (m/s^2, body frame) reads about -g on z, as an
+    IMU whose axes are NED-style (z down) does when level, or None. REP 145 wants the body frame z
+    up (x forward, y left): at rest a level board reads +g on z. The filter still runs (a board
+    may start upside down); the hint says why roll would come out near 180 deg."""
+    a = np.asarray(accel, dtype=float).reshape(-1)[:3]
+    norm = float(np.linalg.norm(a))
+    if not np.all(np.isfinite(a)) or abs(norm - gravity) > 0.2 * gravity or a[2] > -0.8 * gravity:
+        return None
+    return (f"the first accelerometer sample reads z = {a[2]:.2f} m/s^2 (about -g): if the IMU was level, its "
+            "axes are NED-style (z down), and roll will come out near 180 deg; REP 145 (ROS) wants z up at rest "
+            "(+g): convert the axes in the driver (x, y, z -> x, -y, -z), unless the board really started "
+            "upside down")

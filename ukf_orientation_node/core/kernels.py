@@ -1294,7 +1294,8 @@ def _admit(aux, counts, params, stamp, received, gyro, accel):
     ``received`` s, NaN: receive time unknown; ``gyro`` rad/s, ``accel`` m/s^2) is used, and at
     which filter time. Returns (outcome, t): ``outcome`` one of ``USED``.. ``DROPPED_*`` (counted).
 
-    * a non-finite value, or a component beyond ``max_angular_rate`` / ``max_acceleration``: dropped;
+    * a non-finite value or stamp (NaN: a stamp no ROS time can be, nanosec >= 1e9), or a component
+      beyond ``max_angular_rate`` / ``max_acceleration``: dropped;
     * ``constant_dt`` > 0: the stamps are ignored, every step is ``constant_dt`` (imu_tools' rule);
     * a stamp more than ``max_stamp_jump`` ahead of the last, or behind it by more than a gap
       (:func:`_gap_bound`): the source's clock jumped (set after boot, a looped replay, a restart):
@@ -1303,10 +1304,12 @@ def _admit(aux, counts, params, stamp, received, gyro, accel):
     * a stamp equal to the last (a driver that sends zero or repeated stamps): the receive time's
       spacing is used where it advanced, else the sample is dropped;
     * else: used at its stamp (plus the offset that stamps which did not advance left)."""
+    finite = math.isfinite(stamp)
     for k in range(3):
-        if not (math.isfinite(gyro[k]) and math.isfinite(accel[k])):
-            counts[C_DROPPED_NONFINITE] += 1
-            return DROPPED_NONFINITE, 0.0
+        finite = finite and math.isfinite(gyro[k]) and math.isfinite(accel[k])
+    if not finite:
+        counts[C_DROPPED_NONFINITE] += 1
+        return DROPPED_NONFINITE, 0.0
     if max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > params[P_MAX_RATE] or \
             max(abs(accel[0]), abs(accel[1]), abs(accel[2])) > params[P_MAX_ACCEL]:
         counts[C_DROPPED_RANGE] += 1

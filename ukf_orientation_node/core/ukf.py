@@ -66,7 +66,7 @@ def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
 #: by code: a short text for logs and diagnostics. Codes up to ``USED_AFTER_RESTART`` are used samples.
 OUTCOMES = {USED: "used", USED_RECEIVE_SPACING: "used at the receive time's spacing (stamp not advancing)",
             USED_AFTER_RESTART: "used, the filter restarted (the stamps jumped)",
-            DROPPED_NONFINITE: "dropped: a non-finite value", DROPPED_OUT_OF_RANGE:
+            DROPPED_NONFINITE: "dropped: a non-finite value or an invalid stamp", DROPPED_OUT_OF_RANGE:
             "dropped: beyond max_angular_rate or max_acceleration",
             DROPPED_OUT_OF_ORDER: "dropped: stamp older than the last",
             DROPPED_REPEATED_STAMP: "dropped: stamps not advancing (and no receive time)"}

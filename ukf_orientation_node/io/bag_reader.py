@@ -33,7 +33,7 @@ import numpy as np
 
 from imu_replay_node.common.errors import LogFormatError
 from imu_replay_node.sensor.logs import SiLog
-from imu_replay_node.sensor.stamps import quantize_to_stamps, seconds_from_stamp
+from imu_replay_node.sensor.stamps import seconds_from_stamp, seconds_from_stamps
 from ukf_orientation_node.io import cdr
 from ukf_orientation_node.io.streaming import Chunk, read_ahead
 
@@ -157,6 +157,13 @@ def _decompress(data: memoryview, compression: str) -> bytes | memoryview:
     return data if compression == "" else _decompressor(compression)(bytes(data))
 
 
+def _damaged_chunk(path: Path, offset: int, why: str) -> LogFormatError:
+    """One line for a damaged mcap chunk: where it is, why, and how to recover the rest."""
+    folder = path.parent if (path.parent / "metadata.yaml").is_file() else None
+    hint = f"; recover the readable chunks with: ukf_bag reindex --force {folder}" if folder else ""
+    return LogFormatError(path, None, f"damaged mcap chunk at byte {offset} ({why}){hint}")
+
+
 def _chunk_messages(f, chunk: _ChunkIndex, channels: set[int], path: Path
                     ) -> tuple[bytes | memoryview, np.ndarray, np.ndarray, np.ndarray] | None:
     """(records, data starts, data sizes, log times in ns) of the channels' messages in one chunk,
@@ -171,14 +178,15 @@ def _chunk_messages(f, chunk: _ChunkIndex, channels: set[int], path: Path
         (rlen,) = _U64.unpack_from(data, off)
         records = _decompress(data[off + 8:off + 8 + rlen], compression)
     except (ValueError, struct.error, IndexError) as exc:
-        raise LogFormatError(path, None, f"corrupt mcap chunk at byte {chunk.offset} ({exc})") from None
+        raise _damaged_chunk(path, chunk.offset, str(exc)) from None
     except _NotSimple:
         raise
     except Exception as exc:  # noqa: BLE001 - decompressors raise their own types
-        raise LogFormatError(path, None, f"corrupt mcap chunk at byte {chunk.offset} "
-                                         f"({type(exc).__name__}: {exc})") from None
-    if len(records) != usize or (crc and zlib.crc32(records) != crc):
-        raise LogFormatError(path, None, f"corrupt mcap chunk at byte {chunk.offset} (size or CRC mismatch)")
+        raise _damaged_chunk(path, chunk.offset, f"{type(exc).__name__}: {exc}") from None
+    if len(records) != usize:
+        raise _damaged_chunk(path, chunk.offset, f"{len(records)} bytes of records, the chunk says {usize}")
+    if crc and zlib.crc32(records) != crc:
+        raise _damaged_chunk(path, chunk.offset, "CRC mismatch")
     starts = _message_records(records, channels, chunk.offset, path)
     if starts is None:
         return None
@@ -198,7 +206,7 @@ def _message_records(records: bytes | memoryview, channels: set[int], where: int
     buf = np.frombuffer(records, np.uint8)
     size = buf.size
     unpack = _U64.unpack_from
-    corrupt = LogFormatError(path, None, f"corrupt mcap chunk at byte {where} (a record runs past its end)")
+    corrupt = _damaged_chunk(path, where, "a record runs past its end")
     off = 0
     try:
         # up to the first message of the channels; if from there on the chunk is one run of
@@ -233,8 +241,7 @@ def _message_records(records: bytes | memoryview, channels: set[int], where: int
     rec = rec[buf[rec] == 0x05]
     length = _gather_u64(buf, rec + 1).astype(np.int64)
     if np.any(length < 22):
-        raise LogFormatError(path, None, f"corrupt mcap chunk at byte {where} (a message record shorter than "
-                                         f"its header)")
+        raise _damaged_chunk(path, where, "a message record shorter than its header")
     channel = buf[rec + 9].astype(np.uint16) | (buf[rec + 10].astype(np.uint16) << 8)
     mine = np.isin(channel, np.fromiter(channels, np.uint16, len(channels)))
     rec, length = rec[mine], length[mine]
@@ -289,10 +296,10 @@ def _mcap_files(path: Path) -> list[Path] | None:
     return files if files and all(f.suffix == ".mcap" and f.is_file() for f in files) else None
 
 
-def _rosbags_batches(reader, conns) -> Iterator[tuple]:
+def _rosbags_batches(reader, conns, path: Path) -> Iterator[tuple]:
     raws: list[bytes] = []
     times: list[int] = []
-    for _, log_time, raw in reader.messages(connections=conns):
+    for _, log_time, raw in checked_messages(reader, conns, path):
         raws.append(raw)
         times.append(log_time)
         if len(raws) == RAW_BATCH:
@@ -314,10 +321,7 @@ def _raw_batches(path: Path, topic: str, kind: _Kind) -> Iterator[tuple]:
     batch, in the order rosbags' reader yields them; checks the topic exists with the expected type first."""
     path = Path(path)
     with open_reader(path) as r:
-        conns = [c for c in r.connections if c.topic == topic]
-        if not conns:
-            raise LogFormatError(path, topic, f"expected topic {topic} in the bag, found "
-                                              f"{sorted({c.topic for c in r.connections})}")
+        conns = topic_connections(r, path, topic)
         wrong = [c.msgtype for c in conns if c.msgtype != kind.msgtype]
         if wrong:
             raise LogFormatError(path, topic, f"expected {kind.msgtype}, got {wrong[0]}")
@@ -325,13 +329,13 @@ def _raw_batches(path: Path, topic: str, kind: _Kind) -> Iterator[tuple]:
         batches = None
         if files is not None:
             try:
-                batches = _mcap_batches(files, topic)
+                batches = _mcap_batches(files, conns[0].topic)
             except _NotSimple:
                 batches = None
             except (OSError, ValueError, struct.error):
                 batches = None              # rosbags opened it: let its reader say what is wrong
         if batches is None:
-            yield from _rosbags_batches(r, conns)
+            yield from _rosbags_batches(r, conns, path)
             return
     yield from batches()
 
@@ -381,12 +385,48 @@ def open_reader(path: Path):
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises assorted types on broken bags
         detail = " ".join(str(exc).split()) or type(exc).__name__
-        hint = f"; if it was cut off, try: ukf_bag reindex {path}" if Path(path).is_dir() else ""
+        force = "--force " if (Path(path) / "metadata.yaml").is_file() else ""
+        hint = f"; if it was cut off or damaged, try: ukf_bag reindex {force}{path}" if Path(path).is_dir() else ""
         raise LogFormatError(path, None, f"not a readable rosbag2 bag ({detail}){hint}") from None
     try:
         yield reader
     finally:
         reader.close()
+
+
+def resolve_topic(name: str) -> str:
+    """A topic name as ROS resolves it in the root namespace, so that the name a node uses matches
+    the bag's: ``imu/data_raw``, ``/imu/data_raw`` and ``/imu/data_raw/`` are all ``/imu/data_raw``."""
+    name = name.strip().rstrip("/")
+    return name if name.startswith("/") else "/" + name
+
+
+def topic_connections(reader, path: Path, topic: str) -> list:
+    """The connections of ``topic`` (resolved as :func:`resolve_topic`) in an open reader; one
+    :class:`LogFormatError` line naming the topics there are if it has none."""
+    wanted = resolve_topic(topic)
+    conns = [c for c in reader.connections if resolve_topic(c.topic) == wanted]
+    if not conns:
+        raise LogFormatError(path, topic, f"expected topic {wanted} in the bag, found "
+                                          f"{sorted({c.topic for c in reader.connections})}")
+    return conns
+
+
+def checked_messages(reader, conns: list, path: Path) -> Iterator[tuple]:
+    """``reader.messages(connections=conns)``, a damaged record (rosbags raises assorted types on
+    one: a CRC mismatch, a length running past the chunk) as one :class:`LogFormatError` line
+    counting the messages read before it."""
+    n = 0
+    try:
+        for item in reader.messages(connections=conns):
+            yield item
+            n += 1
+    except LogFormatError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - rosbags' errors on damaged data have no common base
+        detail = " ".join(str(exc).split()) or type(exc).__name__
+        raise LogFormatError(path, None, f"damaged record after {n} messages of {conns[0].topic} ({detail}); "
+                                         f"recover the readable part with: ukf_bag reindex --force {path}") from None
 
 
 def bag_info(path: Path) -> str:
@@ -405,12 +445,9 @@ def bag_info(path: Path) -> str:
 def read_quaternions(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
     """Header stamps (s) and quaternions (w, x, y, z) of a QuaternionStamped topic in a bag."""
     with open_reader(path) as r:
-        conns = [c for c in r.connections if c.topic == topic]
-        if not conns:
-            raise LogFormatError(path, topic, f"expected topic {topic} in the bag, found "
-                                              f"{sorted({c.topic for c in r.connections})}")
+        conns = topic_connections(r, path, topic)
         t, q = [], []
-        for conn, _, raw in r.messages(connections=conns):
+        for conn, _, raw in checked_messages(r, conns, path):
             m = r.deserialize(raw, conn.msgtype)
             t.append(seconds_from_stamp(m.header.stamp.sec, m.header.stamp.nanosec))
             q.append((m.quaternion.w, m.quaternion.x, m.quaternion.y, m.quaternion.z))
@@ -464,8 +501,7 @@ def _decode(kind: _Kind, blob, starts: np.ndarray, sizes: np.ndarray, log_times:
         sec[sel], nanosec[sel] = parsed[0], parsed[1]
         for v, p in zip(values, parsed[2:]):
             v[sel] = p
-    t = sec.astype(float) + nanosec.astype(float) * 1e-9
-    return [t, log_times * 1e-9, *(values or [])]
+    return [seconds_from_stamps(sec, nanosec), log_times * 1e-9, *(values or [])]
 
 
 def _one_by_one(kind: _Kind, blob, starts: np.ndarray, size: int, index: np.ndarray, first: int, path: Path,
@@ -552,25 +588,38 @@ def read_magnetic_field(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]
     tesla (body frame), in stamp order, non-finite samples left out (as the node leaves them out:
     they match no IMU sample)."""
     t, _, field = read_topic(path, topic, MAGNETIC_FIELD)
-    ok = np.all(np.isfinite(field), axis=1)
+    ok = np.all(np.isfinite(field), axis=1) & np.isfinite(t)
     order = np.argsort(t[ok], kind="stable")
     if not ok.any():
         raise _too_few(Path(path), topic, MAGNETIC_FIELD, 0)
     return t[ok][order], field[ok][order]
 
 
-def _as_chunks(path: Path, topic: str, chunks: Iterator[tuple[np.ndarray, ...]]) -> Iterator[Chunk]:
-    """The filter's chunks, their stamps checked for what a ROS stamp holds
-    (:func:`~imu_replay_node.sensor.stamps.quantize_to_stamps`, a no-op on stamps read from messages)."""
-    for t, received, gyro, accel in chunks:
-        try:
-            yield Chunk(quantize_to_stamps(t), gyro, accel, received=received)
-        except ValueError as exc:
-            raise LogFormatError(path, topic, f"header stamp: {exc}") from None
+def _first_frame_id(path: Path, topic: str, kind: _Kind) -> str:
+    for blob, starts, sizes, _ in _raw_batches(path, topic, kind):
+        if starts.size:
+            try:
+                return cdr.header_frame_id(bytes(memoryview(blob)[int(starts[0]):int(starts[0] + sizes[0])]))
+            except (KeyError, struct.error):
+                return ""           # not plain CDR: unknown, as an empty frame_id
+    return ""
+
+
+def check_same_frame(path: Path, imu_topic: str, mag_topic: str) -> None:
+    """Raise one :class:`LogFormatError` line when the first messages of the IMU and magnetometer
+    topics name different frame_ids (both set): the field must be given in the IMU's axes (the
+    node drops such magnetometer samples with a warning)."""
+    imu_frame, mag_frame = _first_frame_id(path, imu_topic, IMU), _first_frame_id(path, mag_topic, MAGNETIC_FIELD)
+    if imu_frame and mag_frame and imu_frame != mag_frame:
+        raise LogFormatError(path, mag_topic, f"frame_id '{mag_frame}' is not the IMU's '{imu_frame}' (on "
+                                              f"{imu_topic}): expected the field in the IMU's axes (rotate it in "
+                                              "the driver, or leave out --mag)")
 
 
 def stream_imu(path: Path, topic: str, consume: Callable[[Iterator[Chunk]], R], chunk: int = CHUNK) -> R:
-    """``consume(chunks)`` over the bag's IMU samples in order of arrival (stamps s, receive times
-    s, gyro rad/s, accel m/s^2), read ahead in a background thread."""
+    """``consume(chunks)`` over the bag's IMU samples in order of arrival (stamps s as the node reads
+    them, NaN for an invalid stamp; receive times s, gyro rad/s, accel m/s^2), read ahead in a
+    background thread."""
     path = Path(path)
-    return consume(read_ahead(_as_chunks(path, topic, imu_chunks(path, topic, chunk)), lambda c: c))
+    return consume(read_ahead((Chunk(t, gyro, accel, received=received)
+                               for t, received, gyro, accel in imu_chunks(path, topic, chunk)), lambda c: c))

@@ -6,9 +6,12 @@ Reading bags: :mod:`ukf_orientation_node.io.bag_reader`; the ``ukf_bag`` tool:
 from __future__ import annotations
 
 import contextlib
+import functools
 import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -47,6 +50,42 @@ class BagFrames:
     gyro_variance: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)
 
 
+#: Byte offset of ``uncompressed_crc`` in an mcap Chunk record (opcode u8, length u64, message
+#: start and end time u64, uncompressed size u64).
+_CHUNK_CRC_AT = 33
+
+
+@functools.cache
+def _writer_class():
+    """rosbags' Writer with an mcap storage whose chunks carry the CRC32 of their records (rosbags
+    writes 0, "not computed", so a flipped bit would pass every reader)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.storage_mcap import McapWriter
+
+    class CheckedMcapWriter(McapWriter):
+        def close_chunk(self) -> None:
+            crc = zlib.crc32(self.chunk.bio.getbuffer())
+            start = self.bio.tell()
+            super().close_chunk()
+            end = self.bio.tell()
+            self.bio.seek(start + _CHUNK_CRC_AT)
+            self.bio.write(struct.pack("<I", crc))
+            self.bio.seek(end)
+
+    class BagWriter(Writer):
+        STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: CheckedMcapWriter}
+
+    return BagWriter
+
+
+def bag_writer(path: Path, storage: str = "mcap"):
+    """A rosbags ``Writer`` (metadata version 9, Jazzy) for a new bag folder ``path``; storage
+    ``mcap`` (chunks with CRCs, checked by every reader) or ``sqlite3``. Not yet opened."""
+    from rosbags.rosbag2 import StoragePlugin
+    return _writer_class()(Path(path), version=9,
+                           storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3)
+
+
 def write_batch_bag(path: Path, output: FilterOutput, accel: np.ndarray, gyro: np.ndarray,
                     vicon: ViconLog | None = None, frames: BagFrames = BagFrames(),
                     storage: str = "mcap") -> dict[str, int]:
@@ -56,18 +95,15 @@ def write_batch_bag(path: Path, output: FilterOutput, accel: np.ndarray, gyro: n
     import shutil
     import tempfile
 
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
     if Path(path).exists():
         raise LogFormatError(path, None, "bag already exists; refusing to overwrite it")
-    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     # built in a hidden folder next to the destination and renamed into place when complete: an
     # interrupted or failed write leaves no half bag under the final name
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     try:
-        with Writer(staging / path.name, version=9, storage_plugin=plugin) as writer:
+        with bag_writer(staging / path.name, storage) as writer:
             counts = _write_messages(writer, output, accel, gyro, vicon, frames)
         (staging / path.name).rename(path)
     finally:
@@ -116,26 +152,41 @@ def _write_messages(writer, output: FilterOutput, accel: np.ndarray, gyro: np.nd
 
 
 def _mcap_records(path: Path):
-    """(schemas, channels, messages) of an mcap file read front to back; a file cut off by a
-    SIGKILL or a full disk ends at its last complete record (completed chunks only)."""
+    """(schemas, channels, messages, complete, damaged chunks) of an mcap file read front to back,
+    chunk by chunk: a chunk whose CRC or records are wrong is left out (counted) and reading goes
+    on; a file cut off by a SIGKILL or a full disk, or a record that cannot be framed, ends the
+    read there (completed chunks only)."""
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
     schemas, channels, messages = {}, {}, []
-    complete = False
+    complete, damaged = False, 0
+
+    def take(record) -> None:
+        if isinstance(record, Message):
+            messages.append((record.channel_id, record.log_time, record.data))
+        elif isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+
     with path.open("rb") as f:
         try:
-            for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Message):
-                    messages.append((record.channel_id, record.log_time, record.data))
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
+            for record in StreamReader(f, skip_magic=False, emit_chunks=True).records:
+                if not isinstance(record, Chunk):
+                    take(record)
+                    continue
+                try:
+                    inner = breakup_chunk(record, validate_crc=True)
+                except (McapError, EOFError, ValueError, struct.error, OSError, RuntimeError):
+                    damaged += 1
+                    continue
+                for r in inner:
+                    take(r)
             complete = True
-        except (McapError, EOFError, ValueError, struct.error, OSError):
+        except (McapError, EOFError, ValueError, struct.error, OSError, RuntimeError):
             pass
-    return schemas, channels, messages, complete
+    return schemas, channels, messages, complete, damaged
 
 
 def _db3_records(path: Path):
@@ -154,47 +205,66 @@ def _db3_records(path: Path):
             messages = conn.execute("select topic_id, timestamp, data from messages order by id").fetchall()
     except sqlite3.Error as exc:
         raise LogFormatError(path, None, f"not a readable sqlite3 bag file ({exc})") from None
-    return channels, messages, True
+    return channels, messages, True, 0
 
 
 def _mcap_channels(path: Path):
-    """(channels, messages, complete) of an mcap file in the form :func:`reindex_bag` writes."""
-    schemas, channels, messages, complete = _mcap_records(path)
+    """(channels, messages, complete, damaged chunks) of an mcap file in the form :func:`reindex_bag` writes."""
+    schemas, channels, messages, complete, damaged = _mcap_records(path)
     out = {}
     for cid, ch in channels.items():
         schema = schemas.get(ch.schema_id)
         out[cid] = (ch.topic, schema.name if schema else "", ch.metadata.get("offered_qos_profiles", ""),
                     ch.message_encoding or "cdr", schema.encoding if schema else "",
                     schema.data.decode() if schema else "")
-    return out, messages, complete
+    return out, messages, complete, damaged
 
 
-def reindex_bag(path: Path) -> tuple[dict[str, int], bool]:
-    """Rebuild a bag folder that has no ``metadata.yaml`` (recorder SIGKILLed, disk full), like
-    ``ros2 bag reindex``. mcap: the readable records (every completed chunk) are written to a new,
-    complete ``.mcap`` (a cut-off file has no summary, which the ``mcap`` reader needs); sqlite3:
-    the committed messages go to a new ``.db3``. Both with ``metadata.yaml`` (rosbags Writer,
-    version 9), so AnyReader and the ``mcap`` readers open the bag; the original file is kept as
-    ``<name>.orig``. Returns (messages per topic, whether the original file was complete)."""
+class Reindexed(NamedTuple):
+    """What :func:`reindex_bag` rebuilt."""
+
+    counts: dict[str, int]      # messages per topic in the rebuilt bag (read back and verified)
+    complete: bool              # the original file was readable to its end
+    damaged_chunks: int         # mcap chunks left out: CRC mismatch or unreadable records
+    kept_as: Path               # the original storage file, renamed
+
+
+#: Files sqlite keeps beside a database (a rollback journal, write-ahead log): they belong to the
+#: original and move with it, never left beside the rebuilt file.
+_SQLITE_SIDE_FILES = ("-journal", "-wal", "-shm")
+
+
+def reindex_bag(path: Path, force: bool = False) -> Reindexed:
+    """Rebuild a bag folder whose ``metadata.yaml`` is missing (recorder SIGKILLed, disk full) or,
+    with ``force``, untrustworthy (a damaged file), like ``ros2 bag reindex``. mcap: every readable
+    chunk (CRC checked; a damaged one is left out and counted) goes to a new, complete ``.mcap``;
+    sqlite3: the committed messages go to a new ``.db3``. Both with ``metadata.yaml`` (version 9),
+    read back and counted before they replace anything; the original file is kept as
+    ``<name>.orig`` (an old ``metadata.yaml`` as ``metadata.yaml.orig``)."""
     import shutil
     import tempfile
 
-    from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.rosbag2.metadata import parse_qos
     path = Path(path)
     if not path.exists():
         raise LogFormatError(path, None, "bag not found (no such folder)")
     if not path.is_dir():
         raise LogFormatError(path, None, "is not a folder; expected a rosbag2 bag folder holding a .mcap or .db3 file")
-    if (path / "metadata.yaml").exists():
-        raise LogFormatError(path, None, "already has a metadata.yaml; nothing to reindex")
+    metadata = path / "metadata.yaml"
+    if metadata.exists() and not force:
+        raise LogFormatError(path, None, "already has a metadata.yaml; nothing to reindex (a damaged bag: "
+                                         "ukf_bag reindex --force rebuilds it from its storage file)")
     files = sorted(path.glob("*.mcap")) + sorted(path.glob("*.db3"))
     if len(files) != 1:
         raise LogFormatError(path, None, f"expected one .mcap or .db3 file, found {len(files)}"
                                          + (f" ({', '.join(f.name for f in files)})" if files else ""))
     source = files[0]
+    kept = source.with_name(source.name + ".orig")
+    for old in (kept, metadata.with_name("metadata.yaml.orig") if metadata.exists() else None):
+        if old is not None and old.exists():
+            raise LogFormatError(path, None, f"{old.name} is there from an earlier reindex; move it away first")
     mcap = source.suffix == ".mcap"
-    channels, messages, complete = (_mcap_channels if mcap else _db3_records)(source)
+    channels, messages, complete, damaged = (_mcap_channels if mcap else _db3_records)(source)
     if not channels:
         raise LogFormatError(source, None, "no readable topic records (cut off before the first chunk or "
                                            "commit); nothing to recover")
@@ -203,8 +273,7 @@ def reindex_bag(path: Path) -> tuple[dict[str, int], bool]:
     counts: dict[str, int] = {}
     try:
         target = staging / path.name
-        plugin = StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3
-        with Writer(target, version=9, storage_plugin=plugin) as w:
+        with bag_writer(target, "mcap" if mcap else "sqlite3") as w:
             conns = {}
             for cid, (topic, msgtype, qos_text, fmt, encoding, msgdef) in sorted(channels.items()):
                 try:
@@ -222,13 +291,28 @@ def reindex_bag(path: Path) -> tuple[dict[str, int], bool]:
                 if cid in conns:
                     w.write(conns[cid], log_time, data)
                     counts[channels[cid][0]] += 1
+        _verify(target, counts)
         new_file = target / f"{path.name}{source.suffix}"
-        source.rename(source.with_name(source.name + ".orig"))
+        source.rename(kept)
+        for suffix in _SQLITE_SIDE_FILES:
+            side = source.with_name(source.name + suffix)
+            if side.exists():
+                side.rename(kept.with_name(kept.name + suffix))
+        if metadata.exists():
+            metadata.rename(metadata.with_name("metadata.yaml.orig"))
         new_file.rename(path / new_file.name)
-        (target / "metadata.yaml").rename(path / "metadata.yaml")
+        (target / "metadata.yaml").rename(metadata)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    return counts, complete
+    return Reindexed(counts, complete, damaged, kept)
 
 
-
+def _verify(bag: Path, counts: dict[str, int]) -> None:
+    """Read the rebuilt ``bag`` back, every message (CRCs checked), and compare the counts per topic."""
+    from ukf_orientation_node.io.bag_reader import checked_messages, open_reader
+    got = dict.fromkeys(counts, 0)
+    with open_reader(bag) as r:
+        for conn, _, _ in checked_messages(r, list(r.connections), bag):
+            got[conn.topic] = got.get(conn.topic, 0) + 1
+    if got != counts:
+        raise LogFormatError(bag, None, f"the rebuilt bag reads back {got}, expected {counts}; nothing replaced")

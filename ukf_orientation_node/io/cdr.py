@@ -52,8 +52,13 @@ class ImuSample:
     @property
     def frame_id(self) -> str:
         """``header.frame_id`` (the body frame), decoded from the bytes."""
-        n = _HEAD[self.endian].unpack_from(self.raw, 4)[2]
-        return self.raw[16:16 + max(n - 1, 0)].decode("utf-8", "replace")
+        return header_frame_id(self.raw)
+
+
+def header_frame_id(raw: bytes) -> str:
+    """``header.frame_id`` of a serialized message that starts with a ``std_msgs/Header`` (plain CDR)."""
+    n = _HEAD[raw[:2]].unpack_from(raw, 4)[2]
+    return bytes(raw[16:16 + max(n - 1, 0)]).decode("utf-8", "replace")
 
 
 def _stamped_header(raw: bytes, body_size: int, what: str) -> tuple[bytes, int, int, int]:

@@ -4,7 +4,8 @@ Console script ``ukf_bag``::
 
     ukf_bag info BAG                 topics, types, counts, duration
     ukf_bag evaluate BAG             RMSE of /orientation against /vicon/orientation
-    ukf_bag reindex BAG              rebuild metadata.yaml of a bag whose recording was killed
+    ukf_bag reindex [--force] BAG    rebuild metadata.yaml of a bag whose recording was killed
+                                     (--force: of a damaged bag that has one)
 """
 from __future__ import annotations
 
@@ -49,15 +50,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_re = sub.add_parser("reindex", help="rebuild metadata.yaml (and a complete .mcap) of a bag whose "
                                           "recording was killed")
     p_re.add_argument("bag", type=Path)
+    p_re.add_argument("--force", action="store_true", help="also a bag that has a metadata.yaml (a damaged "
+                      "file): rebuild it from its storage file, keeping the old metadata.yaml as metadata.yaml.orig")
     args = parser.parse_args(argv)
     if args.command == "info":
         print(bag_info(args.bag))
     elif args.command == "reindex":
-        counts, complete = reindex_bag(args.bag)
-        print(f"reindexed {args.bag}: {sum(counts.values())} messages ("
-              + ", ".join(f"{t} {n}" for t, n in counts.items()) + ")"
-              + ("" if complete else "; the original file was cut off") + "; it is kept as *.mcap.orig "
-              "(delete it once the bag reads well)")
+        done = reindex_bag(args.bag, force=args.force)
+        print(f"reindexed {args.bag}: {sum(done.counts.values())} messages ("
+              + ", ".join(f"{t} {n}" for t, n in done.counts.items()) + "), read back and verified"
+              + ("" if done.complete else "; the original file was cut off")
+              + (f"; {done.damaged_chunks} damaged chunk{'s' if done.damaged_chunks != 1 else ''} "
+                 "(CRC mismatch or unreadable records) left out" if done.damaged_chunks else "")
+              + f"; the original is kept as {done.kept_as.name} (delete it once the bag reads well)")
     else:
         aligned, raw = evaluate_bag(args.bag, args.estimate_topic, args.truth_topic)
         print(markdown_table([(str(args.bag), aligned), (str(args.bag), raw)]))

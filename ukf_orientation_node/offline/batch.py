@@ -10,25 +10,26 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 
-from imu_replay_node.ros import topics
-from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples
 from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
+from imu_replay_node.ros import topics
+from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples, load_calibration
+from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, load_broad_log, load_imu_log, load_mat,
+                                         load_vicon_log, require_broad_layout, vicon_path)
 from imu_replay_node.sensor.magnetometer import match_to_imu
 from imu_replay_node.sensor.stamps import quantize_to_stamps
-from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, load_broad_log, load_imu_log,
-                                  load_mat, load_vicon_log, require_broad_layout, vicon_path)
-from imu_replay_node.sensor.calibration import load_calibration
-from ukf_orientation_node.core.profiles import default_params_file, load_filter_config, rig_params_file
-from ukf_orientation_node.offline import evaluation
-from ukf_orientation_node.offline.evaluation import Accuracy, accuracy, consistency, markdown_table
+from ukf_orientation_node.core.faults import axes_hint
 from ukf_orientation_node.core.parameters import PARAMETERS
+from ukf_orientation_node.core.profiles import (default_params_file, load_filter_config, load_filter_parameters,
+                                                rig_params_file)
 from ukf_orientation_node.core.ukf import FilterConfig, FilterStatus, run_filter
 from ukf_orientation_node.io.streaming import CHUNK, Chunk, CsvStream
+from ukf_orientation_node.offline import evaluation
+from ukf_orientation_node.offline.evaluation import Accuracy, accuracy, consistency, markdown_table
 from ukf_orientation_node.offline.results import BatchResult
 
 
@@ -160,6 +161,33 @@ def check_bag_path(path: Path, what: str = "--bag") -> None:
     check_new_path(path, what, "folder")
 
 
+def output_stem(path: Path) -> str:
+    """The name ``--input path`` writes its CSV under (``<out>/<stem>.csv``)."""
+    path = Path(path)
+    return path.stem or path.name
+
+
+def check_distinct_outputs(inputs: Sequence[Path]) -> None:
+    """Refuse, before anything is written, two ``--input`` paths that would write the same CSV (same
+    file stem: ``a/good.mat`` and ``b/good.mat``, a bag folder and its own ``.mcap``)."""
+    seen: dict[str, Path] = {}
+    for path in inputs:
+        stem = output_stem(path)
+        if stem in seen:
+            raise ParameterError(f"--input {path}: writes {stem}.csv, as --input {seen[stem]} does; expected inputs "
+                                 "with different names (run them into different --out folders)")
+        seen[stem] = Path(path)
+
+
+def mag_max_age_of(params_file: Path | None) -> float:
+    """``mag_max_age`` (s) of a parameters file (the node's parameter; default without one)."""
+    spec = PARAMETERS["mag_max_age"]
+    if params_file is None:
+        return float(spec.default)
+    value = load_filter_parameters(params_file).get("mag_max_age", spec.default)
+    return float(PARAMETERS.validate({"mag_max_age": value}, str(params_file))["mag_max_age"])
+
+
 def is_bag_input(path: Path) -> bool:
     """Whether ``ukf_batch --input`` reads ``path`` as a rosbag2 bag (a folder, ``.mcap`` or ``.db3``)."""
     path = Path(path)
@@ -186,13 +214,15 @@ def load_input(path: Path, imu_topic: str) -> SiLog:
                  movement=log.movement, mag=log.mag, received=log.received)
 
 
-def input_mag(log: SiLog, path: Path) -> np.ndarray:
-    """The magnetometer of a foreign log, one row per IMU sample (tesla, NaN where none), for
-    ``--mag``; a log without one is an error naming the file."""
+def input_mag(log: SiLog, path: Path, max_age: float) -> np.ndarray:
+    """The magnetometer sample each IMU sample of a foreign log fuses (T, 3, tesla, NaN where none),
+    for ``--mag``: a BROAD-layout file's ``imu_mag`` row k has the stamp of IMU sample k, so the
+    node, which gets it right after that sample, fuses it with the next (``match_to_imu``, the
+    node's rule); a log without one is an error naming the file."""
     if log.mag is None:
         raise LogFormatError(path, "imu_mag", "--mag: expected a magnetometer in the log (BROAD's imu_mag, or "
                                               "sensor_msgs/MagneticField on --mag-topic), found none")
-    return log.mag
+    return match_to_imu(log.t, log.t, log.mag, max_age)
 
 
 def with_mag(chunks: Iterator[Chunk], t_mag: np.ndarray, field: np.ndarray,
@@ -204,22 +234,38 @@ def with_mag(chunks: Iterator[Chunk], t_mag: np.ndarray, field: np.ndarray,
     max_age = PARAMETERS["mag_max_age"].default if max_age is None else max_age
     last = -np.inf
     for c in chunks:
-        end = float(np.max(c.t)) if c.t.size else last
+        end = max(last, float(np.nanmax(c.t))) if np.isfinite(c.t).any() else last    # NaN: an invalid stamp
         sel = (t_mag >= last) & (t_mag < end)
         yield c._replace(mag=match_to_imu(c.t, t_mag[sel], field[sel], max_age))
-        last = max(last, end)
+        last = end
 
 
-def run_with_mag(chunks, run, mag: tuple[np.ndarray, np.ndarray]):
+def with_axes_hint(chunks: Iterator[Chunk], path: Path) -> Iterator[Chunk]:
+    """``chunks`` unchanged; the node's hint for NED-style axes (:func:`~ukf_orientation_node.core.faults.axes_hint`
+    on the first finite sample) printed once to stderr."""
+    checked = False
+    for c in chunks:
+        if not checked:
+            finite = np.flatnonzero(np.all(np.isfinite(c.accel), axis=1) & np.all(np.isfinite(c.gyro), axis=1))
+            if finite.size:
+                checked = True
+                if (hint := axes_hint(c.accel[finite[0]])) is not None:
+                    print(f"{path}: note: {hint}", file=sys.stderr)
+        yield c
+
+
+def run_with_mag(chunks, run, mag: tuple[np.ndarray, np.ndarray], max_age: float):
     """``run`` (a streamed filter or smoother) over IMU ``chunks`` with the magnetometer samples
     ``mag`` = (t, field) matched to them (:func:`with_mag`)."""
-    return run(with_mag(chunks, *mag))
+    return run(with_mag(chunks, *mag, max_age=max_age))
 
 
-def run_input(log: SiLog, config: FilterConfig, smooth: bool = False) -> BatchResult:
-    """Filter (and with ``smooth`` RTS-smooth) a foreign log already in SI units."""
+def run_input(log: SiLog, config: FilterConfig, smooth: bool = False, mag: np.ndarray | None = None) -> BatchResult:
+    """Filter (and with ``smooth`` RTS-smooth) a foreign log already in SI units; ``mag``: the
+    magnetometer row each sample fuses (:func:`input_mag`), or None for 6-D."""
     return BatchResult(imu=log, accel=log.accel, gyro=log.gyro,
-                       output=run_filter(log.t, log.gyro, log.accel, config, smooth=smooth, received=log.received))
+                       output=run_filter(log.t, log.gyro, log.accel, config, smooth=smooth, received=log.received,
+                                         mag=mag))
 
 
 def dropped_text(status: FilterStatus) -> str:
@@ -261,8 +307,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "(default: the filter node's input, /imu/data_raw)")
     parser.add_argument("--mag", action="store_true", help="9-D: also fuse the magnetometer of --input (imu_mag of "
                         "BROAD-layout files, sensor_msgs/MagneticField on --mag-topic of bags)")
-    parser.add_argument("--mag-topic", default="/" + topics.IMU_MAG, help="sensor_msgs/MagneticField topic of --input "
-                        "bags with --mag (default: /imu/mag)")
+    parser.add_argument("--mag-topic", help="sensor_msgs/MagneticField topic of --input bags with --mag (default: "
+                        "/imu/mag)")
     parser.add_argument("--calibration", type=Path, help="calibration parameters file (default: shipped)")
     parser.add_argument("--params", type=Path, help="filter parameters file (default: the generic "
                         "config/ukf.yaml for --input, the rig profile config/penn_rig.yaml for --data-dir)")
@@ -279,11 +325,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("give --input FILE, or --data-dir DIR with --dataset N")
     if bool(args.data_dir) != bool(args.dataset):
         parser.error("--data-dir and --dataset go together")
+    if args.mag_topic is not None and not args.mag:
+        raise ParameterError(f"--mag-topic {args.mag_topic}: names the magnetometer that --mag fuses; expected "
+                             "--mag with it (or leave --mag-topic out)")
+    mag_topic = args.mag_topic or "/" + topics.IMU_MAG
+    check_distinct_outputs(args.input)
 
     calibration = load_calibration(args.calibration)
     # without --params: the rig profile for the rig's logs, the generic defaults for foreign ones
     config = load_filter_config(args.params or rig_params_file())
     generic = config if args.params else load_filter_config(default_params_file())
+    mag_max_age = mag_max_age_of(args.params)
     # every output path is checked before anything is written (no half-done result)
     if args.bag:
         bags = [args.bag] if len(args.dataset) == 1 else [args.bag / f"dataset{n}" for n in args.dataset]
@@ -301,24 +353,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     stream = not (args.plots or args.bag or args.self_calibrate)
     run_stream = streaming.stream_smoother if args.smooth else streaming.stream_filter
     for path in args.input:
-        csv_path = args.out / f"{Path(path).stem or Path(path).name}.csv"
+        csv_path = args.out / f"{output_stem(path)}.csv"
         if is_bag_input(path):
             # streamed from the bag in chunks (bag_reader): time and memory linear in the bag
             from functools import partial
 
-            from ukf_orientation_node.io.bag_reader import read_magnetic_field, stream_imu
+            from ukf_orientation_node.io.bag_reader import check_same_frame, read_magnetic_field, stream_imu
             run = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS))
-            mag_samples = read_magnetic_field(path, args.mag_topic) if args.mag else None
-            written = stream_imu(path, args.imu_topic, run if mag_samples is None else
-                                 partial(run_with_mag, run=run, mag=mag_samples))
+            mag_samples = None
+            if args.mag:
+                check_same_frame(path, args.imu_topic, mag_topic)
+                mag_samples = read_magnetic_field(path, mag_topic)
+            consume = run if mag_samples is None else partial(run_with_mag, run=run, mag=mag_samples,
+                                                              max_age=mag_max_age)
+            written = stream_imu(path, args.imu_topic, lambda chunks, path=path, consume=consume:
+                                 consume(with_axes_hint(chunks, path)))
             _require_usable(written, csv_path, path, args.imu_topic)
             print(f"{path}: {written.samples} samples, {written.rows} used -> {csv_path}{dropped_text(written.status)}")
             continue
         log = load_input(path, args.imu_topic)
         scorer = evaluation.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None
-        mag = input_mag(log, path) if args.mag else None
-        written = run_stream(streaming.si_chunks(log.t, log.gyro, log.accel, mag=mag, received=log.received), generic,
-                             csv_path, list(CSV_COLUMNS), observers=[scorer] if scorer else [])
+        mag = input_mag(log, path, mag_max_age) if args.mag else None
+        chunks = streaming.si_chunks(log.t, log.gyro, log.accel, mag=mag, received=log.received)
+        written = run_stream(with_axes_hint(chunks, path), generic, csv_path, list(CSV_COLUMNS),
+                             observers=[scorer] if scorer else [])
         _require_usable(written, csv_path, path, "imu_gyr")
         print(f"{path}: {written.samples} samples, {written.rows} used -> {csv_path}{dropped_text(written.status)}")
         if scorer is not None:

@@ -14,6 +14,7 @@ matched second) by a fixed world-z rotation of the whole estimate; ``False`` com
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -38,14 +39,29 @@ class Accuracy:
     samples: int
     yaw_aligned: bool
     yaw_offset_deg: float
+    euler_samples: int = -1     # samples of the roll/pitch/yaw columns (-1: all of ``samples``)
 
     def row(self) -> list[str]:
+        euler = self.samples if self.euler_samples < 0 else self.euler_samples
         return [f"{self.rotation_rmse:.2f}", f"{self.roll_rmse:.2f}", f"{self.pitch_rmse:.2f}",
-                f"{self.yaw_rmse:.2f}", str(self.samples)]
+                f"{self.yaw_rmse:.2f}", str(self.samples) + (f" ({euler} Euler)" if euler != self.samples else "")]
+
+
+#: Truth pitch (deg) beyond which a sample is left out of the roll/pitch/yaw columns: near +-90 deg
+#: (gimbal lock) roll and yaw are not defined and their errors mean nothing; the rotation angle
+#: column keeps every sample.
+EULER_MAX_PITCH_DEG = 80.0
 
 
 def _wrap(x: np.ndarray) -> np.ndarray:
     return (x + np.pi) % (2 * np.pi) - np.pi
+
+
+def _euler_errors(q_est: np.ndarray, euler_true: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw errors (n, 3) rad of the samples whose truth pitch is within
+    :data:`EULER_MAX_PITCH_DEG` (the others left out)."""
+    keep = np.abs(euler_true[:, 1]) <= np.radians(EULER_MAX_PITCH_DEG)
+    return _wrap(quat.to_euler_zyx(q_est[keep]) - euler_true[keep])
 
 
 def match_vicon(vicon: ViconLog, t: np.ndarray, clock_offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -79,10 +95,11 @@ def accuracy(q_est: np.ndarray, t: np.ndarray, vicon: ViconLog, yaw_aligned: boo
     if yaw_aligned:
         q_est, offset = align_yaw(q_est, q_true, t)
     rot = rotation_errors(q_est, q_true)
-    e = _wrap(quat.to_euler_zyx(q_est) - quat.to_euler_zyx(q_true))
-    rms = lambda x: float(np.degrees(np.sqrt(np.mean(x ** 2))))  # noqa: E731
+    e = _euler_errors(q_est, quat.to_euler_zyx(q_true))
+    rms = lambda x: float(np.degrees(np.sqrt(np.mean(x ** 2)))) if x.size else math.nan  # noqa: E731
     return Accuracy(rotation_rmse=rms(rot), roll_rmse=rms(e[:, 0]), pitch_rmse=rms(e[:, 1]), yaw_rmse=rms(e[:, 2]),
-                    samples=int(ok.sum()), yaw_aligned=yaw_aligned, yaw_offset_deg=float(np.degrees(offset)))
+                    samples=int(ok.sum()), yaw_aligned=yaw_aligned, yaw_offset_deg=float(np.degrees(offset)),
+                    euler_samples=e.shape[0])
 
 
 #: chi-square(3) quantile of the 3-sigma probability 0.9973 (a "3-sigma" bound on a 3-D error).
@@ -112,6 +129,10 @@ def markdown_table(rows: list[tuple[str, Accuracy]]) -> str:
     lines = [head, "|---|---|---|---|---|---|---|"]
     for name, acc in rows:
         lines.append("| " + " | ".join([name, "yes" if acc.yaw_aligned else "no"] + acc.row()) + " |")
+    if any(0 <= acc.euler_samples < acc.samples for _, acc in rows):
+        lines += ["", "(N Euler): the roll, pitch and yaw columns leave out the samples whose true pitch is "
+                      f"beyond +-{EULER_MAX_PITCH_DEG:g} deg (near gimbal lock roll and yaw are undefined); the "
+                      "rotation angle uses every sample."]
     return "\n".join(lines)
 
 
@@ -233,7 +254,7 @@ class StreamingEvaluation:
         self._qz: np.ndarray | None = None
         self._offset = 0.0
         self._sums = {key: np.zeros(4) for key in ("aligned", "raw")}
-        self._n = 0
+        self._n = self._n_euler = 0
         self._inside = 0
         self._d2 = 0.0
 
@@ -268,8 +289,9 @@ class StreamingEvaluation:
         euler_true = quat.to_euler_zyx(q_true)
         for key, qe in (("aligned", q_aligned), ("raw", q)):
             rot = rotation_errors(qe, q_true)
-            e = _wrap(quat.to_euler_zyx(qe) - euler_true)
+            e = _euler_errors(qe, euler_true)
             self._sums[key] += [np.sum(rot ** 2), *np.sum(e ** 2, axis=0)]
+        self._n_euler += int(np.count_nonzero(np.abs(euler_true[:, 1]) <= np.radians(EULER_MAX_PITCH_DEG)))
         err = quat.log(quat.multiply(quat.conjugate(q_aligned), q_true))
         d2 = np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
         self._inside += int(np.count_nonzero(d2 <= CHI2_3DOF_3SIGMA))
@@ -284,11 +306,13 @@ class StreamingEvaluation:
                                                         "found none")
         acc = {}
         for key, s in self._sums.items():
-            rms = np.degrees(np.sqrt(s / self._n))
+            with np.errstate(invalid="ignore"):
+                rms = np.degrees(np.sqrt(s / np.array([self._n] + [self._n_euler] * 3)))
             aligned = key == "aligned"
             acc[key] = Accuracy(rotation_rmse=float(rms[0]), roll_rmse=float(rms[1]), pitch_rmse=float(rms[2]),
                                 yaw_rmse=float(rms[3]), samples=self._n, yaw_aligned=aligned,
-                                yaw_offset_deg=float(np.degrees(self._offset)) if aligned else 0.0)
+                                yaw_offset_deg=float(np.degrees(self._offset)) if aligned else 0.0,
+                                euler_samples=self._n_euler)
         return Evaluation(acc["aligned"], acc["raw"], self._inside / self._n, self._d2 / self._n)
 
 

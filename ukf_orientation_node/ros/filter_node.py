@@ -72,6 +72,7 @@ from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor.stamps import seconds_from_stamp
 from ukf_orientation_node.core.compile import TYPICAL_COMPILE_SECONDS, compile_kernels, kernels_cached
 from ukf_orientation_node.core.parameters import FILTER_NODE, FILTER_PARAMETER_NAMES, PARAMETERS, FilterConfig
+from ukf_orientation_node.core.faults import axes_hint
 from ukf_orientation_node.core.profiles import load_filter_config
 from ukf_orientation_node.core.ukf import OUTCOMES, USED, USED_AFTER_RESTART, USED_RECEIVE_SPACING, QuaternionUKF
 from ukf_orientation_node.core.ukf import warm_up, world_covariance
@@ -274,10 +275,12 @@ class UkfOrientationNode(Node):
                                                  qos_overriding_options=overridable) if self._use_mag else None)
         self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.counters = {"received": 0, "published": 0, "dropped_queue_full": 0, "resets": 0, "publish_waits": 0,
-                         "dropped_outputs": 0, "mag_received": 0, "mag_dropped_nonfinite": 0, "mag_dropped_late": 0}
+                         "dropped_outputs": 0, "mag_received": 0, "mag_dropped_nonfinite": 0, "mag_dropped_late": 0,
+                         "mag_dropped_frame": 0}
         self._publish_timeout = float(values["publish_timeout"])
         self.stop_requested = lambda: False   # run_node sets this to its signal flag
-        self._warned: dict[int, float] = {}
+        self._warned: dict[int | str, float] = {}
+        self._axes_checked = False      # the first used sample is checked for NED-style axes (faults.axes_hint)
         self._writer = OutputWriter(self.fixed_frame, self.position_variance)
         self.diagnostics = Diagnostics(self, float(values["diagnostics_period"]))
         if values["no_input_warning"] > 0:
@@ -410,13 +413,15 @@ class UkfOrientationNode(Node):
             self.counters["mag_dropped_nonfinite"] += 1
             return
         self._last_mag = time.monotonic()
-        self._mag_queue.append((seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec), f.x, f.y, f.z))
+        self._mag_queue.append((seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec), f.x, f.y, f.z,
+                                msg.header.frame_id))
 
-    def _mag_for(self, t: float) -> np.ndarray:
+    def _mag_for(self, t: float, sample) -> np.ndarray:
         """The magnetometer sample of the IMU sample stamped ``t`` (NaN: none): those waiting are
         taken first, then the latest stamped before ``t`` and at most ``mag_max_age`` older is used
         (``imu_replay_node.sensor.magnetometer.match_to_imu`` is the same rule for the batch: a
-        sample published right after its IMU sample has arrived by the next one)."""
+        sample published right after its IMU sample has arrived by the next one). A sample whose
+        frame_id is not the IMU's (both set) is dropped: the field must be in the IMU's axes."""
         handle = self.mag_sub.handle
         with handle:
             while (item := handle.take_message(MagneticField, False)) is not None:
@@ -424,8 +429,12 @@ class UkfOrientationNode(Node):
         m, queue = self._mag, self._mag_queue
         m[0] = m[1] = m[2] = math.nan
         while queue and queue[0][0] < t:
-            stamp, x, y, z = queue.popleft()
-            if t - stamp <= self._mag_max_age:
+            stamp, x, y, z, frame = queue.popleft()
+            if frame and frame != (imu_frame := sample.frame_id) and imu_frame:
+                self.counters["mag_dropped_frame"] += 1
+                self._warn("mag_frame", f"frame_id '{frame}' is not the IMU's '{imu_frame}': the field must be "
+                                        "given in the IMU's axes; these samples are dropped", self.mag_sub.topic_name)
+            elif t - stamp <= self._mag_max_age:
                 m[0], m[1], m[2] = x, y, z
             else:
                 self.counters["mag_dropped_late"] += 1
@@ -435,13 +444,14 @@ class UkfOrientationNode(Node):
         """One input as a message object (in-process callers, tests): the subscription's path."""
         self._process(serialize_message(msg), time.time() if math.isnan(received) else received)
 
-    def _warn(self, outcome: int, text: str) -> None:
-        """One warning line for the first input of this kind, then at most every ``WARNING_PERIOD`` s."""
+    def _warn(self, outcome: int | str, text: str, topic: str | None = None) -> None:
+        """One warning line (on ``topic``, default the IMU's) for the first input of this kind, then
+        at most every ``WARNING_PERIOD`` s."""
         now = time.monotonic()
         if now - self._warned.get(outcome, -math.inf) >= WARNING_PERIOD:
             first = outcome not in self._warned
             self._warned[outcome] = now
-            self.get_logger().warning(f"{self.sub.topic_name}: {text}" + (
+            self.get_logger().warning(f"{topic or self.sub.topic_name}: {text}" + (
                 "" if first else f" (again; repeats throttled to one line per {WARNING_PERIOD:g} s)"))
 
     def _on_outcome(self, outcome: int, sample) -> None:
@@ -467,12 +477,16 @@ class UkfOrientationNode(Node):
         gyro, accel = sample.gyro, sample.accel
         t = seconds_from_stamp(sample.sec, sample.nanosec)
         started = time.perf_counter()
-        outcome = self.ukf.advance(t, gyro, accel, self._mag_for(t) if self._use_mag else None, received)
+        outcome = self.ukf.advance(t, gyro, accel, self._mag_for(t, sample) if self._use_mag else None, received)
         self.diagnostics.on_outcome(outcome)
         if outcome != USED:
             self._on_outcome(outcome, sample)
             if outcome > USED_AFTER_RESTART:
                 return
+        if not self._axes_checked:
+            self._axes_checked = True
+            if (hint := axes_hint(accel)) is not None:
+                self.get_logger().warning(f"{self.sub.topic_name}: {hint}")
         q, omega, cov = self.ukf.views()
         if self.world_frame != "enu":
             q = in_world(q, self.world_frame)

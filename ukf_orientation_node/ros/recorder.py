@@ -31,7 +31,7 @@ from imu_replay_node.ros import topics
 from imu_replay_node.ros.parameters import declare_table
 from imu_replay_node.ros.runtime import run_node
 from ukf_orientation_node.io.bag_reader import typestore
-from ukf_orientation_node.io.bags import qos_from_rclpy
+from ukf_orientation_node.io.bags import bag_writer, qos_from_rclpy
 
 #: Seconds between flushes of the open mcap chunk / sqlite3 transaction: a SIGKILL loses at most
 #: the messages received in the last FLUSH_PERIOD s (plus the time one flush takes).
@@ -61,14 +61,12 @@ class OrientationRecorder(Node):
     def __init__(self, params_files: Sequence[str] = (), **kwargs):
         super().__init__(RECORDER_NODE, **kwargs)
         p = declare_table(self, PARAMETERS, params_files=params_files)
-        from rosbags.rosbag2 import StoragePlugin, Writer
         output, storage = p["output"], p["storage"]
         self.output = Path(output)
         if self.output.exists():
             raise ParameterError(f"parameter 'output': {self.output} already exists; refusing to overwrite it")
         self.typestore = typestore()
-        self.writer = Writer(self.output, version=9,
-                             storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3)
+        self.writer = bag_writer(self.output, storage)
         try:
             self.writer.open()
         except (OSError, sqlite3.Error) as exc:
