@@ -14,6 +14,7 @@ A case is ``(id, build, command, exit code, phrase)``:
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -392,7 +393,7 @@ def test_error_corpus(tmp_path, capsys, unmount, case_id, build, command, code, 
 
 
 def test_corpus_counts():
-    """The README's reliability section quotes these counts."""
+    """docs/reliability.md quotes these counts (its bold "**N kind**" items and "**N cases**")."""
     kinds = {"imu": 0, "input": 0, "params": 0, "out": 0, "bag": 0, "node": 0}
     for _case_id, build, command, _, _ in CASES:
         tool = command.split(" ")[0]
@@ -409,4 +410,9 @@ def test_corpus_counts():
         else:
             kinds["out"] += 1
     assert len(CASES) == len({c[0] for c in CASES})
-    assert kinds == {"imu": 31, "input": 12, "params": 17, "out": 8, "bag": 17, "node": 17}, kinds
+    doc = (REPO / "docs" / "reliability.md").read_text()
+    names = {"malformed IMU logs": "imu", "other inputs": "input", "parameter files": "params",
+             "output paths": "out", "bags": "bag", "node start-ups": "node"}
+    documented = {names[m[2]]: int(m[1]) for m in re.finditer(r"\*\*(\d+) (" + "|".join(names) + r")\*\*", doc)}
+    assert documented == kinds, (documented, kinds)
+    assert f"**{len(CASES)} cases**" in doc
