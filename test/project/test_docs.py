@@ -70,14 +70,15 @@ def test_the_public_api_resolves(package):
     assert module.__all__
     for name in module.__all__:
         assert getattr(module, name) is not None, f"{package}.{name}"
-    for name in ("estimate_rot", "run_filter", "QuaternionUKF", "FilterConfig") if package == "ukf_orientation_node" else ():
-        assert name in module.__all__
+    if package == "ukf_orientation_node":
+        assert {"estimate_rot", "run_filter", "QuaternionUKF", "FilterConfig"} <= set(module.__all__)
 
 
 @pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(REPO)) for p in PAGES])
 def test_every_project_path_named_in_the_docs_exists(page):
     """Files the docs name in backticks (``test/...``, ``ukf_orientation_node/...``, ``config/...``)."""
     folders = "test|ukf_orientation_node|imu_replay_node|benchmarks|tools|config|launch|docs|data"
-    named = re.findall(r"(?<![\w./])((?:" + folders + r")/[\w./-]*\w)", " ".join(re.findall(r"`([^`]+)`", page.read_text())))
+    quoted = " ".join(re.findall(r"`([^`]+)`", page.read_text()))
+    named = re.findall(r"(?<![\w./])((?:" + folders + r")/[\w./-]*\w)", quoted)
     missing = sorted({p for p in named if not (REPO / p).exists() and not (REPO / p).with_suffix(".py").exists()})
     assert not missing, missing
