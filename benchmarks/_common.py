@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 BENCH_DIR = Path(__file__).resolve().parent
 
 #: Order of the sections in results.md (a section not yet present is inserted at its place).
-SECTIONS = ("startup", "accuracy_speed", "broad", "estimator", "node_latency", "slow_subscriber", "scaling")
+SECTIONS = ("startup", "accuracy_speed", "broad", "breakdown", "estimator", "node_latency", "slow_subscriber", "scaling")
 
 #: ROS domain of the benchmarks (the tests use 1-80; the Makefile's default is 20-79).
 BENCH_DOMAIN_ID = "93"

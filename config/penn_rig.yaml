@@ -51,6 +51,14 @@ ukf_orientation_node:
     declination: 0.0
     mag_hard_iron: [0.0, 0.0, 0.0]
     mag_soft_iron: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    # estimator round two: off on this board (leave-one-out with simulated logs: none helps;
+    # benchmarks/estimator_round2.md). Orientation process noise per (rad/s)^2 of gyro rate, s;
+    # about the world vertical, rad^2/s; the smoother's accelerometer low-pass (0: raw) and its density
+    rate_orientation_noise: 0.0
+    heading_process_noise: 0.0
+    smoother_accel_lowpass_seconds: 0.0
+    smoother_accel_lowpass_noise: 0.1056
+    smoother_decouple_heading: true
     # input rules: the board's ranges (gyro about 11 rad/s, accelerometer about 50 m/s^2); its
     # stamps as they come, a restart after a jump
     max_angular_rate: 20.0

@@ -50,6 +50,15 @@ ukf_orientation_node:
     # hard/soft iron from calibrate_mag (tesla; row-major 3 x 3)
     mag_hard_iron: [0.0, 0.0, 0.0]
     mag_soft_iron: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    # estimator round two (benchmarks/estimator_round2.md), off
+    # orientation process noise per (rad/s)^2 of gyro rate, s; about the world vertical, rad^2/s
+    rate_orientation_noise: 0.0
+    heading_process_noise: 0.0
+    # the smoother (batch only): its forward pass's accelerometer low-pass (s; 0: raw accelerometer)
+    # and that low-pass's noise density, (m/s^2)^2 s; its 9-D gain split about the world vertical
+    smoother_accel_lowpass_seconds: 0.0
+    smoother_accel_lowpass_noise: 0.1056
+    smoother_decouple_heading: false
     # input rules (node and batch alike): gates beyond any MEMS IMU's range (a corrupt message is
     # dropped, never filtered); the stamps as they come (constant_dt 0), a restart after a jump
     max_angular_rate: 100.0

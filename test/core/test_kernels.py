@@ -184,10 +184,10 @@ def test_bias_state_prediction_keeps_the_bias_and_adds_its_random_walk():
     cov[6:, 6:] = np.diag([1e-4, 2e-4, 3e-4])
     process = np.r_[1e-5, 1e-5, 1e-5, 10.0, 10.0, 10.0, 1e-6, 1e-6, 1e-6]
     dt = 0.01
-    q9, v9, p9, _, _ = k._predict(q, v, cov, process, dt, 1e-9, 50)
+    q9, v9, p9, _, _ = k._predict(q, v, cov, process, dt, 1e-9, 50, 0.0)
     np.testing.assert_allclose(v9[3:], v[3:], atol=1e-15)
     np.testing.assert_allclose(np.diag(p9)[6:], np.diag(cov)[6:] + 1e-6 * dt, rtol=1e-9)
-    q6, v6, p6, _, _ = k._predict(q, v[:3].copy(), cov[:6, :6].copy(), process[:6], dt, 1e-9, 50)
+    q6, v6, p6, _, _ = k._predict(q, v[:3].copy(), cov[:6, :6].copy(), process[:6], dt, 1e-9, 50, 0.0)
     # the sigma points differ (sqrt(9) vs sqrt(6) spread), the second-order moments agree closely
     assert_same_rotation(q9, q6, atol=1e-6)
     np.testing.assert_allclose(v9[:3], v6, atol=1e-12)

@@ -68,8 +68,8 @@ def helper_signatures() -> dict[str, tuple]:
         "mag_step": (f1, f1, f2, f1, i1, f1, f1, f),
         # q, v, cov, z, noise, rows, params, decouple
         "update": (f1, f1, f2, f1, f1, b1, f1, b),
-        # q, v, cov, q_p, v_p, cov_p, cross
-        "rts_smooth": (f2, f2, f3, f2, f2, f3, f3),
+        # q, v, cov, q_p, v_p, cov_p, cross, decouple
+        "rts_smooth": (f2, f2, f3, f2, f2, f3, f3, b),
     }
 
 

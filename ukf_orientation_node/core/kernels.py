@@ -31,8 +31,11 @@ initial static stretch; a gyro-bias **state** (n = 9: the error state is (delta,
 gyro row measures ``omega + b``, b a random walk); rest detection with a zero-rate pseudo
 measurement (:func:`_rest_detect`); the accelerometer low-passed in an almost inertial frame
 (:func:`_accel_lowpass`, VQF's idea); and a magnetometer: a heading-only update with disturbance
-rejection (:func:`_mag_step`, :func:`_mag_undisturbed`). Every kernel works for n = 6 or 9 (the
-sizes come from the arrays), so one compiled signature serves both.
+rejection (:func:`_mag_step`, :func:`_mag_undisturbed`); orientation process noise that grows with
+the gyro rate (:func:`_process_diagonal`) and process noise about the world vertical (the heading,
+:func:`_predict`); a smoother whose gain is split about the world vertical in 9-D
+(:func:`_split_about_vertical`). Every kernel works for n = 6 or 9 (the sizes come from the
+arrays), so one compiled signature serves both.
 
 The file, in order: the packed layouts; quaternions; small linear algebra; the unscented transform
 (sigma points, mean, predict, update); the sensors, each with the measurement rows it contributes
@@ -121,11 +124,14 @@ CONFIG = Layout(
     ("mag_norm_tolerance", 1), ("mag_dip_tolerance", 1), ("mag_rejection_seconds", 1),
     ("mag_reference_seconds", 1), ("declination", 1), ("mag_hard_iron", 3), ("mag_soft_iron", 9),
     ("mag_heading_gate", 1), ("max_angular_rate", 1), ("max_acceleration", 1), ("constant_dt", 1),
-    ("max_stamp_jump", 1),
+    ("max_stamp_jump", 1), ("rate_orientation_noise", 1), ("heading_process_noise", 1),
 )
 #: Fields of FilterConfig that are not packed, and where they act instead.
 UNPACKED = {"gyro_bias_estimation": "the state's size (QuaternionUKF)",
-            "smoother_noise_scale": "FilterConfig.offline()"}
+            "smoother_noise_scale": "FilterConfig.offline()",
+            "smoother_accel_lowpass_seconds": "FilterConfig.offline()",
+            "smoother_accel_lowpass_noise": "FilterConfig.offline()",
+            "smoother_decouple_heading": "rts_smooth's decouple (QuaternionUKF.smoother_decouples)"}
 P_GRAVITY = CONFIG.offset("gravity")
 P_MEAN_TOL = CONFIG.offset("mean_tolerance")
 P_MEAN_ITER = CONFIG.offset("mean_max_iterations")
@@ -164,6 +170,8 @@ P_MAX_RATE = CONFIG.offset("max_angular_rate")
 P_MAX_ACCEL = CONFIG.offset("max_acceleration")
 P_CONSTANT_DT = CONFIG.offset("constant_dt")
 P_MAX_STAMP_JUMP = CONFIG.offset("max_stamp_jump")
+P_RATE_ROT_NOISE = CONFIG.offset("rate_orientation_noise")
+P_HEADING_NOISE = CONFIG.offset("heading_process_noise")
 N_PARAMS = CONFIG.size
 
 #: The filter's scalar state (besides q, v and the covariance).
@@ -424,6 +432,17 @@ def _gravity_in_body(q, gravity):
 
 
 @njit(**JIT)
+def _vertical_in_body(q):
+    """The world vertical in the body frame of one unit quaternion (w, x, y, z): the third row of R(q)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    u = np.empty(3)
+    u[0] = 2.0 * (x * z - w * y)
+    u[1] = 2.0 * (y * z + w * x)
+    u[2] = 1.0 - 2.0 * (x * x + y * y)
+    return u
+
+
+@njit(**JIT)
 def rotation_matrix(q):
     """Body-to-world rotation matrix of one unit quaternion (w, x, y, z): the compiled twin of
     ``quaternion.to_matrix`` for a single quaternion (1 us instead of 18 us per call)."""
@@ -679,20 +698,27 @@ def _quaternion_mean(quats, q_init, tol, max_iter):
 
 
 @njit(**JIT)
-def _process_diagonal(params, n):
+def _process_diagonal(params, n, rate):
     """Process noise densities of the n error states: orientation, rate, then (n = 9) the gyro
-    bias random walk ``gyro_bias_noise``."""
+    bias random walk ``gyro_bias_noise``. The orientation's grows with the gyro ``rate`` (rad/s,
+    the bias-corrected gyro): ``+ rate_orientation_noise |rate|^2`` (gyro scale-factor,
+    misalignment and timing errors make an orientation error proportional to the rate)."""
     out = np.empty(n)
+    extra = params[P_RATE_ROT_NOISE] * (rate[0] * rate[0] + rate[1] * rate[1] + rate[2] * rate[2])
     for i in range(n):
         out[i] = params[P_PROCESS + i] if i < 6 else params[P_BIAS_NOISE]
+        if i < 3:
+            out[i] += extra
     return out
 
 
 @njit(**JIT)
-def _predict(q, v, cov, process_diag, dt, tol, max_iter):
+def _predict(q, v, cov, process_diag, dt, tol, max_iter, vertical_var):
     """Time update: returns (q-, v-, P-, C, gradient-descent iterations)::
 
-        S = P + R dt;  X_i = sigma points of (q, v, S)
+        S = P + R dt (+ vertical_var u u^T on the orientation block, u: the world vertical in the
+                      body frame; the step passes heading_process_noise dt)
+        X_i = sigma points of (q, v, S)
         Y_i = (X_i.q exp(X_i.omega dt), X_i.v)        (rate and bias: random walks)
         q- = quaternion mean of Y_i.q;  v- = mean Y_i.v;  P- = mean [e_i; dv_i][e_i; dv_i]^T
 
@@ -706,6 +732,11 @@ def _predict(q, v, cov, process_diag, dt, tol, max_iter):
     _set2(s, cov)
     for i in range(n):
         s[i, i] += process_diag[i] * dt
+    if vertical_var > 0.0:
+        u = _vertical_in_body(q)
+        for i in range(3):
+            for j in range(3):
+                s[i, j] += vertical_var * u[i] * u[j]
     s, low = _make_pd(s)
     xq, xv, sig_dev = _sigma_points(q, v, low)
     step = np.empty((m, 3))
@@ -1438,13 +1469,15 @@ def _step(state, prediction, params, stamp, received, gyro, accel, mag):
         counts[C_REST_SAMPLES] += 1
     rows[ROW_RATE] = _rate_rows(z, noise, params, frozen and not saturated, at_rest)
     # accelerometer: low-passed in an almost inertial frame, gated by its norm
-    accel_meas = _accel_lowpass(aux, _corrected_rate(aux, v, gyro, gyro_measured), dt, accel, params[P_LOWPASS],
-                                restart)
+    # (the bias-corrected rate: the low-pass's frame and the rate-dependent process noise)
+    rate = _corrected_rate(aux, v, gyro, gyro_measured)
+    accel_meas = _accel_lowpass(aux, rate, dt, accel, params[P_LOWPASS], restart)
     rows[ROW_ACCEL] = _accel_rows(z, noise, params, accel_meas, accel_norm, dt_noise)
 
     if dt > 0.0:
-        q_p, v_p, cov_p, c, iters = _predict(q, v, cov, _process_diagonal(params, n), dt,
-                                             params[P_MEAN_TOL], int(params[P_MEAN_ITER]))
+        q_p, v_p, cov_p, c, iters = _predict(q, v, cov, _process_diagonal(params, n, rate), dt,
+                                             params[P_MEAN_TOL], int(params[P_MEAN_ITER]),
+                                             params[P_HEADING_NOISE] * dt)
         _set1(q, q_p)
         _set1(v, v_p)
         _set2(cov, cov_p)
@@ -1518,7 +1551,33 @@ def separately_compiled() -> dict:
 # The smoother
 # ---------------------------------------------------------------------------------------------
 @njit(**JIT)
-def rts_smooth(q, v, cov, q_p, v_p, cov_p, cross):
+def _split_about_vertical(gain, q_a, q_b):
+    """In place: the orientation block ``gain[:3, :3]`` (rows: body frame of ``q_a``, columns: body
+    frame of ``q_b``) without its vertical-horizontal cross terms: ``Pv_a G Pv_b + Ph_a G Ph_b``
+    with ``Pv = u u^T`` (u: the world vertical in that body frame) and ``Ph = I - Pv``, written
+    out as ``G - Pv_a G - G Pv_b + 2 Pv_a G Pv_b``. (The vertical comes from
+    :func:`_vertical_in_body`, not :func:`rotation_matrix`: the smoother calling the cached
+    ``rotation_matrix`` made later Python calls of it fail, "NRT_adapt_ndarray_to_python: descr
+    is NULL".)"""
+    g = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            g[i, j] = gain[i, j]
+    ua = _vertical_in_body(q_a)
+    ub = _vertical_in_body(q_b)
+    gub = np.empty(3)      # G u_b
+    uag = np.empty(3)      # u_a^T G
+    for i in range(3):
+        gub[i] = g[i, 0] * ub[0] + g[i, 1] * ub[1] + g[i, 2] * ub[2]
+        uag[i] = ua[0] * g[0, i] + ua[1] * g[1, i] + ua[2] * g[2, i]
+    s = ua[0] * gub[0] + ua[1] * gub[1] + ua[2] * gub[2]     # u_a^T G u_b
+    for i in range(3):
+        for j in range(3):
+            gain[i, j] = g[i, j] - ua[i] * uag[j] - gub[i] * ub[j] + 2.0 * s * ua[i] * ub[j]
+
+
+@njit(**JIT)
+def rts_smooth(q, v, cov, q_p, v_p, cov_p, cross, decouple):
     """Unscented RTS smoother on the manifold: the backward pass over a filtered run, **in place**.
 
     Inputs per sample ``k`` (T of each): the filtered estimate ``(q, v, cov)[k]`` (overwritten
@@ -1529,6 +1588,13 @@ def rts_smooth(q, v, cov, q_p, v_p, cov_p, cross):
         d     = ( log(q-_k+1^-1 q^s_k+1),  v^s_k+1 - v-_k+1 )
         q^s_k = q_k * exp((G_k d)[:3]),  v^s_k = v_k + (G_k d)[3:]
         P^s_k = P_k + G_k (P^s_k+1 - P-_k+1) G_k^T
+
+    With ``decouple`` (a 9-D run: the magnetometer owns the heading, the accelerometer the
+    inclination, as in the forward pass) the orientation block of ``G_k`` is split about the world
+    vertical ``u`` (body frame, at ``k`` and at the prediction into ``k+1``):
+    ``G_qq <- u_k u_k^T G_qq u_k+1 u_k+1^T + (I - u_k u_k^T) G_qq (I - u_k+1 u_k+1^T)``
+    (:func:`_split_about_vertical`), so a heading difference does not tilt the smoothed estimate
+    and a tilt difference does not turn it.
     """
     n = q.shape[0]
     dim = cov.shape[1]
@@ -1536,6 +1602,8 @@ def rts_smooth(q, v, cov, q_p, v_p, cov_p, cross):
     for k in range(n - 2, -1, -1):
         pp, low = _make_pd(cov_p[k + 1])
         gain = _gain(cross[k + 1], low)
+        if decouple:
+            _split_about_vertical(gain, q[k], q_p[k + 1])
         rot = _qlog(_qmul(_qconj(_row(q_p[k + 1])), _row(q[k + 1])))
         for i in range(3):
             d[i, 0] = rot[0, i]

@@ -119,6 +119,24 @@ _FILTER = (
     ParameterSpec("mag_soft_iron", (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), "",
                   "soft-iron matrix (row-major 3 x 3) applied after the offset (calibrate_mag writes it)",
                   -100.0, 100.0),
+    # estimator round two (benchmarks/estimator_round2.md): the process model grows with the rate and
+    # about the heading; the smoother's own accelerometer low-pass and its 9-D gain split about the vertical
+    ParameterSpec("rate_orientation_noise", 0.0, "s",
+                  "orientation process noise added per (rad/s)^2 of the bias-corrected gyro rate (rad^2/s per "
+                  "(rad/s)^2: gyro scale-factor, misalignment and timing errors grow with the rate; 0: off)",
+                  0.0, 1.0),
+    ParameterSpec("heading_process_noise", 0.0, "rad^2/s",
+                  "orientation process noise about the world vertical, added to process_noise's (gyro scale-factor "
+                  "errors integrate into the heading; a fused magnetometer then weighs more; 0: off)", 0.0, 1.0),
+    ParameterSpec("smoother_accel_lowpass_seconds", 0.0, "s",
+                  "the smoother's forward pass low-passes the accelerometer with this time constant (batch only; "
+                  "0: the raw accelerometer with measurement_noise)", 0.0, 100.0),
+    ParameterSpec("smoother_accel_lowpass_noise", 0.1056, "(m/s^2)^2 s",
+                  "noise density of that low-passed accelerometer (while smoother_accel_lowpass_seconds > 0; before "
+                  "smoother_noise_scale)", 1e-10, 1e3),
+    ParameterSpec("smoother_decouple_heading", False, "",
+                  "9-D smoother (batch only): split its gain about the world vertical as the forward pass does (a "
+                  "heading difference does not tilt the smoothed estimate, a tilt difference does not turn it)"),
     # the input rules (kernels._admit), the same for the node and the batch
     ParameterSpec("max_angular_rate", 100.0, "rad/s",
                   "a sample with a |gyro| component above this is dropped (default: beyond any MEMS gyro's "
@@ -238,9 +256,13 @@ class FilterConfig:
     --broad`` on BROAD trials (held-out folds); the rate's (a hand's angular accelerations) and the
     magnetometer's heading noise from 9-D folds, the low-pass (2 s) and its noise from 6-D folds,
     the raw accelerometer's density (what the smoother uses) from smoothed folds
-    (``benchmarks/broad.py --cv``). Their common level (0.66 of those values) and the smoother's
-    ``smoother_noise_scale`` (0.26) were then chosen for an honest covariance, by the NEES on
-    folds (``tools/tune.py --broad --levels``, README "Estimator")."""
+    (``benchmarks/broad.py --cv``). Estimator round two (``benchmarks/estimator_round2.md``,
+    each choice on two folds by motion type and scored on the third): the smoother's own short
+    low-pass (0.5 s, 8x the online density) and its 9-D gain split about the vertical; the
+    low-passed accelerometer's density x2 with ``rate_orientation_noise``; the gyro's density x0.1
+    and the orientation's process noise x2. Their common level and the smoother's
+    ``smoother_noise_scale`` (0.58) were then chosen for an honest covariance, by the NEES on
+    folds (``tools/tune.py --broad --levels``, docs/estimator.md)."""
 
     initial_covariance: tuple[float, ...] = _D["initial_covariance"]
     process_noise: tuple[float, ...] = _D["process_noise"]
@@ -278,6 +300,11 @@ class FilterConfig:
     declination: float = _D["declination"]
     mag_hard_iron: tuple[float, ...] = _D["mag_hard_iron"]
     mag_soft_iron: tuple[float, ...] = _D["mag_soft_iron"]
+    rate_orientation_noise: float = _D["rate_orientation_noise"]
+    heading_process_noise: float = _D["heading_process_noise"]
+    smoother_accel_lowpass_seconds: float = _D["smoother_accel_lowpass_seconds"]
+    smoother_accel_lowpass_noise: float = _D["smoother_accel_lowpass_noise"]
+    smoother_decouple_heading: bool = _D["smoother_decouple_heading"]
     max_angular_rate: float = _D["max_angular_rate"]
     max_acceleration: float = _D["max_acceleration"]
     constant_dt: float = _D["constant_dt"]
@@ -294,21 +321,29 @@ class FilterConfig:
         return cls(**{**plain, **changes})
 
     def offline(self) -> FilterConfig:
-        """The configuration the RTS smoother runs: this one without the accelerometer low-pass
-        (the smoother already uses every later sample; low-passed, correlated measurements would be
-        counted twice and the smoothed covariance would be overconfident: 92 % instead of 98 %
-        inside the 3-sigma bound on BROAD, README "Estimator"), its noise
-        :meth:`noise_scaled` by ``smoother_noise_scale``. The result's scale is 1, so
-        ``offline()`` of it is itself."""
-        if self.accel_lowpass_seconds == 0.0 and self.smoother_noise_scale == 1.0:
+        """The configuration the RTS smoother's forward pass runs: this one with the smoother's own
+        accelerometer low-pass (``accel_lowpass_seconds = smoother_accel_lowpass_seconds``, a short
+        one, and while it is > 0 ``accel_lowpass_noise = smoother_accel_lowpass_noise``; 0: the raw
+        accelerometer), then every noise :meth:`noise_scaled` by ``smoother_noise_scale``. (The
+        online filter's 2 s low-pass would count correlated measurements twice in the smoother;
+        the raw accelerometer taught the smoothed gyro bias wrong in translation: the short
+        low-pass with a density 8x the online one's is between the two,
+        ``benchmarks/estimator_round2.md``.) The result's scale is 1 and its low-pass the
+        smoother's, so ``offline()`` of it is itself."""
+        lowpass = self.smoother_accel_lowpass_seconds
+        if self.accel_lowpass_seconds == lowpass and self.smoother_noise_scale == 1.0 and (
+                lowpass == 0.0 or self.accel_lowpass_noise == self.smoother_accel_lowpass_noise):
             return self
-        return self.noise_scaled(self.smoother_noise_scale).replace(accel_lowpass_seconds=0.0,
-                                                                    smoother_noise_scale=1.0)
+        changes: dict[str, Value] = dict(accel_lowpass_seconds=lowpass, smoother_noise_scale=1.0)
+        if lowpass > 0.0:
+            changes["accel_lowpass_noise"] = self.smoother_accel_lowpass_noise
+        return self.replace(**changes).noise_scaled(self.smoother_noise_scale)
 
     def noise_scaled(self, factor: float) -> FilterConfig:
         """This configuration with every **variance** of its model multiplied by ``factor``: P0,
-        process and measurement noise, the gyro-bias random walk, the low-passed accelerometer's
-        and the magnetometer's heading density (the stds of the initial bias and of the rest and
+        process and measurement noise (with the rate-dependent and heading process noise), the
+        gyro-bias random walk, the low-passed accelerometers' (online and the smoother's) and the
+        magnetometer's heading density (the stds of the initial bias and of the rest and
         frozen-gyro pseudo measurements by its square root). Every gain, and so the estimate, stays
         as it is (exactly for a linear filter; here the sigma points spread with the covariance:
         within 0.05 deg, tested) while the covariance scales by ``factor``: this sets the
@@ -322,7 +357,10 @@ class FilterConfig:
                             accel_lowpass_noise=factor * self.accel_lowpass_noise,
                             mag_heading_noise=factor * self.mag_heading_noise,
                             rest_rate_std=root * self.rest_rate_std,
-                            frozen_gyro_pseudo_std=root * self.frozen_gyro_pseudo_std)
+                            frozen_gyro_pseudo_std=root * self.frozen_gyro_pseudo_std,
+                            rate_orientation_noise=factor * self.rate_orientation_noise,
+                            heading_process_noise=factor * self.heading_process_noise,
+                            smoother_accel_lowpass_noise=factor * self.smoother_accel_lowpass_noise)
 
     @property
     def state_size(self) -> int:

@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike
 
 from ukf_orientation_node.core import kernels
 from ukf_orientation_node.core.kernels import (
-    A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_AT_REST,
+    A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_MAG_INIT, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_AT_REST,
     C_CLAMPED, C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MAG_RECOVERIES, C_MAG_REJECTED, C_MAG_SAMPLES,
     C_MAG_USED, C_MEAN_ITERATIONS, C_REST_SAMPLES, C_SAMPLES, C_SATURATED, DET_EPISODES, DET_SIZE, N_AUX, N_COUNTS,
     USED_AFTER_RESTART, pack_config, rotation_matrix, rts_smooth, run_log, world_covariance)
@@ -266,12 +266,19 @@ class QuaternionUKF:
         pred = (np.empty((m, 4)), np.empty((m, d - 3)), np.empty((m, d, d)), np.empty((m, d, d)))
         run_log(self._state(), self._params, t, received, gyro, accel, mag, out, pred, keep)
         if smooth and n > 1:
-            smooth_segments(out, pred)
+            smooth_segments(out, pred, self.smoother_decouples)
         v = out[1]
         return FilterOutput(t=t, q=out[0], omega=v[:, :3], covariance=out[2], accel_used=out[3], gyro_used=out[4],
                             accel_mahalanobis2=out[5], outcome=out[6], status=self.status,
                             gyro_bias=v[:, 3:6] if d > 6 else None,
                             predictions=pred if keep_predictions else None)
+
+    @property
+    def smoother_decouples(self) -> bool:
+        """Whether the smoother splits its gain about the world vertical (``rts_smooth``'s
+        ``decouple``): ``smoother_decouple_heading`` and the magnetometer was used (a 9-D run,
+        whose forward pass decouples too)."""
+        return bool(self.config.smoother_decouple_heading and self._aux[A_MAG_INIT] != 0.0)
 
     def step(self, t: float, gyro: ArrayLike, accel: ArrayLike, mag: ArrayLike | None = None,
              received: float = math.nan) -> FilterStatus:
@@ -325,7 +332,7 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, config: Filte
 
     With ``smooth=True`` the result is the unscented Rauch-Tung-Striebel smoother's
     (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only),
-    with ``config.offline()`` (no accelerometer low-pass).
+    with ``config.offline()`` (its own accelerometer low-pass, ``smoother_accel_lowpass_seconds``).
     ``mag`` (T, 3), tesla, NaN rows where none: 9-D fusion (heading relative to magnetic north).
     ``received`` (T,) s: the samples' receive times (a bag's log times), for stamps that do not advance.
     """
@@ -334,21 +341,22 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, config: Filte
                                                                      received=received)
 
 
-def smooth_segments(out: tuple[np.ndarray, ...], pred: tuple[np.ndarray, ...]) -> None:
+def smooth_segments(out: tuple[np.ndarray, ...], pred: tuple[np.ndarray, ...], decouple: bool = False) -> None:
     """RTS-smooth a filtered run in place (``run_log``'s ``out`` and ``pred``): over the used
     samples only, each stretch between filter restarts (time jumps) on its own; a dropped sample's
-    row then holds the smoothed estimate of the used sample before it."""
+    row then holds the smoothed estimate of the used sample before it. ``decouple``: the gain split
+    about the world vertical (:attr:`QuaternionUKF.smoother_decouples`)."""
     outcome = out[6]
     used = np.flatnonzero(outcome <= USED_AFTER_RESTART)
     if used.size == outcome.size and not np.any(outcome == USED_AFTER_RESTART):
-        rts_smooth(out[0], out[1], out[2], *pred)      # every sample used: in place, no copies
+        rts_smooth(out[0], out[1], out[2], *pred, decouple)      # every sample used: in place, no copies
         return
     starts = [0] + [i for i in range(1, used.size) if outcome[used[i]] == USED_AFTER_RESTART] + [used.size]
     for a, b in zip(starts[:-1], starts[1:]):
         rows = used[a:b]
         if rows.size > 1:
             state = [np.ascontiguousarray(x[rows]) for x in out[:3]]
-            rts_smooth(*state, *(np.ascontiguousarray(x[rows]) for x in pred))
+            rts_smooth(*state, *(np.ascontiguousarray(x[rows]) for x in pred), decouple)
             for x, smoothed in zip(out[:3], state):
                 x[rows] = smoothed
     if used.size:

@@ -217,16 +217,17 @@ def _read(f, dtype: np.dtype, a: int, b: int) -> np.ndarray:
     return np.fromfile(f, dtype=dtype, count=b - a)
 
 
-def _smooth_window(rec: np.ndarray, prec: np.ndarray) -> None:
+def _smooth_window(rec: np.ndarray, prec: np.ndarray, decouple: bool) -> None:
     """The backward pass over one window of records, in place, each stretch between filter
-    restarts on its own (a restart's row starts a stretch: the row before it ends the previous)."""
+    restarts on its own (a restart's row starts a stretch: the row before it ends the previous);
+    ``decouple``: the gain split about the vertical (``QuaternionUKF.smoother_decouples``)."""
     q, v, cov = (np.ascontiguousarray(rec[k]) for k in ("q", "v", "cov"))
     pred = [np.ascontiguousarray(prec[k]) for k in ("q", "v", "cov", "cross")]
     cuts = [0, *(np.flatnonzero(rec["outcome"][1:] == USED_AFTER_RESTART) + 1).tolist(), len(rec)]
     for a, b in zip(cuts[:-1], cuts[1:]):
         if b - a > 1:
             part = [np.ascontiguousarray(x[a:b]) for x in (q, v, cov)]
-            rts_smooth(*part, *(np.ascontiguousarray(x[a:b]) for x in pred))
+            rts_smooth(*part, *(np.ascontiguousarray(x[a:b]) for x in pred), decouple)
             for x, y in zip((q, v, cov), part):
                 x[a:b] = y
     rec["q"], rec["v"], rec["cov"] = q, v, cov
@@ -271,7 +272,7 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
                 rec = _read(ff, filtered_dtype, a, b + 1)
                 if last is not None:
                     rec[-1] = last
-                _smooth_window(rec, _read(fp, predicted_dtype, a, b + 1))
+                _smooth_window(rec, _read(fp, predicted_dtype, a, b + 1), ukf.smoother_decouples)
                 last = rec[0].copy()
                 ff.seek(a * filtered_dtype.itemsize)
                 rec[:-1].tofile(ff)
