@@ -65,6 +65,8 @@ def test_appendix_configuration_is_the_plain_six_state_ukf():
     plain = FilterConfig.appendix()
     switches = (plain.state_size, plain.rest_seconds, plain.accel_lowpass_seconds, plain.startup_bias_seconds)
     assert switches == (6, 0, 0, 0)
+    assert (plain.rate_orientation_noise, plain.heading_process_noise, plain.smoother_accel_lowpass_seconds,
+            plain.smoother_decouple_heading) == (0.0, 0.0, 0.0, False)      # round two's too
     out = run_filter(t, gyro, accel, plain)
     assert out.covariance.shape[1:] == (6, 6) and out.gyro_bias is None and out.status.rest_samples == 0
     assert benchmark_errors(out.q, q_true).inclination_rmse < 2.0
@@ -88,8 +90,11 @@ def test_low_pass_rejects_the_bodys_own_acceleration():
     assert errs[1] < 0.85 * errs[0], errs
 
 
-def test_smoother_runs_without_the_low_pass():
-    cfg = FilterConfig(accel_lowpass_seconds=2.0, smoother_noise_scale=1.0)
+def test_smoother_runs_its_own_low_pass():
+    """The smoother's forward pass low-passes with ``smoother_accel_lowpass_seconds`` (0: the raw
+    accelerometer) and its own noise density, not the online filter's."""
+    assert FilterConfig().offline().accel_lowpass_seconds == FilterConfig().smoother_accel_lowpass_seconds > 0.0
+    cfg = FilterConfig(accel_lowpass_seconds=2.0, smoother_noise_scale=1.0, smoother_accel_lowpass_seconds=0.0)
     assert cfg.offline().accel_lowpass_seconds == 0.0 and cfg.offline().replace(accel_lowpass_seconds=2.0) == cfg
     t, gyro, accel, _, _ = simulated_motion(seconds=20.0)
     np.testing.assert_array_equal(run_filter(t, gyro, accel, cfg, smooth=True).q,
@@ -122,7 +127,8 @@ def test_smoother_noise_scale_sets_the_smoothed_covariance_only():
     base, cfg = FilterConfig(smoother_noise_scale=1.0), FilterConfig(smoother_noise_scale=0.25)
     offline = cfg.offline()
     assert offline.smoother_noise_scale == 1.0 and offline.offline() is offline
-    assert offline == base.noise_scaled(0.25).replace(accel_lowpass_seconds=0.0)
+    assert offline == base.noise_scaled(0.25).replace(accel_lowpass_seconds=base.smoother_accel_lowpass_seconds,
+                                                      accel_lowpass_noise=0.25 * base.smoother_accel_lowpass_noise)
     np.testing.assert_array_equal(run_filter(t, gyro, accel, cfg).q, run_filter(t, gyro, accel, base).q)  # online
     a, b = (run_filter(t, gyro, accel, x, smooth=True) for x in (base, cfg))
     late = t > 5.0

@@ -29,12 +29,12 @@ def _diag(rot: float, rate: float) -> tuple[float, ...]:
 
 
 _FILTER = (
-    ParameterSpec("initial_covariance", (0.033, 0.033, 6.6e-7, 0.066, 0.066, 0.066), "rad^2, (rad/s)^2",
+    ParameterSpec("initial_covariance", (0.01479, 0.01479, 2.958e-7, 0.02958, 0.02958, 0.02958), "rad^2, (rad/s)^2",
                   "diagonal of P0: orientation about the world x, y (tilt), z (heading) axes; body rate",
                   1e-12, 100.0),
-    ParameterSpec("process_noise", _diag(2.64e-5, 6.6), "rad^2/s, (rad/s)^2/s",
+    ParameterSpec("process_noise", _diag(2.367e-5, 2.958), "rad^2/s, (rad/s)^2/s",
                   "diagonal of the continuous-time process noise R (times each step's dt)", 1e-12, 1e4),
-    ParameterSpec("measurement_noise", _diag(0.33, 5.28e-5), "(m/s^2)^2 s, (rad/s)^2 s",
+    ParameterSpec("measurement_noise", _diag(0.1479, 2.367e-6), "(m/s^2)^2 s, (rad/s)^2 s",
                   "noise densities of accelerometer x y z, gyroscope x y z: a sample's variance is this / dt, "
                   "so any rate gets the same weight per second", 1e-10, 1e3),
     ParameterSpec("gravity", 9.81, "m/s^2", "gravity magnitude of the accelerometer model R^T [0, 0, g]",
@@ -54,7 +54,7 @@ _FILTER = (
                   "peak-to-peak gyro spread that counts as stuck (about one ADC count)", 0.0, 10.0),
     ParameterSpec("frozen_accel_motion", 0.3, "m/s^2",
                   "peak-to-peak accelerometer change that shows the board moves (frozen-gyro detector)", 0.0, 100.0),
-    ParameterSpec("frozen_gyro_pseudo_std", 0.244, "rad/s",
+    ParameterSpec("frozen_gyro_pseudo_std", 0.1633, "rad/s",
                   "std of the zero-rate pseudo measurement replacing a frozen gyro (inf: drop the gyro update)",
                   1e-4, 100.0, inf_allowed=True),
     ParameterSpec("gyro_saturation", math.inf, "rad/s",
@@ -71,14 +71,14 @@ _FILTER = (
     ParameterSpec("gyro_bias_estimation", True, "",
                   "estimate the gyro bias as a state (n = 9: orientation, rate, bias; false: the seed's 6-state UKF "
                   "with the start-up bias held fixed)", runtime=False),
-    ParameterSpec("gyro_bias_noise", 6.6e-9, "(rad/s)^2/s", "random-walk density of the gyro bias state", 1e-16, 1.0),
-    ParameterSpec("initial_gyro_bias_std", 0.00812, "rad/s",
+    ParameterSpec("gyro_bias_noise", 2.958e-9, "(rad/s)^2/s", "random-walk density of the gyro bias state", 1e-16, 1.0),
+    ParameterSpec("initial_gyro_bias_std", 0.005436, "rad/s",
                   "std of the initial gyro bias (the start-up mean when the board rests, else zero)", 1e-6, 1.0),
     ParameterSpec("accel_lowpass_seconds", 2.0, "s",
                   "low-pass the accelerometer with this time constant in an almost inertial frame (VQF's "
                   "tauAcc: gravity passes, the body's own accelerations average out; 0: raw accelerometer)",
                   0.0, 100.0),
-    ParameterSpec("accel_lowpass_noise", 0.0132, "(m/s^2)^2 s",
+    ParameterSpec("accel_lowpass_noise", 0.01183, "(m/s^2)^2 s",
                   "noise density of the low-passed accelerometer (used instead of measurement_noise's accelerometer "
                   "part while accel_lowpass_seconds > 0)", 1e-10, 1e3),
     ParameterSpec("rest_seconds", 1.5, "s",
@@ -88,14 +88,14 @@ _FILTER = (
                   "below static_gyro_threshold)", 1e-4, 10.0),
     ParameterSpec("rest_accel_threshold", 0.5, "m/s^2",
                   "quiet: the accelerometer deviates from its 0.5 s low-pass by less than this", 1e-3, 100.0),
-    ParameterSpec("rest_rate_std", 0.00812, "rad/s",
+    ParameterSpec("rest_rate_std", 0.005436, "rad/s",
                   "std of the zero-rate pseudo measurement at rest (inf: rest only reported)",
                   1e-5, 100.0, inf_allowed=True),
-    ParameterSpec("smoother_noise_scale", 0.26, "",
+    ParameterSpec("smoother_noise_scale", 0.58, "",
                   "the RTS smoother (batch only; the node ignores it) runs with every noise variance of this table "
                   "multiplied by this: it sets the level of the smoothed covariance and leaves the smoothed estimate "
                   "as it is (FilterConfig.noise_scaled)", 1e-3, 1e3),
-    ParameterSpec("mag_heading_noise", 0.0198, "rad^2 s",
+    ParameterSpec("mag_heading_noise", 0.008874, "rad^2 s",
                   "noise density of the magnetometer's heading (a sample's variance is this / dt)", 1e-8, 1e4),
     ParameterSpec("mag_norm_tolerance", 0.1, "",
                   "magnetic disturbance: the field's norm differs from the learned reference by more than this "
@@ -121,20 +121,20 @@ _FILTER = (
                   -100.0, 100.0),
     # estimator round two (benchmarks/estimator_round2.md): the process model grows with the rate and
     # about the heading; the smoother's own accelerometer low-pass and its 9-D gain split about the vertical
-    ParameterSpec("rate_orientation_noise", 0.0, "s",
+    ParameterSpec("rate_orientation_noise", 2.241e-6, "s",
                   "orientation process noise added per (rad/s)^2 of the bias-corrected gyro rate (rad^2/s per "
                   "(rad/s)^2: gyro scale-factor, misalignment and timing errors grow with the rate; 0: off)",
                   0.0, 1.0),
     ParameterSpec("heading_process_noise", 0.0, "rad^2/s",
                   "orientation process noise about the world vertical, added to process_noise's (gyro scale-factor "
                   "errors integrate into the heading; a fused magnetometer then weighs more; 0: off)", 0.0, 1.0),
-    ParameterSpec("smoother_accel_lowpass_seconds", 0.0, "s",
+    ParameterSpec("smoother_accel_lowpass_seconds", 0.5, "s",
                   "the smoother's forward pass low-passes the accelerometer with this time constant (batch only; "
                   "0: the raw accelerometer with measurement_noise)", 0.0, 100.0),
-    ParameterSpec("smoother_accel_lowpass_noise", 0.1056, "(m/s^2)^2 s",
+    ParameterSpec("smoother_accel_lowpass_noise", 0.04733, "(m/s^2)^2 s",
                   "noise density of that low-passed accelerometer (while smoother_accel_lowpass_seconds > 0; before "
                   "smoother_noise_scale)", 1e-10, 1e3),
-    ParameterSpec("smoother_decouple_heading", False, "",
+    ParameterSpec("smoother_decouple_heading", True, "",
                   "9-D smoother (batch only): split its gain about the world vertical as the forward pass does (a "
                   "heading difference does not tilt the smoothed estimate, a tilt difference does not turn it)"),
     # the input rules (kernels._admit), the same for the node and the batch
@@ -314,10 +314,13 @@ class FilterConfig:
     def appendix(cls, **changes: Value) -> FilterConfig:
         """The seed's plain UKF (Appendix A: state (q, omega), 6 x 6 covariance) with this table's
         noise values: every extension off (no gyro-bias state, start-up bias, rest detection,
-        accelerometer low-pass, gates or sensor checks; a magnetometer is still used if given)."""
+        accelerometer low-pass, gates or sensor checks, rate-dependent or heading process noise;
+        its smoother the plain RTS smoother on the raw accelerometer; a magnetometer is still used
+        if given)."""
         plain = dict(gyro_bias_estimation=False, startup_bias_seconds=0.0, rest_seconds=0.0, accel_lowpass_seconds=0.0,
                      accel_norm_gate=math.inf, accel_mahalanobis_gate=math.inf, frozen_gyro_samples=0,
-                     gyro_saturation=math.inf)
+                     gyro_saturation=math.inf, rate_orientation_noise=0.0, heading_process_noise=0.0,
+                     smoother_accel_lowpass_seconds=0.0, smoother_decouple_heading=False)
         return cls(**{**plain, **changes})
 
     def offline(self) -> FilterConfig:
