@@ -168,12 +168,52 @@ def held_out(trials: list[SiLog], names: list[str], base: FilterConfig, grid: li
             "metric": metric}
 
 
+HEADLINE_METRICS = (("incl6_online", "6-D inclination, online"), ("incl6_smoothed", "6-D inclination, RTS-smoothed"),
+                    ("head9_online", "9-D heading, online"), ("head9_smoothed", "9-D heading, RTS-smoothed"),
+                    ("incl9_smoothed", "9-D inclination, RTS-smoothed"))
+
+
+def held_out_headline(path: Path) -> str:
+    """The section's headline: held-out (fold) numbers from ``estimator_cv.py --json`` (its last
+    grid: the last tuning step, each fold's choice made on the other two folds)."""
+    data = json.loads(path.read_text())
+    name = list(data["grids"])[-1]
+    grid = data["grids"][name]
+    shipped = grid["shipped"] or grid["labels"][0]
+    conf = grid["configurations"][shipped]
+    rows = []
+    for key, what in HEADLINE_METRICS:
+        h = grid["held_out"].get(key)
+        if h is None:
+            continue
+        folds = conf["per_fold"][key]
+        rows.append([what, f"**{h['mean']:.3f}**", " / ".join(f"{x:.3f}" for x in h["per_fold"]),
+                     f"{max(h['per_fold']):.3f}", " / ".join(f"{x:.3f}" for x in folds), f"{conf['mean'][key]:.3f}"])
+    on, sm = grid["held_out"]["incl6_online"], grid["held_out"]["incl6_smoothed"]
+    table = _common.md_table(["BROAD, 15 trials", "held out: mean [deg]", "held out: fold 1 / 2 / 3",
+                              "worst fold", "shipped defaults: fold 1 / 2 / 3", "shipped, all 15 (in-sample)"], rows)
+    return f"""**Headline: held out.** `{data['command']}` (code {data['code']}), grid `{name}` (the last tuning step: each
+fold's value chosen on the other two folds, by motion type (`offline.evaluation.broad_folds`), and scored on it;
+every earlier step was chosen the same way, benchmarks/estimator_round2.md). The shipped defaults' per-fold means
+are next to it (chosen on all 15 trials, so in-sample). The covariance of those held-out choices: online
+{100 * on['inside']:.1f} % inside the inclination's 3-sigma bound (mean NEES {on['nees']:.2f}, 2 expected), smoothed
+{100 * sm['inside']:.1f} % ({sm['nees']:.2f}); the level itself chosen held out: `tools/levels_broad.md`.
+
+{table}
+
+The rest of this section: every estimator on all 15 trials with our shipped defaults (in-sample for ours).
+
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data-dir", type=Path, default=Path("../shared/data/broad"))
     ap.add_argument("--no-ahrs", action="store_true", help="skip the pure-Python ahrs filters (minutes)")
     ap.add_argument("--cv", action="store_true", help="also the held-out choice of the main tuning values")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
+    ap.add_argument("--held-out", type=Path, default=None,
+                    help="benchmarks/estimator_cv.py --json output: its last grid's held-out numbers head the section")
     args = ap.parse_args(argv)
     files = sorted(args.data_dir.glob("*.mat"))
     if not files:
@@ -257,7 +297,8 @@ def main(argv: list[str] | None = None) -> int:
         for k, c in cv.items())
     hon = "; ".join(f"{mode}: {100 * i:.1f} % inside the inclination's 3-sigma bound, mean NEES {d:.2f} (2 dof, 2 "
                     f"expected)" for mode, (i, d) in honesty.items())
-    body = f"""Command: `{_common.command_line()}`; code: {_common.code_state()}. {len(trials)} BROAD trials
+    headline = held_out_headline(args.held_out) if args.held_out else ""
+    body = f"""{headline}Command: `{_common.command_line()}`; code: {_common.code_state()}. {len(trials)} BROAD trials
 (Laidig et al. 2021, CC BY 4.0), the benchmark's RMSEs over the movement samples, no alignment, mean over
 trials. Samples/s: whole-trial calls, one core.
 
