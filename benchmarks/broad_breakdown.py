@@ -230,6 +230,9 @@ def class_figure(classes, cls_rmse, cls_rmse9, out_png) -> None:
         ax.set_ylabel(f"{what} RMSE [deg] (mean over the class's trials)")
         ax.set_title(f"BROAD per motion class: {what}")
     axes[0].legend(fontsize=8)
+    fig.suptitle("All 15 trials, in-sample for both: ours with its shipped generic defaults (chosen on these trials), "
+                 "VQF with its published defaults (tuned by its authors on BROAD). Held-out: benchmarks/results.md",
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
