@@ -7,8 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from helpers import REPO
-from helpers import FIELD_WORLD, GYRO_BIAS, simulated_motion
+from helpers import FIELD_WORLD, GYRO_BIAS, REAL_BROAD, needs_real_broad, simulated_motion
 
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor import simulator as sim
@@ -19,8 +18,8 @@ from ukf_orientation_node.core.parameters import FilterConfig
 from ukf_orientation_node.core.ukf import QuaternionUKF, run_filter
 from ukf_orientation_node.offline.evaluation import benchmark_error_angles, benchmark_errors, inclination_consistency
 
-BROAD = REPO.parent / "shared" / "data" / "broad"
-needs_broad = pytest.mark.skipif(not any(BROAD.glob("*.mat")), reason=f"no BROAD trials in {BROAD}")
+BROAD = REAL_BROAD
+needs_broad = needs_real_broad
 
 
 

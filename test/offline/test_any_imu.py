@@ -3,8 +3,7 @@
 from __future__ import annotations
 import csv
 import numpy as np
-import pytest
-from helpers import REAL_BROAD, REPO, assert_one_line_error, broad_trial_file, run_module
+from helpers import REAL_BROAD, REPO, assert_one_line_error, broad_trial_file, needs_real_broad, run_module
 from scipy import io
 from imu_replay_node.sensor.logs import load_broad_log
 from ukf_orientation_node.offline.batch import load_input, run_input
@@ -14,7 +13,7 @@ from ukf_orientation_node.core.parameters import FilterConfig
 
 
 BROAD = REAL_BROAD
-needs_broad = pytest.mark.skipif(not any(BROAD.glob("*.mat")), reason=f"no BROAD trials in {BROAD}")
+needs_broad = needs_real_broad
 
 
 def test_generic_defaults_are_the_table_and_have_no_rig_checks():

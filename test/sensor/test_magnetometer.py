@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import yaml
-from helpers import (D_SYM, FIELD, HARD, NOISE, REPO, broad_fields, broad_mag_file, distorted_field,
+from helpers import (D_SYM, FIELD, HARD, NOISE, REAL_BROAD, broad_fields, broad_mag_file, distorted_field,
                      random_directions, uT)
 from scipy import io
 from scipy.spatial.transform import Rotation
@@ -14,7 +14,7 @@ from imu_replay_node.common.errors import LogFormatError, ParameterError
 from imu_replay_node.sensor.logs import load_broad_log
 from imu_replay_node.sensor.magnetometer import MagCalibration, fit_ellipsoid
 
-BROAD = REPO.parent / "shared" / "data" / "broad"
+BROAD = REAL_BROAD
 BROAD_TRIAL = BROAD / "01_undisturbed_slow_rotation_A.mat"
 needs_broad = pytest.mark.skipif(not BROAD_TRIAL.is_file(), reason=f"BROAD trial {BROAD_TRIAL} not found")
 def test_broad_imu_mag_is_loaded_in_tesla_and_absent_is_none(tmp_path):
