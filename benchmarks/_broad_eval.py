@@ -1,7 +1,7 @@
 """Shared helpers of ``broad_breakdown.py`` and ``estimator_cv.py`` (not a benchmark itself).
 
-Per-sample errors of the BROAD metric (``evaluation.benchmark_error_angles``), the inclination's
-per-sample NEES (the per-sample form of ``evaluation.inclination_consistency``), time phases of a
+Per-sample errors of the BROAD metric (``evaluation.benchmark_error_angles``; the inclination's
+per-sample NEES is ``evaluation.inclination_nees``, re-exported here), time phases of a
 trial (rest, onset of motion, fast rotation, after fast rotation, high specific force, other) and
 the motion class of a trial name, and the estimators (ours and VQF online / offline).
 """
@@ -16,7 +16,7 @@ import numpy as np
 
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor.logs import SiLog, load_broad_log
-from ukf_orientation_node.offline.evaluation import benchmark_error_angles
+from ukf_orientation_node.offline.evaluation import benchmark_error_angles, inclination_nees  # noqa: F401
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter
 
 BROAD_DIR = Path(os.environ.get("BROAD_DIR", Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"))
@@ -74,24 +74,6 @@ class SampleErrors:
 def sample_errors(q: np.ndarray, log: SiLog) -> SampleErrors:
     inc, head, _, ok = benchmark_error_angles(quat.normalize(np.asarray(q)), log.truth)
     return SampleErrors(inc, head, ok & np.asarray(log.movement, bool))
-
-
-def inclination_nees(q_est: np.ndarray, covariance: np.ndarray, q_true: np.ndarray) -> np.ndarray:
-    """Per-sample 2-dof NEES of the inclination (NaN where the truth is NaN); the per-sample form
-    of ``evaluation.inclination_consistency``."""
-    q_est, q_true = np.asarray(q_est, float), np.asarray(q_true, float)
-    e = quat.multiply(q_true, quat.conjugate(q_est))
-    ok = np.all(np.isfinite(e), axis=1)
-    out = np.full(len(q_est), np.nan)
-    e = e[ok] / np.linalg.norm(e[ok], axis=1, keepdims=True)
-    twist = np.zeros_like(e)
-    twist[:, 0], twist[:, 3] = e[:, 0], e[:, 3]
-    twist /= np.maximum(np.linalg.norm(twist, axis=1, keepdims=True), 1e-300)
-    swing = quat.log(quat.multiply(e, quat.conjugate(twist)))[:, :2]
-    r = quat.to_matrix(q_est[ok])
-    p_world = np.einsum("nij,njk,nlk->nil", r, np.asarray(covariance)[ok][:, :3, :3], r)[:, :2, :2]
-    out[ok] = np.einsum("ni,ni->n", swing, np.linalg.solve(p_world, swing[:, :, None])[:, :, 0])
-    return out
 
 
 def rmse_deg(x: np.ndarray, sel: np.ndarray) -> float:

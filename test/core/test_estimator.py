@@ -16,7 +16,8 @@ from imu_replay_node.sensor.magnetometer import match_to_imu
 from ukf_orientation_node.core import kernels as k
 from ukf_orientation_node.core.parameters import FilterConfig
 from ukf_orientation_node.core.ukf import QuaternionUKF, run_filter
-from ukf_orientation_node.offline.evaluation import benchmark_error_angles, benchmark_errors, inclination_consistency
+from ukf_orientation_node.offline.evaluation import (benchmark_error_angles, benchmark_errors,
+                                                    inclination_consistency, inclination_nees)
 
 BROAD = REAL_BROAD
 needs_broad = needs_real_broad
@@ -164,6 +165,12 @@ def test_inclination_consistency_is_blind_to_heading():
     tilt = np.array([math.cos(0.005), math.sin(0.005), 0.0, 0.0])         # 0.01 rad about world x
     inside, nees = inclination_consistency(q, cov, quat.multiply(tilt[None, :], q))
     assert inside == 1.0 and nees == pytest.approx(1.0, rel=1e-3)
+    truth = quat.multiply(tilt[None, :], q)
+    truth[[3, 7]] = np.nan                                              # optical dropouts
+    d2 = inclination_nees(q, cov, truth)
+    assert np.isnan(d2[[3, 7]]).all() and d2[~np.isnan(d2)] == pytest.approx(np.ones(48), rel=1e-3)
+    scored = np.arange(50) % 2 == 0
+    assert inclination_consistency(q, cov, truth, scored)[1] == pytest.approx(1.0, rel=1e-3)
 
 
 # -- magnetometer ------------------------------------------------------------------------------------------

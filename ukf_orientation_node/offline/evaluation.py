@@ -177,24 +177,19 @@ def benchmark_errors(q_est: np.ndarray, q_true: np.ndarray, movement: np.ndarray
 CHI2_2DOF_3SIGMA = 11.829
 
 
-def inclination_consistency(q_est: np.ndarray, covariance: np.ndarray, q_true: np.ndarray,
-                            scored: np.ndarray | None = None) -> tuple[float, float]:
-    """How honest the covariance is about the **inclination** (what a 6-D filter without a
-    magnetometer can know; its heading is arbitrary).
+def inclination_nees(q_est: np.ndarray, covariance: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """Per-sample squared Mahalanobis distance (2-dof NEES) of the **inclination** error.
 
-    The world-frame error ``exp(e) = q_true q_est^-1`` is split into a rotation about the world z
-    axis and the rest (swing-twist), whose rotation vector ``s`` is horizontal: the inclination
-    error (2 dof, its angle is BROAD's inclination error). Its squared Mahalanobis distance under
-    the x-y block of the world-axes covariance ``R P R^T`` is ``d2``. Returns (fraction of scored
-    samples with d2 <= 11.83, the chi-square(2) 3-sigma bound; mean d2, which is 2 for a perfectly
-    calibrated covariance). ``scored``: which samples count (e.g. BROAD's ``movement``); truth
-    NaN is skipped.
+    The world-frame error ``exp(e) = q_true q_est^-1`` (Hamilton w,x,y,z) is split into a rotation
+    about the world z axis and the rest (swing-twist), whose rotation vector ``s`` (rad) is
+    horizontal: the inclination error (2 dof, its angle is BROAD's inclination error). Returns
+    ``s^T (R P R^T)_xy^-1 s`` under the x-y block of the world-axes covariance, shape (N,), NaN
+    where the truth (or the estimate) is not finite.
     """
     q_est, q_true = np.asarray(q_est, float), np.asarray(q_true, float)
     e = quat.multiply(q_true, quat.conjugate(q_est))
     ok = np.all(np.isfinite(e), axis=1)
-    if scored is not None:
-        ok &= np.asarray(scored, bool)
+    d2 = np.full(len(e), np.nan)
     e = e[ok] / np.linalg.norm(e[ok], axis=1, keepdims=True)
     twist = np.zeros_like(e)
     twist[:, 0], twist[:, 3] = e[:, 0], e[:, 3]
@@ -202,10 +197,24 @@ def inclination_consistency(q_est: np.ndarray, covariance: np.ndarray, q_true: n
     swing = quat.log(quat.multiply(e, quat.conjugate(twist)))[:, :2]
     r = quat.to_matrix(q_est[ok])
     p_world = np.einsum("nij,njk,nlk->nil", r, np.asarray(covariance)[ok][:, :3, :3], r)[:, :2, :2]
-    d2 = np.einsum("ni,ni->n", swing, np.linalg.solve(p_world, swing[:, :, None])[:, :, 0])
-    if d2.size == 0:
+    d2[ok] = np.einsum("ni,ni->n", swing, np.linalg.solve(p_world, swing[:, :, None])[:, :, 0])
+    return d2
+
+
+def inclination_consistency(q_est: np.ndarray, covariance: np.ndarray, q_true: np.ndarray,
+                            scored: np.ndarray | None = None) -> tuple[float, float]:
+    """How honest the covariance is about the **inclination** (what a 6-D filter without a
+    magnetometer can know; its heading is arbitrary), from ``inclination_nees``.
+
+    Returns (fraction of scored samples with d2 <= 11.83, the chi-square(2) 3-sigma bound; mean
+    d2, which is 2 for a perfectly calibrated covariance). ``scored``: which samples count (e.g.
+    BROAD's ``movement``); truth NaN is skipped.
+    """
+    d2 = inclination_nees(q_est, covariance, q_true)
+    ok = ~np.isnan(d2) if scored is None else ~np.isnan(d2) & np.asarray(scored, bool)
+    if not ok.any():
         return float("nan"), float("nan")
-    return float(np.mean(d2 <= CHI2_2DOF_3SIGMA)), float(np.mean(d2))
+    return float(np.mean(d2[ok] <= CHI2_2DOF_3SIGMA)), float(np.mean(d2[ok]))
 
 
 def broad_motion_type(trial: str) -> str:
