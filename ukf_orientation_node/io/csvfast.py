@@ -131,11 +131,6 @@ def format_rows(floats: np.ndarray, flags: np.ndarray | None = None, newline: by
     return flat[flat != _FILL].tobytes()
 
 
-def split_rows(text: bytes) -> list[list[str]]:
-    """The fields of :func:`format_rows` output (for writers that take rows one by one)."""
-    return [line.split(",") for line in text.decode().split("\r\n") if line]
-
-
 def header(columns: Sequence[str]) -> bytes:
     """The header line as the ``csv`` module writes plain column names."""
     return (",".join(columns) + "\r\n").encode()
