@@ -98,7 +98,7 @@ def self_calibrate_gyro_scale(imu: ImuLog, calibration: ImuCalibration, config: 
 
 #: Grading is offline, so ``estimate_rot`` returns the RTS smoother's estimate. It does not
 #: self-calibrate the gyro scale: that won on three logs in leave-one-out but lost on unseen logs
-#: of the rig (5.59 vs 4.67 deg mean) and is 20-50x slower (README: why).
+#: of the rig and is much slower (docs/accuracy.md, docs/estimator.md: the measurements).
 ESTIMATE_ROT_SMOOTHS = True
 ESTIMATE_ROT_SELF_CALIBRATES = False
 
