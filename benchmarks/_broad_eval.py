@@ -1,7 +1,6 @@
 """Shared helpers of ``broad_breakdown.py`` and ``estimator_cv.py`` (not a benchmark itself).
 
-Per-sample errors of the BROAD metric (``evaluation.benchmark_error_angles``; the inclination's
-per-sample NEES is ``evaluation.inclination_nees``, re-exported here), time phases of a
+Per-sample errors of the BROAD metric (``evaluation.benchmark_error_angles``), time phases of a
 trial (rest, onset of motion, fast rotation, after fast rotation, high specific force, other) and
 the motion class of a trial name, and the estimators (ours and VQF online / offline).
 """
@@ -16,7 +15,7 @@ import numpy as np
 
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor.logs import SiLog, load_broad_log
-from ukf_orientation_node.offline.evaluation import benchmark_error_angles, inclination_nees  # noqa: F401
+from ukf_orientation_node.offline.evaluation import benchmark_error_angles
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter
 
 BROAD_DIR = Path(os.environ.get("BROAD_DIR", Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"))

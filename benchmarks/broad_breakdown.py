@@ -44,6 +44,7 @@ import numpy as np  # noqa: E402
 
 import _broad_eval as be  # noqa: E402
 from ukf_orientation_node.core.profiles import load_filter_config  # noqa: E402
+from ukf_orientation_node.offline.evaluation import inclination_nees  # noqa: E402
 from ukf_orientation_node.core.ukf import warm_up  # noqa: E402
 
 EST6 = ("ours online", "VQF", "ours smoothed", "offline VQF")
@@ -79,7 +80,7 @@ def run_all(names, trials, runs, shift):
         log = be.shifted_truth(log, shift)
         r = {"name": name}
         r["e6"] = {k: be.sample_errors(q, log) for k, q in run["q6"].items()}
-        r["nees"] = {k: be.inclination_nees(run["q6"][k], c, log.truth) for k, c in run["cov"].items()}
+        r["nees"] = {k: inclination_nees(run["q6"][k], c, log.truth) for k, c in run["cov"].items()}
         r["rest"] = run["rest"]
         r["e9"] = {k: be.sample_errors(q, log) for k, q in run["q9"].items()}
         r["magdist"] = run["magdist"]

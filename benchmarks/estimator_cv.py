@@ -34,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 import numpy as np  # noqa: E402
 
 import _broad_eval as be  # noqa: E402
-from ukf_orientation_node.offline.evaluation import broad_folds  # noqa: E402
+from ukf_orientation_node.offline.evaluation import broad_folds, inclination_nees  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 
 CACHE = Path("/tmp/estimator_cv")
@@ -61,7 +61,7 @@ def score_trial(cfg: FilterConfig, log) -> dict:
         out[f"incl6_{mode}"] = be.rmse_deg(e.inclination, e.ok)
         es = be.sample_errors(o.q, shifted)
         out[f"incl6s_{mode}"] = be.rmse_deg(es.inclination, es.ok)
-        d = be.inclination_nees(o.q, o.covariance, log.truth)[e.ok]
+        d = inclination_nees(o.q, o.covariance, log.truth)[e.ok]
         d = d[np.isfinite(d)]
         out[f"nees_{mode}"] = float(d.mean())
         out[f"inside_{mode}"] = float(np.mean(d <= 11.829))

@@ -19,11 +19,6 @@ from ukf_orientation_node.core.ukf import QuaternionUKF, run_filter
 from ukf_orientation_node.offline.evaluation import (benchmark_error_angles, benchmark_errors,
                                                     inclination_consistency, inclination_nees)
 
-BROAD = REAL_BROAD
-needs_broad = needs_real_broad
-
-
-
 
 # -- gyro bias ---------------------------------------------------------------------------------------------
 def test_bias_state_learns_the_gyro_bias_in_motion():
@@ -137,13 +132,13 @@ def test_smoother_noise_scale_sets_the_smoothed_covariance_only():
     assert np.median(ratio) == pytest.approx(0.25, rel=0.03), np.median(ratio)
 
 
-@needs_broad
+@needs_real_broad
 @pytest.mark.parametrize("smooth", [False, True], ids=["online", "smoothed"])
 def test_generic_defaults_are_honest_on_broad(smooth):
     """Generic defaults on every BROAD trial here: >= 95 % of the scored samples inside the
     inclination's 3-sigma bound (2 dof) and a mean NEES near 2."""
     inside, nees, weight = [], [], []
-    for f in sorted(BROAD.glob("*.mat")):
+    for f in sorted(REAL_BROAD.glob("*.mat")):
         log = load_broad_log(f)
         out = run_filter(log.t, log.gyro, log.accel, FilterConfig(), smooth=smooth)
         i, d = inclination_consistency(out.q, out.covariance, log.truth, log.movement)
@@ -300,12 +295,12 @@ def test_match_to_imu_is_the_nodes_rule():
     assert np.isnan(back[[0, 2, 3]]).all()
 
 
-@needs_broad
+@needs_real_broad
 def test_nine_d_heading_on_broad_trials():
     """Generic defaults with the magnetometer on the undisturbed slow-rotation trial and a trial
     with a magnet attached: heading within a few degrees, inclination no worse than 6-D."""
     for stem, limit in (("01_", 3.5), ("32_", 4.0)):
-        log = load_broad_log(next(BROAD.glob(stem + "*.mat")))
+        log = load_broad_log(next(REAL_BROAD.glob(stem + "*.mat")))
         nine = benchmark_errors(run_filter(log.t, log.gyro, log.accel, FilterConfig(), mag=log.mag).q,
                                 log.truth, log.movement)
         six = benchmark_errors(run_filter(log.t, log.gyro, log.accel, FilterConfig()).q, log.truth, log.movement)

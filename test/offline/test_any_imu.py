@@ -12,10 +12,6 @@ from ukf_orientation_node.offline.evaluation import benchmark_errors
 from ukf_orientation_node.core.parameters import FilterConfig
 
 
-BROAD = REAL_BROAD
-needs_broad = needs_real_broad
-
-
 def test_generic_defaults_are_the_table_and_have_no_rig_checks():
     generic = load_filter_config(default_params_file())
     assert generic == FilterConfig()
@@ -125,14 +121,14 @@ def test_ukf_batch_input_reads_a_recorded_bag(tmp_path):
     assert res.returncode == 2 and "/nope" in res.stderr
 
 
-@needs_broad
+@needs_real_broad
 def test_generic_defaults_on_the_broad_trials():
     """Measured: 1.05 deg mean inclination RMSE online over the 15 trials (held-out folds give the
     same choice of densities, benchmarks/broad.py --cv); the rig configuration with its checks off
     and its noise rescaled by hand: 4.2 deg. Bound with margin."""
     generic = load_filter_config()
     errs = []
-    for f in sorted(BROAD.glob("*.mat")):
+    for f in sorted(REAL_BROAD.glob("*.mat")):
         log = load_input(f, "/imu/data_raw")
         errs.append(benchmark_errors(run_input(log, generic).output.q, log.truth, log.movement).inclination_rmse)
     assert np.mean(errs) < 1.5, errs

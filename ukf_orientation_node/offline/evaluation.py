@@ -210,11 +210,15 @@ def inclination_consistency(q_est: np.ndarray, covariance: np.ndarray, q_true: n
     d2, which is 2 for a perfectly calibrated covariance). ``scored``: which samples count (e.g.
     BROAD's ``movement``); truth NaN is skipped.
     """
+    q_est, covariance, q_true = np.asarray(q_est), np.asarray(covariance), np.asarray(q_true)
+    if scored is not None:
+        keep = np.asarray(scored, bool)
+        q_est, covariance, q_true = q_est[keep], covariance[keep], q_true[keep]
     d2 = inclination_nees(q_est, covariance, q_true)
-    ok = ~np.isnan(d2) if scored is None else ~np.isnan(d2) & np.asarray(scored, bool)
-    if not ok.any():
+    d2 = d2[~np.isnan(d2)]
+    if d2.size == 0:
         return float("nan"), float("nan")
-    return float(np.mean(d2[ok] <= CHI2_2DOF_3SIGMA)), float(np.mean(d2[ok]))
+    return float(np.mean(d2 <= CHI2_2DOF_3SIGMA)), float(np.mean(d2))
 
 
 def broad_motion_type(trial: str) -> str:
