@@ -173,31 +173,44 @@ HEADLINE_METRICS = (("incl6_online", "6-D inclination, online"), ("incl6_smoothe
                     ("incl9_smoothed", "9-D inclination, RTS-smoothed"))
 
 
+def _last_step(data: dict, key: str) -> str | None:
+    """The last grid of ``estimator_cv.py --json`` output whose configurations differ in ``key``:
+    the tuning step that chose it (a later step that leaves it alone holds no held-out choice of it)."""
+    for name in reversed(list(data["grids"])):
+        grid = data["grids"][name]
+        means = {round(c["mean"][key], 12) for c in grid["configurations"].values() if key in c["mean"]}
+        if key in grid["held_out"] and len(means) > 1:
+            return name
+    return None
+
+
 def held_out_headline(path: Path) -> str:
-    """The section's headline: held-out (fold) numbers from ``estimator_cv.py --json`` (its last
-    grid: the last tuning step, each fold's choice made on the other two folds)."""
+    """The section's headline: held-out (fold) numbers from ``estimator_cv.py --json``: per metric
+    the last grid that changes it (its tuning step, each fold's choice made on the other two folds)."""
     data = json.loads(path.read_text())
-    name = list(data["grids"])[-1]
-    grid = data["grids"][name]
-    shipped = grid["shipped"] or grid["labels"][0]
-    conf = grid["configurations"][shipped]
-    rows = []
+    rows, used = [], {}
     for key, what in HEADLINE_METRICS:
-        h = grid["held_out"].get(key)
-        if h is None:
+        name = _last_step(data, key)
+        if name is None:
             continue
+        grid = data["grids"][name]
+        h = grid["held_out"][key]
+        used[key] = h
+        conf = grid["configurations"][grid["shipped"] or grid["labels"][0]]
         folds = conf["per_fold"][key]
         rows.append([what, f"**{h['mean']:.3f}**", " / ".join(f"{x:.3f}" for x in h["per_fold"]),
-                     f"{max(h['per_fold']):.3f}", " / ".join(f"{x:.3f}" for x in folds), f"{conf['mean'][key]:.3f}"])
-    on, sm = grid["held_out"]["incl6_online"], grid["held_out"]["incl6_smoothed"]
+                     f"{max(h['per_fold']):.3f}", " / ".join(f"{x:.3f}" for x in folds), f"{conf['mean'][key]:.3f}",
+                     f"`{name}`"])
+    on, sm = used["incl6_online"], used["incl6_smoothed"]
     table = _common.md_table(["BROAD, 15 trials", "held out: mean [deg]", "held out: fold 1 / 2 / 3",
-                              "worst fold", "shipped defaults: fold 1 / 2 / 3", "shipped, all 15 (in-sample)"], rows)
-    return f"""**Headline: held out.** `{data['command']}` (code {data['code']}), grid `{name}` (the last tuning step: each
-fold's value chosen on the other two folds, by motion type (`offline.evaluation.broad_folds`), and scored on it;
-every earlier step was chosen the same way, benchmarks/estimator_round2.md). The shipped defaults' per-fold means
-are next to it (chosen on all 15 trials, so in-sample). The covariance of those held-out choices: online
-{100 * on['inside']:.1f} % inside the inclination's 3-sigma bound (mean NEES {on['nees']:.2f}, 2 expected), smoothed
-{100 * sm['inside']:.1f} % ({sm['nees']:.2f}); the level itself chosen held out: `tools/levels_broad.md`.
+                              "worst fold", "shipped defaults: fold 1 / 2 / 3", "shipped, all 15 (in-sample)",
+                              "tuning step (grid)"], rows)
+    return f"""**Headline: held out.** `{data['command']}` (code {data['code']}); per row the last tuning step that changes it
+(its grid: each fold's value chosen on the other two folds, by motion type (`offline.evaluation.broad_folds`), and
+scored on it; every earlier step was chosen the same way, benchmarks/estimator_round2.md). The shipped defaults'
+per-fold means are next to it (chosen on all 15 trials, so in-sample). The covariance of those held-out choices:
+online {100 * on['inside']:.1f} % inside the inclination's 3-sigma bound (mean NEES {on['nees']:.2f}, 2 expected),
+smoothed {100 * sm['inside']:.1f} % ({sm['nees']:.2f}); the level itself chosen held out: `tools/levels_broad.md`.
 
 {table}
 

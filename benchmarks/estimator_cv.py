@@ -218,6 +218,14 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
          before.replace(measurement_noise=bm[:3] + tuple(gn * x for x in bm[3:]),
                         process_noise=tuple(on * x for x in bp[:3]) + bp[3:]))
         for gn in (0.1, 0.01) for on in (2.0, 4.0)]
+    # the 6-D smoother's zero-phase accelerometer against the causal low-pass it replaces (before),
+    # time constant and noise density (relative to the causal one's, smoother_accel_lowpass_noise)
+    causal = base.replace(smoother_zero_phase_seconds=0.0)
+    g["zero_phase"] = [("causal smoother low-pass (before)", causal)] + [
+        (f"zero-phase {tau:g} s, noise x{f:g}" + (" (shipped)" if (tau, f) == (1.0, 0.5) else ""),
+         base if (tau, f) == (1.0, 0.5) else
+         base.replace(smoother_zero_phase_seconds=tau, smoother_zero_phase_noise=f * base.smoother_accel_lowpass_noise))
+        for tau in (0.5, 1.0, 2.0) for f in (0.35, 0.5, 0.7)]
     return g
 
 

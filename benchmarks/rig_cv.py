@@ -83,6 +83,10 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
         (f"smoother lp {tau:g} s x{f:g}", base.replace(smoother_accel_lowpass_seconds=tau,
                                                      smoother_accel_lowpass_noise=f * base.measurement_noise[0]))
         for tau in (0.5,) for f in (0.25, 1.0)]
+    g["zero_phase"] = [("rig profile", base)] + [
+        (f"smoother zero-phase {tau:g} s x{f:g}", base.replace(smoother_zero_phase_seconds=tau,
+                                                             smoother_zero_phase_noise=f * base.measurement_noise[0]))
+        for tau in (0.5, 1.0) for f in (0.25, 0.5, 1.0)]
     return g
 
 

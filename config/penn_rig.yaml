@@ -58,6 +58,9 @@ ukf_orientation_node:
     heading_process_noise: 0.0
     smoother_accel_lowpass_seconds: 0.0
     smoother_accel_lowpass_noise: 0.1056
+    # the 6-D smoother's zero-phase accelerometer (s; 0: off) and its density
+    smoother_zero_phase_seconds: 0.0
+    smoother_zero_phase_noise: 0.05280
     smoother_decouple_heading: true
     # input rules: the board's ranges (gyro about 11 rad/s, accelerometer about 50 m/s^2); its
     # stamps as they come, a restart after a jump

@@ -58,6 +58,10 @@ ukf_orientation_node:
     # and that low-pass's noise density, (m/s^2)^2 s; its 9-D gain split about the world vertical
     smoother_accel_lowpass_seconds: 0.5
     smoother_accel_lowpass_noise: 0.04733
+    # 6-D: instead, the accelerometer low-passed forward and backward (zero phase, s; 0: off) in the
+    # world frame of the online estimate, and its noise density, (m/s^2)^2 s
+    smoother_zero_phase_seconds: 1.0
+    smoother_zero_phase_noise: 0.02367
     smoother_decouple_heading: true
     # input rules (node and batch alike): gates beyond any MEMS IMU's range (a corrupt message is
     # dropped, never filtered); the stamps as they come (constant_dt 0), a restart after a jump

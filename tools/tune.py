@@ -254,7 +254,7 @@ def _yaml_float(v: float) -> str:
 #: What noise_scaled changes, written with the level.
 LEVEL_KEYS = ("initial_covariance", "initial_gyro_bias_std", "process_noise", "measurement_noise", "gyro_bias_noise",
               "accel_lowpass_noise", "mag_heading_noise", "rest_rate_std", "frozen_gyro_pseudo_std",
-              "rate_orientation_noise", "heading_process_noise", "smoother_accel_lowpass_noise",
+              "rate_orientation_noise", "heading_process_noise", "smoother_accel_lowpass_noise", "smoother_zero_phase_noise",
               "smoother_noise_scale")
 RIG_KEYS = tuple(dict.fromkeys(("process_noise", "measurement_noise", "frozen_gyro_pseudo_std", "accel_norm_gate",
                                 "accel_mahalanobis_gate") + LEVEL_KEYS))

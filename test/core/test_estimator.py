@@ -87,9 +87,13 @@ def test_low_pass_rejects_the_bodys_own_acceleration():
 
 def test_smoother_runs_its_own_low_pass():
     """The smoother's forward pass low-passes with ``smoother_accel_lowpass_seconds`` (0: the raw
-    accelerometer) and its own noise density, not the online filter's."""
-    assert FilterConfig().offline().accel_lowpass_seconds == FilterConfig().smoother_accel_lowpass_seconds > 0.0
-    cfg = FilterConfig(accel_lowpass_seconds=2.0, smoother_noise_scale=1.0, smoother_accel_lowpass_seconds=0.0)
+    accelerometer) and its own noise density, not the online filter's: in 9-D, and in 6-D without
+    the zero-phase accelerometer."""
+    default = FilterConfig()
+    assert default.offline(magnetometer=True).accel_lowpass_seconds == default.smoother_accel_lowpass_seconds > 0.0
+    assert default.offline().accel_lowpass_seconds == default.smoother_zero_phase_seconds > 0.0
+    cfg = FilterConfig(accel_lowpass_seconds=2.0, smoother_noise_scale=1.0, smoother_accel_lowpass_seconds=0.0,
+                       smoother_zero_phase_seconds=0.0)
     assert cfg.offline().accel_lowpass_seconds == 0.0 and cfg.offline().replace(accel_lowpass_seconds=2.0) == cfg
     t, gyro, accel, _, _ = simulated_motion(seconds=20.0)
     np.testing.assert_array_equal(run_filter(t, gyro, accel, cfg, smooth=True).q,
@@ -122,8 +126,12 @@ def test_smoother_noise_scale_sets_the_smoothed_covariance_only():
     base, cfg = FilterConfig(smoother_noise_scale=1.0), FilterConfig(smoother_noise_scale=0.25)
     offline = cfg.offline()
     assert offline.smoother_noise_scale == 1.0 and offline.offline() is offline
-    assert offline == base.noise_scaled(0.25).replace(accel_lowpass_seconds=base.smoother_accel_lowpass_seconds,
-                                                      accel_lowpass_noise=0.25 * base.smoother_accel_lowpass_noise)
+    assert offline == base.noise_scaled(0.25).replace(accel_lowpass_seconds=base.smoother_zero_phase_seconds,
+                                                      accel_lowpass_noise=0.25 * base.smoother_zero_phase_noise)
+    nine = cfg.offline(magnetometer=True)
+    assert nine == base.noise_scaled(0.25).replace(accel_lowpass_seconds=base.smoother_accel_lowpass_seconds,
+                                                   accel_lowpass_noise=0.25 * base.smoother_accel_lowpass_noise)
+    assert nine.offline(magnetometer=True) is nine
     np.testing.assert_array_equal(run_filter(t, gyro, accel, cfg).q, run_filter(t, gyro, accel, base).q)  # online
     a, b = (run_filter(t, gyro, accel, x, smooth=True) for x in (base, cfg))
     late = t > 5.0

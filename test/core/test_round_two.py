@@ -32,7 +32,7 @@ def _swing(seconds: float = 20.0, rate: float = 100.0, field: bool = False):
 
 
 OFF = dict(rate_orientation_noise=0.0, heading_process_noise=0.0, smoother_decouple_heading=False,
-           smoother_accel_lowpass_seconds=0.0)
+           smoother_accel_lowpass_seconds=0.0, smoother_zero_phase_seconds=0.0)
 
 
 def test_switches_off_leave_their_other_knobs_unused():
@@ -42,19 +42,26 @@ def test_switches_off_leave_their_other_knobs_unused():
     b = run_filter(t, gyro, accel, off.replace(smoother_accel_lowpass_noise=1.0), smooth=True, mag=mag)
     np.testing.assert_array_equal(a.q, b.q)       # the smoother's low-pass noise is unused while it is off
     np.testing.assert_array_equal(a.covariance, b.covariance)
+    a, b = (run_filter(t, gyro, accel, off.replace(smoother_zero_phase_noise=x), smooth=True) for x in (0.01, 1.0))
+    np.testing.assert_array_equal(a.q, b.q)       # and the zero-phase one's
+    on = FilterConfig(**{**OFF, "smoother_zero_phase_seconds": 1.0})
+    a, b = (run_filter(t, gyro, accel, on.replace(smoother_zero_phase_noise=x), smooth=True, mag=mag) for x in (0.01, 1.0))
+    np.testing.assert_array_equal(a.q, b.q)       # 9-D: the causal low-pass (here none), not the zero-phase one
 
 
 def test_online_filter_ignores_the_smoother_knobs():
     t, gyro, accel, _, mag = _swing(field=True)
     a = run_filter(t, gyro, accel, FilterConfig(), mag=mag)
     b = run_filter(t, gyro, accel, FilterConfig(smoother_accel_lowpass_seconds=3.0, smoother_accel_lowpass_noise=1.0,
+                                                smoother_zero_phase_seconds=3.0, smoother_zero_phase_noise=1.0,
                                                 smoother_decouple_heading=False), mag=mag)
     np.testing.assert_array_equal(a.q, b.q)
     np.testing.assert_array_equal(a.covariance, b.covariance)
 
 
 def test_offline_config_with_the_smoother_lowpass():
-    cfg = FilterConfig(smoother_accel_lowpass_seconds=0.5, smoother_accel_lowpass_noise=0.1, smoother_noise_scale=0.4)
+    cfg = FilterConfig(smoother_accel_lowpass_seconds=0.5, smoother_accel_lowpass_noise=0.1, smoother_noise_scale=0.4,
+                       smoother_zero_phase_seconds=0.0)
     off = cfg.offline()
     assert off.accel_lowpass_seconds == 0.5
     assert off.accel_lowpass_noise == pytest.approx(0.04)
@@ -63,16 +70,22 @@ def test_offline_config_with_the_smoother_lowpass():
     assert off.heading_process_noise == pytest.approx(0.4 * cfg.heading_process_noise)
     assert off.smoother_noise_scale == 1.0
     assert off.offline() is off
-    raw = FilterConfig(smoother_accel_lowpass_seconds=0.0).offline()
+    raw = FilterConfig(smoother_accel_lowpass_seconds=0.0, smoother_zero_phase_seconds=0.0).offline()
     assert raw.accel_lowpass_seconds == 0.0
     assert raw.offline() is raw
+    zero_phase = cfg.replace(smoother_zero_phase_seconds=1.5, smoother_zero_phase_noise=0.2)
+    assert zero_phase.offline().accel_lowpass_seconds == 1.5
+    assert zero_phase.offline().accel_lowpass_noise == pytest.approx(0.08)
+    assert zero_phase.offline(magnetometer=True) == off.replace(smoother_zero_phase_seconds=1.5,
+                                                                smoother_zero_phase_noise=0.4 * 0.2)
 
 
 def test_noise_scaled_scales_the_new_variances():
-    cfg = FilterConfig(rate_orientation_noise=1e-5, heading_process_noise=2e-5, smoother_accel_lowpass_noise=0.3)
+    cfg = FilterConfig(rate_orientation_noise=1e-5, heading_process_noise=2e-5, smoother_accel_lowpass_noise=0.3,
+                       smoother_zero_phase_noise=0.2)
     s = cfg.noise_scaled(0.5)
-    assert (s.rate_orientation_noise, s.heading_process_noise, s.smoother_accel_lowpass_noise) == pytest.approx(
-        (5e-6, 1e-5, 0.15))
+    assert (s.rate_orientation_noise, s.heading_process_noise, s.smoother_accel_lowpass_noise,
+            s.smoother_zero_phase_noise) == pytest.approx((5e-6, 1e-5, 0.15, 0.1))
     assert s.smoother_accel_lowpass_seconds == cfg.smoother_accel_lowpass_seconds
 
 

@@ -9,7 +9,7 @@ from helpers import DEMO_DATA
 from imu_replay_node.sensor.calibration import calibrated_samples, load_calibration
 from imu_replay_node.sensor.logs import load_imu_log, load_vicon_log
 from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file
-from ukf_orientation_node.core.ukf import run_filter
+from ukf_orientation_node.core.ukf import FilterConfig, run_filter
 from ukf_orientation_node.io import csvfast, streaming
 from ukf_orientation_node.offline import evaluation
 from ukf_orientation_node.offline.batch import CSV_COLUMNS, BatchResult, write_csv
@@ -56,9 +56,14 @@ def test_uint16_counts_are_kept_and_equal_the_float_ones():
     np.testing.assert_array_equal(a.counts, b.counts.astype(float))
 
 
-@pytest.mark.parametrize("smooth", [False, True])
-def test_streamed_csv_equals_the_whole_log_csv_with_chunks_shorter_than_the_log(tmp_path, log, smooth):
+@pytest.mark.parametrize("smooth, generic", [(False, False), (True, False), (True, True)])
+def test_streamed_csv_equals_the_whole_log_csv_with_chunks_shorter_than_the_log(tmp_path, log, smooth, generic):
+    """The rig profile, and the generic defaults' smoother (6-D: the zero-phase accelerometer,
+    whose sweeps cross the windows)."""
     imu, cal, cfg = log
+    if generic:
+        cfg = FilterConfig()
+        assert cfg.smoother_zero_phase()
     out = _reference_csv(tmp_path / "whole.csv", imu, cal, cfg, smooth)
     chunk = 613                                       # not a divisor of the log's length
     assert len(imu) > 5 * chunk
@@ -121,9 +126,10 @@ def test_ukf_batch_streams_the_same_csv_and_evaluation(tmp_path, log, capsys):
     assert f"| dataset 0 | yes | {acc.rotation_rmse:.2f} |" in md
 
 
-@pytest.mark.parametrize("smooth", [False, True])
-def test_an_error_mid_stream_leaves_no_csv_and_no_temporaries(tmp_path, log, smooth):
+@pytest.mark.parametrize("smooth, generic", [(False, False), (True, False), (True, True)])
+def test_an_error_mid_stream_leaves_no_csv_and_no_temporaries(tmp_path, log, smooth, generic):
     imu, cal, cfg = log
+    cfg = FilterConfig() if generic else cfg       # generic: the 6-D smoother's input file too
 
     class Interrupt:
         def add(self, index, t, q, cov):
@@ -134,6 +140,18 @@ def test_an_error_mid_stream_leaves_no_csv_and_no_temporaries(tmp_path, log, smo
     with pytest.raises(KeyboardInterrupt):
         run(streaming.imu_chunks(imu.t, imu.counts, cal, chunk=500), cfg, tmp_path / "e.csv", list(CSV_COLUMNS),
             observers=[Interrupt()], **({"chunk": 500} if smooth else {}))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_broken_input_during_the_zero_phase_pass_leaves_no_temporaries(tmp_path, log):
+    imu, cal, _ = log
+
+    def chunks():
+        yield from streaming.imu_chunks(imu.t, imu.counts, cal, stop=1000, chunk=300)
+        raise ValueError("broken input")
+
+    with pytest.raises(ValueError, match="broken input"):
+        streaming.stream_smoother(chunks(), FilterConfig(), tmp_path / "e.csv", list(CSV_COLUMNS), chunk=300)
     assert list(tmp_path.iterdir()) == []
 
 

@@ -131,6 +131,8 @@ UNPACKED = {"gyro_bias_estimation": "the state's size (QuaternionUKF)",
             "smoother_noise_scale": "FilterConfig.offline()",
             "smoother_accel_lowpass_seconds": "FilterConfig.offline()",
             "smoother_accel_lowpass_noise": "FilterConfig.offline()",
+            "smoother_zero_phase_seconds": "FilterConfig.offline(), ukf.run_smoother",
+            "smoother_zero_phase_noise": "FilterConfig.offline()",
             "smoother_decouple_heading": "rts_smooth's decouple (QuaternionUKF.smoother_decouples)"}
 P_GRAVITY = CONFIG.offset("gravity")
 P_MEAN_TOL = CONFIG.offset("mean_tolerance")
@@ -1066,6 +1068,54 @@ def _accel_rows(z, noise, params, accel, accel_norm, dt_noise):
     return abs(accel_norm - params[P_GRAVITY]) <= params[P_NORM_GATE]
 
 
+#: :func:`zero_phase_sweep`'s carried state: the low-passed vector (3), seconds since its start,
+#: the last used sample's stamp, and whether it has started.
+SWEEP_STATE = 6
+
+
+@njit(**JIT)
+def zero_phase_sweep(t, q, x, used, tau, state, backward, out):
+    """One sweep of the smoother's zero-phase accelerometer low-pass (VQF's offline variant low-passes
+    forward and backward in an almost inertial frame; here the frame is the **world**, through the
+    online filter's estimate ``q`` (T, 4; w, x, y, z, body to world), whose slow errors cancel on
+    the way out and back): a first-order low-pass with time constant ``tau`` s over the samples
+    ``used`` (T,) of a window, carrying ``state`` (:data:`SWEEP_STATE`) from window to window.
+
+    Forward (``backward`` false): ``x`` the body-frame specific force (T, 3), m/s^2; ``out`` its
+    world-frame low-pass ``R(q) x``. Backward, over the windows from the end of the log: ``x`` the
+    forward sweep's output; ``out`` its low-pass in reverse time rotated back into the body frame,
+    ``R(q)^T y``: together a symmetric (zero-phase) filter of the world-frame specific force, in
+    which gravity passes and the body's own accelerations average out. Each sweep starts as the
+    running mean (gain ``dt / elapsed`` for its first ``tau`` s, like :func:`_accel_lowpass`); a
+    gap of ``dt`` forgets with its gain ``1 - exp(-dt / tau)`` (gravity is the same in the world
+    frame across it). Unused rows of ``out`` are NaN."""
+    n = t.shape[0]
+    for j in range(n):
+        k = n - 1 - j if backward else j
+        if not used[k]:
+            for i in range(3):
+                out[k, i] = np.nan
+            continue
+        r = rotation_matrix(q[k])
+        v = np.empty(3)
+        for i in range(3):
+            v[i] = x[k, i] if backward else r[i, 0] * x[k, 0] + r[i, 1] * x[k, 1] + r[i, 2] * x[k, 2]
+        if state[5] == 0.0:
+            for i in range(3):
+                state[i] = v[i]
+            state[3] = 0.0
+            state[5] = 1.0
+        else:
+            dt = abs(t[k] - state[4])
+            state[3] += dt
+            alpha = max(1.0 - math.exp(-dt / tau), dt / max(state[3], 1e-12))
+            for i in range(3):
+                state[i] += min(alpha, 1.0) * (v[i] - state[i])
+        state[4] = t[k]
+        for i in range(3):
+            out[k, i] = (r[0, i] * state[0] + r[1, i] * state[1] + r[2, i] * state[2]) if backward else state[i]
+
+
 # ---------------------------------------------------------------------------------------------
 # Magnetometer: heading-only update with disturbance rejection (after VQF, Laidig & Seel 2023)
 # ---------------------------------------------------------------------------------------------
@@ -1415,7 +1465,7 @@ def _startup_stretch(q, v, aux, params, t, gyro, accel, accel_norm):
 
 
 @njit(**INLINED)
-def _step(state, prediction, params, stamp, received, gyro, accel, mag):
+def _step(state, prediction, params, stamp, received, gyro, accel, accel_lowpassed, mag):
     """Process one IMU sample in place (see ``QuaternionUKF.step``); inlined into :func:`run_log`
     (never called from Python: that would compile it a second time).
 
@@ -1424,8 +1474,10 @@ def _step(state, prediction, params, stamp, received, gyro, accel, mag):
     (:data:`DETECTOR`), gyro and accel windows); ``prediction`` = (q, v, cov, cross), written for
     the smoother: the prediction into this sample and Cov(x_k-1, x_k). ``params``:
     :func:`pack_config`. ``stamp`` and ``received`` s (NaN: receive time unknown), ``gyro``
-    rad/s, ``accel`` m/s^2 (body frame), ``mag`` the magnetometer sample of this step (tesla, body
-    frame) or NaN (none: 6-D). The outcome (:func:`_admit`) is left in ``counts[C_OUTCOME]``.
+    rad/s, ``accel`` m/s^2 (body frame), ``accel_lowpassed`` the low-passed accelerometer of this
+    sample given from outside (m/s^2, body frame: the smoother's zero-phase one, :func:`zero_phase_sweep`)
+    or NaN (none: :func:`_accel_lowpass` here), ``mag`` the magnetometer sample of this step (tesla,
+    body frame) or NaN (none: 6-D). The outcome (:func:`_admit`) is left in ``counts[C_OUTCOME]``.
 
     Order: the input rules (a dropped sample changes nothing else), start-up (first sample, time
     step, the start-up bias stretch), the sensors' conditioning
@@ -1471,7 +1523,10 @@ def _step(state, prediction, params, stamp, received, gyro, accel, mag):
     # accelerometer: low-passed in an almost inertial frame, gated by its norm
     # (the bias-corrected rate: the low-pass's frame and the rate-dependent process noise)
     rate = _corrected_rate(aux, v, gyro, gyro_measured)
-    accel_meas = _accel_lowpass(aux, rate, dt, accel, params[P_LOWPASS], restart)
+    if math.isnan(accel_lowpassed[0]):
+        accel_meas = _accel_lowpass(aux, rate, dt, accel, params[P_LOWPASS], restart)
+    else:
+        accel_meas = accel_lowpassed
     rows[ROW_ACCEL] = _accel_rows(z, noise, params, accel_meas, accel_norm, dt_noise)
 
     if dt > 0.0:
@@ -1502,10 +1557,11 @@ def _step(state, prediction, params, stamp, received, gyro, accel, mag):
 
 
 @njit(**JIT)
-def run_log(state, params, t, received, gyro, accel, mag, out, pred, keep_predictions):
+def run_log(state, params, t, received, gyro, accel, accel_lowpassed, mag, out, pred, keep_predictions):
     """:func:`_step` over a stretch of samples (T >= 1), continuing from ``state``, writing each
-    sample's results (``mag``: (T, 3) magnetometer samples, NaN rows where none, or no rows for a
-    6-D run); with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``
+    sample's results (``accel_lowpassed``: (T, 3) the low-passed accelerometer given from outside,
+    or no rows: the filter's own low-pass; ``mag``: (T, 3) magnetometer samples, NaN rows where
+    none, or no rows for a 6-D run); with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``
     (what :func:`rts_smooth` needs).
 
     ``t`` (T,) stamps and ``received`` (T,) receive times (no rows: unknown), s: the input rules'
@@ -1520,12 +1576,13 @@ def run_log(state, params, t, received, gyro, accel, mag, out, pred, keep_predic
     n = cov.shape[0]
     prediction = (np.empty(4), np.empty(n - 3), np.empty((n, n)), np.empty((n, n)))
     pq, pv, pc, cr = prediction
-    no_mag = np.full(3, np.nan)
+    no_row = np.full(3, np.nan)
     with_mag = mag.shape[0] == t.shape[0]
     with_received = received.shape[0] == t.shape[0]
+    with_lowpassed = accel_lowpassed.shape[0] == t.shape[0]
     for k in range(t.shape[0]):
         _step(state, prediction, params, t[k], received[k] if with_received else math.nan, gyro[k], accel[k],
-              mag[k] if with_mag else no_mag)
+              accel_lowpassed[k] if with_lowpassed else no_row, mag[k] if with_mag else no_row)
         _set1(q_out[k], q)
         _set1(v_out[k], v)
         _set2(cov_out[k], cov)

@@ -134,6 +134,13 @@ _FILTER = (
     ParameterSpec("smoother_accel_lowpass_noise", 0.04733, "(m/s^2)^2 s",
                   "noise density of that low-passed accelerometer (while smoother_accel_lowpass_seconds > 0; before "
                   "smoother_noise_scale)", 1e-10, 1e3),
+    ParameterSpec("smoother_zero_phase_seconds", 1.0, "s",
+                  "6-D smoother (batch only): its forward pass measures the accelerometer low-passed forward and "
+                  "backward with this time constant in the world frame of the online estimate (zero phase, as "
+                  "offline VQF; one online pass first), instead of smoother_accel_lowpass_seconds' causal low-pass "
+                  "(0: off; 9-D runs keep the causal one)", 0.0, 100.0),
+    ParameterSpec("smoother_zero_phase_noise", 0.02367, "(m/s^2)^2 s",
+                  "noise density of that zero-phase accelerometer (before smoother_noise_scale)", 1e-10, 1e3),
     ParameterSpec("smoother_decouple_heading", True, "",
                   "9-D smoother (batch only): split its gain about the world vertical as the forward pass does (a "
                   "heading difference does not tilt the smoothed estimate, a tilt difference does not turn it)"),
@@ -262,7 +269,8 @@ class FilterConfig:
     low-passed accelerometer's density x2 with ``rate_orientation_noise``; the gyro's density x0.1
     and the orientation's process noise x2. Their common level and the smoother's
     ``smoother_noise_scale`` (0.58) were then chosen for an honest covariance, by the NEES on
-    folds (``tools/tune.py --broad --levels``, docs/estimator.md)."""
+    folds (``tools/tune.py --broad --levels``, docs/estimator.md). Last, the 6-D smoother's
+    zero-phase accelerometer (1 s, half the causal one's density; 6-D folds)."""
 
     initial_covariance: tuple[float, ...] = _D["initial_covariance"]
     process_noise: tuple[float, ...] = _D["process_noise"]
@@ -304,6 +312,8 @@ class FilterConfig:
     heading_process_noise: float = _D["heading_process_noise"]
     smoother_accel_lowpass_seconds: float = _D["smoother_accel_lowpass_seconds"]
     smoother_accel_lowpass_noise: float = _D["smoother_accel_lowpass_noise"]
+    smoother_zero_phase_seconds: float = _D["smoother_zero_phase_seconds"]
+    smoother_zero_phase_noise: float = _D["smoother_zero_phase_noise"]
     smoother_decouple_heading: bool = _D["smoother_decouple_heading"]
     max_angular_rate: float = _D["max_angular_rate"]
     max_acceleration: float = _D["max_acceleration"]
@@ -320,26 +330,38 @@ class FilterConfig:
         plain = dict(gyro_bias_estimation=False, startup_bias_seconds=0.0, rest_seconds=0.0, accel_lowpass_seconds=0.0,
                      accel_norm_gate=math.inf, accel_mahalanobis_gate=math.inf, frozen_gyro_samples=0,
                      gyro_saturation=math.inf, rate_orientation_noise=0.0, heading_process_noise=0.0,
-                     smoother_accel_lowpass_seconds=0.0, smoother_decouple_heading=False)
+                     smoother_accel_lowpass_seconds=0.0, smoother_zero_phase_seconds=0.0,
+                     smoother_decouple_heading=False)
         return cls(**{**plain, **changes})
 
-    def offline(self) -> FilterConfig:
-        """The configuration the RTS smoother's forward pass runs: this one with the smoother's own
-        accelerometer low-pass (``accel_lowpass_seconds = smoother_accel_lowpass_seconds``, a short
-        one, and while it is > 0 ``accel_lowpass_noise = smoother_accel_lowpass_noise``; 0: the raw
-        accelerometer), then every noise :meth:`noise_scaled` by ``smoother_noise_scale``. (The
-        online filter's 2 s low-pass would count correlated measurements twice in the smoother;
-        the raw accelerometer taught the smoothed gyro bias wrong in translation: the short
-        low-pass with a density 8x the online one's is between the two,
+    def smoother_zero_phase(self, magnetometer: bool = False) -> bool:
+        """Whether the smoother's forward pass measures the zero-phase accelerometer
+        (``smoother_zero_phase_seconds`` > 0, 6-D: ``magnetometer`` false)."""
+        return self.smoother_zero_phase_seconds > 0.0 and not magnetometer
+
+    def offline(self, magnetometer: bool = False) -> FilterConfig:
+        """The configuration the RTS smoother's forward pass runs (``magnetometer``: a 9-D run):
+        this one with the smoother's accelerometer, then every noise :meth:`noise_scaled` by
+        ``smoother_noise_scale``. In 6-D with ``smoother_zero_phase_seconds`` > 0 that is the
+        zero-phase low-pass (``accel_lowpass_seconds = smoother_zero_phase_seconds``, ``accel_lowpass_noise
+        = smoother_zero_phase_noise``; the measurement itself comes from ``ukf.zero_phase_accel``);
+        otherwise the causal low-pass ``smoother_accel_lowpass_seconds`` (while > 0 with
+        ``smoother_accel_lowpass_noise``; 0: the raw accelerometer). (The online filter's 2 s causal
+        low-pass would count correlated measurements twice in the smoother, the raw accelerometer
+        taught the smoothed gyro bias wrong in translation; the zero-phase one is the more accurate
+        in 6-D, but in 9-D it let the magnetometer's disturbance gate pass more disturbed samples:
         ``benchmarks/estimator_round2.md``.) The result's scale is 1 and its low-pass the
         smoother's, so ``offline()`` of it is itself."""
-        lowpass = self.smoother_accel_lowpass_seconds
+        if self.smoother_zero_phase(magnetometer):
+            lowpass, noise = self.smoother_zero_phase_seconds, self.smoother_zero_phase_noise
+        else:
+            lowpass, noise = self.smoother_accel_lowpass_seconds, self.smoother_accel_lowpass_noise
         if self.accel_lowpass_seconds == lowpass and self.smoother_noise_scale == 1.0 and (
-                lowpass == 0.0 or self.accel_lowpass_noise == self.smoother_accel_lowpass_noise):
+                lowpass == 0.0 or self.accel_lowpass_noise == noise):
             return self
         changes: dict[str, Value] = dict(accel_lowpass_seconds=lowpass, smoother_noise_scale=1.0)
         if lowpass > 0.0:
-            changes["accel_lowpass_noise"] = self.smoother_accel_lowpass_noise
+            changes["accel_lowpass_noise"] = noise
         return self.replace(**changes).noise_scaled(self.smoother_noise_scale)
 
     def noise_scaled(self, factor: float) -> FilterConfig:
@@ -363,7 +385,8 @@ class FilterConfig:
                             frozen_gyro_pseudo_std=root * self.frozen_gyro_pseudo_std,
                             rate_orientation_noise=factor * self.rate_orientation_noise,
                             heading_process_noise=factor * self.heading_process_noise,
-                            smoother_accel_lowpass_noise=factor * self.smoother_accel_lowpass_noise)
+                            smoother_accel_lowpass_noise=factor * self.smoother_accel_lowpass_noise,
+                            smoother_zero_phase_noise=factor * self.smoother_zero_phase_noise)
 
     @property
     def state_size(self) -> int:

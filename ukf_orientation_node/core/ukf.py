@@ -30,7 +30,8 @@ from ukf_orientation_node.core.kernels import (
     A_ACCEL_D2, A_GYRO_BIAS, A_INITIALIZED, A_MAG_INIT, A_STARTUP_DONE, A_T, C_ACCEL_REJECTED, C_ACCEL_USED, C_AT_REST,
     C_CLAMPED, C_FROZEN_EPISODES, C_FROZEN_SAMPLES, C_GYRO_USED, C_MAG_RECOVERIES, C_MAG_REJECTED, C_MAG_SAMPLES,
     C_MAG_USED, C_MEAN_ITERATIONS, C_REST_SAMPLES, C_SAMPLES, C_SATURATED, DET_EPISODES, DET_SIZE, N_AUX, N_COUNTS,
-    USED_AFTER_RESTART, pack_config, rotation_matrix, rts_smooth, run_log, world_covariance)
+    SWEEP_STATE, USED_AFTER_RESTART, pack_config, rotation_matrix, rts_smooth, run_log, world_covariance,
+    zero_phase_sweep)
 from ukf_orientation_node.core.kernels import (  # noqa: F401 - the input rules' outcomes, public here
     C_DROPPED_NONFINITE, C_DROPPED_ORDER, C_DROPPED_RANGE, C_DROPPED_REPEATED, C_NOT_ADVANCING, C_OUTCOME,
     C_TIME_JUMPS, DROPPED_NONFINITE, DROPPED_OUT_OF_ORDER, DROPPED_OUT_OF_RANGE, DROPPED_REPEATED_STAMP, USED,
@@ -41,7 +42,7 @@ __all__ = ["DROPPED_NONFINITE", "DROPPED_OUT_OF_ORDER", "DROPPED_OUT_OF_RANGE", 
            "USED", "USED_AFTER_RESTART", "USED_RECEIVE_SPACING", "OUTCOMES",
            "FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "attitude_from_accel",
            "initial_covariance", "rotation_matrix", "rts_smooth", "run_filter", "run_filters", "warm_up",
-           "world_covariance"]
+           "world_covariance", "ZeroPhaseLowpass", "zero_phase_accel"]
 
 
 def initial_covariance(q: np.ndarray, diagonal: Iterable[float], state_size: int = 6,
@@ -116,7 +117,7 @@ class FilterStatus:
                    stamps_not_advancing=c[C_NOT_ADVANCING], time_jump_resets=c[C_TIME_JUMPS])
 
 
-_NO_MAG = np.empty((0, 3))      # the magnetometer argument of a 6-D stretch: no rows (never written)
+_NO_ROWS = np.empty((0, 3))     # a (T, 3) argument not given (6-D: no magnetometer; no outside low-pass)
 _NO_TIMES = np.empty(0)          # the receive times of a stretch without them
 
 
@@ -244,7 +245,7 @@ class QuaternionUKF:
 
     def run(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, smooth: bool = False,
             keep_predictions: bool = False, mag: np.ndarray | None = None,
-            received: np.ndarray | None = None) -> FilterOutput:
+            received: np.ndarray | None = None, accel_lowpassed: np.ndarray | None = None) -> FilterOutput:
         """Process a stretch of samples in compiled code, continuing from the current state (call it
         again with the next stretch to stream a long log in bounded memory): ``t`` (T,) s, ``gyro``
         (T, 3) rad/s, ``accel`` (T, 3) m/s^2. Exactly :meth:`step` per sample. ``smooth``: RTS-smooth
@@ -254,9 +255,12 @@ class QuaternionUKF:
         ``mag``: (T, 3) magnetometer samples, tesla, body frame, NaN rows where a step has none
         (None: 6-D). ``received``: (T,) receive times, s (None: unknown), what the input rules go
         by where stamps do not advance. ``t`` are the samples' stamps: the input rules
-        (:data:`OUTCOMES`) decide which are used and at which time."""
+        (:data:`OUTCOMES`) decide which are used and at which time. ``accel_lowpassed``: (T, 3)
+        m/s^2, body frame, the accelerometer measurement to use instead of the filter's own
+        low-pass (the smoother's zero-phase one, :func:`zero_phase_accel`; None: its own)."""
         t, gyro, accel = _log_arrays(t, gyro, accel)
-        mag = _mag_array(mag, t.shape[0])
+        mag = _rows_array(mag, t.shape[0], "mag", "(NaN rows where none)")
+        lowpassed = _rows_array(accel_lowpassed, t.shape[0], "accel_lowpassed", "")
         received = _received_array(received, t.shape[0])
         n = t.shape[0]
         keep = smooth or keep_predictions
@@ -264,7 +268,7 @@ class QuaternionUKF:
         d = self._cov.shape[0]
         out = _outputs(n, d)
         pred = (np.empty((m, 4)), np.empty((m, d - 3)), np.empty((m, d, d)), np.empty((m, d, d)))
-        run_log(self._state(), self._params, t, received, gyro, accel, mag, out, pred, keep)
+        run_log(self._state(), self._params, t, received, gyro, accel, lowpassed, mag, out, pred, keep)
         if smooth and n > 1:
             smooth_segments(out, pred, self.smoother_decouples)
         v = out[1]
@@ -310,8 +314,8 @@ class QuaternionUKF:
         one.accel[0] = accel
         if mag is not None:
             one.mag[0] = mag
-        run_log(self._state(), self._params, one.t, one.received, one.gyro, one.accel,
-                _NO_MAG if mag is None else one.mag, one.out, one.pred, False)
+        run_log(self._state(), self._params, one.t, one.received, one.gyro, one.accel, _NO_ROWS,
+                _NO_ROWS if mag is None else one.mag, one.out, one.pred, False)
         return int(self._counts[C_OUTCOME])
 
     def _state(self) -> tuple[np.ndarray, ...]:
@@ -331,14 +335,68 @@ def run_filter(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, config: Filte
     m/s^2, body frame; the same compiled step the ROS node runs, looped in compiled code.
 
     With ``smooth=True`` the result is the unscented Rauch-Tung-Striebel smoother's
-    (:func:`rts_smooth`): each estimate then uses the whole log, past and future (offline only),
-    with ``config.offline()`` (its own accelerometer low-pass, ``smoother_accel_lowpass_seconds``).
+    (:func:`rts_smooth`, :func:`run_smoother`): each estimate then uses the whole log, past and
+    future (offline only).
     ``mag`` (T, 3), tesla, NaN rows where none: 9-D fusion (heading relative to magnetic north).
     ``received`` (T,) s: the samples' receive times (a bag's log times), for stamps that do not advance.
     """
     config = config or FilterConfig()
-    return QuaternionUKF(config.offline() if smooth else config).run(t, gyro, accel, smooth, mag=mag,
-                                                                     received=received)
+    if smooth:
+        return run_smoother(t, gyro, accel, config, mag=mag, received=received)
+    return QuaternionUKF(config).run(t, gyro, accel, mag=mag, received=received)
+
+
+def run_smoother(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, config: FilterConfig,
+                 mag: np.ndarray | None = None, received: np.ndarray | None = None) -> FilterOutput:
+    """The smoother over a whole log (the inputs as :func:`run_filter`'s): the forward pass with
+    ``config.offline(magnetometer)``, then the RTS backward pass. In 6-D with
+    ``smoother_zero_phase_seconds`` > 0 its accelerometer is :func:`zero_phase_accel` of the
+    online filter's estimate (one online pass first); otherwise the forward pass's own causal
+    low-pass (``smoother_accel_lowpass_seconds``)."""
+    lowpassed = None
+    if config.smoother_zero_phase(mag is not None):
+        online = QuaternionUKF(config).run(t, gyro, accel, received=received)
+        lowpassed = zero_phase_accel(online.t, online.q, accel, online.used, config.smoother_zero_phase_seconds)
+    return QuaternionUKF(config.offline(mag is not None)).run(t, gyro, accel, True, mag=mag, received=received,
+                                                              accel_lowpassed=lowpassed)
+
+
+class ZeroPhaseLowpass:
+    """The 6-D smoother's zero-phase accelerometer over a log in windows
+    (:func:`kernels.zero_phase_sweep`): :meth:`forward` over the windows front to back, then
+    :meth:`backward` over them back to front (each sweep carries its own state from window to
+    window), equal to :func:`zero_phase_accel` over the whole log. ``tau`` s."""
+
+    def __init__(self, tau: float):
+        self.tau = float(tau)
+        self._forward = np.zeros(SWEEP_STATE)
+        self._backward = np.zeros(SWEEP_STATE)
+
+    def forward(self, t: np.ndarray, q: np.ndarray, accel: np.ndarray, used: np.ndarray) -> np.ndarray:
+        """The next window front to back: ``accel`` (T, 3) body frame, m/s^2 -> the world-frame
+        low-pass (T, 3) (NaN rows where not ``used``); ``q`` (T, 4) the online estimate (w, x, y, z)."""
+        return self._sweep(t, q, accel, used, self._forward, False)
+
+    def backward(self, t: np.ndarray, q: np.ndarray, world: np.ndarray, used: np.ndarray) -> np.ndarray:
+        """The next window back to front: :meth:`forward`'s output of it -> the zero-phase
+        accelerometer (T, 3), body frame, m/s^2."""
+        return self._sweep(t, q, world, used, self._backward, True)
+
+    def _sweep(self, t, q, x, used, state, backward: bool) -> np.ndarray:
+        x = np.ascontiguousarray(x, dtype=float)
+        out = np.empty_like(x)
+        zero_phase_sweep(np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(q, dtype=float), x,
+                         np.ascontiguousarray(used, dtype=bool), self.tau, state, backward, out)
+        return out
+
+
+def zero_phase_accel(t: np.ndarray, q: np.ndarray, accel: np.ndarray, used: np.ndarray, tau: float) -> np.ndarray:
+    """The accelerometer (T, 3), m/s^2, body frame, low-passed with time constant ``tau`` s forward
+    and backward in the world frame of the estimate ``q`` (T, 4; w, x, y, z, body to world) over
+    the samples ``used`` (T,) (:func:`kernels.zero_phase_sweep`; NaN rows elsewhere): what the 6-D
+    smoother's forward pass measures. ``t`` (T,) s."""
+    lowpass = ZeroPhaseLowpass(tau)
+    return lowpass.backward(t, q, lowpass.forward(t, q, accel, used), used)
 
 
 def smooth_segments(out: tuple[np.ndarray, ...], pred: tuple[np.ndarray, ...], decouple: bool = False) -> None:
@@ -386,14 +444,14 @@ def _received_array(received: np.ndarray | None, n: int) -> np.ndarray:
     return received
 
 
-def _mag_array(mag: np.ndarray | None, n: int) -> np.ndarray:
-    """The magnetometer argument of the compiled loop: (T, 3) float64, or no rows (6-D)."""
-    if mag is None:
-        return np.empty((0, 3))
-    mag = np.ascontiguousarray(mag, dtype=float)
-    if mag.shape != (n, 3):
-        raise ValueError(f"expected mag of shape ({n}, 3) (NaN rows where none), got {mag.shape}")
-    return mag
+def _rows_array(x: np.ndarray | None, n: int, name: str, note: str) -> np.ndarray:
+    """A (T, 3) argument of the compiled loop (``mag``, ``accel_lowpassed``): float64, or no rows (not given)."""
+    if x is None:
+        return _NO_ROWS
+    x = np.ascontiguousarray(x, dtype=float)
+    if x.shape != (n, 3):
+        raise ValueError(f"expected {name} of shape ({n}, 3){' ' + note if note else ''}, got {x.shape}")
+    return x
 
 
 def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
@@ -404,8 +462,7 @@ def run_filters(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     tuner needs. Each result is what that configuration gives alone."""
     t, gyro, accel = _log_arrays(t, gyro, accel)
     configs = list(configs)
-    one = lambda config: QuaternionUKF(config.offline() if smooth else config).run(  # noqa: E731
-        t, gyro, accel, smooth, mag=mag)
+    one = lambda config: run_filter(t, gyro, accel, config, smooth, mag=mag)  # noqa: E731
     workers = min(len(configs), threads or os.cpu_count() or 1)
     if workers <= 1:
         return [one(c) for c in configs]

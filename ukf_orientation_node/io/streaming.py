@@ -22,6 +22,7 @@ formats and writes the previous chunk.
 """
 from __future__ import annotations
 
+import itertools
 import os
 import queue
 import shutil
@@ -37,21 +38,24 @@ import numpy as np
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples
 from ukf_orientation_node.io import csvfast
-from ukf_orientation_node.core.ukf import USED_AFTER_RESTART, FilterConfig, FilterStatus, QuaternionUKF, rts_smooth
+from ukf_orientation_node.core.ukf import (USED_AFTER_RESTART, FilterConfig, FilterStatus, QuaternionUKF, ZeroPhaseLowpass,
+                                           rts_smooth)
 
 #: Samples per chunk (about 50 MB of working arrays with the CSV text).
 CHUNK = 65_536
 
 class Chunk(NamedTuple):
     """A stretch of SI input: stamps ``t`` (n,) s, ``gyro`` (n, 3) rad/s, ``accel`` (n, 3) m/s^2,
-    body frame; optionally the magnetometer ``mag`` (n, 3) tesla with NaN rows where none, and the
-    receive times ``received`` (n,) s (a bag's log times)."""
+    body frame; optionally the magnetometer ``mag`` (n, 3) tesla with NaN rows where none, the
+    receive times ``received`` (n,) s (a bag's log times) and the smoother's zero-phase
+    accelerometer ``accel_lowpassed`` (n, 3) m/s^2 (:func:`zero_phase_chunks`)."""
 
     t: np.ndarray
     gyro: np.ndarray
     accel: np.ndarray
     mag: np.ndarray | None = None
     received: np.ndarray | None = None
+    accel_lowpassed: np.ndarray | None = None
 
 
 def imu_chunks(t: np.ndarray, counts: np.ndarray, calibration: ImuCalibration, chunk: int = CHUNK,
@@ -77,7 +81,8 @@ def si_chunks(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, chunk: int = C
 
 
 def _run_chunk(ukf: QuaternionUKF, c: Chunk, keep_predictions: bool = False):
-    return ukf.run(c.t, c.gyro, c.accel, keep_predictions=keep_predictions, mag=c.mag, received=c.received)
+    return ukf.run(c.t, c.gyro, c.accel, keep_predictions=keep_predictions, mag=c.mag, received=c.received,
+                   accel_lowpassed=c.accel_lowpassed)
 
 
 # -- CSV -------------------------------------------------------------------------------------------------
@@ -203,8 +208,15 @@ def smoother_records(n: int = 6) -> tuple[np.dtype, np.dtype]:
     return filtered, predicted
 
 
-#: Temporary disk per sample of ``--smooth`` (bytes), 6-state filter (9 states: ``smoother_records(9)``).
-SMOOTH_BYTES_PER_SAMPLE = sum(d.itemsize for d in smoother_records(6))
+#: Per-sample records of the 6-D smoother's input file (:func:`zero_phase_chunks`): the input, the
+#: online estimate and whether the input rules used the sample; ``lowpassed`` holds the forward
+#: sweep's world-frame low-pass, then the zero-phase accelerometer (body frame).
+INPUT_RECORD = np.dtype([("t", "<f8"), ("received", "<f8"), ("gyro", "<f8", (3,)), ("accel", "<f8", (3,)),
+                         ("q", "<f8", (4,)), ("lowpassed", "<f8", (3,)), ("used", "u1")])
+
+#: Temporary disk per sample of ``--smooth`` (bytes), 6-state filter with the zero-phase accelerometer
+#: (9 states: ``smoother_records(9)``; 9-D runs without :data:`INPUT_RECORD`).
+SMOOTH_BYTES_PER_SAMPLE = sum(d.itemsize for d in smoother_records(6)) + INPUT_RECORD.itemsize
 
 
 def _state_vectors(out) -> np.ndarray:
@@ -233,17 +245,55 @@ def _smooth_window(rec: np.ndarray, prec: np.ndarray, decouple: bool) -> None:
     rec["q"], rec["v"], rec["cov"] = q, v, cov
 
 
+def zero_phase_chunks(chunks: Iterator[Chunk], config: FilterConfig, path: Path, chunk: int = CHUNK) -> Iterator[Chunk]:
+    """``chunks`` again, each with the 6-D smoother's zero-phase accelerometer
+    (``Chunk.accel_lowpassed``; :func:`~ukf_orientation_node.core.ukf.zero_phase_accel`, here in
+    windows): the online filter (``config``) and the forward sweep run chunk by chunk into the file
+    ``path`` (:data:`INPUT_RECORD`), the backward sweep over it window by window from the end; then
+    the file is read back front to back. Equal to the in-memory smoother's, sample for sample."""
+    lowpass = ZeroPhaseLowpass(config.smoother_zero_phase_seconds)
+    ukf = QuaternionUKF(config)
+    n = 0
+    with open(path, "wb") as f:
+        for c in chunks:
+            out = _run_chunk(ukf, c)
+            rec = np.empty(out.t.shape[0], INPUT_RECORD)
+            rec["t"], rec["gyro"], rec["accel"], rec["q"], rec["used"] = out.t, c.gyro, c.accel, out.q, out.used
+            rec["received"] = np.nan if c.received is None else c.received
+            rec["lowpassed"] = lowpass.forward(out.t, out.q, rec["accel"], out.used)
+            rec.tofile(f)
+            n += rec.shape[0]
+    with open(path, "r+b") as f:
+        for a in range(((max(n, 1) - 1) // chunk) * chunk, -1, -chunk):
+            rec = _read(f, INPUT_RECORD, a, min(a + chunk, n))
+            rec["lowpassed"] = lowpass.backward(rec["t"], rec["q"], rec["lowpassed"], rec["used"])
+            f.seek(a * INPUT_RECORD.itemsize)
+            rec.tofile(f)
+    with open(path, "rb") as f:
+        for a in range(0, n, chunk):
+            rec = _read(f, INPUT_RECORD, a, min(a + chunk, n))
+            yield Chunk(*(np.ascontiguousarray(rec[k]) for k in ("t", "gyro", "accel")), None,
+                        np.ascontiguousarray(rec["received"]), np.ascontiguousarray(rec["lowpassed"]))
+
+
 def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
                     observers: Sequence = (), chunk: int = CHUNK) -> StreamSummary:
     """The RTS smoother over ``chunks`` (a whole log from a fresh filter) into the CSV, equal to
     ``run_filter(..., smooth=True)`` on the used samples; temporary disk
     :data:`SMOOTH_BYTES_PER_SAMPLE` per used sample in a hidden folder next to ``csv_path``
-    (removed at the end, also on errors). Runs ``config.offline()``."""
-    config = config.offline()
-    ukf = QuaternionUKF(config)
-    filtered_dtype, predicted_dtype = smoother_records(config.state_size)
+    (removed at the end, also on errors). Runs ``config.offline()``, in 6-D with the zero-phase
+    accelerometer (:func:`zero_phase_chunks`, one more pass)."""
+    chunks = iter(chunks)
+    first = next(chunks, None)
+    chunks = itertools.chain([] if first is None else [first], chunks)
+    nine = first is not None and first.mag is not None
     store = Path(tempfile.mkdtemp(prefix=f".{Path(csv_path).name}.", suffix=".smoother", dir=Path(csv_path).parent))
     try:
+        if config.smoother_zero_phase(nine):
+            chunks = zero_phase_chunks(chunks, config, store / "inputs.bin", chunk)
+        config = config.offline(nine)
+        ukf = QuaternionUKF(config)
+        filtered_dtype, predicted_dtype = smoother_records(config.state_size)
         n = read = 0
         with open(store / "filtered.bin", "wb") as ff, open(store / "predicted.bin", "wb") as fp:
             for c in chunks:
