@@ -45,7 +45,8 @@ def test_switches_off_leave_their_other_knobs_unused():
     a, b = (run_filter(t, gyro, accel, off.replace(smoother_zero_phase_noise=x), smooth=True) for x in (0.01, 1.0))
     np.testing.assert_array_equal(a.q, b.q)       # and the zero-phase one's
     on = FilterConfig(**{**OFF, "smoother_zero_phase_seconds": 1.0})
-    a, b = (run_filter(t, gyro, accel, on.replace(smoother_zero_phase_noise=x), smooth=True, mag=mag) for x in (0.01, 1.0))
+    a, b = (run_filter(t, gyro, accel, on.replace(smoother_zero_phase_noise=x), smooth=True, mag=mag)
+            for x in (0.01, 1.0))
     np.testing.assert_array_equal(a.q, b.q)       # 9-D: the causal low-pass (here none), not the zero-phase one
 
 

@@ -34,8 +34,9 @@ measurement (:func:`_rest_detect`); the accelerometer low-passed in an almost in
 rejection (:func:`_mag_step`, :func:`_mag_undisturbed`); orientation process noise that grows with
 the gyro rate (:func:`_process_diagonal`) and process noise about the world vertical (the heading,
 :func:`_predict`); a smoother whose gain is split about the world vertical in 9-D
-(:func:`_split_about_vertical`). Every kernel works for n = 6 or 9 (the sizes come from the
-arrays), so one compiled signature serves both.
+(:func:`_split_about_vertical`), whose 6-D forward pass may measure a zero-phase accelerometer
+given from outside (:func:`zero_phase_sweep`). Every kernel works for n = 6 or 9 (the sizes come
+from the arrays), so one compiled signature serves both.
 
 The file, in order: the packed layouts; quaternions; small linear algebra; the unscented transform
 (sigma points, mean, predict, update); the sensors, each with the measurement rows it contributes
@@ -47,9 +48,9 @@ The ROS node calls it once per message with a stretch of one sample (``Quaternio
 ``run_filter`` (the batch mode) once per log, so their outputs agree sample for sample. ``_step``
 is inlined into ``run_log`` (``inline="always"``) rather than compiled on its own: numba emits
 machine code for every compiled function together with everything it calls, so a separately
-compiled step would be compiled twice, alone and inside the loop. The smoother :func:`rts_smooth`
-is the other entry. :func:`separately_compiled` names the kernels the compile helper process
-compiles beside the loop (``ukf_orientation_node.core.compile``).
+compiled step would be compiled twice, alone and inside the loop. The smoother's :func:`rts_smooth`
+and :func:`zero_phase_sweep` are the other entries. :func:`separately_compiled` names the kernels
+the compile helper process compiles beside the loop (``ukf_orientation_node.core.compile``).
 
 Every ``@njit`` function of the filter lives in this one module: numba's cache keys a compiled
 kernel on its own file only, so a kernel calling into another file could run stale code after an
@@ -1561,7 +1562,8 @@ def run_log(state, params, t, received, gyro, accel, accel_lowpassed, mag, out, 
     """:func:`_step` over a stretch of samples (T >= 1), continuing from ``state``, writing each
     sample's results (``accel_lowpassed``: (T, 3) the low-passed accelerometer given from outside,
     or no rows: the filter's own low-pass; ``mag``: (T, 3) magnetometer samples, NaN rows where
-    none, or no rows for a 6-D run); with ``keep_predictions`` the predictions and cross-covariances are kept in ``pred``
+    none, or no rows for a 6-D run); with ``keep_predictions`` the predictions and
+    cross-covariances are kept in ``pred``
     (what :func:`rts_smooth` needs).
 
     ``t`` (T,) stamps and ``received`` (T,) receive times (no rows: unknown), s: the input rules'

@@ -41,8 +41,8 @@ from ukf_orientation_node.core.parameters import FilterConfig
 __all__ = ["DROPPED_NONFINITE", "DROPPED_OUT_OF_ORDER", "DROPPED_OUT_OF_RANGE", "DROPPED_REPEATED_STAMP",
            "USED", "USED_AFTER_RESTART", "USED_RECEIVE_SPACING", "OUTCOMES",
            "FilterConfig", "FilterOutput", "FilterStatus", "QuaternionUKF", "attitude_from_accel",
-           "initial_covariance", "rotation_matrix", "rts_smooth", "run_filter", "run_filters", "warm_up",
-           "world_covariance", "ZeroPhaseLowpass", "zero_phase_accel"]
+           "initial_covariance", "rotation_matrix", "rts_smooth", "run_filter", "run_filters", "run_smoother",
+           "warm_up", "world_covariance", "ZeroPhaseLowpass", "zero_phase_accel"]
 
 
 def initial_covariance(q: np.ndarray, diagonal: Iterable[float], state_size: int = 6,

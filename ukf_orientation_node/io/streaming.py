@@ -14,8 +14,11 @@ Memory is the log's input arrays plus a few chunks, whatever its length:
   the sample's index, its outcome and the two flags 995 B; used samples only): they go to two
   binary files in a temporary folder next to the output (10 GB at 10 M samples), are read back
   window by window from the end and the smoothed states written over the filtered ones (each
-  stretch between filter restarts on its own); the CSV is then written front to back. Float64 all
-  the way, so the smoothed CSV equals the in-memory smoother's.
+  stretch between filter restarts on its own); the CSV is then written front to back. In 6-D the
+  smoother's zero-phase accelerometer needs one pass before that (:func:`zero_phase_chunks`: the
+  online filter and the low-pass's forward sweep into a third file of the inputs, 121 B per
+  sample, its backward sweep window by window from the end). Float64 all the way, so the smoothed
+  CSV equals the in-memory smoother's.
 
 The filter runs in a worker thread (its compiled loop releases the GIL) while the main thread
 formats and writes the previous chunk.
@@ -38,8 +41,8 @@ import numpy as np
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples
 from ukf_orientation_node.io import csvfast
-from ukf_orientation_node.core.ukf import (USED_AFTER_RESTART, FilterConfig, FilterStatus, QuaternionUKF, ZeroPhaseLowpass,
-                                           rts_smooth)
+from ukf_orientation_node.core.ukf import (USED_AFTER_RESTART, FilterConfig, FilterStatus, QuaternionUKF,
+                                           ZeroPhaseLowpass, rts_smooth)
 
 #: Samples per chunk (about 50 MB of working arrays with the CSV text).
 CHUNK = 65_536
