@@ -6,11 +6,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from helpers import REAL_BROAD, needs_real_broad
+from helpers import REAL_BROAD, needs_real_broad, simulated_motion
 
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor.logs import load_broad_log
-from ukf_orientation_node.core.ukf import FilterConfig, run_filter, zero_phase_accel
+from ukf_orientation_node.core.ukf import USED_AFTER_RESTART, FilterConfig, run_filter, zero_phase_accel
+from ukf_orientation_node.io import streaming
+from ukf_orientation_node.offline.batch import CSV_COLUMNS
 from ukf_orientation_node.offline.evaluation import benchmark_errors
 
 GRAVITY = np.array([0.0, 0.0, 9.81])
@@ -67,6 +69,26 @@ def test_unused_samples_are_skipped_and_come_out_nan():
     assert np.isnan(out[~used]).all()
     np.testing.assert_array_equal(out[used], zero_phase_accel(t[used], q[used], accel[used], np.ones(used.sum(), bool),
                                                               0.5))
+
+
+def test_the_zero_phase_smoother_over_bad_samples_and_a_restart_streams_the_same(tmp_path):
+    """Dropped samples (NaN, inf, a repeated stamp) and a time jump (a filter restart): the
+    smoothed estimate stays finite and the streamed smoother (windows shorter than the log)
+    writes the in-memory one's rows."""
+    t, gyro, accel, _, _ = simulated_motion(seconds=30.0)
+    t, gyro, accel = t.copy(), gyro.copy(), accel.copy()
+    accel[500] = np.nan
+    gyro[900] = np.inf
+    t[1500:] += 50.0
+    t[2000] = t[1999]
+    out = run_filter(t, gyro, accel, FilterConfig(), smooth=True)
+    assert np.isfinite(out.q).all() and np.count_nonzero(out.outcome == USED_AFTER_RESTART) == 1
+    assert np.count_nonzero(~out.used) == 3
+    summary = streaming.stream_smoother(streaming.si_chunks(t, gyro, accel, chunk=700), FilterConfig(),
+                                        tmp_path / "s.csv", list(CSV_COLUMNS), chunk=700)
+    assert summary.rows == np.count_nonzero(out.used)
+    table = np.loadtxt(tmp_path / "s.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(table[:, 1:5], out.q[out.used])
 
 
 @needs_real_broad
