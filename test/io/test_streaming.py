@@ -143,19 +143,9 @@ def test_an_error_mid_stream_leaves_no_csv_and_no_temporaries(tmp_path, log, smo
     assert list(tmp_path.iterdir()) == []
 
 
-def test_a_broken_input_during_the_zero_phase_pass_leaves_no_temporaries(tmp_path, log):
-    imu, cal, _ = log
-
-    def chunks():
-        yield from streaming.imu_chunks(imu.t, imu.counts, cal, stop=1000, chunk=300)
-        raise ValueError("broken input")
-
-    with pytest.raises(ValueError, match="broken input"):
-        streaming.stream_smoother(chunks(), FilterConfig(), tmp_path / "e.csv", list(CSV_COLUMNS), chunk=300)
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_an_error_in_the_filter_thread_reaches_the_caller(tmp_path, log):
+@pytest.mark.parametrize("smooth", [False, True], ids=["filter thread", "zero-phase pass"])
+def test_a_broken_input_reaches_the_caller_and_leaves_no_temporaries(tmp_path, log, smooth):
+    """The online filter's worker thread; the generic 6-D smoother's first pass (its input file)."""
     imu, cal, cfg = log
 
     def chunks():
@@ -163,5 +153,8 @@ def test_an_error_in_the_filter_thread_reaches_the_caller(tmp_path, log):
         raise ValueError("broken input")
 
     with pytest.raises(ValueError, match="broken input"):
-        streaming.stream_filter(chunks(), cfg, tmp_path / "e.csv", list(CSV_COLUMNS))
+        if smooth:
+            streaming.stream_smoother(chunks(), FilterConfig(), tmp_path / "e.csv", list(CSV_COLUMNS), chunk=300)
+        else:
+            streaming.stream_filter(chunks(), cfg, tmp_path / "e.csv", list(CSV_COLUMNS))
     assert list(tmp_path.iterdir()) == []
