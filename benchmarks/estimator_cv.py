@@ -34,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 import numpy as np  # noqa: E402
 
 import _broad_eval as be  # noqa: E402
-from ukf_orientation_node.offline.evaluation import broad_folds, inclination_nees  # noqa: E402
+from ukf_orientation_node.offline.evaluation import CHI2_2DOF_3SIGMA, broad_folds, inclination_nees  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 
 CACHE = Path("/tmp/estimator_cv")
@@ -64,7 +64,7 @@ def score_trial(cfg: FilterConfig, log) -> dict:
         d = inclination_nees(o.q, o.covariance, log.truth)[e.ok]
         d = d[np.isfinite(d)]
         out[f"nees_{mode}"] = float(d.mean())
-        out[f"inside_{mode}"] = float(np.mean(d <= 11.829))
+        out[f"inside_{mode}"] = float(np.mean(d <= CHI2_2DOF_3SIGMA))
         out[f"n_{mode}"] = int(d.size)
     for mode, smooth in (("online", False), ("smoothed", True)):
         o = run_filter(log.t, log.gyro, log.accel, cfg, smooth=smooth, mag=log.mag)

@@ -1012,6 +1012,14 @@ def _rate_rows(z, noise, params, frozen, at_rest):
 # Accelerometer: the low-pass in an almost inertial frame and its rows
 # ---------------------------------------------------------------------------------------------
 @njit(**JIT)
+def _lowpass_gain(dt, tau, elapsed):
+    """Gain of one step of ``dt`` s of a first-order low-pass with time constant ``tau`` s that
+    started ``elapsed`` s ago (this step included): ``1 - exp(-dt / tau)``, but at least the
+    running mean's ``dt / elapsed``, so its first ``tau`` seconds do not linger on the first sample."""
+    return max(1.0 - math.exp(-dt / tau), dt / max(elapsed, 1e-12))
+
+
+@njit(**JIT)
 def _accel_lowpass(aux, rate, dt, accel, tau, restart):
     """The accelerometer low-passed in an almost inertial frame (VQF, Laidig & Seel 2023): the
     frame ``I`` follows the body by integrating the bias-corrected gyro ``rate`` (rad/s: the raw
@@ -1042,7 +1050,7 @@ def _accel_lowpass(aux, rate, dt, accel, tau, restart):
         frame = _row(_normalized(_qmul(frame, _qexp(turn))[0]))
         r = rotation_matrix(frame[0])
         aux[A_LP_SECONDS] += dt
-        alpha = max(1.0 - math.exp(-dt / tau), dt / max(aux[A_LP_SECONDS], 1e-12))
+        alpha = _lowpass_gain(dt, tau, aux[A_LP_SECONDS])
         for i in range(3):
             a_i = r[i, 0] * accel[0] + r[i, 1] * accel[1] + r[i, 2] * accel[2]
             aux[A_LP_ACCEL + i] += alpha * (a_i - aux[A_LP_ACCEL + i])
@@ -1109,9 +1117,9 @@ def zero_phase_sweep(t, q, x, used, tau, state, backward, out):
         else:
             dt = abs(t[k] - state[4])
             state[3] += dt
-            alpha = max(1.0 - math.exp(-dt / tau), dt / max(state[3], 1e-12))
+            alpha = _lowpass_gain(dt, tau, state[3])
             for i in range(3):
-                state[i] += min(alpha, 1.0) * (v[i] - state[i])
+                state[i] += alpha * (v[i] - state[i])
         state[4] = t[k]
         for i in range(3):
             out[k, i] = (r[0, i] * state[0] + r[1, i] * state[1] + r[2, i] * state[2]) if backward else state[i]
