@@ -226,6 +226,14 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
          base if (tau, f) == (1.0, 0.5) else
          base.replace(smoother_zero_phase_seconds=tau, smoother_zero_phase_noise=f * base.smoother_accel_lowpass_noise))
         for tau in (0.5, 1.0, 2.0) for f in (0.35, 0.5, 0.7)]
+    # 6-D: the online low-pass in the world frame of the filter's own estimate (shipped: 2 s, noise x1)
+    # against VQF's gyro-integrated frame (before); time constant x noise density (accel_lowpass_noise)
+    gyro_frame = base.replace(accel_lowpass_estimate_frame=False)
+    g["estimate_frame"] = [("gyro-integrated frame (before)", gyro_frame)] + [
+        (f"estimate frame, {tau:g} s, noise x{f:g}" + (" (shipped)" if (tau, f) == (2.0, 1.0) else ""),
+         base if (tau, f) == (2.0, 1.0) else
+         base.replace(accel_lowpass_seconds=tau, accel_lowpass_noise=f * base.accel_lowpass_noise))
+        for tau in (1.0, 2.0, 3.0) for f in (1.0, 2.0, 3.0)]
     return g
 
 

@@ -31,6 +31,9 @@ ukf_orientation_node:
     # the accelerometer low-passed in an almost inertial frame (VQF): time constant s, its noise density
     accel_lowpass_seconds: 2.0
     accel_lowpass_noise: 0.01183
+    # 6-D: that low-pass in the world frame of the filter's own estimate (held to gravity by the filter)
+    # instead of VQF's gyro-integrated frame (which drifts with the gyro's scale errors)
+    accel_lowpass_estimate_frame: true
     # rest: quiet for rest_seconds -> zero-rate pseudo measurement (pins the bias)
     rest_seconds: 1.5
     rest_gyro_threshold: 0.035

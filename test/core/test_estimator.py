@@ -70,9 +70,12 @@ def test_appendix_configuration_is_the_plain_six_state_ukf():
 
 
 def test_low_pass_rejects_the_bodys_own_acceleration():
-    """Hand motion plus a 4 m/s^2 shake of the whole body (1.3 and 0.9 Hz, horizontal): after the
-    start-up (8 s; the first attitude comes from a shaken sample either way) the inertial-frame
-    low-pass keeps the tilt where the raw accelerometer is pulled off by the motion."""
+    """Hand motion plus a 4 m/s^2 shake of the whole body (1.3 and 0.9 Hz, horizontal), an exact
+    gyro: after the start-up (8 s; the first attitude comes from a shaken sample either way) the
+    inertial-frame low-pass keeps the tilt where the raw accelerometer is pulled off by the motion.
+    VQF's gyro-integrated frame (exactly inertial with this gyro) does it best; the 6-D default, the
+    estimate's frame, less well (0.75 against 0.46 deg, raw 0.87: the price of following the
+    estimate instead of the gyro, ``benchmarks/estimator_round2.md``) but still better than raw."""
     log = sim.simulate(seed=7, duration=40.0, frozen_gyro_episodes=0)
     t = log.t_imu - log.t_imu[0]
     shake = np.column_stack([4.0 * np.sin(2 * np.pi * 1.3 * t), 3.0 * np.sin(2 * np.pi * 0.9 * t + 1), 0 * t])
@@ -81,20 +84,23 @@ def test_low_pass_rejects_the_bodys_own_acceleration():
     raw = FilterConfig(accel_lowpass_seconds=0.0)
     after = t > 8.0
     errs = [benchmark_errors(run_filter(t, log.omega_true, accel, c).q[after], log.q_true[after]).inclination_rmse
-            for c in (raw, raw.replace(accel_lowpass_seconds=2.0))]
-    assert errs[1] < 0.85 * errs[0], errs
+            for c in (raw, raw.replace(accel_lowpass_seconds=2.0, accel_lowpass_estimate_frame=False), FilterConfig())]
+    assert errs[1] < 0.6 * errs[0] and errs[2] < 0.9 * errs[0], errs
 
 
 def test_smoother_runs_its_own_low_pass():
     """The smoother's forward pass low-passes with ``smoother_accel_lowpass_seconds`` (0: the raw
     accelerometer) and its own noise density, not the online filter's: in 9-D, and in 6-D without
-    the zero-phase accelerometer."""
+    the zero-phase accelerometer; always in the gyro-integrated frame (the online filter's 6-D
+    estimate frame is not the smoother's)."""
     default = FilterConfig()
     assert default.offline(magnetometer=True).accel_lowpass_seconds == default.smoother_accel_lowpass_seconds > 0.0
     assert default.offline().accel_lowpass_seconds == default.smoother_zero_phase_seconds > 0.0
+    assert default.accel_lowpass_estimate_frame and not default.offline().accel_lowpass_estimate_frame
     cfg = FilterConfig(accel_lowpass_seconds=2.0, smoother_noise_scale=1.0, smoother_accel_lowpass_seconds=0.0,
                        smoother_zero_phase_seconds=0.0)
-    assert cfg.offline().accel_lowpass_seconds == 0.0 and cfg.offline().replace(accel_lowpass_seconds=2.0) == cfg
+    assert cfg.offline().accel_lowpass_seconds == 0.0
+    assert cfg.offline().replace(accel_lowpass_seconds=2.0, accel_lowpass_estimate_frame=True) == cfg
     t, gyro, accel, _, _ = simulated_motion(seconds=20.0)
     np.testing.assert_array_equal(run_filter(t, gyro, accel, cfg, smooth=True).q,
                                   run_filter(t, gyro, accel, cfg.offline(), smooth=True).q)
@@ -127,9 +133,11 @@ def test_smoother_noise_scale_sets_the_smoothed_covariance_only():
     offline = cfg.offline()
     assert offline.smoother_noise_scale == 1.0 and offline.offline() is offline
     assert offline == base.noise_scaled(0.25).replace(accel_lowpass_seconds=base.smoother_zero_phase_seconds,
+                                                      accel_lowpass_estimate_frame=False,
                                                       accel_lowpass_noise=0.25 * base.smoother_zero_phase_noise)
     nine = cfg.offline(magnetometer=True)
     assert nine == base.noise_scaled(0.25).replace(accel_lowpass_seconds=base.smoother_accel_lowpass_seconds,
+                                                   accel_lowpass_estimate_frame=False,
                                                    accel_lowpass_noise=0.25 * base.smoother_accel_lowpass_noise)
     assert nine.offline(magnetometer=True) is nine
     np.testing.assert_array_equal(run_filter(t, gyro, accel, cfg).q, run_filter(t, gyro, accel, base).q)  # online
@@ -306,12 +314,14 @@ def test_match_to_imu_is_the_nodes_rule():
 @needs_real_broad
 def test_nine_d_heading_on_broad_trials():
     """Generic defaults with the magnetometer on the undisturbed slow-rotation trial and a trial
-    with a magnet attached: heading within a few degrees, inclination no worse than 6-D."""
+    with a magnet attached: heading within a few degrees, inclination no worse than 6-D with the same
+    accelerometer low-pass (the gyro-integrated frame: 6-D's estimate frame is not used in 9-D)."""
     for stem, limit in (("01_", 3.5), ("32_", 4.0)):
         log = load_broad_log(next(REAL_BROAD.glob(stem + "*.mat")))
         nine = benchmark_errors(run_filter(log.t, log.gyro, log.accel, FilterConfig(), mag=log.mag).q,
                                 log.truth, log.movement)
-        six = benchmark_errors(run_filter(log.t, log.gyro, log.accel, FilterConfig()).q, log.truth, log.movement)
+        gyro_frame = FilterConfig(accel_lowpass_estimate_frame=False)
+        six = benchmark_errors(run_filter(log.t, log.gyro, log.accel, gyro_frame).q, log.truth, log.movement)
         assert nine.heading_rmse < limit and nine.inclination_rmse <= six.inclination_rmse + 0.05, (stem, nine, six)
 
 

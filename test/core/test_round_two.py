@@ -166,3 +166,64 @@ def test_process_diagonal_adds_the_rate_term_to_the_orientation_only():
     moving = k._process_diagonal(params, 9, np.array([1.0, 2.0, 2.0]))
     np.testing.assert_allclose(moving[:3] - base[:3], 9e-3, rtol=1e-12)
     np.testing.assert_array_equal(moving[3:], base[3:])
+
+
+def _spin(seconds: float = 40.0, rate: float = 200.0, scale: float = 1.01, tilt: float = 0.0):
+    """A board tilted by ``tilt`` rad about x, turning steadily at 2 rad/s about a body axis 30 deg
+    from its z axis (after 2 s at rest), read by a gyro with a scale-factor error ``scale``; the
+    accelerometer sees gravity only."""
+    t = np.arange(int(seconds * rate)) / rate
+    axis = np.array([np.sin(np.radians(30.0)), 0.0, np.cos(np.radians(30.0))])
+    w = np.outer(2.0 * (t > 2.0), axis)
+    q = np.empty((t.size, 4))
+    q[0] = [np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0]
+    for i in range(1, t.size):
+        q[i] = quat.multiply(q[i - 1][None], quat.exp((w[i] / rate)[None]))[0]
+    accel = quat.rotate(quat.conjugate(q), np.tile([0.0, 0.0, 9.81], (t.size, 1)))
+    return t, scale * w, accel, q
+
+
+def _tilt_error_deg(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """Angle between the estimated and the true world vertical in the body frame, deg."""
+    up = np.tile([0.0, 0.0, 1.0], (q_est.shape[0], 1))
+    a, b = quat.rotate(quat.conjugate(q_est), up), quat.rotate(quat.conjugate(q_true), up)
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=1), -1.0, 1.0)))
+
+
+def test_estimate_frame_removes_the_low_pass_lag_of_a_gyro_scale_error():
+    """In sustained rotation a gyro scale error turns VQF's gyro-integrated frame away from the world,
+    and the 2 s low-pass lags that drift: a lasting tilt error. In the estimate's frame, which the
+    filter holds to gravity, it is smaller (here about 2x)."""
+    t, gyro, accel, q_true = _spin()
+    late = t > 20.0
+    err = {frame: _tilt_error_deg(run_filter(t, gyro, accel, FilterConfig(accel_lowpass_estimate_frame=frame)).q,
+                                  q_true)[late].mean() for frame in (False, True)}
+    assert err[True] < 0.6 * err[False], err
+    # with an exact gyro both frames are right
+    t, gyro, accel, q_true = _spin(scale=1.0)
+    for frame in (False, True):
+        assert _tilt_error_deg(run_filter(t, gyro, accel, FilterConfig(accel_lowpass_estimate_frame=frame)).q,
+                               q_true)[late].mean() < 0.1
+
+
+def test_estimate_frame_is_six_d_only():
+    """With a magnetometer sample from the first step on, the 9-D filter runs the gyro-integrated frame
+    whatever accel_lowpass_estimate_frame says (bit for bit); in 6-D the switch acts."""
+    t, gyro, accel, _, mag = _swing(field=True)
+    on, off = FilterConfig(), FilterConfig(accel_lowpass_estimate_frame=False)
+    np.testing.assert_array_equal(run_filter(t, gyro, accel, on, mag=mag).q, run_filter(t, gyro, accel, off, mag=mag).q)
+    assert not np.array_equal(run_filter(t, gyro, accel, on).q, run_filter(t, gyro, accel, off).q)
+
+
+def test_switching_the_frame_at_run_time_restarts_the_low_pass():
+    """accel_lowpass_estimate_frame changed while running (a node's parameter): the low-pass starts
+    over in the new frame instead of reading its old frame's vector in the new one, so the tilt stays
+    as good as a filter that ran in that frame throughout."""
+    t, gyro, accel, q_true = _spin(seconds=30.0, scale=1.0, tilt=0.7)
+    half = t.size // 2
+    for first in (False, True):
+        ukf = QuaternionUKF(FilterConfig(accel_lowpass_estimate_frame=first))
+        ukf.run(t[:half], gyro[:half], accel[:half])
+        ukf.set_config(FilterConfig(accel_lowpass_estimate_frame=not first))
+        q = ukf.run(t[half:], gyro[half:], accel[half:]).q
+        assert _tilt_error_deg(q, q_true[half:]).max() < 0.5, first

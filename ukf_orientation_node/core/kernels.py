@@ -126,6 +126,7 @@ CONFIG = Layout(
     ("mag_reference_seconds", 1), ("declination", 1), ("mag_hard_iron", 3), ("mag_soft_iron", 9),
     ("mag_heading_gate", 1), ("max_angular_rate", 1), ("max_acceleration", 1), ("constant_dt", 1),
     ("max_stamp_jump", 1), ("rate_orientation_noise", 1), ("heading_process_noise", 1),
+    ("accel_lowpass_estimate_frame", 1),
 )
 #: Fields of FilterConfig that are not packed, and where they act instead.
 UNPACKED = {"gyro_bias_estimation": "the state's size (QuaternionUKF)",
@@ -156,6 +157,7 @@ P_BIAS_NOISE = CONFIG.offset("gyro_bias_noise")
 P_BIAS_STD = CONFIG.offset("initial_gyro_bias_std")
 P_LOWPASS = CONFIG.offset("accel_lowpass_seconds")
 P_LOWPASS_NOISE = CONFIG.offset("accel_lowpass_noise")
+P_LOWPASS_ESTIMATE_FRAME = CONFIG.offset("accel_lowpass_estimate_frame")
 P_REST_SECONDS = CONFIG.offset("rest_seconds")
 P_REST_GYRO = CONFIG.offset("rest_gyro_threshold")
 P_REST_ACCEL = CONFIG.offset("rest_accel_threshold")
@@ -208,6 +210,7 @@ STATE = Layout(
     ("last_received", 1),               # its receive time, s (NaN: unknown)
     ("time_offset", 1),                 # filter time minus stamp (non-zero after stamps that did not advance)
     ("typical_dt", 1),                  # the typical step, s (what a gap is longer than)
+    ("lp_estimate_frame", 1),           # accelerometer low-pass: 1 while in the estimate's frame
 )
 A_T = STATE.offset("t")
 A_T0 = STATE.offset("t0")
@@ -221,6 +224,7 @@ A_ACCEL_D2 = STATE.offset("accel_d2")
 A_LP_INIT = STATE.offset("lp_init")
 A_LP_Q = STATE.offset("lp_q")
 A_LP_ACCEL = STATE.offset("lp_accel")
+A_LP_ESTIMATE_FRAME = STATE.offset("lp_estimate_frame")
 A_REST_GYRO = STATE.offset("rest_gyro")
 A_REST_ACCEL = STATE.offset("rest_accel")
 A_QUIET_SECONDS = STATE.offset("quiet_seconds")
@@ -1020,31 +1024,45 @@ def _lowpass_gain(dt, tau, elapsed):
 
 
 @njit(**JIT)
-def _accel_lowpass(aux, rate, dt, accel, tau, restart):
+def _accel_lowpass(aux, q, rate, dt, accel, tau, estimate_frame, restart):
     """The accelerometer low-passed in an almost inertial frame (VQF, Laidig & Seel 2023): the
-    frame ``I`` follows the body by integrating the bias-corrected gyro ``rate`` (rad/s: the raw
-    rate, not the filter's smoothed one, so quick turns and taps are followed at once; ``q_I <- q_I
-    exp(rate dt)``), the specific force is rotated into it, low-passed there with time constant
-    ``tau`` s (first order; gravity is constant in ``I`` and passes, the body's own accelerations
-    average out) and rotated back into the body frame. ``tau`` 0: the raw accelerometer. A gap
-    (``restart``) starts the filter over at the current sample; for its first ``tau`` seconds it
-    is the running mean (gain ``dt / elapsed``), so the first samples do not linger."""
+    specific force is rotated into a frame ``I`` that follows the body's rotation, low-passed there
+    with time constant ``tau`` s (first order; gravity is constant in ``I`` and passes, the body's
+    own accelerations average out) and rotated back into the body frame. ``tau`` 0: the raw
+    accelerometer.
+
+    The frame ``I`` (body to ``I``, w, x, y, z) moves by the bias-corrected gyro ``rate`` (rad/s:
+    the raw rate, not the filter's smoothed one, so quick turns and taps are followed at once)
+    over each step, ``q_I <- q_I exp(rate dt)``: from its own last value (VQF's gyro-integrated
+    frame), or, with ``estimate_frame``, from the filter's estimate ``q`` of the last step (the
+    world frame, ENU). A gyro-integrated frame drifts with the gyro's scale and misalignment
+    errors, and the low-pass lags that drift by ``tau`` (a tilt error of drift rate x ``tau`` in
+    sustained rotation); the estimate's frame is held to gravity by the filter, so only its
+    error's change over ``tau`` remains (``benchmarks/estimator_round2.md``).
+
+    A gap (``restart``) or a change of frame (the parameter set at run time) starts the filter over
+    at the current sample; for its first ``tau`` seconds it is the running mean (gain ``dt /
+    elapsed``), so the first samples do not linger."""
     out = np.empty(3)
     if tau <= 0.0:
         _set1(out, accel)
         return out
     frame = np.empty((1, 4))
-    if aux[A_LP_INIT] == 0.0 or restart:
+    mode = 1.0 if estimate_frame else 0.0
+    if aux[A_LP_INIT] == 0.0 or restart or aux[A_LP_ESTIMATE_FRAME] != mode:
+        aux[A_LP_ESTIMATE_FRAME] = mode
         frame[0, 0], frame[0, 1], frame[0, 2], frame[0, 3] = 1.0, 0.0, 0.0, 0.0
-        for k in range(3):
-            aux[A_LP_ACCEL + k] = accel[k]
+        if estimate_frame:
+            _set1(frame[0], q)
+        r = rotation_matrix(frame[0])
+        for i in range(3):
+            aux[A_LP_ACCEL + i] = r[i, 0] * accel[0] + r[i, 1] * accel[1] + r[i, 2] * accel[2]
         aux[A_LP_INIT] = 1.0
         aux[A_LP_SECONDS] = 0.0
-        r = rotation_matrix(frame[0])
     else:
         turn = np.empty((1, 3))
         for k in range(4):
-            frame[0, k] = aux[A_LP_Q + k]
+            frame[0, k] = q[k] if estimate_frame else aux[A_LP_Q + k]
         for k in range(3):
             turn[0, k] = rate[k] * dt
         frame = _row(_normalized(_qmul(frame, _qexp(turn))[0]))
@@ -1533,7 +1551,11 @@ def _step(state, prediction, params, stamp, received, gyro, accel, accel_lowpass
     # (the bias-corrected rate: the low-pass's frame and the rate-dependent process noise)
     rate = _corrected_rate(aux, v, gyro, gyro_measured)
     if math.isnan(accel_lowpassed[0]):
-        accel_meas = _accel_lowpass(aux, rate, dt, accel, params[P_LOWPASS], restart)
+        # the estimate's frame only while no magnetometer heading is fused (6-D): in 9-D it cost the
+        # heading (benchmarks/estimator_round2.md); a first field sample with this one counts as fused
+        estimate_frame = (params[P_LOWPASS_ESTIMATE_FRAME] != 0.0 and aux[A_MAG_INIT] == 0.0
+                          and not math.isfinite(mag[0]))
+        accel_meas = _accel_lowpass(aux, q, rate, dt, accel, params[P_LOWPASS], estimate_frame, restart)
     else:
         accel_meas = accel_lowpassed
     rows[ROW_ACCEL] = _accel_rows(z, noise, params, accel_meas, accel_norm, dt_noise)

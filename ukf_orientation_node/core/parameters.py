@@ -81,6 +81,10 @@ _FILTER = (
     ParameterSpec("accel_lowpass_noise", 0.01183, "(m/s^2)^2 s",
                   "noise density of the low-passed accelerometer (used instead of measurement_noise's accelerometer "
                   "part while accel_lowpass_seconds > 0)", 1e-10, 1e3),
+    ParameterSpec("accel_lowpass_estimate_frame", True, "",
+                  "6-D: low-pass in the world frame of the filter's own estimate (moved by the gyro over each step), "
+                  "which the filter holds to gravity, instead of VQF's gyro-integrated frame, which drifts with the "
+                  "gyro's scale errors (9-D, once a magnetometer heading is fused: the gyro-integrated frame)"),
     ParameterSpec("rest_seconds", 1.5, "s",
                   "the board is at rest after this long quiet (0: no rest detection)", 0.0, 600.0),
     ParameterSpec("rest_gyro_threshold", 0.035, "rad/s",
@@ -294,6 +298,7 @@ class FilterConfig:
     initial_gyro_bias_std: float = _D["initial_gyro_bias_std"]
     accel_lowpass_seconds: float = _D["accel_lowpass_seconds"]
     accel_lowpass_noise: float = _D["accel_lowpass_noise"]
+    accel_lowpass_estimate_frame: bool = _D["accel_lowpass_estimate_frame"]
     rest_seconds: float = _D["rest_seconds"]
     rest_gyro_threshold: float = _D["rest_gyro_threshold"]
     rest_accel_threshold: float = _D["rest_accel_threshold"]
@@ -356,10 +361,11 @@ class FilterConfig:
             lowpass, noise = self.smoother_zero_phase_seconds, self.smoother_zero_phase_noise
         else:
             lowpass, noise = self.smoother_accel_lowpass_seconds, self.smoother_accel_lowpass_noise
-        if self.accel_lowpass_seconds == lowpass and self.smoother_noise_scale == 1.0 and (
-                lowpass == 0.0 or self.accel_lowpass_noise == noise):
+        if (self.accel_lowpass_seconds == lowpass and self.smoother_noise_scale == 1.0
+                and not self.accel_lowpass_estimate_frame and (lowpass == 0.0 or self.accel_lowpass_noise == noise)):
             return self
-        changes: dict[str, Value] = dict(accel_lowpass_seconds=lowpass, smoother_noise_scale=1.0)
+        changes: dict[str, Value] = dict(accel_lowpass_seconds=lowpass, accel_lowpass_estimate_frame=False,
+                                         smoother_noise_scale=1.0)
         if lowpass > 0.0:
             changes["accel_lowpass_noise"] = noise
         return self.replace(**changes).noise_scaled(self.smoother_noise_scale)
