@@ -174,12 +174,13 @@ HEADLINE_METRICS = (("incl6_online", "6-D inclination, online"), ("incl6_smoothe
 
 
 def _last_step(data: dict, key: str) -> str | None:
-    """The last grid of ``estimator_cv.py --json`` output whose configurations differ in ``key``:
-    the tuning step that chose it (a later step that leaves it alone holds no held-out choice of it)."""
+    """The last grid of ``estimator_cv.py --json`` output whose configurations differ in ``key`` (and
+    that tunes it, where the grid says which metrics it tunes): the tuning step that chose it (a later
+    step that leaves it alone holds no held-out choice of it)."""
     for name in reversed(list(data["grids"])):
         grid = data["grids"][name]
         means = {round(c["mean"][key], 12) for c in grid["configurations"].values() if key in c["mean"]}
-        if key in grid["held_out"] and len(means) > 1:
+        if key in grid["held_out"] and len(means) > 1 and key in grid.get("tunes", (key,)):
             return name
     return None
 

@@ -237,6 +237,12 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
     return g
 
 
+#: The metrics a grid's step chose, where not all it changes (``benchmarks/broad.py --held-out`` takes each
+#: headline metric from the last grid that tunes it): ``estimate_frame`` chose the 6-D online filter; its other
+#: time constants move the 9-D filter, whose shipped configuration that step left as it was.
+TUNES = {"estimate_frame": ("incl6_online",)}
+
+
 def per_trial_table(grid, names, trials, threads, metrics=("incl6_online", "incl6_smoothed", "head9_online",
                                                             "head9_smoothed")) -> str:
     folds = broad_folds(names, 3)
@@ -303,6 +309,8 @@ def main(argv=None) -> int:
         print(f"grid {name}:", flush=True)
         summaries["grids"][name] = {"labels": [lab for lab, _ in all_grids[name]],
                                     "shipped": next((lab for lab, c in all_grids[name] if c == base), None)}
+        if name in TUNES:
+            summaries["grids"][name]["tunes"] = list(TUNES[name])
         md = cv(all_grids[name], names, trials, args.threads, CHOOSE, summaries["grids"][name])
         text.append(f"#### grid `{name}`\n\n{md}\n")
         print(md, flush=True)
