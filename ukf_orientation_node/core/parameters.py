@@ -351,10 +351,12 @@ class FilterConfig:
         zero-phase low-pass (``accel_lowpass_seconds = smoother_zero_phase_seconds``, ``accel_lowpass_noise
         = smoother_zero_phase_noise``; the measurement itself comes from ``ukf.zero_phase_accel``);
         otherwise the causal low-pass ``smoother_accel_lowpass_seconds`` (while > 0 with
-        ``smoother_accel_lowpass_noise``; 0: the raw accelerometer). (The online filter's 2 s causal
-        low-pass would count correlated measurements twice in the smoother, the raw accelerometer
-        taught the smoothed gyro bias wrong in translation; the zero-phase one is the more accurate
-        in 6-D, but in 9-D it let the magnetometer's disturbance gate pass more disturbed samples:
+        ``smoother_accel_lowpass_noise``; 0: the raw accelerometer), in the gyro-integrated frame
+        (``accel_lowpass_estimate_frame`` false: the estimate's frame is the online filter's 6-D choice,
+        tuned for it). (The online filter's 2 s causal low-pass would count correlated measurements
+        twice in the smoother, the raw accelerometer taught the smoothed gyro bias wrong in translation;
+        the zero-phase one is the more accurate in 6-D, but in 9-D it let the magnetometer's disturbance
+        gate pass more disturbed samples:
         ``benchmarks/estimator_round2.md``.) The result's scale is 1 and its low-pass the
         smoother's, so ``offline()`` of it is itself."""
         if self.smoother_zero_phase(magnetometer):
