@@ -87,6 +87,11 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
         (f"smoother zero-phase {tau:g} s x{f:g}", base.replace(smoother_zero_phase_seconds=tau,
                                                              smoother_zero_phase_noise=f * base.measurement_noise[0]))
         for tau in (0.5, 1.0) for f in (0.25, 0.5, 1.0)]
+    # the online accelerometer low-pass (off on the rig) in the estimate's frame (accel_lowpass_estimate_frame)
+    g["estimate_frame"] = [("rig profile", base)] + [
+        (f"online low-pass {tau:g} s x{f:g}, estimate frame", base.replace(
+            accel_lowpass_seconds=tau, accel_lowpass_estimate_frame=True, accel_lowpass_noise=f * base.measurement_noise[0]))
+        for tau in (1.0, 2.0) for f in (0.1, 0.2, 0.4)]
     return g
 
 
