@@ -36,6 +36,8 @@ ukf_orientation_node:
     initial_gyro_bias_std: 0.007616
     accel_lowpass_seconds: 0.0
     accel_lowpass_noise: 0.007656
+    # (a low-pass in the estimate's frame did not help here either: benchmarks/estimator_round2.md)
+    accel_lowpass_estimate_frame: false
     rest_seconds: 1.5
     rest_gyro_threshold: 0.035
     rest_accel_threshold: 0.5

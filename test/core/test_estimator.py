@@ -252,8 +252,10 @@ def test_first_mag_sample_sets_the_heading_and_it_stays():
     heading = np.degrees(benchmark_error_angles(out.q, q_true)[1])
     assert heading[before].mean() > 80.0
     assert heading[t > 11.0].max() < 4.0 and np.sqrt(np.mean(heading[t > 11.0] ** 2)) < 2.0
-    # 9-D inclination no worse than 6-D
-    incl = [benchmark_errors(o.q[t > 11.0], q_true[t > 11.0]).inclination_rmse for o in (out, six)]
+    # 9-D inclination no worse than 6-D with the same accelerometer low-pass (once the heading is fused,
+    # 9-D runs it in the gyro-integrated frame, not the estimate's)
+    six_gyro_frame = run_filter(t, gyro, accel, cfg.replace(accel_lowpass_estimate_frame=False))
+    incl = [benchmark_errors(o.q[t > 11.0], q_true[t > 11.0]).inclination_rmse for o in (out, six_gyro_frame)]
     assert incl[0] <= incl[1] + 0.05, incl
 
 

@@ -216,9 +216,10 @@ def test_estimate_frame_is_six_d_only():
 
 
 def test_switching_the_frame_at_run_time_restarts_the_low_pass():
-    """accel_lowpass_estimate_frame changed while running (a node's parameter): the low-pass starts
-    over in the new frame instead of reading its old frame's vector in the new one, so the tilt stays
-    as good as a filter that ran in that frame throughout."""
+    """accel_lowpass_estimate_frame changed while running (a node's parameter): switched on, the
+    low-pass starts over in the estimate's frame instead of reading the gyro-integrated frame's vector
+    in it; switched off, the gyro-integrated frame continues from the estimate's. Either way the tilt
+    stays right."""
     t, gyro, accel, q_true = _spin(seconds=30.0, scale=1.0, tilt=0.7)
     half = t.size // 2
     for first in (False, True):

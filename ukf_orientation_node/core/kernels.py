@@ -1040,17 +1040,20 @@ def _accel_lowpass(aux, q, rate, dt, accel, tau, estimate_frame, restart):
     sustained rotation); the estimate's frame is held to gravity by the filter, so only its
     error's change over ``tau`` remains (``benchmarks/estimator_round2.md``).
 
-    A gap (``restart``) or a change of frame (the parameter set at run time) starts the filter over
-    at the current sample; for its first ``tau`` seconds it is the running mean (gain ``dt /
-    elapsed``), so the first samples do not linger."""
+    A gap (``restart``) or a change into the estimate's frame (the parameter set at run time) starts
+    the filter over at the current sample (out of it, at the first magnetometer heading or by the
+    parameter, the gyro-integrated frame continues from the last frame); for its first ``tau``
+    seconds it is the running mean (gain ``dt / elapsed``), so the first samples do not linger."""
     out = np.empty(3)
     if tau <= 0.0:
         _set1(out, accel)
         return out
     frame = np.empty((1, 4))
-    mode = 1.0 if estimate_frame else 0.0
-    if aux[A_LP_INIT] == 0.0 or restart or aux[A_LP_ESTIMATE_FRAME] != mode:
-        aux[A_LP_ESTIMATE_FRAME] = mode
+    # into the estimate's frame the low-passed vector must start over; out of it, the gyro-integrated
+    # frame simply continues from the last frame (the vector is held in its coordinates)
+    switched_in = estimate_frame and aux[A_LP_ESTIMATE_FRAME] == 0.0
+    aux[A_LP_ESTIMATE_FRAME] = 1.0 if estimate_frame else 0.0
+    if aux[A_LP_INIT] == 0.0 or restart or switched_in:
         frame[0, 0], frame[0, 1], frame[0, 2], frame[0, 3] = 1.0, 0.0, 0.0, 0.0
         if estimate_frame:
             _set1(frame[0], q)
