@@ -9,6 +9,7 @@ from imu_replay_node.sensor import quaternion as quat
 from ukf_orientation_node.core import kernels as k
 from ukf_orientation_node.core.parameters import FilterConfig
 from ukf_orientation_node.core.ukf import QuaternionUKF, run_filter
+from ukf_orientation_node.offline.evaluation import benchmark_error_angles
 
 
 def _swing(seconds: float = 20.0, rate: float = 100.0, field: bool = False):
@@ -184,10 +185,8 @@ def _spin(seconds: float = 40.0, rate: float = 200.0, scale: float = 1.01, tilt:
 
 
 def _tilt_error_deg(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
-    """Angle between the estimated and the true world vertical in the body frame, deg."""
-    up = np.tile([0.0, 0.0, 1.0], (q_est.shape[0], 1))
-    a, b = quat.rotate(quat.conjugate(q_est), up), quat.rotate(quat.conjugate(q_true), up)
-    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=1), -1.0, 1.0)))
+    """Per-sample inclination error (BROAD's, :func:`benchmark_error_angles`), deg."""
+    return np.degrees(benchmark_error_angles(q_est, q_true)[0])
 
 
 def test_estimate_frame_removes_the_low_pass_lag_of_a_gyro_scale_error():

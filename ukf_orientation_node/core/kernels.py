@@ -1053,15 +1053,14 @@ def _accel_lowpass(aux, q, rate, dt, accel, tau, estimate_frame, restart):
     # frame simply continues from the last frame (the vector is held in its coordinates)
     switched_in = estimate_frame and aux[A_LP_ESTIMATE_FRAME] == 0.0
     aux[A_LP_ESTIMATE_FRAME] = 1.0 if estimate_frame else 0.0
-    if aux[A_LP_INIT] == 0.0 or restart or switched_in:
+    start = aux[A_LP_INIT] == 0.0 or restart or switched_in
+    if start:
         frame[0, 0], frame[0, 1], frame[0, 2], frame[0, 3] = 1.0, 0.0, 0.0, 0.0
         if estimate_frame:
             _set1(frame[0], q)
-        r = rotation_matrix(frame[0])
-        for i in range(3):
-            aux[A_LP_ACCEL + i] = r[i, 0] * accel[0] + r[i, 1] * accel[1] + r[i, 2] * accel[2]
         aux[A_LP_INIT] = 1.0
         aux[A_LP_SECONDS] = 0.0
+        alpha = 1.0
     else:
         turn = np.empty((1, 3))
         for k in range(4):
@@ -1069,12 +1068,12 @@ def _accel_lowpass(aux, q, rate, dt, accel, tau, estimate_frame, restart):
         for k in range(3):
             turn[0, k] = rate[k] * dt
         frame = _row(_normalized(_qmul(frame, _qexp(turn))[0]))
-        r = rotation_matrix(frame[0])
         aux[A_LP_SECONDS] += dt
         alpha = _lowpass_gain(dt, tau, aux[A_LP_SECONDS])
-        for i in range(3):
-            a_i = r[i, 0] * accel[0] + r[i, 1] * accel[1] + r[i, 2] * accel[2]
-            aux[A_LP_ACCEL + i] += alpha * (a_i - aux[A_LP_ACCEL + i])
+    r = rotation_matrix(frame[0])
+    for i in range(3):
+        a_i = r[i, 0] * accel[0] + r[i, 1] * accel[1] + r[i, 2] * accel[2]
+        aux[A_LP_ACCEL + i] = a_i if start else aux[A_LP_ACCEL + i] + alpha * (a_i - aux[A_LP_ACCEL + i])
     for k in range(4):
         aux[A_LP_Q + k] = frame[0, k]
     for i in range(3):

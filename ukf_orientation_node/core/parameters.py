@@ -363,13 +363,12 @@ class FilterConfig:
             lowpass, noise = self.smoother_zero_phase_seconds, self.smoother_zero_phase_noise
         else:
             lowpass, noise = self.smoother_accel_lowpass_seconds, self.smoother_accel_lowpass_noise
-        if (self.accel_lowpass_seconds == lowpass and self.smoother_noise_scale == 1.0
-                and not self.accel_lowpass_estimate_frame and (lowpass == 0.0 or self.accel_lowpass_noise == noise)):
-            return self
         changes: dict[str, Value] = dict(accel_lowpass_seconds=lowpass, accel_lowpass_estimate_frame=False,
                                          smoother_noise_scale=1.0)
         if lowpass > 0.0:
             changes["accel_lowpass_noise"] = noise
+        if all(getattr(self, name) == value for name, value in changes.items()):
+            return self
         return self.replace(**changes).noise_scaled(self.smoother_noise_scale)
 
     def noise_scaled(self, factor: float) -> FilterConfig:
