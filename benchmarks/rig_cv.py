@@ -75,6 +75,11 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
     g = {"baseline": [("rig profile", base)]}
     g["pseudo"] = [("rig profile", base)] + [(f"frozen_gyro_pseudo_std {s:g}", base.replace(frozen_gyro_pseudo_std=s))
                                              for s in (0.25, 0.7, 1.0)]
+    g["pseudo_wide"] = [("rig profile", base)] + [(f"frozen_gyro_pseudo_std {s:g}", base.replace(frozen_gyro_pseudo_std=s))
+                                                  for s in (2.0, float("inf"))]
+    # the frozen-gyro detector's still rule (a freeze while the board rests)
+    g["still_rule"] = [("rig profile", base)] + [(f"frozen_gyro_still_samples {k}", base.replace(frozen_gyro_still_samples=k))
+                                                 for k in (0, 10, 20)]
     g["rate_noise"] = [("rig profile", base)] + [(f"rate_orientation_noise {k:g}", base.replace(rate_orientation_noise=k))
                                                  for k in (1e-6, 1e-5, 1e-4)]
     g["heading_noise"] = [("rig profile", base)] + [(f"heading_process_noise {h:g}", base.replace(heading_process_noise=h))

@@ -18,11 +18,15 @@ ukf_orientation_node:
     mean_max_iterations: 20
     accel_norm_gate: .inf
     accel_mahalanobis_gate: .inf
-    # the board's gyro sticks for 1-3 s at times (one ADC count of flicker) and clips at 5.75 rad/s
+    # the board's gyro sticks for 1-3 s at times (one ADC count of flicker around the same reading in every
+    # log, about 0.29 rad/s) and clips at 5.75 rad/s; frozen while the board moves...
     frozen_gyro_samples: 10
     frozen_gyro_tolerance: 0.025
     frozen_accel_motion: 0.3
     frozen_gyro_pseudo_std: 0.4569
+    # ...and while it rests (the stuck value is not the rest reading): a run of one count at a rate, longer
+    # than any seen in motion on datasets 1-3 (at most 9 samples; frozen runs last 127-153)
+    frozen_gyro_still_samples: 15
     gyro_saturation: 5.5
     startup_bias_seconds: 1.0
     static_gyro_threshold: 0.1

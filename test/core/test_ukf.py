@@ -6,15 +6,18 @@ import math
 
 import numpy as np
 import pytest
-from helpers import si_signals
+from helpers import REAL_DATA, needs_real_data, si_signals
 
 from imu_replay_node.common.config_files import read_node_parameters
 from imu_replay_node.common.errors import ParameterError
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor import simulator as sim
+from imu_replay_node.sensor.calibration import calibrated_samples, default_calibration_file, load_calibration
+from imu_replay_node.sensor.logs import load_dataset
+from ukf_orientation_node.core.faults import FrozenGyroDetector
 from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file
 from ukf_orientation_node.core.ukf import FilterConfig, QuaternionUKF, attitude_from_accel, run_filter, run_filters
-from ukf_orientation_node.offline.evaluation import align_yaw, rotation_errors
+from ukf_orientation_node.offline.evaluation import accuracy, align_yaw, rotation_errors
 
 G = 9.81
 
@@ -330,6 +333,75 @@ def test_frozen_gyro_detector_rarely_fires_on_an_unfrozen_log(sim_log, shipped):
     t, gyro, accel = si_signals(sim_log)
     out = run_filter(t, gyro, accel, shipped.replace(frozen_gyro_samples=5))
     assert (~out.gyro_used).sum() <= 0.01 * t.size
+
+
+#: The rig's stuck reading, rad/s: its gyro freezes at the same counts in every log (about 382, 382, 384
+#: on datasets 1 and 2, 0.29 rad/s through the shipped calibration), not at the board's rest reading.
+STUCK_RATE = np.array([0.13, 0.14, 0.22])
+
+
+def test_frozen_gyro_detector_catches_a_gyro_stuck_while_the_board_rests(shipped):
+    """The board rests; for 1.4 s the gyro reads the rig's stuck value. The accelerometer does not
+    move, so only the still rule (``frozen_gyro_still_samples``: a run of one count at a reading of
+    at least ``static_gyro_threshold``) catches it; without it the filter turns the board by 0.29
+    rad/s x 1.4 s = 23 deg. The rest reading itself, within one count for the whole log, is never
+    flagged."""
+    t, gyro, accel, _ = _static_log(n=1000)
+    gyro = np.round(gyro / 0.02) * 0.02                   # quantised: the rest reading holds one count
+    clean = run_filter(t, gyro, accel, shipped)
+    assert clean.status.frozen_episodes == 0 and clean.gyro_used.all()     # the rest reading is no freeze
+    inside = (t - t[0] > 4.0) & (t - t[0] <= 5.4)
+    gyro[inside] = STUCK_RATE
+    still = shipped.frozen_gyro_still_samples
+    assert still > 0 and shipped.frozen_accel_motion > 0.0
+    out = run_filter(t, gyro, accel, shipped)
+    flagged = ~out.gyro_used
+    assert out.status.frozen_episodes == 1 and not (flagged & ~inside).any()
+    assert flagged.sum() >= inside.sum() - still
+    off = run_filter(t, gyro, accel, shipped.replace(frozen_gyro_still_samples=0))
+    # the end's orientation against the clean run's (the start heading is the world yaw of both)
+    caught, missed = (float(np.degrees(rotation_errors(o.q[-1:], clean.q[-1:])[0])) for o in (out, off))
+    assert off.status.frozen_episodes == 0 and caught < 4.0 and missed > 15.0, (caught, missed)
+
+
+def test_frozen_gyro_still_rule_needs_the_whole_run_at_a_rate():
+    """FrozenGyroDetector's still rule: a run of ``still_samples`` readings within the tolerance whose
+    value has a norm of at least ``still_rate``; one sample off the run starts it over, a run at the
+    rest reading never counts, and the accelerometer rule is unchanged."""
+    det = FrozenGyroDetector(window=5, tolerance=0.025, accel_motion=0.3, still_samples=8, still_rate=0.1)
+    a = np.array([0.0, 0.0, G])
+    for _ in range(30):                                   # the rest reading, stuck: not frozen
+        assert not det.update(np.array([0.004, 0.0, 0.0]), a)
+    for _ in range(7):                                    # a run of 7 at 0.29 rad/s: not yet
+        assert not det.update(STUCK_RATE, a)
+    assert not det.update(STUCK_RATE + [0.05, 0.0, 0.0], a)       # off the run: it starts over
+    for _ in range(7):
+        assert not det.update(STUCK_RATE, a)
+    assert det.update(STUCK_RATE, a) and det.episodes == 1        # the 8th of a run
+    assert not det.update(STUCK_RATE + [0.0, 0.03, 0.0], a)       # the gyro moves again: the episode ends
+    off = FrozenGyroDetector(window=5, tolerance=0.025, accel_motion=0.3)  # still_samples 0: only with motion
+    assert not any(off.update(STUCK_RATE, a) for _ in range(50))
+    moving = FrozenGyroDetector(window=5, tolerance=0.025, accel_motion=0.3)
+    assert [moving.update(STUCK_RATE, a + [0.1 * k, 0.0, 0.0]) for k in range(5)] == [False] * 4 + [True]
+
+
+@needs_real_data
+@pytest.mark.parametrize("dataset, start", [(3, 2.0), (1, 4.0)])
+def test_a_freeze_at_rest_on_a_real_log(dataset, start, shipped):
+    """The rig's stuck counts written into a real log while the board rests (dataset 3 at 2 s,
+    dataset 1 at 4 s; 1.4 s, as the freezes of datasets 1 and 2 last): the rig profile catches it
+    and stays near the clean log's error against Vicon, without the still rule it does not."""
+    imu, vicon = load_dataset(REAL_DATA, dataset)
+    cal = load_calibration(default_calibration_file())
+    counts = imu.counts.copy()
+    clean = calibrated_samples(imu.t, counts, cal)
+    after = imu.t - imu.t[0]
+    counts[(after >= start) & (after < start + 1.4), 3:] = [382.0, 382.0, 384.0]
+    stuck = calibrated_samples(imu.t, counts, cal)
+    err = {name: accuracy(run_filter(s.t, s.gyro, s.accel, cfg).q, imu.t, vicon).rotation_rmse
+           for name, s, cfg in (("clean", clean, shipped), ("caught", stuck, shipped),
+                                ("missed", stuck, shipped.replace(frozen_gyro_still_samples=0)))}
+    assert err["caught"] < err["clean"] + 2.5 and err["missed"] > err["clean"] + 10.0, err
 
 
 # -- accelerometer gates ----------------------------------------------------------------------------------

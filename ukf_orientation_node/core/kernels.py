@@ -25,16 +25,16 @@ in m/s^2, gyroscope in rad/s, both body frame)::
 
 Beyond the Appendix, and each switchable by ``FilterConfig``: the accelerometer update is gated
 against dynamic acceleration (``| |a| - gravity |`` and the innovation's Mahalanobis distance); a
-frozen gyroscope (stuck within one count for several samples while the board moves) is replaced by
-a zero-rate pseudo measurement and a saturated one is not used; a gyro bias is estimated from the
-initial static stretch; a gyro-bias **state** (n = 9: the error state is (delta, d_omega, d_b), the
-gyro row measures ``omega + b``, b a random walk); rest detection with a zero-rate pseudo
-measurement (:func:`_rest_detect`); the accelerometer low-passed in an almost inertial frame
-(:func:`_accel_lowpass`, VQF's idea); and a magnetometer: a heading-only update with disturbance
-rejection (:func:`_mag_step`, :func:`_mag_undisturbed`); orientation process noise that grows with
-the gyro rate (:func:`_process_diagonal`) and process noise about the world vertical (the heading,
-:func:`_predict`); a smoother whose gain is split about the world vertical in 9-D
-(:func:`_split_about_vertical`), whose 6-D forward pass may measure a zero-phase accelerometer
+frozen gyroscope (stuck within one count for several samples while the board moves, or longer at a
+rate while it rests) is replaced by a zero-rate pseudo measurement and a saturated one is not used;
+a gyro bias is estimated from the initial static stretch; a gyro-bias **state** (n = 9: the error
+state is (delta, d_omega, d_b), the gyro row measures ``omega + b``, b a random walk); rest
+detection with a zero-rate pseudo measurement (:func:`_rest_detect`); the accelerometer low-passed
+in an almost inertial frame (:func:`_accel_lowpass`, VQF's idea); and a magnetometer: a heading-only
+update with disturbance rejection (:func:`_mag_step`, :func:`_mag_undisturbed`); orientation process
+noise that grows with the gyro rate (:func:`_process_diagonal`) and process noise about the world
+vertical (the heading, :func:`_predict`); a smoother whose gain is split about the world vertical in
+9-D (:func:`_split_about_vertical`), whose 6-D forward pass may measure a zero-phase accelerometer
 given from outside (:func:`zero_phase_sweep`). Every kernel works for n = 6 or 9 (the sizes come
 from the arrays), so one compiled signature serves both.
 
@@ -126,7 +126,7 @@ CONFIG = Layout(
     ("mag_reference_seconds", 1), ("declination", 1), ("mag_hard_iron", 3), ("mag_soft_iron", 9),
     ("mag_heading_gate", 1), ("max_angular_rate", 1), ("max_acceleration", 1), ("constant_dt", 1),
     ("max_stamp_jump", 1), ("rate_orientation_noise", 1), ("heading_process_noise", 1),
-    ("accel_lowpass_estimate_frame", 1),
+    ("accel_lowpass_estimate_frame", 1), ("frozen_gyro_still_samples", 1),
 )
 #: Fields of FilterConfig that are not packed, and where they act instead.
 UNPACKED = {"gyro_bias_estimation": "the state's size (QuaternionUKF)",
@@ -145,6 +145,7 @@ P_FROZEN_WINDOW = CONFIG.offset("frozen_gyro_samples")
 P_FROZEN_TOL = CONFIG.offset("frozen_gyro_tolerance")
 P_FROZEN_MOTION = CONFIG.offset("frozen_accel_motion")
 P_PSEUDO_STD = CONFIG.offset("frozen_gyro_pseudo_std")
+P_FROZEN_STILL = CONFIG.offset("frozen_gyro_still_samples")
 P_SATURATION = CONFIG.offset("gyro_saturation")
 P_STARTUP_SECONDS = CONFIG.offset("startup_bias_seconds")
 P_STATIC_GYRO = CONFIG.offset("static_gyro_threshold")
@@ -288,12 +289,17 @@ GAP_STEPS = 5.0
 TYPICAL_DT_GAIN = 0.01
 
 #: The detector's scalar state (one float array, so the compiled filter step can own it): the sample
-#: count, the frozen flag, the episode count and the stuck value (x, y, z).
-DETECTOR = Layout(("count", 1), ("frozen", 1), ("episodes", 1), ("stuck", 3))
+#: count, the frozen flag, the episode count, the stuck value (x, y, z), and the current run of readings
+#: within the tolerance: its length (samples) and its lowest and highest reading per axis.
+DETECTOR = Layout(("count", 1), ("frozen", 1), ("episodes", 1), ("stuck", 3), ("run", 1), ("run_lo", 3),
+                  ("run_hi", 3))
 DET_COUNT = DETECTOR.offset("count")
 DET_FROZEN = DETECTOR.offset("frozen")
 DET_EPISODES = DETECTOR.offset("episodes")
 DET_STUCK = DETECTOR.offset("stuck")
+DET_RUN = DETECTOR.offset("run")
+DET_RUN_LO = DETECTOR.offset("run_lo")
+DET_RUN_HI = DETECTOR.offset("run_hi")
 DET_SIZE = DETECTOR.size
 
 #: Shortest dt used to turn noise densities into a sample's variance, s (the first sample has dt 0).
@@ -890,12 +896,18 @@ def _gyro_saturated(gyro, saturation):
 
 
 @njit(**JIT)
-def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tolerance, accel_motion):
+def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tolerance, accel_motion,
+                       still_samples, still_rate):
     """One step of the frozen-gyro detector (``ukf_orientation_node.core.faults.FrozenGyroDetector``), in place.
 
-    ``det`` (``DET_SIZE``) holds the sample count, the frozen flag, the episode count and the stuck
-    value; ``gyro_window``/``accel_window`` (>= ``window`` rows, 3 columns) the last samples.
-    Returns True while the gyro is judged frozen (always False with ``window`` 0).
+    ``det`` (``DET_SIZE``) holds the sample count, the frozen flag, the episode count, the stuck
+    value and the current run of readings within ``tolerance``; ``gyro_window``/``accel_window``
+    (>= ``window`` rows, 3 columns) the last samples. An episode starts when the last ``window``
+    gyro readings are within ``tolerance`` peak to peak while the accelerometer moves by
+    ``accel_motion`` or more, or (``still_samples`` > 0) when the run has lasted ``still_samples``
+    at a reading whose norm is ``still_rate`` or more (a gyro stuck at a rate it cannot hold while
+    the accelerometer is still); it ends with the first reading farther than ``tolerance`` from
+    the stuck value. Returns True while the gyro is judged frozen (always False with ``window`` 0).
     """
     if window <= 0:
         return False
@@ -906,11 +918,21 @@ def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tole
         accel_window[i, k] = accel[k]
     n += 1
     det[DET_COUNT] = n
+    # the run: consecutive readings within the tolerance peak to peak on every axis
+    in_run = det[DET_RUN] > 0.0
+    for k in range(3):
+        if max(det[DET_RUN_HI + k], gyro[k]) - min(det[DET_RUN_LO + k], gyro[k]) > tolerance:
+            in_run = False
+    for k in range(3):
+        det[DET_RUN_LO + k] = min(det[DET_RUN_LO + k], gyro[k]) if in_run else gyro[k]
+        det[DET_RUN_HI + k] = max(det[DET_RUN_HI + k], gyro[k]) if in_run else gyro[k]
+    det[DET_RUN] = det[DET_RUN] + 1.0 if in_run else 1.0
     if det[DET_FROZEN] != 0.0:
         for k in range(3):
             if abs(gyro[k] - det[DET_STUCK + k]) > tolerance:
                 det[DET_FROZEN] = 0.0
-    elif n >= window:
+        return det[DET_FROZEN] != 0.0
+    if n >= window:
         gyro_spread = 0.0
         accel_spread = 0.0
         for k in range(3):
@@ -932,6 +954,16 @@ def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tole
                     g_hi = max(g_hi, gyro_window[j, k])
                     g_lo = min(g_lo, gyro_window[j, k])
                 det[DET_STUCK + k] = 0.5 * (g_hi + g_lo)
+            return True
+    if still_samples > 0 and det[DET_RUN] >= still_samples:
+        rate2 = 0.0
+        for k in range(3):
+            rate2 += (0.5 * (det[DET_RUN_LO + k] + det[DET_RUN_HI + k])) ** 2
+        if rate2 >= still_rate * still_rate:
+            det[DET_FROZEN] = 1.0
+            det[DET_EPISODES] += 1.0
+            for k in range(3):
+                det[DET_STUCK + k] = 0.5 * (det[DET_RUN_LO + k] + det[DET_RUN_HI + k])
     return det[DET_FROZEN] != 0.0
 
 
@@ -939,7 +971,8 @@ def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tole
 def _frozen_gyro(det, det_gyro, det_accel, counts, params, gyro, accel):
     """The frozen-gyro detector on this sample (``frozen_gyro_samples`` 0: off), counted."""
     frozen = frozen_gyro_update(det, det_gyro, det_accel, gyro, accel, int(params[P_FROZEN_WINDOW]),
-                                params[P_FROZEN_TOL], params[P_FROZEN_MOTION])
+                                params[P_FROZEN_TOL], params[P_FROZEN_MOTION], int(params[P_FROZEN_STILL]),
+                                params[P_STATIC_GYRO])
     if frozen:
         counts[C_FROZEN_SAMPLES] += 1
     counts[C_FROZEN_EPISODES] = int(det[DET_EPISODES])

@@ -54,6 +54,11 @@ _FILTER = (
                   "peak-to-peak gyro spread that counts as stuck (about one ADC count)", 0.0, 10.0),
     ParameterSpec("frozen_accel_motion", 0.3, "m/s^2",
                   "peak-to-peak accelerometer change that shows the board moves (frozen-gyro detector)", 0.0, 100.0),
+    ParameterSpec("frozen_gyro_still_samples", 0, "samples",
+                  "frozen-gyro detector: a gyro stuck (within frozen_gyro_tolerance) this long at a reading of at "
+                  "least static_gyro_threshold is frozen even while the accelerometer is still: a board at rest "
+                  "reads its bias, a turning one does not hold one count that long (0: only with accelerometer "
+                  "motion)", 0, 100000),
     ParameterSpec("frozen_gyro_pseudo_std", 0.1633, "rad/s",
                   "std of the zero-rate pseudo measurement replacing a frozen gyro (inf: drop the gyro update)",
                   1e-4, 100.0, inf_allowed=True),
@@ -287,6 +292,7 @@ class FilterConfig:
     frozen_gyro_samples: int = _D["frozen_gyro_samples"]
     frozen_gyro_tolerance: float = _D["frozen_gyro_tolerance"]
     frozen_accel_motion: float = _D["frozen_accel_motion"]
+    frozen_gyro_still_samples: int = _D["frozen_gyro_still_samples"]
     frozen_gyro_pseudo_std: float = _D["frozen_gyro_pseudo_std"]
     gyro_saturation: float = _D["gyro_saturation"]
     startup_bias_seconds: float = _D["startup_bias_seconds"]
