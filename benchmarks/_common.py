@@ -107,6 +107,13 @@ def machine_table(info: dict[str, str] | None = None) -> str:
     return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in info.items())
 
 
+def append_markdown(text: str, out: Path | None) -> None:
+    """Append a report's markdown to ``out`` (a results file; None: nothing), ending in a newline."""
+    if out is not None:
+        with open(out, "a") as f:
+            f.write(text + "\n")
+
+
 def command_line() -> str:
     """The command that produced a section, relative to the project root where possible."""
     argv0 = Path(sys.argv[0]).resolve()

@@ -323,9 +323,7 @@ def main(argv=None) -> int:
             lv = levels(cfg, names, trials, args.threads)
             text.append(f"Covariance level of the smoother, {lab}:\n\n{lv}\n")
             print(lv, flush=True)
-    if args.out:
-        with open(args.out, "a") as f:
-            f.write("\n".join(text) + "\n")
+    _common.append_markdown("\n".join(text), args.out)
     if args.json:
         summaries["command"], summaries["code"] = _common.command_line(), _common.code_state()
         args.json.write_text(json.dumps(summaries, indent=1))

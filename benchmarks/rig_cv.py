@@ -170,9 +170,7 @@ def main(argv=None) -> int:
         md = "\n".join(lines)
         print(md, flush=True)
         texts.append(md)
-    if args.out:
-        with open(args.out, "a") as f:
-            f.write("\n\n".join(texts) + "\n")
+    _common.append_markdown("\n\n".join(texts), args.out)
     return 0
 
 

@@ -98,9 +98,7 @@ def main(argv=None) -> int:
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     md = "\n".join(lines)
     print(md)
-    if args.out:
-        with open(args.out, "a") as fh:
-            fh.write(md + "\n")
+    _common.append_markdown(md, args.out)
     return 0
 
 

@@ -100,9 +100,7 @@ def main(argv=None) -> int:
         f"{inclination_rmse(cfg, t, 1.01 * w, f, q, 20.0):.2f}" for _, cfg in CONFIGS) + " |")
     md = "\n".join(lines)
     print(md)
-    if args.out:
-        with open(args.out, "a") as fh:
-            fh.write(md + "\n")
+    _common.append_markdown(md, args.out)
     return 0
 
 
