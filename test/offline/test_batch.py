@@ -260,15 +260,17 @@ def test_self_calibration_recovers_a_gyro_scale_error_and_keeps_a_good_one():
 
 def test_shipped_parameter_files_hold_numbers_not_strings():
     """PyYAML (YAML 1.1) reads ``1e-05`` as a string and ROS reads ``10`` as an integer: every
-    numeric parameter the batch mode reads must come out as a float (or an int where declared)."""
+    numeric parameter the batch mode reads must come out as a float (or an int or a bool where the
+    parameter table declares one: its default's type)."""
     from dataclasses import fields
 
     from ukf_orientation_node.core.profiles import load_filter_parameters, rig_params_file
     from ukf_orientation_node.core.ukf import FilterConfig
     params = load_filter_parameters(rig_params_file())
+    defaults = FilterConfig()
     for f in fields(FilterConfig):
         value = params[f.name]
         items = value if isinstance(value, list) else [value]
-        expected = (int if f.name in ("mean_max_iterations", "frozen_gyro_samples")
-                    else bool if isinstance(getattr(FilterConfig(), f.name), bool) else float)
+        default = getattr(defaults, f.name)
+        expected = type(default) if isinstance(default, (bool, int)) else float
         assert all(type(v) is expected for v in items), (f.name, value)
