@@ -26,7 +26,7 @@ class FrozenGyroDetector:
     the stuck value. Units are the caller's (counts or SI; ``still_rate`` in the gyro's units
     after any bias removal the caller does).
 
-    The step is :func:`ukf_orientation_node.core.ukf.frozen_gyro_update`, the compiled code the filter
+    The step is :func:`ukf_orientation_node.core.kernels.frozen_gyro_update`, the compiled code the filter
     runs (it lives next to the filter step: numba's cache only notices edits to a kernel's own file).
     """
 
