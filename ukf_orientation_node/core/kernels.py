@@ -901,7 +901,7 @@ def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tole
     """One step of the frozen-gyro detector (``ukf_orientation_node.core.faults.FrozenGyroDetector``), in place.
 
     ``det`` (``DET_SIZE``) holds the sample count, the frozen flag, the episode count, the stuck
-    value and the current run of readings within ``tolerance``; ``gyro_window``/``accel_window``
+    value and (with the still rule) the current run of readings within ``tolerance``; ``gyro_window``/``accel_window``
     (>= ``window`` rows, 3 columns) the last samples. An episode starts when the last ``window``
     gyro readings are within ``tolerance`` peak to peak while the accelerometer moves by
     ``accel_motion`` or more, or (``still_samples`` > 0) when the run has lasted ``still_samples``
@@ -918,15 +918,18 @@ def frozen_gyro_update(det, gyro_window, accel_window, gyro, accel, window, tole
         accel_window[i, k] = accel[k]
     n += 1
     det[DET_COUNT] = n
-    # the run: consecutive readings within the tolerance peak to peak on every axis
-    in_run = det[DET_RUN] > 0.0
-    for k in range(3):
-        if max(det[DET_RUN_HI + k], gyro[k]) - min(det[DET_RUN_LO + k], gyro[k]) > tolerance:
-            in_run = False
-    for k in range(3):
-        det[DET_RUN_LO + k] = min(det[DET_RUN_LO + k], gyro[k]) if in_run else gyro[k]
-        det[DET_RUN_HI + k] = max(det[DET_RUN_HI + k], gyro[k]) if in_run else gyro[k]
-    det[DET_RUN] = det[DET_RUN] + 1.0 if in_run else 1.0
+    if still_samples > 0:
+        # the run: consecutive readings within the tolerance peak to peak on every axis
+        in_run = det[DET_RUN] > 0.0
+        for k in range(3):
+            if max(det[DET_RUN_HI + k], gyro[k]) - min(det[DET_RUN_LO + k], gyro[k]) > tolerance:
+                in_run = False
+        for k in range(3):
+            det[DET_RUN_LO + k] = min(det[DET_RUN_LO + k], gyro[k]) if in_run else gyro[k]
+            det[DET_RUN_HI + k] = max(det[DET_RUN_HI + k], gyro[k]) if in_run else gyro[k]
+        det[DET_RUN] = det[DET_RUN] + 1.0 if in_run else 1.0
+    else:
+        det[DET_RUN] = 0.0                  # switched on later, the run starts afresh
     if det[DET_FROZEN] != 0.0:
         for k in range(3):
             if abs(gyro[k] - det[DET_STUCK + k]) > tolerance:
