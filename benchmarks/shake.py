@@ -13,7 +13,7 @@ seeds 7 on) plus a horizontal world-frame shake of ``A`` m/s^2 (``A sin(2 pi 1.3
 ``0.75 A sin(2 pi 0.9 t + 1)`` along y), the true rates as the gyro (``scale`` 1) or scaled by 1.01 on every
 axis; the generic defaults (6-D), the low-pass in each frame and with each time constant. Score: BROAD's
 inclination RMSE (deg) after the first 8 s (the start-up's first attitude comes from a shaken sample either
-way), mean and worst over the seeds. Plus the steady spin of ``test_round_two`` (2 rad/s about an axis 30 deg
+way), mean and worst over the seeds. Plus ``simulator.steady_spin`` (2 rad/s about an axis 30 deg
 from body z, 1 % scale error, 40 s at 200 Hz, after 20 s), where the estimate's frame is the better one.
 """
 from __future__ import annotations
@@ -30,7 +30,6 @@ import argparse  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from imu_replay_node.sensor import quaternion as quat  # noqa: E402
 from imu_replay_node.sensor import simulator  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 from ukf_orientation_node.offline.evaluation import benchmark_error_angles  # noqa: E402
@@ -46,27 +45,11 @@ SCALES = (1.0, 1.01)
 
 
 def shaken(seed: int, amplitude: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Simulated hand motion plus the horizontal shake: t (s), true body rate (rad/s), specific force
-    (m/s^2, body frame), true orientation (w, x, y, z; body to world)."""
+    """Simulated hand motion plus the horizontal shake (``simulator.shaken_specific_force``): t (s),
+    true body rate (rad/s), specific force (m/s^2, body frame), true orientation (w, x, y, z; body to
+    world)."""
     log = simulator.simulate(seed=seed, duration=40.0, frozen_gyro_episodes=0)
-    t = log.t_imu - log.t_imu[0]
-    shake = np.column_stack([amplitude * np.sin(2 * np.pi * 1.3 * t),
-                             0.75 * amplitude * np.sin(2 * np.pi * 0.9 * t + 1.0), 0.0 * t])
-    accel = log.specific_force_true + np.einsum("nji,nj->ni", quat.to_matrix(log.q_true), shake)
-    return t, log.omega_true, accel, log.q_true
-
-
-def spin(seconds: float = 40.0, rate: float = 200.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``test_round_two``'s steady spin: 2 rad/s about a body axis 30 deg from z after 2 s at rest; the
-    accelerometer sees gravity only. Returns t, the true rate, the specific force, the orientation."""
-    t = np.arange(int(seconds * rate)) / rate
-    axis = np.array([np.sin(np.radians(30.0)), 0.0, np.cos(np.radians(30.0))])
-    w = np.outer(2.0 * (t > 2.0), axis)
-    q = np.empty((t.size, 4))
-    q[0] = [1.0, 0.0, 0.0, 0.0]
-    for i in range(1, t.size):
-        q[i] = quat.multiply(q[i - 1][None], quat.exp((w[i] / rate)[None]))[0]
-    return t, w, quat.rotate(quat.conjugate(q), np.tile([0.0, 0.0, 9.81], (t.size, 1))), q
+    return log.t_imu - log.t_imu[0], log.omega_true, simulator.shaken_specific_force(log, amplitude), log.q_true
 
 
 def inclination_rmse(cfg: FilterConfig, t, gyro, accel, q_true, after: float) -> float:
@@ -95,7 +78,7 @@ def main(argv=None) -> int:
                 cells.append(f"{np.mean(r):.2f} ({max(r):.2f})")
             lines.append(f"| {a:g} | {scale:g} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)
-    t, w, f, q = spin()
+    t, w, f, q = simulator.steady_spin()
     lines.append("| steady spin, 2 rad/s | 1.01 | " + " | ".join(
         f"{inclination_rmse(cfg, t, 1.01 * w, f, q, 20.0):.2f}" for _, cfg in CONFIGS) + " |")
     md = "\n".join(lines)

@@ -440,6 +440,34 @@ def simulate(seed: int = 0, duration: float = 40.0, *, calibration: ImuCalibrati
         static_seconds=float(static_seconds), manoeuvres=list(traj.manoeuvres), seed=int(seed))
 
 
+def shaken_specific_force(log: SimulatedLog, amplitude: float) -> np.ndarray:
+    """``log``'s true specific force (T, 3; body frame, m/s^2) with a sustained horizontal shake of
+    the whole body added in the world frame, ``amplitude sin(2 pi 1.3 t)`` along x and ``0.75
+    amplitude sin(2 pi 0.9 t + 1)`` along y (m/s^2; t in s from the first IMU sample): a platform
+    that keeps accelerating (a vehicle, a legged robot's gait), which an accelerometer low-pass must
+    average out."""
+    t = log.t_imu - log.t_imu[0]
+    shake = np.column_stack([amplitude * np.sin(2 * np.pi * 1.3 * t),
+                             0.75 * amplitude * np.sin(2 * np.pi * 0.9 * t + 1.0), 0.0 * t])
+    return log.specific_force_true + np.einsum("nji,nj->ni", quat.to_matrix(log.q_true), shake)
+
+
+def steady_spin(seconds: float = 40.0, rate: float = 200.0, tilt: float = 0.0,
+                gravity: float = G_PER_UNIT) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A board tilted by ``tilt`` rad about x, at rest for 2 s, then turning steadily at 2 rad/s
+    about a body axis 30 deg from its z axis, sampled at ``rate`` Hz for ``seconds``; the
+    accelerometer sees gravity only. Returns t (s from 0), the true body rate (rad/s), the specific
+    force (m/s^2, body frame) and the orientation (w, x, y, z; body to world, z up)."""
+    t = np.arange(int(seconds * rate)) / rate
+    axis = np.array([np.sin(np.radians(30.0)), 0.0, np.cos(np.radians(30.0))])
+    w = np.outer(2.0 * (t > 2.0), axis)
+    q = np.empty((t.size, 4))
+    q[0] = [np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0]
+    for i in range(1, t.size):
+        q[i] = quat.multiply(q[i - 1][None], quat.exp((w[i] / rate)[None]))[0]
+    return t, w, quat.rotate(quat.conjugate(q), np.tile([0.0, 0.0, gravity], (t.size, 1))), q
+
+
 def write_mat(log: SimulatedLog, data_dir: str | Path, dataset: int | str) -> tuple[Path, Path]:
     """Write ``imu/imuRaw<dataset>.mat`` and ``vicon/viconRot<dataset>.mat`` under ``data_dir``.
 

@@ -78,9 +78,7 @@ def test_low_pass_rejects_the_bodys_own_acceleration():
     estimate instead of the gyro, ``benchmarks/estimator_round2.md``) but still better than raw."""
     log = sim.simulate(seed=7, duration=40.0, frozen_gyro_episodes=0)
     t = log.t_imu - log.t_imu[0]
-    shake = np.column_stack([4.0 * np.sin(2 * np.pi * 1.3 * t), 3.0 * np.sin(2 * np.pi * 0.9 * t + 1), 0 * t])
-    r = quat.to_matrix(log.q_true)
-    accel = log.specific_force_true + np.einsum("nji,nj->ni", r, shake)
+    accel = sim.shaken_specific_force(log, 4.0)
     raw = FilterConfig(accel_lowpass_seconds=0.0)
     after = t > 8.0
     errs = [benchmark_errors(run_filter(t, log.omega_true, accel, c).q[after], log.q_true[after]).inclination_rmse

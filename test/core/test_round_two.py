@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from imu_replay_node.sensor import quaternion as quat
+from imu_replay_node.sensor import simulator as sim
 from ukf_orientation_node.core import kernels as k
 from ukf_orientation_node.core.parameters import FilterConfig
 from ukf_orientation_node.core.ukf import QuaternionUKF, run_filter
@@ -170,17 +171,9 @@ def test_process_diagonal_adds_the_rate_term_to_the_orientation_only():
 
 
 def _spin(seconds: float = 40.0, rate: float = 200.0, scale: float = 1.01, tilt: float = 0.0):
-    """A board tilted by ``tilt`` rad about x, turning steadily at 2 rad/s about a body axis 30 deg
-    from its z axis (after 2 s at rest), read by a gyro with a scale-factor error ``scale``; the
-    accelerometer sees gravity only."""
-    t = np.arange(int(seconds * rate)) / rate
-    axis = np.array([np.sin(np.radians(30.0)), 0.0, np.cos(np.radians(30.0))])
-    w = np.outer(2.0 * (t > 2.0), axis)
-    q = np.empty((t.size, 4))
-    q[0] = [np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0]
-    for i in range(1, t.size):
-        q[i] = quat.multiply(q[i - 1][None], quat.exp((w[i] / rate)[None]))[0]
-    accel = quat.rotate(quat.conjugate(q), np.tile([0.0, 0.0, 9.81], (t.size, 1)))
+    """``simulator.steady_spin`` (2 rad/s about a body axis 30 deg from z after 2 s at rest, tilted
+    by ``tilt`` rad about x) read by a gyro with a scale-factor error ``scale``."""
+    t, w, accel, q = sim.steady_spin(seconds, rate, tilt)
     return t, scale * w, accel, q
 
 
