@@ -23,6 +23,8 @@ THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NU
 #: The project root (``/work/main``) and the default output folder.
 REPO = Path(__file__).resolve().parents[1]
 BENCH_DIR = Path(__file__).resolve().parent
+#: The course rig's logs (datasets 1-3 with Vicon), beside the project as the tests expect them.
+RIG_DATA = REPO.parent / "shared" / "data" / "hw2_p2"
 
 #: Order of the sections in results.md (a section not yet present is inserted at its place).
 SECTIONS = ("startup", "accuracy_speed", "broad", "breakdown", "estimator", "node_latency", "slow_subscriber", "scaling")

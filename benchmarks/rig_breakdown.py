@@ -99,7 +99,7 @@ def rows_for(name, t, q_true, ok, frozen, outs):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" / "hw2_p2")
+    ap.add_argument("--data-dir", type=Path, default=_common.RIG_DATA)
     ap.add_argument("--sim-logs", type=int, default=12)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
     ap.add_argument("--config", type=Path, default=None)

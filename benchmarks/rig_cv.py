@@ -41,7 +41,7 @@ from ukf_orientation_node.core.profiles import load_filter_config, rig_params_fi
 from ukf_orientation_node.offline.evaluation import CHI2_3DOF_3SIGMA, accuracy, align_yaw, consistency  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "hw2_p2"
+DATA = _common.RIG_DATA
 
 
 def sim_logs(n: int):

@@ -36,7 +36,7 @@ from ukf_orientation_node.core.profiles import load_filter_config, rig_params_fi
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 from ukf_orientation_node.offline.evaluation import accuracy  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "hw2_p2"
+DATA = _common.RIG_DATA
 #: The counts the rig's gyro sticks at (datasets 1 and 2, x y z).
 STUCK_COUNTS = (382.0, 382.0, 384.0)
 #: A freeze whose true mean rate is below this counts as one while the board rests, rad/s.
