@@ -14,6 +14,10 @@ and run with the rig profile, its frozen-gyro detector's still rule off and on (
 online and smoothed; scored against Vicon (rotation angle RMSE over the whole log, initial yaw aligned, as
 ``evaluation.accuracy``). Per freeze: the true rate over it (Vicon) sorts it into *at rest* (below 0.15 rad/s)
 or *moving*. The clean logs' scores are the floor.
+
+A second table calibrates (``calibrate_imu``'s fit) on datasets 1-3 with every at-rest freeze written in at
+once, with one fit and with the second fit that leaves freezes at rest out, and scores the rig profile on the
+clean logs with each calibration.
 """
 from __future__ import annotations
 
@@ -26,6 +30,7 @@ import _common  # noqa: E402
 _common.pin_threads()
 
 import argparse  # noqa: E402
+from dataclasses import replace  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -34,6 +39,7 @@ from imu_replay_node.sensor.logs import load_dataset  # noqa: E402
 from imu_replay_node.sensor.vicon import sample_motion, vicon_motion  # noqa: E402
 from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
+from ukf_orientation_node.offline.calibrate import _fit_calibration, align_log, fit_calibration  # noqa: E402
 from ukf_orientation_node.offline.evaluation import accuracy  # noqa: E402
 
 DATA = _common.RIG_DATA
@@ -47,6 +53,34 @@ def scores(cfg: FilterConfig, s, imu, vicon) -> tuple[float, float]:
     """Rotation RMSE (deg) of the online filter and of the smoother."""
     return tuple(accuracy(run_filter(s.t, s.gyro, s.accel, cfg, smooth=smooth).q, imu.t, vicon).rotation_rmse
                  for smooth in (False, True))
+
+
+def calibration_table(rig: FilterConfig, logs: dict, at_rest_counts: dict, n_rest: int) -> str:
+    """Markdown: the calibration fitted on the clean logs and on the logs with every at-rest freeze
+    written in (one fit, and the shipped second fit), and the rig profile on the clean logs with each."""
+    clean = [align_log(imu, vicon, name=f"dataset {n}") for n, (imu, vicon) in logs.items()]
+    frozen = [align_log(replace(imu, counts=at_rest_counts[n]), vicon, name=f"dataset {n}")
+              for n, (imu, vicon) in logs.items()]
+    fits = [("clean logs", fit_calibration(clean).calibration),
+            ("freezes at rest, one fit", _fit_calibration(frozen).calibration),
+            ("freezes at rest, second fit (shipped)", fit_calibration(frozen).calibration)]
+    reference = fits[0][1]
+    lines = [f"Calibration on datasets 1-3 with all {n_rest} at-rest freezes written in at once (`calibrate_imu`'s "
+             "fit), and the rig profile on the clean logs with it: gyro bias change against the clean logs' fit "
+             "[counts] and sensitivity change [%], x y z; rotation RMSE [deg] on datasets 1 / 2 / 3, online "
+             "(smoothed).", "",
+             "| calibration | gyro bias change | gyro sensitivity change | datasets 1 / 2 / 3 |", "|---|---|---|---|"]
+    for label, cal in fits:
+        cells = []
+        for imu, vicon in logs.values():
+            s = calibrated_samples(imu.t, imu.counts, cal)
+            online, smoothed = scores(rig, s, imu, vicon)
+            cells.append(f"{online:.2f} ({smoothed:.2f})")
+        bias = cal.gyro_bias - reference.gyro_bias
+        sens = 100.0 * (cal.gyro_sensitivity / reference.gyro_sensitivity - 1.0)
+        lines.append(f"| {label} | {' '.join(f'{b:+.3f}' for b in bias)} | {' '.join(f'{k:+.2f}' for k in sens)} "
+                     f"| {' / '.join(cells)} |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -65,8 +99,11 @@ def main(argv=None) -> int:
     cal = load_calibration(default_calibration_file())
     rows = {label: {"rest": [], "moving": []} for label, _ in cfgs}
     clean_rows = []
+    logs, at_rest_counts = {}, {}
     for n in (1, 2, 3):
         imu, vicon = load_dataset(DATA, n)
+        logs[n] = imu, vicon
+        at_rest_counts[n] = imu.counts.copy()
         after = imu.t - imu.t[0]
         _, omega, _ = sample_motion(vicon_motion(vicon), imu.t)
         clean = calibrated_samples(imu.t, imu.counts, cal)
@@ -77,6 +114,8 @@ def main(argv=None) -> int:
             counts[inside, 3:] = STUCK_COUNTS
             s = calibrated_samples(imu.t, counts, cal)
             phase = "rest" if np.linalg.norm(omega[inside], axis=1).mean() < REST_RATE else "moving"
+            if phase == "rest":
+                at_rest_counts[n][inside, 3:] = STUCK_COUNTS
             for label, cfg in cfgs:
                 rows[label][phase].append(scores(cfg, s, imu, vicon))
             print(f"  dataset {n} freeze at {start:5.1f} s ({phase}): " + ", ".join(
@@ -96,6 +135,7 @@ def main(argv=None) -> int:
             r = np.array(rows[label][phase]).reshape(-1, 2)
             cells += [f"{r[:, k].mean():.2f} ({r[:, k].max():.2f})" if r.size else "-" for k in (0, 1)]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", calibration_table(rig, logs, at_rest_counts, n_rest)]
     md = "\n".join(lines)
     print(md)
     _common.append_markdown(md, args.out)

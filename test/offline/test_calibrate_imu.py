@@ -4,9 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from helpers import REAL_DATA, REAL_DATASETS, needs_real_data
+from dataclasses import replace
 from imu_replay_node.sensor import simulator as sim
-from ukf_orientation_node.offline.calibrate import accel_tilt_errors, calibrate, main as calibrate_main
-from imu_replay_node.sensor.calibration import ImuCalibration
+from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file
+from ukf_orientation_node.offline.calibrate import (STILL_RATE, STILL_SAMPLES, _fit_calibration, accel_tilt_errors,
+                                                    align_log, calibrate, fit_calibration, main as calibrate_main)
+from imu_replay_node.sensor.calibration import GYRO_COLUMNS, ImuCalibration
 from imu_replay_node.sensor.logs import load_dataset
 from imu_replay_node.sensor import quaternion as quat
 from imu_replay_node.sensor.calibration import load_calibration
@@ -157,3 +160,49 @@ def test_accelerometer_roll_pitch_match_vicon_at_rest_on_real_logs(real_rest):
         d_roll, d_pitch = np.degrees(roll - rpy[:, 0]), np.degrees(pitch - rpy[:, 1])
         assert abs(d_roll.mean()) < 1.0 and abs(d_pitch.mean()) < 1.0, (n, d_roll.mean(), d_pitch.mean())
         assert np.abs(d_roll).max() < 1.5 and np.abs(d_pitch).max() < 1.5, n
+
+
+# -- a gyro freeze while the board rests (calibrate.py step 4, second half) --------------------------------------
+# The rig's gyro sticks at counts about 8-14 above its rest reading (benchmarks/rig_freezes.py). At rest the
+# accelerometer does not move, so the window rule misses the freeze. Measured on the two logs below (an 8 s
+# rest, 4 s of it stuck; accelerometer noise 0.3 counts, as quiet as the real board's): one fit, gyro bias off by
+# 0.41 / 0.32 / 0.33 counts; with the second fit 0.028 / 0.015 / 0.011 (clean logs: 0.024 / 0.016 / 0.006).
+STUCK_ABOVE_REST = np.array([12.0, 8.0, 10.0])   # counts, body x y z
+
+
+@pytest.fixture(scope="module")
+def frozen_at_rest(tmp_path_factory):
+    d = tmp_path_factory.mktemp("frozen_at_rest")
+    logs, stuck = [], []
+    for n, (seed, offset) in SIM_OFFSETS.items():
+        log = sim.simulate(seed=seed, duration=40.0, frozen_gyro_episodes=0, vicon_clock_offset=offset,
+                           static_seconds=8.0, accel_noise_counts=0.3)
+        rel = log.t_imu - log.t_imu[0]
+        inside = (rel >= 2.0) & (rel < 6.0)
+        counts = log.counts.copy()
+        counts[np.ix_(inside, list(GYRO_COLUMNS))] = np.round(TRUE.gyro_bias) + STUCK_ABOVE_REST
+        sim.write_mat(replace(log, counts=counts), d, n)
+        logs.append(align_log(*load_dataset(d, n), name=f"dataset {n}"))
+        stuck.append(int(inside.sum()))
+    return logs, stuck
+
+
+def test_a_freeze_while_resting_is_left_out_of_the_gyro_fit(frozen_at_rest):
+    logs, stuck = frozen_at_rest
+    # the fault is real: the window rule (accelerometer motion) leaves it in, and one fit (_fit_calibration,
+    # without the second pass) is biased by it
+    assert all(log.gyro_ok.all() for log in logs)
+    one_fit = _fit_calibration(logs).calibration
+    assert np.max(np.abs(one_fit.gyro_bias - TRUE.gyro_bias)) > 0.25, one_fit.gyro_bias
+    result = fit_calibration(logs)
+    for log, n_stuck in zip(result.logs, stuck):
+        excluded = int((~log.gyro_ok).sum())
+        assert n_stuck <= excluded <= n_stuck + 5, (log.name, excluded, n_stuck)
+    cal = result.calibration
+    assert np.all(np.abs(cal.gyro_bias - TRUE.gyro_bias) < 0.1), cal.gyro_bias
+    assert np.all(np.abs(cal.gyro_sensitivity / TRUE.gyro_sensitivity - 1) < 0.003), cal.gyro_sensitivity
+
+
+def test_the_calibrations_still_rule_is_the_rig_profiles():
+    rig = load_filter_config(rig_params_file())
+    assert (STILL_SAMPLES, STILL_RATE) == (rig.frozen_gyro_still_samples, rig.static_gyro_threshold)

@@ -14,7 +14,11 @@ Method, per log and then pooled over the logs given:
    Correlation is invariant to bias and sensitivity, so no calibration is needed for this.
 4. **Frozen samples.** Stretches where the gyro is stuck (within one count on every channel
    while the accelerometer shows motion, :class:`~ukf_orientation_node.core.faults.FrozenGyroDetector`)
-   are excluded, as are saturated counts.
+   are excluded, as are saturated counts. A freeze while the board rests shows no accelerometer
+   motion; it is found after a first fit of steps 5-7: a run of ``STILL_SAMPLES`` readings within one
+   count at a calibrated rate of ``STILL_RATE`` or more (the filter's still rule, ``frozen_gyro_still_samples``
+   and ``static_gyro_threshold`` of ``config/penn_rig.yaml``; a resting board reads its bias, which
+   calibrates to about 0). Steps 5 and 7 are then fitted again without it.
 5. **Gyroscope.** Per body axis, a robust (Huber IRLS) straight-line fit
    ``omega_vicon = (raw - bias) / k`` gives the bias (counts) and ``sensitivity = k * 3300/1023``
    mV/(rad/s). Vicon's rate is the response, not the regressor: its differentiation noise would
@@ -35,7 +39,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from collections.abc import Sequence
 
@@ -51,6 +55,8 @@ from imu_replay_node.sensor.vicon import ViconMotion, sample_motion, vicon_motio
 
 INTEGRATION_STEPS = 30        # IMU samples per gyro-integration window (about 0.3 s)
 FROZEN_WINDOW = 10           # samples, see ukf_orientation_node.core.faults
+STILL_SAMPLES = 15            # samples: a longer run of one count at a rate is a freeze (config/penn_rig.yaml)
+STILL_RATE = 0.1              # rad/s: the rate that run must show through the first fit
 STATIC_RATE = 0.6             # rad/s
 STATIC_ANGULAR_ACCEL = 6.0    # rad/s^2
 OFFSET_SEARCH = 0.5           # s, +- range of the clock-offset search
@@ -74,6 +80,25 @@ def frozen_mask(counts: np.ndarray, window: int = FROZEN_WINDOW) -> np.ndarray:
                 mask[max(0, k - window + 1):k] = True
     saturated = np.any((g <= 1) | (g >= ADC_FULL_SCALE - 1), axis=1)
     return mask | saturated
+
+
+def stuck_runs(gyro_counts: np.ndarray, tolerance: float = 1.0) -> np.ndarray:
+    """Per sample, the length (samples) of the run of readings it belongs to that stay within
+    ``tolerance`` counts (max - min) on every channel; runs are cut greedily from the start, as the
+    frozen-gyro detector's still rule cuts them. ``gyro_counts``: (T, 3) raw counts."""
+    g = np.asarray(gyro_counts, dtype=float)
+    runs = np.empty(len(g), dtype=np.int64)
+    start = 0
+    lo = hi = g[0] if len(g) else None
+    for k in range(1, len(g)):
+        lo_k, hi_k = np.minimum(lo, g[k]), np.maximum(hi, g[k])
+        if np.all(hi_k - lo_k <= tolerance):
+            lo, hi = lo_k, hi_k
+            continue
+        runs[start:k] = k - start
+        start, lo, hi = k, g[k], g[k]
+    runs[start:] = len(g) - start
+    return runs
 
 
 def estimate_clock_offset(imu: ImuLog, motion: ViconMotion) -> float:
@@ -139,6 +164,7 @@ class AlignedLog:
     omega_vicon: np.ndarray  # (M, 3) Vicon body rate
     static: np.ndarray     # (M,) quasi-static samples (accelerometer fit)
     gyro_ok: np.ndarray    # (M,) usable for the gyro fit (not frozen or saturated)
+    stuck_run: np.ndarray  # (M,) length of the run of one-count readings each sample is in (stuck_runs)
     clock_offset: float
     glitch_frames: int
     dropout_frames: int
@@ -154,9 +180,10 @@ def align_log(imu: ImuLog, vicon: ViconLog, name: str = "") -> AlignedLog:
     speed = np.linalg.norm(omega, axis=1)
     static = (speed < STATIC_RATE) & (ang_acc < STATIC_ANGULAR_ACCEL)
     gyro_ok = ~frozen_mask(imu.counts)
+    runs = stuck_runs(imu.counts[:, list(GYRO_COLUMNS)])
     return AlignedLog(name=name or imu.path.stem, t=imu.t[ok], index=np.flatnonzero(ok), counts=imu.counts[ok],
                       q_vicon=q[ok], omega_vicon=omega[ok],
-                      static=static[ok], gyro_ok=gyro_ok[ok], clock_offset=offset,
+                      static=static[ok], gyro_ok=gyro_ok[ok], stuck_run=runs[ok], clock_offset=offset,
                       glitch_frames=motion.glitch_frames, dropout_frames=int(np.count_nonzero(~vicon.valid)))
 
 
@@ -197,8 +224,25 @@ class CalibrationResult:
         return "\n".join(lines)
 
 
+def still_frozen(log: AlignedLog, calibration: ImuCalibration) -> np.ndarray:
+    """(M,) samples of ``log`` in a freeze while the board rests (step 4's second half): a run of at
+    least ``STILL_SAMPLES`` one-count readings whose rate through ``calibration`` is ``STILL_RATE`` or more."""
+    rate = np.linalg.norm(calibration.gyro(log.counts), axis=1)
+    return (log.stuck_run >= STILL_SAMPLES) & (rate >= STILL_RATE)
+
+
 def fit_calibration(logs: Sequence[AlignedLog]) -> CalibrationResult:
-    """Steps 5-6 pooled over ``logs``."""
+    """Steps 5-7 pooled over ``logs``; fitted again without the freezes at rest the first fit reveals
+    (step 4). The result's ``logs`` have those samples out of ``gyro_ok``."""
+    result = _fit_calibration(logs)
+    frozen = [still_frozen(log, result.calibration) & log.gyro_ok for log in logs]
+    if not any(f.any() for f in frozen):
+        return result
+    return _fit_calibration([replace(log, gyro_ok=log.gyro_ok & ~f) for log, f in zip(logs, frozen)])
+
+
+def _fit_calibration(logs: Sequence[AlignedLog]) -> CalibrationResult:
+    """Steps 5-7 pooled over ``logs``, with their ``gyro_ok`` as given."""
     counts = np.concatenate([log.counts for log in logs])
     q = np.concatenate([log.q_vicon for log in logs])
     omega = np.concatenate([log.omega_vicon for log in logs])
