@@ -18,7 +18,8 @@ Method, per log and then pooled over the logs given:
    motion; it is found after a first fit of steps 5-7: a run of ``STILL_SAMPLES`` readings within one
    count at a calibrated rate of ``STILL_RATE`` or more (the filter's still rule, ``frozen_gyro_still_samples``
    and ``static_gyro_threshold`` of ``config/penn_rig.yaml``; a resting board reads its bias, which
-   calibrates to about 0). Steps 5 and 7 are then fitted again without it.
+   calibrates to about 0). Steps 5-7 are then fitted again without it (step 6 does not use the
+   gyro and comes out the same).
 5. **Gyroscope.** Per body axis, a robust (Huber IRLS) straight-line fit
    ``omega_vicon = (raw - bias) / k`` gives the bias (counts) and ``sensitivity = k * 3300/1023``
    mV/(rad/s). Vicon's rate is the response, not the regressor: its differentiation noise would
