@@ -234,6 +234,10 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
          base if (tau, f) == (2.0, 1.0) else
          base.replace(accel_lowpass_seconds=tau, accel_lowpass_noise=f * base.accel_lowpass_noise))
         for tau in (1.0, 2.0, 3.0) for f in (1.0, 2.0, 3.0)]
+    # the accelerometer corrects inclination only in 6-D too (accel_decouple_heading; in 9-D it always does, and
+    # since this step only its own gain columns are projected, not the gyro's): off = its full gain in 6-D
+    g["accel_decouple"] = [("accel_decouple_heading (shipped)", base),
+                           ("the accelerometer's full gain in 6-D", base.replace(accel_decouple_heading=False))]
     return g
 
 

@@ -42,6 +42,8 @@ ukf_orientation_node:
     accel_lowpass_noise: 0.007656
     # (a low-pass in the estimate's frame did not help here either: benchmarks/estimator_round2.md)
     accel_lowpass_estimate_frame: false
+    # the accelerometer corrects inclination only (gravity holds no heading; benchmarks/estimator_round2.md)
+    accel_decouple_heading: true
     rest_seconds: 1.5
     rest_gyro_threshold: 0.035
     rest_accel_threshold: 0.5

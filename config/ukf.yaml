@@ -34,6 +34,8 @@ ukf_orientation_node:
     # 6-D: that low-pass in the world frame of the filter's own estimate (held to gravity by the filter)
     # instead of VQF's gyro-integrated frame (which drifts with the gyro's scale errors)
     accel_lowpass_estimate_frame: true
+    # the accelerometer corrects inclination only, in 6-D too (gravity holds no heading)
+    accel_decouple_heading: true
     # rest: quiet for rest_seconds -> zero-rate pseudo measurement (pins the bias)
     rest_seconds: 1.5
     rest_gyro_threshold: 0.035

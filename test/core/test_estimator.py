@@ -86,6 +86,28 @@ def test_low_pass_rejects_the_bodys_own_acceleration():
     assert errs[1] < 0.6 * errs[0] and errs[2] < 0.9 * errs[0], errs
 
 
+def test_the_accelerometer_does_not_turn_the_heading():
+    """6-D, an exact gyro, hand motion plus a 2 m/s^2 horizontal shake, the raw accelerometer: gravity holds
+    no heading, so with ``accel_decouple_heading`` (the default) the heading is the gyro's integral and the
+    accelerometer only levels. With its full gain the filter's tilt-heading correlations let the shaken
+    accelerometer turn the heading: yaw error (start heading removed) rms 0.44 / 0.51 / 0.54 deg against
+    0.86 / 0.83 / 0.99 on seeds 7-9, the inclination the same (1.18 / 1.22 / 1.17 deg both)."""
+    raw = FilterConfig(accel_lowpass_seconds=0.0)
+    for seed in (7, 8, 9):
+        log = sim.simulate(seed=seed, duration=40.0, frozen_gyro_episodes=0)
+        t = log.t_imu - log.t_imu[0]
+        accel = sim.shaken_specific_force(log, 2.0)
+        yaw, inclination = [], []
+        for cfg in (raw, raw.replace(accel_decouple_heading=False)):
+            q = run_filter(t, log.omega_true, accel, cfg).q
+            e = quat.multiply(quat.normalize(q), quat.conjugate(log.q_true))
+            heading = np.unwrap(2.0 * np.arctan(e[:, 3] / e[:, 0]))
+            yaw.append(np.degrees(np.sqrt(np.mean((heading - heading[0]) ** 2))))
+            inclination.append(benchmark_errors(q, log.q_true).inclination_rmse)
+        assert yaw[0] < 0.75 * yaw[1], (seed, yaw)
+        assert abs(inclination[0] - inclination[1]) < 0.05, (seed, inclination)
+
+
 def test_smoother_runs_its_own_low_pass():
     """The smoother's forward pass low-passes with ``smoother_accel_lowpass_seconds`` (0: the raw
     accelerometer) and its own noise density, not the online filter's: in 9-D, and in 6-D without

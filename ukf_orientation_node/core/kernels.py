@@ -126,7 +126,7 @@ CONFIG = Layout(
     ("mag_reference_seconds", 1), ("declination", 1), ("mag_hard_iron", 3), ("mag_soft_iron", 9),
     ("mag_heading_gate", 1), ("max_angular_rate", 1), ("max_acceleration", 1), ("constant_dt", 1),
     ("max_stamp_jump", 1), ("rate_orientation_noise", 1), ("heading_process_noise", 1),
-    ("accel_lowpass_estimate_frame", 1), ("frozen_gyro_still_samples", 1),
+    ("accel_lowpass_estimate_frame", 1), ("frozen_gyro_still_samples", 1), ("accel_decouple_heading", 1),
 )
 #: Fields of FilterConfig that are not packed, and where they act instead.
 UNPACKED = {"gyro_bias_estimation": "the state's size (QuaternionUKF)",
@@ -159,6 +159,7 @@ P_BIAS_STD = CONFIG.offset("initial_gyro_bias_std")
 P_LOWPASS = CONFIG.offset("accel_lowpass_seconds")
 P_LOWPASS_NOISE = CONFIG.offset("accel_lowpass_noise")
 P_LOWPASS_ESTIMATE_FRAME = CONFIG.offset("accel_lowpass_estimate_frame")
+P_ACCEL_DECOUPLE = CONFIG.offset("accel_decouple_heading")
 P_REST_SECONDS = CONFIG.offset("rest_seconds")
 P_REST_GYRO = CONFIG.offset("rest_gyro_threshold")
 P_REST_ACCEL = CONFIG.offset("rest_accel_threshold")
@@ -784,9 +785,12 @@ def _update(q, v, cov, z, noise, rows, params, decouple):
         q+ = q- exp(d[:3]);  v+ = v- + d[3:];  P+ = P- - K Szz K^T
 
     (without the bias state the gyro row's model is X_i.omega: ``z`` then holds the gyro minus
-    the start-up bias). With ``decouple`` (9-D: a magnetometer owns the heading) the gain's
-    rotation part is projected off the world vertical, so these rows correct inclination only,
-    and ``P+ = P - K Sxz^T - Sxz K^T + K Szz K^T`` (exact for that gain); the same formula when
+    the start-up bias). With ``decouple`` (9-D, where a magnetometer owns the heading, and 6-D with
+    ``accel_decouple_heading``) the rotation part of the accelerometer's gain columns is projected
+    off the world vertical, so the accelerometer corrects inclination only (gravity holds no
+    heading; through the tilt-heading correlations of P it would turn the heading), while the gyro
+    and rate rows keep their full gain (their heading corrections are the gyro's own), and
+    ``P+ = P - K Sxz^T - Sxz K^T + K Szz K^T`` (exact for that gain); the same formula when
     ``accel_bias`` is false: the accelerometer rows then do not correct the bias (its gain rows are
     zero; a low-passed accelerometer's errors are correlated over its time constant and would teach
     the bias a drift that feeds back into the inertial frame). The accelerometer rows
@@ -853,10 +857,10 @@ def _update(q, v, cov, z, noise, rows, params, decouple):
     sxz = _mean_outer(dev, zc_used)
     szz, lowz = _make_pd(szz)
     gain = _gain(sxz, lowz)
-    modified = decouple or (not accel_bias and use_accel and n > 6)
-    if decouple:
+    modified = use_accel and (decouple or (not accel_bias and n > 6))
+    if decouple and use_accel:
         r = rotation_matrix(q)
-        for j in range(gain.shape[1]):
+        for j in range(3):                  # the accelerometer's columns come first
             along = r[2, 0] * gain[0, j] + r[2, 1] * gain[1, j] + r[2, 2] * gain[2, j]
             for k in range(3):
                 gain[k, j] -= along * r[2, k]
@@ -1612,7 +1616,9 @@ def _step(state, prediction, params, stamp, received, gyro, accel, accel_lowpass
     _set1(pred_q, q)
     _set1(pred_v, v)
     _set2(pred_cov, cov)
-    q_u, v_u, cov_u, accel_used, d2 = _update(q, v, cov, z, noise, rows, params, aux[A_MAG_INIT] != 0.0)
+    # inclination only once a magnetometer owns the heading, and in 6-D with accel_decouple_heading
+    decouple = aux[A_MAG_INIT] != 0.0 or params[P_ACCEL_DECOUPLE] != 0.0
+    q_u, v_u, cov_u, accel_used, d2 = _update(q, v, cov, z, noise, rows, params, decouple)
     _set1(q, q_u)
     _set1(v, v_u)
     _set2(cov, cov_u)

@@ -90,6 +90,10 @@ _FILTER = (
                   "6-D: low-pass in the world frame of the filter's own estimate (moved by the gyro over each step), "
                   "which the filter holds to gravity, instead of VQF's gyro-integrated frame, which drifts with the "
                   "gyro's scale errors (9-D, once a magnetometer heading is fused: the gyro-integrated frame)"),
+    ParameterSpec("accel_decouple_heading", True, "",
+                  "6-D too: the accelerometer update corrects inclination only (its gain's rotation projected off the "
+                  "world vertical, as always once a magnetometer heading is fused). Gravity holds no heading; "
+                  "without this the filter's tilt-heading correlations let it turn the heading (false: the full gain)"),
     ParameterSpec("rest_seconds", 1.5, "s",
                   "the board is at rest after this long quiet (0: no rest detection)", 0.0, 600.0),
     ParameterSpec("rest_gyro_threshold", 0.035, "rad/s",
@@ -305,6 +309,7 @@ class FilterConfig:
     accel_lowpass_seconds: float = _D["accel_lowpass_seconds"]
     accel_lowpass_noise: float = _D["accel_lowpass_noise"]
     accel_lowpass_estimate_frame: bool = _D["accel_lowpass_estimate_frame"]
+    accel_decouple_heading: bool = _D["accel_decouple_heading"]
     rest_seconds: float = _D["rest_seconds"]
     rest_gyro_threshold: float = _D["rest_gyro_threshold"]
     rest_accel_threshold: float = _D["rest_accel_threshold"]
