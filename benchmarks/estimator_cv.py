@@ -243,8 +243,10 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
 
 #: The metrics a grid's step chose, where not all it changes (``benchmarks/broad.py --held-out`` takes each
 #: headline metric from the last grid that tunes it): ``estimate_frame`` chose the 6-D online filter; its other
-#: time constants move the 9-D filter, whose shipped configuration that step left as it was.
-TUNES = {"estimate_frame": ("incl6_online",)}
+#: time constants move the 9-D filter, whose shipped configuration that step left as it was. ``accel_decouple``
+#: was chosen on what BROAD's 6-D metric does not score (the 6-D yaw, ``heading_drift.py``; the rig's rotation
+#: angle), so it tunes no headline metric: the earlier steps' grids, re-run with it, hold their held-out numbers.
+TUNES = {"estimate_frame": ("incl6_online",), "accel_decouple": ()}
 
 
 def per_trial_table(grid, names, trials, threads, metrics=("incl6_online", "incl6_smoothed", "head9_online",
