@@ -39,7 +39,7 @@ from imu_replay_node.sensor.logs import load_dataset  # noqa: E402
 from imu_replay_node.sensor.vicon import sample_motion, vicon_motion  # noqa: E402
 from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
-from ukf_orientation_node.offline.calibrate import _fit_calibration, align_log, fit_calibration  # noqa: E402
+from ukf_orientation_node.offline.calibrate import align_log, fit_calibration  # noqa: E402
 from ukf_orientation_node.offline.evaluation import accuracy  # noqa: E402
 
 DATA = _common.RIG_DATA
@@ -62,7 +62,7 @@ def calibration_table(rig: FilterConfig, logs: dict, at_rest_counts: dict, n_res
     frozen = [align_log(replace(imu, counts=at_rest_counts[n]), vicon, name=f"dataset {n}")
               for n, (imu, vicon) in logs.items()]
     fits = [("clean logs", fit_calibration(clean).calibration),
-            ("freezes at rest, one fit", _fit_calibration(frozen).calibration),
+            ("freezes at rest, one fit", fit_calibration(frozen, leave_out_freezes_at_rest=False).calibration),
             ("freezes at rest, second fit (shipped)", fit_calibration(frozen).calibration)]
     reference = fits[0][1]
     lines = [f"Calibration on datasets 1-3 with all {n_rest} at-rest freezes written in at once (`calibrate_imu`'s "

@@ -1,6 +1,8 @@
 # Rig profile: ukf_orientation_node on the course board (10-bit ADC IMU at ~100 Hz, hand-held, Vicon
 # truth): what the demo, estimate_rot and the rig recipes load. Tuned by tools/tune.py (leave-one-out
-# over datasets 1-3). The generic defaults for any other IMU are ukf.yaml.
+# over datasets 1-3), before the accelerometer was decoupled from the heading (accel_decouple_heading; the
+# re-tuning that change asks for is in docs/accuracy.md, not written here yet). The generic defaults for any
+# other IMU are ukf.yaml.
 # Diagonals: orientation x y z (body frame) then angular velocity x y z; or accel x y z then gyro x y z.
 ukf_orientation_node:
   ros__parameters:
@@ -33,7 +35,8 @@ ukf_orientation_node:
     static_accel_threshold: 0.5
     max_dt: 0.1
     # the estimator's extensions: the gyro-bias state and rest detection win on this board
-    # (leave-one-out 3.06 / 3.25 deg against 4.32 / 4.18 without; README, "Estimator"); the
+    # (leave-one-out 2.72 / 2.67 deg, 3.06 / 3.25 before the accelerometer's decoupling, against 4.32 / 4.18
+    # without; docs/accuracy.md); the
     # accelerometer low-pass does not (its gyro clips and freezes, so the inertial frame drifts)
     gyro_bias_estimation: true
     gyro_bias_noise: 5.8e-09

@@ -7,8 +7,8 @@ from helpers import REAL_DATA, REAL_DATASETS, needs_real_data
 from dataclasses import replace
 from imu_replay_node.sensor import simulator as sim
 from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file
-from ukf_orientation_node.offline.calibrate import (STILL_RATE, STILL_SAMPLES, _fit_calibration, accel_tilt_errors,
-                                                    align_log, calibrate, fit_calibration, main as calibrate_main)
+from ukf_orientation_node.offline.calibrate import (STILL_RATE, STILL_SAMPLES, accel_tilt_errors, align_log, calibrate,
+                                                    fit_calibration, main as calibrate_main)
 from imu_replay_node.sensor.calibration import GYRO_COLUMNS, ImuCalibration
 from imu_replay_node.sensor.logs import load_dataset
 from imu_replay_node.sensor import quaternion as quat
@@ -189,10 +189,9 @@ def frozen_at_rest(tmp_path_factory):
 
 def test_a_freeze_while_resting_is_left_out_of_the_gyro_fit(frozen_at_rest):
     logs, stuck = frozen_at_rest
-    # the fault is real: the window rule (accelerometer motion) leaves it in, and one fit (_fit_calibration,
-    # without the second pass) is biased by it
+    # the fault is real: the window rule (accelerometer motion) leaves it in, and one fit is biased by it
     assert all(log.gyro_ok.all() for log in logs)
-    one_fit = _fit_calibration(logs).calibration
+    one_fit = fit_calibration(logs, leave_out_freezes_at_rest=False).calibration
     assert np.max(np.abs(one_fit.gyro_bias - TRUE.gyro_bias)) > 0.25, one_fit.gyro_bias
     result = fit_calibration(logs)
     for log, n_stuck in zip(result.logs, stuck):

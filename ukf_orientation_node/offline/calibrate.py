@@ -232,17 +232,20 @@ def still_frozen(log: AlignedLog, calibration: ImuCalibration) -> np.ndarray:
     return (log.stuck_run >= STILL_SAMPLES) & (rate >= STILL_RATE)
 
 
-def fit_calibration(logs: Sequence[AlignedLog]) -> CalibrationResult:
-    """Steps 5-7 pooled over ``logs``; fitted again without the freezes at rest the first fit reveals
-    (step 4). The result's ``logs`` have those samples out of ``gyro_ok``."""
-    result = _fit_calibration(logs)
+def fit_calibration(logs: Sequence[AlignedLog], leave_out_freezes_at_rest: bool = True) -> CalibrationResult:
+    """Steps 5-7 pooled over ``logs``; with ``leave_out_freezes_at_rest`` fitted again without the
+    freezes at rest the first fit reveals (step 4; the result's ``logs`` then have those samples out
+    of ``gyro_ok``), else once with ``gyro_ok`` as given."""
+    result = _fit_once(logs)
+    if not leave_out_freezes_at_rest:
+        return result
     frozen = [still_frozen(log, result.calibration) & log.gyro_ok for log in logs]
     if not any(f.any() for f in frozen):
         return result
-    return _fit_calibration([replace(log, gyro_ok=log.gyro_ok & ~f) for log, f in zip(logs, frozen)])
+    return _fit_once([replace(log, gyro_ok=log.gyro_ok & ~f) for log, f in zip(logs, frozen)])
 
 
-def _fit_calibration(logs: Sequence[AlignedLog]) -> CalibrationResult:
+def _fit_once(logs: Sequence[AlignedLog]) -> CalibrationResult:
     """Steps 5-7 pooled over ``logs``, with their ``gyro_ok`` as given."""
     counts = np.concatenate([log.counts for log in logs])
     q = np.concatenate([log.q_vicon for log in logs])
