@@ -99,12 +99,18 @@ MIN_INSIDE_3SIGMA = 0.95
 #: physical process noise of the first version (1e-5 rad^2/s, 10 (rad/s)^2/s), the gyro-bias state
 #: and rest detection on, and no accelerometer low-pass (the board's gyro clips and freezes); P0,
 #: the bias noise and the rest pseudo measurement physical too (a tilt known to 13 deg, a bias to
-#: 0.01 rad/s), not the generic defaults' (whose level is BROAD's, step 3).
+#: 0.01 rad/s), not the generic defaults' (whose level is BROAD's, step 3). Every setting the tuning
+#: does not choose is the rig profile's (``test_tuning``: its frozen-gyro still rule, input ranges, and
+#: round two's extensions off, as ``config/penn_rig.yaml`` has them), so the leave-one-out scores the
+#: profile's structure.
 RIG_START = FilterConfig(measurement_noise=(0.05,) * 3 + (1e-4,) * 3, frozen_gyro_samples=10,
                          frozen_gyro_tolerance=0.025, frozen_accel_motion=0.3, frozen_gyro_pseudo_std=0.3,
                          gyro_saturation=5.5, process_noise=(1e-5,) * 3 + (10.0,) * 3, accel_lowpass_seconds=0.0,
                          gyro_bias_estimation=True, rest_seconds=1.5, initial_covariance=(0.05, 0.05, 1e-6, 0.1, 0.1, 0.1),
-                         gyro_bias_noise=1e-8, initial_gyro_bias_std=0.01, rest_rate_std=0.01, smoother_noise_scale=1.0)
+                         gyro_bias_noise=1e-8, initial_gyro_bias_std=0.01, rest_rate_std=0.01, smoother_noise_scale=1.0,
+                         frozen_gyro_still_samples=15, accel_lowpass_estimate_frame=False, rate_orientation_noise=0.0,
+                         smoother_accel_lowpass_seconds=0.0, smoother_zero_phase_seconds=0.0,
+                         max_angular_rate=20.0, max_acceleration=80.0)
 ROUNDS = 3
 #: Mean NEES of an honest covariance: the rig's 3-dof rotation error (initial yaw aligned) and
 #: BROAD's 2-dof inclination error (a 6-D filter has no heading to be honest about).

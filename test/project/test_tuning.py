@@ -34,3 +34,19 @@ def test_covariance_levels_bring_the_nees_to_its_expected_value():
     assert cfg.measurement_noise == pytest.approx(tuple(0.66 * x for x in base.measurement_noise))
     assert cfg.smoother_noise_scale == pytest.approx(float(f"{0.64 / 0.66 / 2.0:.2g}"))
     assert tune.covariance_level(3.0, 3.0) == 1.0
+
+
+def test_the_rig_tuning_starts_from_the_rig_profiles_structure():
+    """The leave-one-out figures (docs/accuracy.md, the README) score ``tools/tune.py``'s procedure from
+    ``RIG_START``: every setting the procedure does not write (``RIG_KEYS``) must be the shipped rig
+    profile's, and an extension the profile has off (a zero variance) must be off there too."""
+    from dataclasses import fields
+    from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file
+    tune = _tune()
+    rig = load_filter_config(rig_params_file())
+    for f in fields(FilterConfig):
+        start, shipped = getattr(tune.RIG_START, f.name), getattr(rig, f.name)
+        if f.name not in tune.RIG_KEYS:
+            assert start == shipped, (f.name, start, shipped)
+        elif isinstance(shipped, float) and shipped == 0.0:
+            assert start == 0.0, (f.name, start)
