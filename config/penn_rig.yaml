@@ -35,7 +35,7 @@ ukf_orientation_node:
     static_accel_threshold: 0.5
     max_dt: 0.1
     # the estimator's extensions: the gyro-bias state and rest detection win on this board
-    # (leave-one-out 2.72 / 2.67 deg, 3.06 / 3.25 before the accelerometer's decoupling, against 4.32 / 4.18
+    # (leave-one-out 2.73 / 2.74 deg, 3.06 / 3.25 before the accelerometer's decoupling, against 4.32 / 4.18
     # without; docs/accuracy.md); the
     # accelerometer low-pass does not (its gyro clips and freezes, so the inertial frame drifts)
     gyro_bias_estimation: true
