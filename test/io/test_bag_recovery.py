@@ -3,6 +3,7 @@ the rest a readable bag again; a full disk stops the recording with one line and
 claiming messages that never reached the disk."""
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import signal
@@ -40,6 +41,22 @@ def _read_anyreader(bag: Path) -> list[tuple[int, float]]:
     return out
 
 
+def _on_disk(storage_file: Path) -> int:
+    """Messages a kill could not take back: an mcap file's size over ~330 bytes per message (its
+    completed chunks), an sqlite3 file's committed rows (a reader sees only committed data; while the
+    writer commits it is busy: 0 then, ask again). The size of an sqlite3 file is no such measure: an
+    open transaction spills its pages into it and a kill rolls them back."""
+    if not storage_file.exists():
+        return 0
+    if storage_file.suffix == ".mcap":
+        return storage_file.stat().st_size // 330
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{storage_file}?mode=ro", uri=True, timeout=0.1)) as conn:
+            return int(conn.execute("select count(*) from messages").fetchone()[0])
+    except sqlite3.Error:
+        return 0
+
+
 def _read_mcap(bag: Path) -> list[tuple[int, float]]:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -64,7 +81,7 @@ def test_sigkill_at_full_replay_speed_loses_at_most_the_last_second(tmp_path, st
     try:
         mcap_file = bag / ("bag.mcap" if storage == "mcap" else "bag.db3")
         deadline = time.monotonic() + 120          # mid-recording: a third of the log is on disk
-        while time.monotonic() < deadline and (not mcap_file.exists() or mcap_file.stat().st_size < N * 330 // 3):
+        while time.monotonic() < deadline and _on_disk(mcap_file) < N // 3:
             assert rec.poll() is None and replay.poll() in (None, 0)
             time.sleep(0.01)
         assert replay.poll() is None, "the replay finished before the kill: not mid-recording"
