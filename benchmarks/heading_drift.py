@@ -31,12 +31,7 @@ import numpy as np  # noqa: E402
 import _broad_eval as be  # noqa: E402
 from imu_replay_node.sensor import quaternion as quat  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, warm_up  # noqa: E402
-
-
-def signed_heading(q: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """(T,) signed heading error, rad, unwrapped (NaN truth rows: identity, excluded by the caller)."""
-    e = quat.multiply(quat.normalize(np.asarray(q)), quat.conjugate(truth))
-    return np.unwrap(2.0 * np.arctan(e[:, 3] / e[:, 0]))
+from ukf_orientation_node.offline.evaluation import signed_heading_error  # noqa: E402
 
 
 def drift_fit(t: np.ndarray, heading: np.ndarray, turn: np.ndarray) -> tuple[float, float, float]:
@@ -63,7 +58,7 @@ def main(argv=None) -> int:
         scored = valid & np.asarray(log.movement, bool)
         cells = []
         for q in (be.ours(log, cfg, smooth=False).q, be.vqf_run(log, offline=False)["quat6D"]):
-            heading = signed_heading(q, truth)
+            heading = signed_heading_error(q, truth)
             a, s, r = drift_fit(log.t[scored], heading[scored], turn[scored])
             cells.append(f"{a:+.3f} / {s:+.2f} / {r:.2f}")
         vqf9 = be.vqf_run(log, offline=False, nine=True)

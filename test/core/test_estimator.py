@@ -17,7 +17,8 @@ from ukf_orientation_node.core import kernels as k
 from ukf_orientation_node.core.parameters import FilterConfig
 from ukf_orientation_node.core.ukf import QuaternionUKF, run_filter
 from ukf_orientation_node.offline.evaluation import (benchmark_error_angles, benchmark_errors,
-                                                    inclination_consistency, inclination_nees)
+                                                    inclination_consistency, inclination_nees,
+                                                    signed_heading_error)
 
 
 # -- gyro bias ---------------------------------------------------------------------------------------------
@@ -100,8 +101,7 @@ def test_the_accelerometer_does_not_turn_the_heading():
         yaw, inclination = [], []
         for cfg in (raw, raw.replace(accel_decouple_heading=False)):
             q = run_filter(t, log.omega_true, accel, cfg).q
-            e = quat.multiply(quat.normalize(q), quat.conjugate(log.q_true))
-            heading = np.unwrap(2.0 * np.arctan(e[:, 3] / e[:, 0]))
+            heading = signed_heading_error(q, log.q_true)
             yaw.append(np.degrees(np.sqrt(np.mean((heading - heading[0]) ** 2))))
             inclination.append(benchmark_errors(q, log.q_true).inclination_rmse)
         assert yaw[0] < 0.75 * yaw[1], (seed, yaw)

@@ -163,6 +163,15 @@ def benchmark_error_angles(q_est: np.ndarray,
     return inclination, heading, total, np.all(np.isfinite(e), axis=1)
 
 
+def signed_heading_error(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """The heading error of :func:`benchmark_error_angles` with its sign, rad: ``2 atan(e_z / e_w)``
+    of ``e = q_est * conj(q_true)`` (a turn about the world vertical, positive counter-clockwise
+    seen from above in ENU), unwrapped over the samples so that a heading that walks keeps walking.
+    ``q_true`` rows must be finite (replace NaN truth and leave those samples out afterwards)."""
+    e = quat.multiply(quat.normalize(np.asarray(q_est, float)), quat.conjugate(np.asarray(q_true, float)))
+    return np.unwrap(2.0 * np.arctan(e[:, 3] / e[:, 0]))
+
+
 def benchmark_errors(q_est: np.ndarray, q_true: np.ndarray, movement: np.ndarray | None = None) -> BenchmarkErrors:
     """BROAD's metric (:func:`benchmark_error_angles`): RMSE over the ``movement`` samples, NaN
     truth ignored, no alignment."""
