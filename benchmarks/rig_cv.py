@@ -27,34 +27,28 @@ _common.pin_threads()
 
 import argparse  # noqa: E402
 import time  # noqa: E402
-from dataclasses import replace  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from imu_replay_node.sensor import simulator  # noqa: E402
 from imu_replay_node.sensor.calibration import calibrated_samples  # noqa: E402
 from imu_replay_node.sensor.logs import load_dataset  # noqa: E402
-from imu_replay_node.sensor.stamps import quantize_to_stamps  # noqa: E402
-from imu_replay_node.sensor import quaternion as quat  # noqa: E402
 from ukf_orientation_node.offline.calibrate import align_log, fit_calibration  # noqa: E402
 from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file  # noqa: E402
-from ukf_orientation_node.offline.evaluation import CHI2_3DOF_3SIGMA, accuracy, align_yaw, consistency  # noqa: E402
+from ukf_orientation_node.offline.evaluation import (accuracy, consistency, truth_consistency,  # noqa: E402
+                                                     truth_rotation_rmse)
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 
 DATA = _common.RIG_DATA
 
 
 def sim_logs(n: int):
+    """The simulated logs (``simulator.varied_logs``): samples calibrated with the nominal constants, truth
+    at them."""
     out = []
-    for i in range(n):
-        rng = np.random.default_rng(1000 + i)
-        true = simulator.TRUE_CALIBRATION
-        sens = true.gyro_sensitivity * (1.0 + rng.normal(0.0, 0.02, 3))
-        cal = replace(true, gyro_sensitivity=sens)
-        log = simulator.simulate(seed=300 + i, duration=60.0, calibration=cal, frozen_gyro_episodes=i % 2,
-                                 frozen_gyro_seconds=1.0, vicon_dropouts=0, vicon_glitches=0)
-        s = calibrated_samples(log.t_imu, log.counts, true)       # the filter knows the nominal constants
-        out.append((quantize_to_stamps(log.t_imu), s.gyro, s.accel, log.q_true))
+    for log in simulator.varied_logs(n):
+        s = calibrated_samples(log.t_imu, log.counts, simulator.TRUE_CALIBRATION)
+        out.append((s.t, s.gyro, s.accel, log.q_true))
     return out
 
 
@@ -62,12 +56,10 @@ def sim_score(cfg: FilterConfig, logs, smooth: bool) -> tuple[float, float, floa
     rmse, inside, nees = [], [], []
     for t, g, a, qt in logs:
         out = run_filter(t, g, a, cfg, smooth=smooth)
-        q, _ = align_yaw(out.q, qt, t)
-        rmse.append(float(np.degrees(np.sqrt(np.mean(quat.angle(quat.multiply(quat.conjugate(qt), q)) ** 2)))))
-        e = quat.log(quat.multiply(quat.conjugate(q), qt))
-        d2 = np.einsum("ni,ni->n", e, np.linalg.solve(out.covariance[:, :3, :3], e[:, :, None])[:, :, 0])
-        inside.append(float(np.mean(d2 <= CHI2_3DOF_3SIGMA)))
-        nees.append(float(np.mean(d2)))
+        rmse.append(truth_rotation_rmse(out.q, qt, t))
+        i, n = truth_consistency(out.q, out.covariance, qt, t)
+        inside.append(i)
+        nees.append(n)
     return float(np.mean(rmse)), float(np.mean(inside)), float(np.mean(nees))
 
 

@@ -67,7 +67,9 @@ from ukf_orientation_node.offline.batch import self_calibrate_gyro_scale  # noqa
 from imu_replay_node.sensor.logs import SiLog, load_broad_log  # noqa: E402
 from imu_replay_node.sensor import quaternion as quat  # noqa: E402
 from ukf_orientation_node.offline.evaluation import (Accuracy, accuracy, benchmark_errors, broad_folds,  # noqa: E402
-                                             consistency, inclination_consistency)
+                                             consistency, inclination_consistency, truth_consistency,
+                                             truth_rotation_rmse)
+from imu_replay_node.sensor import simulator  # noqa: E402
 from ukf_orientation_node.core.profiles import load_filter_config  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
 
@@ -140,28 +142,68 @@ class Log:
     vicon: ViconLog
 
 
+@dataclass
+class SimLog:
+    """A simulated log of the rig (``simulator.varied_logs``) as the tuning sees it: samples calibrated
+    with the nominal constants (rad/s, m/s^2, body frame) and the true orientation (w, x, y, z) at them."""
+    name: str
+    t: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    q_true: np.ndarray
+
+
+#: Simulated logs in the rig objective (``--sim-logs``), and the seeds of those scored held out.
+SIM_LOGS, SIM_SEED, HELD_OUT_SIM_SEED = 8, 300, 400
+
+
+def load_sims(count: int, first_seed: int) -> list[SimLog]:
+    logs = []
+    for log in simulator.varied_logs(count, first_seed=first_seed):
+        s = calibrated_samples(log.t_imu, log.counts, simulator.TRUE_CALIBRATION)
+        logs.append(SimLog(f"simulated {log.seed}", s.t, s.gyro, s.accel, log.q_true))
+    return logs
+
+
+def sim_scores(cfg: FilterConfig, sims: Sequence[SimLog], smooth: bool) -> tuple[float, float, float]:
+    """Mean over ``sims`` of the rotation RMSE (deg, initial yaw aligned), the share inside the
+    3-sigma bound and the mean NEES."""
+    rows = []
+    for sim in sims:
+        out = run_filter(sim.t, sim.gyro, sim.accel, cfg, smooth=smooth)
+        rows.append((truth_rotation_rmse(out.q, sim.q_true, sim.t), *truth_consistency(out.q, out.covariance,
+                                                                                       sim.q_true, sim.t)))
+    rmse, inside, nees = np.mean(rows, axis=0)
+    return float(rmse), float(inside), float(nees)
+
+
 def run(cfg: FilterConfig, cal: ImuCalibration, log: Log, smooth: bool):
     s = calibrated_samples(log.imu.t, log.imu.counts, cal)
     return run_filter(s.t, s.gyro, s.accel, cfg, smooth=smooth)
 
 
-def objectives(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence[Log], smooth: bool) -> list[float]:
-    """Mean rotation-angle RMSE over ``logs`` of each configuration (all of them in one
-    ``run_filters`` call per log, in parallel over numba's threads)."""
+def objectives(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence[Log], smooth: bool,
+               sims: Sequence[SimLog] = ()) -> list[float]:
+    """Mean rotation-angle RMSE (initial yaw aligned) of each configuration over ``logs`` (with
+    calibration ``cal``, against Vicon) and ``sims`` (against their truth), each log weighing the same;
+    all configurations in one ``run_filters`` call per log, in parallel over numba's threads."""
     scores = np.zeros(len(cfgs))
     for log in logs:
         s = calibrated_samples(log.imu.t, log.imu.counts, cal)
         outs = run_filters(s.t, s.gyro, s.accel, cfgs, smooth=smooth)
         scores += [accuracy(out.q, log.imu.t, log.vicon).rotation_rmse for out in outs]
-    return list(scores / len(logs))
+    for sim in sims:
+        outs = run_filters(sim.t, sim.gyro, sim.accel, cfgs, smooth=smooth)
+        scores += [truth_rotation_rmse(out.q, sim.q_true, sim.t) for out in outs]
+    return list(scores / (len(logs) + len(sims)))
 
 
 Objective = Callable[[Sequence[FilterConfig]], list[float]]
 
 
-def rig_objective(cal: ImuCalibration, logs: Sequence[Log], smooth: bool) -> Objective:
-    """:func:`objectives` on the rig logs with this calibration."""
-    return lambda cfgs: objectives(cfgs, cal, logs, smooth)
+def rig_objective(cal: ImuCalibration, logs: Sequence[Log], smooth: bool, sims: Sequence[SimLog] = ()) -> Objective:
+    """:func:`objectives` on the rig logs with this calibration, and on the simulated logs."""
+    return lambda cfgs: objectives(cfgs, cal, logs, smooth, sims)
 
 
 def rig_candidates(name: str, x0: float) -> list[float]:
@@ -436,6 +478,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="tune the online filter or the offline smoother (default: filter)")
     parser.add_argument("--write", type=Path, help="parameters file whose tuned keys are rewritten")
     parser.add_argument("--report", type=Path, help="write the leave-one-out table (markdown) here")
+    parser.add_argument("--sim-logs", type=int, default=SIM_LOGS,
+                        help=f"simulated logs of the rig in every training set (default {SIM_LOGS}; 0: the Vicon logs only)")
     parser.add_argument("--self-calibrate", action="store_true",
                         help="self-calibrate the gyro scale on each held-out log, as estimate_rot does")
     args = parser.parse_args(argv)
@@ -452,17 +496,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         imu, vicon = load_dataset(args.data_dir, n)
         logs[n] = Log(f"dataset {n}", imu, vicon)
         aligned[n] = align_log(imu, vicon, name=f"dataset {n}")
+    if args.sim_logs < 0:
+        parser.error(f"--sim-logs: expected a count >= 0, got {args.sim_logs}")
+    sims = load_sims(args.sim_logs, SIM_SEED)
+    held_out_sims = load_sims(args.sim_logs, HELD_OUT_SIM_SEED)
     start = RIG_START           # the documented starting point; never the shipped (all-log) tuning
     rows = []
-    print(f"leave-one-out ({args.target}):", flush=True)
+    print(f"leave-one-out ({args.target}, {len(sims)} simulated logs in every training set):", flush=True)
     def tuned_without(names: Sequence[str], held: str) -> tuple[Unseen, float]:
         """Steps 1-2 on ``names`` (calibration, tuning) for a run on the log ``held``; and the
         training objective."""
         cal = calibrate_on(logs, names, aligned)
-        cfg, score = tune(start, rig_objective(cal, [logs[n] for n in names], smooth))
+        cfg, score = tune(start, rig_objective(cal, [logs[n] for n in names], smooth, sims))
         return (cfg, cal, logs[held]), score
 
     outer: list[Unseen] = []
+    sim_rows: list[tuple[str, tuple[float, float, float]]] = []
     for held in args.dataset:
         train = [n for n in args.dataset if n != held]
         run_on_held, train_score = tuned_without(train, held)
@@ -481,15 +530,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  held out {held}, {rows[-1][1]}: rotation {acc.rotation_rmse:.2f} deg (roll {acc.roll_rmse:.2f}, "
                   f"pitch {acc.pitch_rmse:.2f}, yaw {acc.yaw_rmse:.2f}); within 3-sigma {100 * inside:.1f} %, "
                   f"mean NEES {nees:.2f}; train {train_score:.2f} deg; {describe(cfg)}", flush=True)
+            if held_out_sims:
+                sim_rows.append((rows[-1][1], sim_scores(cfg, held_out_sims, mode)))
     means = {m: float(np.mean([r[2].rotation_rmse for r in rows if r[1] == m])) for m in ("filter", "smoother")}
     print("  mean held-out rotation RMSE: " + ", ".join(f"{m} {v:.2f} deg" for m, v in means.items()))
+    # the same tunings on simulated logs none of them saw (other seeds); each fold's mean, then the folds' mean
+    sim_lines = [f"{mode}: {np.mean([r[1][0] for r in sel]):.2f} deg, {100 * np.mean([r[1][1] for r in sel]):.1f} % "
+                 f"inside 3-sigma, mean NEES {np.mean([r[1][2] for r in sel]):.2f}"
+                 for mode in ("filter", "smoother") for sel in [[r for r in sim_rows if r[0] == mode]] if sel]
+    if sim_lines:
+        print(f"  held-out simulated logs (seeds {HELD_OUT_SIM_SEED}-{HELD_OUT_SIM_SEED + len(held_out_sims) - 1}), "
+              "mean over the folds' tunings: " + "; ".join(sim_lines))
     cal_all = calibrate_on(logs, args.dataset, aligned)
-    final, score = tune(start, rig_objective(cal_all, list(logs.values()), smooth), verbose=True)
+    final, score = tune(start, rig_objective(cal_all, list(logs.values()), smooth, sims), verbose=True)
     final, _ = calibrate_levels(final, unseen_nees(outer), NEES_EXPECTED_RIG)   # from the held-out runs
     print(f"all logs: {score:.2f} deg with {describe(final)}")
     if args.report:
-        lines = [f"Leave-one-out: calibration and tuning ({args.target} objective) on the other logs, run on the "
-                 "held-out log" + (" after self-calibrating its gyro scale" if args.self_calibrate else "")
+        lines = [f"Leave-one-out: calibration and tuning ({args.target} objective) on the other logs"
+                 + (f" and {len(sims)} simulated logs (seeds {SIM_SEED}-{SIM_SEED + len(sims) - 1})" if sims else "")
+                 + ", run on the held-out log" + (" after self-calibrating its gyro scale" if args.self_calibrate else "")
                  + "; initial yaw aligned.", "",
                  "| held-out log | mode | rotation RMSE [deg] | roll [deg] | pitch [deg] | yaw [deg] | within 3-sigma "
                  "| mean NEES | train RMSE [deg] |", "|---|---|---|---|---|---|---|---|---|"]
@@ -501,7 +560,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             lines.append(f"| **mean** | {mode} | **{means[mode]:.2f}** | {np.mean([r[2].roll_rmse for r in sel]):.2f} | "
                          f"{np.mean([r[2].pitch_rmse for r in sel]):.2f} | {np.mean([r[2].yaw_rmse for r in sel]):.2f} | "
                          f"{100 * np.mean([r[3] for r in sel]):.1f} % | {np.mean([r[4] for r in sel]):.2f} | |")
-        lines += ["", f"Shipped (tuned on all logs, {score:.2f} deg in-sample): {describe(final)}", ""]
+        if sim_lines:
+            lines += ["", f"The folds' tunings on {len(held_out_sims)} simulated logs none of them saw (seeds "
+                      f"{HELD_OUT_SIM_SEED}-{HELD_OUT_SIM_SEED + len(held_out_sims) - 1}), mean over the folds: "
+                      + "; ".join(sim_lines) + "."]
+        lines += ["", f"Shipped (tuned on all logs{' and the simulated ones' if sims else ''}, {score:.2f} deg in-sample): "
+                  f"{describe(final)}", ""]
         args.report.write_text("\n".join(lines))
     if args.write:
         write_params(args.write, final)

@@ -468,6 +468,30 @@ def steady_spin(seconds: float = 40.0, rate: float = 200.0, tilt: float = 0.0,
     return t, w, quat.rotate(quat.conjugate(q), np.tile([0.0, 0.0, gravity], (t.size, 1))), q
 
 
+#: How far a simulated log's gyro sensitivity is off the nominal constants (per axis, relative std): the
+#: rig's own logs differ by a few per cent (dataset 3's by about 5 %).
+VARIED_SENSITIVITY_SPREAD = 0.02
+
+
+def varied_logs(count: int, *, first_seed: int = 300, duration: float = 60.0) -> list[SimulatedLog]:
+    """``count`` recordings that vary as the rig's logs do, for tuning and scoring a profile beyond three logs.
+
+    Log ``i`` is :func:`simulate` with seed ``first_seed + i``: its true gyro sensitivity is
+    :data:`TRUE_CALIBRATION`'s times ``1 + N(0, VARIED_SENSITIVITY_SPREAD)`` per axis (drawn with seed
+    ``first_seed + 700 + i``), every other log (odd ``i``) holds one 1 s frozen-gyro gap, the Vicon log has
+    no faults. A filter run on them is given :data:`TRUE_CALIBRATION` (the nominal constants, as a shipped
+    calibration is to an unseen log) and scored against ``q_true`` at the IMU samples.
+    """
+    logs = []
+    for i in range(count):
+        rng = np.random.default_rng(first_seed + 700 + i)
+        sensitivity = TRUE_CALIBRATION.gyro_sensitivity * (1.0 + rng.normal(0.0, VARIED_SENSITIVITY_SPREAD, 3))
+        logs.append(simulate(seed=first_seed + i, duration=duration,
+                             calibration=replace(TRUE_CALIBRATION, gyro_sensitivity=sensitivity),
+                             frozen_gyro_episodes=i % 2, frozen_gyro_seconds=1.0, vicon_dropouts=0, vicon_glitches=0))
+    return logs
+
+
 def write_mat(log: SimulatedLog, data_dir: str | Path, dataset: int | str) -> tuple[Path, Path]:
     """Write ``imu/imuRaw<dataset>.mat`` and ``vicon/viconRot<dataset>.mat`` under ``data_dir``.
 

@@ -116,11 +116,24 @@ def consistency(q_est: np.ndarray, covariance: np.ndarray, t: np.ndarray, vicon:
     mean d2, which is 3 for a perfectly calibrated covariance).
     """
     q_true, ok = match_vicon(vicon, t, clock_offset)
-    q_est, q_true, cov = q_est[ok], q_true[ok], covariance[ok][:, :3, :3]
-    q_est, _ = align_yaw(q_est, q_true, np.asarray(t)[ok])
+    return truth_consistency(q_est[ok], covariance[ok], q_true[ok], np.asarray(t)[ok])
+
+
+def truth_consistency(q_est: np.ndarray, covariance: np.ndarray, q_true: np.ndarray,
+                      t: np.ndarray) -> tuple[float, float]:
+    """:func:`consistency` against a truth ``q_true`` (T, 4) at the estimate's own samples (a
+    simulated log's): (fraction with d2 <= 14.156, mean d2), initial yaw aligned."""
+    q_est, _ = align_yaw(q_est, q_true, t)
     e = quat.log(quat.multiply(quat.conjugate(q_est), q_true))
-    d2 = np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[:, :, None])[:, :, 0])
+    d2 = np.einsum("ni,ni->n", e, np.linalg.solve(covariance[:, :3, :3], e[:, :, None])[:, :, 0])
     return float(np.mean(d2 <= CHI2_3DOF_3SIGMA)), float(np.mean(d2))
+
+
+def truth_rotation_rmse(q_est: np.ndarray, q_true: np.ndarray, t: np.ndarray) -> float:
+    """RMS rotation angle (deg) of ``q_est`` against ``q_true`` at the same samples ``t`` (a
+    simulated log's truth), initial yaw aligned (:func:`align_yaw`)."""
+    q_est, _ = align_yaw(q_est, q_true, t)
+    return float(np.degrees(np.sqrt(np.mean(rotation_errors(q_est, q_true) ** 2))))
 
 
 def markdown_table(rows: list[tuple[str, Accuracy]]) -> str:
