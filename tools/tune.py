@@ -153,7 +153,8 @@ class SimLog:
     q_true: np.ndarray
 
 
-#: Simulated logs in the rig objective (``--sim-logs``), and the seeds of those scored held out.
+#: Simulated logs scored held out (seeds from ``HELD_OUT_SIM_SEED``), and the first seed of those that
+#: ``--sim-logs`` adds to every training set (off by default: measured to generalise worse, ``tools/tuning.md``).
 SIM_LOGS, SIM_SEED, HELD_OUT_SIM_SEED = 8, 300, 400
 
 
@@ -182,28 +183,49 @@ def run(cfg: FilterConfig, cal: ImuCalibration, log: Log, smooth: bool):
     return run_filter(s.t, s.gyro, s.accel, cfg, smooth=smooth)
 
 
-def objectives(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence[Log], smooth: bool,
-               sims: Sequence[SimLog] = ()) -> list[float]:
-    """Mean rotation-angle RMSE (initial yaw aligned) of each configuration over ``logs`` (with
-    calibration ``cal``, against Vicon) and ``sims`` (against their truth), each log weighing the same;
+def log_scores(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence[Log], smooth: bool,
+               sims: Sequence[SimLog] = ()) -> np.ndarray:
+    """Rotation-angle RMSE (deg, initial yaw aligned) of each configuration (rows) on each of ``logs``
+    (with calibration ``cal``, against Vicon), then each of ``sims`` (against their truth) (columns);
     all configurations in one ``run_filters`` call per log, in parallel over numba's threads."""
-    scores = np.zeros(len(cfgs))
-    for log in logs:
+    scores = np.empty((len(cfgs), len(logs) + len(sims)))
+    for j, log in enumerate(logs):
         s = calibrated_samples(log.imu.t, log.imu.counts, cal)
         outs = run_filters(s.t, s.gyro, s.accel, cfgs, smooth=smooth)
-        scores += [accuracy(out.q, log.imu.t, log.vicon).rotation_rmse for out in outs]
-    for sim in sims:
+        scores[:, j] = [accuracy(out.q, log.imu.t, log.vicon).rotation_rmse for out in outs]
+    for j, sim in enumerate(sims, start=len(logs)):
         outs = run_filters(sim.t, sim.gyro, sim.accel, cfgs, smooth=smooth)
-        scores += [truth_rotation_rmse(out.q, sim.q_true, sim.t) for out in outs]
-    return list(scores / (len(logs) + len(sims)))
+        scores[:, j] = [truth_rotation_rmse(out.q, sim.q_true, sim.t) for out in outs]
+    return scores
+
+
+def objectives(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence[Log], smooth: bool) -> list[float]:
+    """Mean rotation-angle RMSE (deg) over the Vicon ``logs`` of each configuration."""
+    return list(log_scores(cfgs, cal, logs, smooth).mean(axis=1))
 
 
 Objective = Callable[[Sequence[FilterConfig]], list[float]]
 
 
-def rig_objective(cal: ImuCalibration, logs: Sequence[Log], smooth: bool, sims: Sequence[SimLog] = ()) -> Objective:
-    """:func:`objectives` on the rig logs with this calibration, and on the simulated logs."""
-    return lambda cfgs: objectives(cfgs, cal, logs, smooth, sims)
+#: Share of the rig objective that the simulated logs carry together; the Vicon logs carry the rest.
+SIM_WEIGHT = 0.5
+
+
+def rig_objective(cal: ImuCalibration, logs: Sequence[Log], smooth: bool, sims: Sequence[SimLog] = (),
+                  reference: FilterConfig | None = None) -> Objective:
+    """The rig tuning's objective (step 2), lower is better.
+
+    Without ``sims``: :func:`objectives`, the mean rotation RMSE (deg) over the Vicon logs. With them,
+    each log's RMSE relative to ``reference``'s on it (default :data:`RIG_START`), the Vicon logs' mean
+    and the simulated logs' mean weighted ``1 - SIM_WEIGHT : SIM_WEIGHT``: the simulated logs' errors
+    are several times the Vicon logs' (their freezes fall in fast turns, their gyro scale is off by
+    2 %), so in degrees or by their number they would outvote the real board.
+    """
+    if not sims:
+        return lambda cfgs: objectives(cfgs, cal, logs, smooth)
+    base = log_scores([RIG_START if reference is None else reference], cal, logs, smooth, sims)[0]
+    weights = np.r_[np.full(len(logs), (1.0 - SIM_WEIGHT) / len(logs)), np.full(len(sims), SIM_WEIGHT / len(sims))]
+    return lambda cfgs: list((log_scores(cfgs, cal, logs, smooth, sims) / base) @ weights)
 
 
 def rig_candidates(name: str, x0: float) -> list[float]:
@@ -232,7 +254,7 @@ def tune(start: FilterConfig, objective: Objective, knobs: Sequence[str] = RIG_K
                 if score < best - 1e-3:
                     best_cfg, best, improved = cfg, score, True
                     if verbose:
-                        print(f"    round {rnd + 1}: {name} = {x:.4g} -> {best:.3f} deg", flush=True)
+                        print(f"    round {rnd + 1}: {name} = {x:.4g} -> objective {best:.3f}", flush=True)
         if not improved:
             break
     return best_cfg, best
@@ -478,8 +500,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="tune the online filter or the offline smoother (default: filter)")
     parser.add_argument("--write", type=Path, help="parameters file whose tuned keys are rewritten")
     parser.add_argument("--report", type=Path, help="write the leave-one-out table (markdown) here")
-    parser.add_argument("--sim-logs", type=int, default=SIM_LOGS,
-                        help=f"simulated logs of the rig in every training set (default {SIM_LOGS}; 0: the Vicon logs only)")
+    parser.add_argument("--sim-logs", type=int, default=0,
+                        help="simulated logs of the rig added to every training set (default 0: the Vicon logs only)")
     parser.add_argument("--self-calibrate", action="store_true",
                         help="self-calibrate the gyro scale on each held-out log, as estimate_rot does")
     args = parser.parse_args(argv)
@@ -499,7 +521,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.sim_logs < 0:
         parser.error(f"--sim-logs: expected a count >= 0, got {args.sim_logs}")
     sims = load_sims(args.sim_logs, SIM_SEED)
-    held_out_sims = load_sims(args.sim_logs, HELD_OUT_SIM_SEED)
+    held_out_sims = load_sims(SIM_LOGS, HELD_OUT_SIM_SEED)
     start = RIG_START           # the documented starting point; never the shipped (all-log) tuning
     rows = []
     print(f"leave-one-out ({args.target}, {len(sims)} simulated logs in every training set):", flush=True)
@@ -507,8 +529,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         """Steps 1-2 on ``names`` (calibration, tuning) for a run on the log ``held``; and the
         training objective."""
         cal = calibrate_on(logs, names, aligned)
-        cfg, score = tune(start, rig_objective(cal, [logs[n] for n in names], smooth, sims))
-        return (cfg, cal, logs[held]), score
+        train = [logs[n] for n in names]
+        cfg, _ = tune(start, rig_objective(cal, train, smooth, sims))
+        return (cfg, cal, logs[held]), objectives([cfg], cal, train, smooth)[0]
 
     outer: list[Unseen] = []
     sim_rows: list[tuple[str, tuple[float, float, float]]] = []
@@ -542,7 +565,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"  held-out simulated logs (seeds {HELD_OUT_SIM_SEED}-{HELD_OUT_SIM_SEED + len(held_out_sims) - 1}), "
               "mean over the folds' tunings: " + "; ".join(sim_lines))
     cal_all = calibrate_on(logs, args.dataset, aligned)
-    final, score = tune(start, rig_objective(cal_all, list(logs.values()), smooth, sims), verbose=True)
+    final, _ = tune(start, rig_objective(cal_all, list(logs.values()), smooth, sims), verbose=True)
+    score = objectives([final], cal_all, list(logs.values()), smooth)[0]
     final, _ = calibrate_levels(final, unseen_nees(outer), NEES_EXPECTED_RIG)   # from the held-out runs
     print(f"all logs: {score:.2f} deg with {describe(final)}")
     if args.report:

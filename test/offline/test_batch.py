@@ -274,3 +274,21 @@ def test_shipped_parameter_files_hold_numbers_not_strings():
         default = getattr(defaults, f.name)
         expected = type(default) if isinstance(default, (bool, int)) else float
         assert all(type(v) is expected for v in items), (f.name, value)
+
+
+def test_truth_scores_align_the_yaw_and_measure_the_rest():
+    """``truth_rotation_rmse`` / ``truth_consistency``: against a truth at the estimate's samples, a
+    constant yaw offset is removed, a tilt offset is what remains, and d2 follows the covariance."""
+    from ukf_orientation_node.offline.evaluation import truth_consistency, truth_rotation_rmse
+    rng = np.random.default_rng(6)
+    q_true = quat.normalize(rng.normal(size=(300, 4)))
+    t = np.linspace(0.0, 3.0, 300)
+    q_est = quat.multiply(quat.exp([0.0, 0.0, 0.7]), q_true)            # world-yaw offset only
+    assert truth_rotation_rmse(q_est, q_true, t) < 1e-5
+    tilted = quat.multiply(q_true, quat.exp([0.01, 0.0, 0.0]))           # 0.01 rad about body x
+    assert truth_rotation_rmse(tilted, q_true, np.linspace(0.0, 0.1, 300)) == pytest.approx(np.degrees(0.01), rel=1e-3)
+    cov = np.tile(np.diag([1e-4, 1e-4, 1e-4, 1.0, 1.0, 1.0]), (300, 1, 1))
+    inside, nees = truth_consistency(tilted, cov, q_true, np.linspace(0.0, 0.1, 300))
+    assert inside == 1.0 and nees == pytest.approx(1e-4 / 1e-4, rel=1e-2)   # (0.01 rad)^2 / 1e-4 rad^2
+    inside, nees = truth_consistency(tilted, cov / 100.0, q_true, np.linspace(0.0, 0.1, 300))
+    assert inside == 0.0 and nees == pytest.approx(100.0, rel=1e-2)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import importlib.util
 import sys
 
+import numpy as np
 import pytest
 from helpers import REPO
 
@@ -50,3 +51,21 @@ def test_the_rig_tuning_starts_from_the_rig_profiles_structure():
             assert start == shipped, (f.name, start, shipped)
         elif isinstance(shipped, float) and shipped == 0.0:
             assert start == 0.0, (f.name, start)
+
+
+def test_simulated_logs_weigh_as_a_group_by_their_relative_error(monkeypatch):
+    """With ``--sim-logs``, each log's RMSE is taken relative to the reference configuration's, and the
+    simulated logs' mean carries ``SIM_WEIGHT`` of the objective however many there are (their errors are
+    several times the Vicon logs', so in degrees they would outvote the board)."""
+    tune = _tune()
+    reference, other = FilterConfig(), FilterConfig(process_noise=(1e-6,) * 3 + (1.0,) * 3)
+    per_log = {reference: [2.0, 1.0, 10.0, 20.0, 30.0], other: [1.0, 1.0, 5.0, 20.0, 30.0]}
+    monkeypatch.setattr(tune, "log_scores", lambda cfgs, cal, logs, smooth, sims=(): np.array(
+        [per_log[c][:len(logs) + len(sims)] for c in cfgs]))
+    objective = tune.rig_objective(None, ["log 1", "log 2"], False, ["sim"] * 3, reference=reference)
+    w = tune.SIM_WEIGHT
+    assert objective([reference]) == pytest.approx([1.0])
+    # log 1 halves its error, the first simulated log halves its error: each counts by its group's share
+    assert objective([other]) == pytest.approx([(1 - w) * (0.5 + 1.0) / 2 + w * (0.5 + 1.0 + 1.0) / 3])
+    # without simulated logs: the plain mean in degrees
+    assert tune.rig_objective(None, ["log 1", "log 2"], False)([other]) == pytest.approx([1.0])

@@ -304,3 +304,22 @@ def test_cli_writes_files(tmp_path, capsys):
         sim.main(["--out", str(tmp_path), "--duration", "-3"])
     assert exc.value.code == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_varied_logs_differ_as_the_rigs_logs_do():
+    """``varied_logs``: each log's true gyro sensitivity off the nominal constants by a few per cent,
+    every other one with a 1 s frozen gap, no Vicon faults, reproducible."""
+    logs = sim.varied_logs(4, duration=12.0)
+    again = sim.varied_logs(4, duration=12.0)
+    assert [lg.seed for lg in logs] == [300, 301, 302, 303]
+    for i, (lg, lg2) in enumerate(zip(logs, again)):
+        np.testing.assert_array_equal(lg.counts, lg2.counts)
+        rel = lg.calibration.gyro_sensitivity / sim.TRUE_CALIBRATION.gyro_sensitivity - 1.0
+        assert np.all(np.abs(rel) < 5 * sim.VARIED_SENSITIVITY_SPREAD) and np.any(rel != 0.0)
+        assert len(lg.frozen_intervals) == i % 2
+        if lg.frozen_intervals:
+            a, b = lg.frozen_intervals[0]
+            assert 0.9 <= b - a <= 1.0
+        assert not lg.vicon_dropouts and not lg.vicon_glitches
+    sens = np.array([lg.calibration.gyro_sensitivity for lg in logs])
+    assert len({tuple(s) for s in sens}) == 4
