@@ -3,7 +3,7 @@
 
 Command (from the project root)::
 
-    .venv/bin/python benchmarks/rig_cv.py --grid NAME [--sim-logs 8]
+    .venv/bin/python benchmarks/rig_cv.py --grid NAME [--candidate PARAMS.yaml] [--sim-logs 8]
 
 For each held-out dataset L of 1-3: the calibration is fitted on the other two datasets
 (``calibrate_imu``'s method, ``fit_calibration``), the grid point (the rig profile plus the
@@ -92,12 +92,20 @@ def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
     return g
 
 
+def candidate_grid(base: FilterConfig, path: Path) -> list[tuple[str, FilterConfig]]:
+    """The rig profile against the parameters file ``path`` (for instance one ``tools/tune.py --write`` wrote)."""
+    return [("rig profile", base), (f"{path.name}", load_filter_config(path))]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--grid", action="append", required=True)
+    ap.add_argument("--grid", action="append", default=[])
+    ap.add_argument("--candidate", type=Path, help="also score the rig profile against this parameters file")
     ap.add_argument("--sim-logs", type=int, default=8)
     ap.add_argument("--out", type=Path, default=None, help="append the markdown here")
     args = ap.parse_args(argv)
+    if not args.grid and not args.candidate:
+        ap.error("give --grid NAME (repeatable) and/or --candidate PARAMS.yaml")
     warm_up()
     base = load_filter_config(rig_params_file())
     real = {n: load_dataset(DATA, n) for n in (1, 2, 3)}
@@ -105,8 +113,10 @@ def main(argv=None) -> int:
     cals = {held: fit_calibration([aligned[n] for n in real if n != held]).calibration for held in real}
     sims = sim_logs(args.sim_logs)
     texts = []
-    for name in args.grid:
-        grid = grids(base)[name]
+    runs = [(name, grids(base)[name]) for name in args.grid]
+    if args.candidate:
+        runs.append((f"candidate {args.candidate.name}", candidate_grid(base, args.candidate)))
+    for name, grid in runs:
         t0 = time.perf_counter()
         # per grid point: real log scores with each held-out calibration, sim scores
         res = {}

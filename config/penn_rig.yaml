@@ -1,8 +1,8 @@
 # Rig profile: ukf_orientation_node on the course board (10-bit ADC IMU at ~100 Hz, hand-held, Vicon
 # truth): what the demo, estimate_rot and the rig recipes load. Tuned by tools/tune.py (leave-one-out
-# over datasets 1-3), before the accelerometer was decoupled from the heading (accel_decouple_heading; the
-# re-tuning that change asks for is in docs/accuracy.md, not written here yet). The generic defaults for any
-# other IMU are ukf.yaml.
+# over datasets 1-3), before the accelerometer was decoupled from the heading (accel_decouple_heading); the
+# re-tune after it was measured and not written: level on accuracy, an over-confident covariance
+# (docs/accuracy.md). The generic defaults for any other IMU are ukf.yaml.
 # Diagonals: orientation x y z (body frame) then angular velocity x y z; or accel x y z then gyro x y z.
 ukf_orientation_node:
   ros__parameters:

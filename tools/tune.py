@@ -29,6 +29,10 @@ Procedure (all of it deterministic):
    pseudo-measurement and the accelerometer gates): each round tries every parameter at
    x/4, x/2, 2x, 4x (gates: a few fixed values) and keeps any change that lowers the objective,
    the mean rotation-angle RMSE (initial yaw aligned) over the training logs; three rounds.
+   ``--sim-logs N`` adds N simulated logs of the rig to every training set (:func:`rig_objective`).
+   It is off by default, because it generalised worse (``benchmarks/estimator_round2.md``). Either way,
+   each fold's tuning is also scored on simulated logs that none of the folds trained on
+   (:data:`HELD_OUT_SIM_SEED`).
 3. **Covariance level** (:func:`calibrate_levels`): the noise values' common level does not move
    the estimate (``FilterConfig.noise_scaled``: every gain stays) but sets the covariance, so it
    is chosen for honesty after the accuracy tuning: the level that brings the mean NEES to its
@@ -586,10 +590,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                          f"{100 * np.mean([r[3] for r in sel]):.1f} % | {np.mean([r[4] for r in sel]):.2f} | |")
         if sim_lines:
             lines += ["", f"The folds' tunings on {len(held_out_sims)} simulated logs none of them saw (seeds "
-                      f"{HELD_OUT_SIM_SEED}-{HELD_OUT_SIM_SEED + len(held_out_sims) - 1}), mean over the folds: "
+                      f"{HELD_OUT_SIM_SEED}-{HELD_OUT_SIM_SEED + len(held_out_sims) - 1}, nominal calibration"
+                      f"{', not self-calibrated' if args.self_calibrate else ''}), mean over the folds: "
                       + "; ".join(sim_lines) + "."]
-        lines += ["", f"Shipped (tuned on all logs{' and the simulated ones' if sims else ''}, {score:.2f} deg in-sample): "
-                  f"{describe(final)}", ""]
+        lines += ["", f"All logs{' and the simulated ones' if sims else ''} (what --write writes; {score:.2f} deg "
+                  f"in-sample): {describe(final)}", ""]
         args.report.write_text("\n".join(lines))
     if args.write:
         write_params(args.write, final)
