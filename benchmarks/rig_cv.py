@@ -30,37 +30,14 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from imu_replay_node.sensor import simulator  # noqa: E402
 from imu_replay_node.sensor.calibration import calibrated_samples  # noqa: E402
 from imu_replay_node.sensor.logs import load_dataset  # noqa: E402
 from ukf_orientation_node.offline.calibrate import align_log, fit_calibration  # noqa: E402
 from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file  # noqa: E402
-from ukf_orientation_node.offline.evaluation import (accuracy, consistency, truth_consistency,  # noqa: E402
-                                                     truth_rotation_rmse)
+from ukf_orientation_node.offline.evaluation import accuracy, consistency, simulated_scores, varied_runs  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 
 DATA = _common.RIG_DATA
-
-
-def sim_logs(n: int):
-    """The simulated logs (``simulator.varied_logs``): samples calibrated with the nominal constants, truth
-    at them."""
-    out = []
-    for log in simulator.varied_logs(n):
-        s = calibrated_samples(log.t_imu, log.counts, simulator.TRUE_CALIBRATION)
-        out.append((s.t, s.gyro, s.accel, log.q_true))
-    return out
-
-
-def sim_score(cfg: FilterConfig, logs, smooth: bool) -> tuple[float, float, float]:
-    rmse, inside, nees = [], [], []
-    for t, g, a, qt in logs:
-        out = run_filter(t, g, a, cfg, smooth=smooth)
-        rmse.append(truth_rotation_rmse(out.q, qt, t))
-        i, n = truth_consistency(out.q, out.covariance, qt, t)
-        inside.append(i)
-        nees.append(n)
-    return float(np.mean(rmse)), float(np.mean(inside)), float(np.mean(nees))
 
 
 def grids(base: FilterConfig) -> dict[str, list[tuple[str, FilterConfig]]]:
@@ -111,7 +88,7 @@ def main(argv=None) -> int:
     real = {n: load_dataset(DATA, n) for n in (1, 2, 3)}
     aligned = {n: align_log(*real[n], name=f"dataset {n}") for n in real}
     cals = {held: fit_calibration([aligned[n] for n in real if n != held]).calibration for held in real}
-    sims = sim_logs(args.sim_logs)
+    sims = varied_runs(args.sim_logs)
     texts = []
     runs = [(name, grids(base)[name]) for name in args.grid]
     if args.candidate:
@@ -124,7 +101,7 @@ def main(argv=None) -> int:
             row = {}
             for smooth in (False, True):
                 mode = "smoother" if smooth else "filter"
-                row[mode, "sim"] = sim_score(cfg, sims, smooth)
+                row[mode, "sim"] = simulated_scores(cfg, sims, smooth)
                 for held in real:
                     imu, vicon = real[held]
                     s = calibrated_samples(imu.t, imu.counts, cals[held])

@@ -71,9 +71,8 @@ from ukf_orientation_node.offline.batch import self_calibrate_gyro_scale  # noqa
 from imu_replay_node.sensor.logs import SiLog, load_broad_log  # noqa: E402
 from imu_replay_node.sensor import quaternion as quat  # noqa: E402
 from ukf_orientation_node.offline.evaluation import (Accuracy, accuracy, benchmark_errors, broad_folds,  # noqa: E402
-                                             consistency, inclination_consistency, truth_consistency,
-                                             truth_rotation_rmse)
-from imu_replay_node.sensor import simulator  # noqa: E402
+                                             consistency, inclination_consistency, simulated_scores,
+                                             truth_rotation_rmse, varied_runs, SimulatedRun)
 from ukf_orientation_node.core.profiles import load_filter_config  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
 
@@ -146,40 +145,10 @@ class Log:
     vicon: ViconLog
 
 
-@dataclass
-class SimLog:
-    """A simulated log of the rig (``simulator.varied_logs``) as the tuning sees it: samples calibrated
-    with the nominal constants (rad/s, m/s^2, body frame) and the true orientation (w, x, y, z) at them."""
-    name: str
-    t: np.ndarray
-    gyro: np.ndarray
-    accel: np.ndarray
-    q_true: np.ndarray
-
-
 #: Simulated logs scored held out (seeds from ``HELD_OUT_SIM_SEED``), and the first seed of those that
-#: ``--sim-logs`` adds to every training set (off by default: measured to generalise worse, ``tools/tuning.md``).
+#: ``--sim-logs`` adds to every training set (off by default: it generalised worse,
+#: ``benchmarks/estimator_round2.md``).
 SIM_LOGS, SIM_SEED, HELD_OUT_SIM_SEED = 8, 300, 400
-
-
-def load_sims(count: int, first_seed: int) -> list[SimLog]:
-    logs = []
-    for log in simulator.varied_logs(count, first_seed=first_seed):
-        s = calibrated_samples(log.t_imu, log.counts, simulator.TRUE_CALIBRATION)
-        logs.append(SimLog(f"simulated {log.seed}", s.t, s.gyro, s.accel, log.q_true))
-    return logs
-
-
-def sim_scores(cfg: FilterConfig, sims: Sequence[SimLog], smooth: bool) -> tuple[float, float, float]:
-    """Mean over ``sims`` of the rotation RMSE (deg, initial yaw aligned), the share inside the
-    3-sigma bound and the mean NEES."""
-    rows = []
-    for sim in sims:
-        out = run_filter(sim.t, sim.gyro, sim.accel, cfg, smooth=smooth)
-        rows.append((truth_rotation_rmse(out.q, sim.q_true, sim.t), *truth_consistency(out.q, out.covariance,
-                                                                                       sim.q_true, sim.t)))
-    rmse, inside, nees = np.mean(rows, axis=0)
-    return float(rmse), float(inside), float(nees)
 
 
 def run(cfg: FilterConfig, cal: ImuCalibration, log: Log, smooth: bool):
@@ -188,7 +157,7 @@ def run(cfg: FilterConfig, cal: ImuCalibration, log: Log, smooth: bool):
 
 
 def log_scores(cfgs: Sequence[FilterConfig], cal: ImuCalibration, logs: Sequence[Log], smooth: bool,
-               sims: Sequence[SimLog] = ()) -> np.ndarray:
+               sims: Sequence[SimulatedRun] = ()) -> np.ndarray:
     """Rotation-angle RMSE (deg, initial yaw aligned) of each configuration (rows) on each of ``logs``
     (with calibration ``cal``, against Vicon), then each of ``sims`` (against their truth) (columns);
     all configurations in one ``run_filters`` call per log, in parallel over numba's threads."""
@@ -215,7 +184,7 @@ Objective = Callable[[Sequence[FilterConfig]], list[float]]
 SIM_WEIGHT = 0.5
 
 
-def rig_objective(cal: ImuCalibration, logs: Sequence[Log], smooth: bool, sims: Sequence[SimLog] = (),
+def rig_objective(cal: ImuCalibration, logs: Sequence[Log], smooth: bool, sims: Sequence[SimulatedRun] = (),
                   reference: FilterConfig | None = None) -> Objective:
     """The rig tuning's objective (step 2), lower is better.
 
@@ -524,8 +493,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         aligned[n] = align_log(imu, vicon, name=f"dataset {n}")
     if args.sim_logs < 0:
         parser.error(f"--sim-logs: expected a count >= 0, got {args.sim_logs}")
-    sims = load_sims(args.sim_logs, SIM_SEED)
-    held_out_sims = load_sims(SIM_LOGS, HELD_OUT_SIM_SEED)
+    sims = varied_runs(args.sim_logs, SIM_SEED)
+    held_out_sims = varied_runs(SIM_LOGS, HELD_OUT_SIM_SEED)
     start = RIG_START           # the documented starting point; never the shipped (all-log) tuning
     rows = []
     print(f"leave-one-out ({args.target}, {len(sims)} simulated logs in every training set):", flush=True)
@@ -557,17 +526,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  held out {held}, {rows[-1][1]}: rotation {acc.rotation_rmse:.2f} deg (roll {acc.roll_rmse:.2f}, "
                   f"pitch {acc.pitch_rmse:.2f}, yaw {acc.yaw_rmse:.2f}); within 3-sigma {100 * inside:.1f} %, "
                   f"mean NEES {nees:.2f}; train {train_score:.2f} deg; {describe(cfg)}", flush=True)
-            if held_out_sims:
-                sim_rows.append((rows[-1][1], sim_scores(cfg, held_out_sims, mode)))
+            sim_rows.append((rows[-1][1], simulated_scores(cfg, held_out_sims, mode)))
     means = {m: float(np.mean([r[2].rotation_rmse for r in rows if r[1] == m])) for m in ("filter", "smoother")}
     print("  mean held-out rotation RMSE: " + ", ".join(f"{m} {v:.2f} deg" for m, v in means.items()))
     # the same tunings on simulated logs none of them saw (other seeds); each fold's mean, then the folds' mean
     sim_lines = [f"{mode}: {np.mean([r[1][0] for r in sel]):.2f} deg, {100 * np.mean([r[1][1] for r in sel]):.1f} % "
                  f"inside 3-sigma, mean NEES {np.mean([r[1][2] for r in sel]):.2f}"
-                 for mode in ("filter", "smoother") for sel in [[r for r in sim_rows if r[0] == mode]] if sel]
-    if sim_lines:
-        print(f"  held-out simulated logs (seeds {HELD_OUT_SIM_SEED}-{HELD_OUT_SIM_SEED + len(held_out_sims) - 1}), "
-              "mean over the folds' tunings: " + "; ".join(sim_lines))
+                 for mode in ("filter", "smoother") for sel in [[r for r in sim_rows if r[0] == mode]]]
+    sim_seeds = f"seeds {HELD_OUT_SIM_SEED}-{HELD_OUT_SIM_SEED + SIM_LOGS - 1}"
+    print(f"  held-out simulated logs ({sim_seeds}), mean over the folds' tunings: " + "; ".join(sim_lines))
     cal_all = calibrate_on(logs, args.dataset, aligned)
     final, _ = tune(start, rig_objective(cal_all, list(logs.values()), smooth, sims), verbose=True)
     score = objectives([final], cal_all, list(logs.values()), smooth)[0]
@@ -588,11 +555,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             lines.append(f"| **mean** | {mode} | **{means[mode]:.2f}** | {np.mean([r[2].roll_rmse for r in sel]):.2f} | "
                          f"{np.mean([r[2].pitch_rmse for r in sel]):.2f} | {np.mean([r[2].yaw_rmse for r in sel]):.2f} | "
                          f"{100 * np.mean([r[3] for r in sel]):.1f} % | {np.mean([r[4] for r in sel]):.2f} | |")
-        if sim_lines:
-            lines += ["", f"The folds' tunings on {len(held_out_sims)} simulated logs none of them saw (seeds "
-                      f"{HELD_OUT_SIM_SEED}-{HELD_OUT_SIM_SEED + len(held_out_sims) - 1}, nominal calibration"
-                      f"{', not self-calibrated' if args.self_calibrate else ''}), mean over the folds: "
-                      + "; ".join(sim_lines) + "."]
+        lines += ["", f"The folds' tunings on {SIM_LOGS} simulated logs none of them saw ({sim_seeds}, nominal "
+                  f"calibration{', not self-calibrated' if args.self_calibrate else ''}), mean over the folds: "
+                  + "; ".join(sim_lines) + "."]
         lines += ["", f"All logs{' and the simulated ones' if sims else ''} (what --write writes; {score:.2f} deg "
                   f"in-sample): {describe(final)}", ""]
         args.report.write_text("\n".join(lines))
