@@ -30,11 +30,12 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from imu_replay_node.sensor import simulator  # noqa: E402
 from imu_replay_node.sensor.calibration import calibrated_samples  # noqa: E402
 from imu_replay_node.sensor.logs import load_dataset  # noqa: E402
 from ukf_orientation_node.offline.calibrate import align_log, fit_calibration  # noqa: E402
 from ukf_orientation_node.core.profiles import load_filter_config, rig_params_file  # noqa: E402
-from ukf_orientation_node.offline.evaluation import accuracy, consistency, simulated_scores, varied_runs  # noqa: E402
+from ukf_orientation_node.offline.evaluation import accuracy, consistency, simulated_scores  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, warm_up  # noqa: E402
 
 DATA = _common.RIG_DATA
@@ -88,7 +89,7 @@ def main(argv=None) -> int:
     real = {n: load_dataset(DATA, n) for n in (1, 2, 3)}
     aligned = {n: align_log(*real[n], name=f"dataset {n}") for n in real}
     cals = {held: fit_calibration([aligned[n] for n in real if n != held]).calibration for held in real}
-    sims = varied_runs(args.sim_logs)
+    sims = simulator.varied_runs(args.sim_logs)
     texts = []
     runs = [(name, grids(base)[name]) for name in args.grid]
     if args.candidate:

@@ -72,7 +72,8 @@ from imu_replay_node.sensor.logs import SiLog, load_broad_log  # noqa: E402
 from imu_replay_node.sensor import quaternion as quat  # noqa: E402
 from ukf_orientation_node.offline.evaluation import (Accuracy, accuracy, benchmark_errors, broad_folds,  # noqa: E402
                                              consistency, inclination_consistency, simulated_scores,
-                                             truth_rotation_rmse, varied_runs, SimulatedRun)
+                                             truth_rotation_rmse)
+from imu_replay_node.sensor.simulator import SimulatedRun, varied_runs  # noqa: E402
 from ukf_orientation_node.core.profiles import load_filter_config  # noqa: E402
 from ukf_orientation_node.core.ukf import FilterConfig, run_filter, run_filters  # noqa: E402
 

@@ -43,7 +43,8 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import io
 
-from imu_replay_node.sensor.calibration import ACCEL_COLUMNS, ADC_FULL_SCALE, G_PER_UNIT, GYRO_COLUMNS, ImuCalibration
+from imu_replay_node.sensor.calibration import (ACCEL_COLUMNS, ADC_FULL_SCALE, G_PER_UNIT, GYRO_COLUMNS, ImuCalibration,
+                                                calibrated_samples)
 from imu_replay_node.common.errors import ParameterError, one_line_errors
 from imu_replay_node.sensor.logs import imu_path, vicon_path
 from imu_replay_node.sensor import quaternion as quat
@@ -490,6 +491,29 @@ def varied_logs(count: int, *, first_seed: int = 300, duration: float = 60.0) ->
                              calibration=replace(TRUE_CALIBRATION, gyro_sensitivity=sensitivity),
                              frozen_gyro_episodes=i % 2, frozen_gyro_seconds=1.0, vicon_dropouts=0, vicon_glitches=0))
     return logs
+
+
+@dataclass(frozen=True)
+class SimulatedRun:
+    """A simulated log as a filter given the nominal constants sees it: body-frame samples (``t`` s as ROS
+    stamps, ``gyro`` rad/s, ``accel`` m/s^2, calibrated with :data:`TRUE_CALIBRATION`) and the true
+    orientation ``q_true`` (w, x, y, z, body to world) at them."""
+
+    name: str
+    t: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    q_true: np.ndarray
+
+
+def varied_runs(count: int, first_seed: int = 300) -> list[SimulatedRun]:
+    """:func:`varied_logs` as :class:`SimulatedRun`: what ``tools/tune.py`` and ``benchmarks/rig_cv.py``
+    score a rig profile on."""
+    runs = []
+    for log in varied_logs(count, first_seed=first_seed):
+        s = calibrated_samples(log.t_imu, log.counts, TRUE_CALIBRATION)
+        runs.append(SimulatedRun(f"simulated {log.seed}", s.t, s.gyro, s.accel, log.q_true))
+    return runs
 
 
 def write_mat(log: SimulatedLog, data_dir: str | Path, dataset: int | str) -> tuple[Path, Path]:

@@ -17,17 +17,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from imu_replay_node.sensor.vicon import MAX_VICON_GAP, vicon_motion
 from imu_replay_node.common.errors import LogFormatError
-from imu_replay_node.sensor.calibration import calibrated_samples
 from imu_replay_node.sensor.logs import ViconLog
 from imu_replay_node.sensor import quaternion as quat
-from imu_replay_node.sensor import simulator
 from ukf_orientation_node.core.parameters import FilterConfig
 from ukf_orientation_node.core.ukf import run_filter
+
+if TYPE_CHECKING:                       # only the annotation: the simulator stays out of every start-up
+    from imu_replay_node.sensor.simulator import SimulatedRun
 
 ALIGN_SECONDS = 1.0
 
@@ -140,32 +142,10 @@ def truth_rotation_rmse(q_est: np.ndarray, q_true: np.ndarray, t: np.ndarray) ->
     return float(np.degrees(np.sqrt(np.mean(rotation_errors(q_est, q_true) ** 2))))
 
 
-@dataclass(frozen=True)
-class SimulatedRun:
-    """A simulated log of the rig as a filter given the nominal constants sees it: body-frame samples
-    (``t`` s, ``gyro`` rad/s, ``accel`` m/s^2, calibrated with ``simulator.TRUE_CALIBRATION``) and the
-    true orientation ``q_true`` (w, x, y, z, body to world) at them."""
-
-    name: str
-    t: np.ndarray
-    gyro: np.ndarray
-    accel: np.ndarray
-    q_true: np.ndarray
-
-
-def varied_runs(count: int, first_seed: int = 300) -> list[SimulatedRun]:
-    """:func:`simulator.varied_logs` (per-log gyro sensitivity errors, every other log with a frozen
-    gap) as :class:`SimulatedRun`: what ``tools/tune.py`` and ``benchmarks/rig_cv.py`` score on."""
-    runs = []
-    for log in simulator.varied_logs(count, first_seed=first_seed):
-        s = calibrated_samples(log.t_imu, log.counts, simulator.TRUE_CALIBRATION)
-        runs.append(SimulatedRun(f"simulated {log.seed}", s.t, s.gyro, s.accel, log.q_true))
-    return runs
-
-
 def simulated_scores(config: FilterConfig, runs: Sequence[SimulatedRun], smooth: bool) -> tuple[float, float, float]:
-    """Mean over ``runs`` of the rotation RMSE (deg, initial yaw aligned), the share of samples inside
-    the 3-sigma bound and the mean NEES (:func:`truth_consistency`) of ``run_filter`` with ``config``."""
+    """Mean over ``runs`` (``simulator.varied_runs``) of the rotation RMSE (deg, initial yaw aligned), the
+    share of samples inside the 3-sigma bound and the mean NEES (:func:`truth_consistency`) of
+    ``run_filter`` with ``config``."""
     rows = []
     for r in runs:
         out = run_filter(r.t, r.gyro, r.accel, config, smooth=smooth)
