@@ -43,7 +43,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/run_all.py --data-dir ../shared/data/hw2_p2
 
 demo-data: $(STAMP)
-	$(PY) -m imu_replay_node.sensor.simulator --out data --dataset 0 --seed 0 --duration 40 --frozen-gyro-episodes 0
+	$(PY) -m imu_replay_node.sensor.simulator --out data --dataset 0 --seed 0 --duration 40 --frozen-gyro-episodes 0 --force
 
 clean:
 	rm -rf $(VENV) build install log out *.egg-info

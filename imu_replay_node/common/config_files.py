@@ -109,17 +109,32 @@ def read_parameters_document(path: str | Path) -> dict:
     return doc
 
 
+#: Parameters every ROS 2 node has (rclpy declares them), not any node's own table.
+ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def is_ros_own_parameter(name: str) -> bool:
+    """Whether ``name`` belongs to ROS rather than to a node's table: :data:`ROS_OWN_PARAMETERS`
+    and the ``qos_overrides`` tree (``qos_overrides./topic.subscription.depth``, or nested in YAML)."""
+    return name in ROS_OWN_PARAMETERS or name == "qos_overrides" or name.startswith("qos_overrides.")
+
+
 def read_node_parameters(path: str | Path, node: str) -> dict:
-    """``ros__parameters`` of ``node`` in a ROS 2 parameters YAML file (also accepts ``/**``)."""
+    """``ros__parameters`` that a ROS 2 parameters YAML file gives ``node``, as a node started with
+    ``--params-file`` gets them: every section that addresses it (its name, plain, absolute or
+    namespaced, and the wildcard sections such as ``/**``) merged in file order, a later key
+    overriding an earlier one, as rcl applies them."""
     path = Path(path)
     doc = read_parameters_document(path)
-    if not isinstance(doc, dict):
-        raise ParameterError(f"{path}: expected a mapping '{node}: {{ros__parameters: ...}}'")
-    for key in (node, "/" + node, "/**"):
-        section = doc.get(key)
-        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
-            return section["ros__parameters"]
-    raise ParameterError(f"{path}: no '{node}: ros__parameters:' section (top-level keys: {sorted(doc)})")
+    sections = [section["ros__parameters"] for key, section in doc.items()
+                if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict)
+                and _section_kind(str(key), node) != "other"]
+    if not sections:
+        raise ParameterError(f"{path}: no '{node}: ros__parameters:' section (top-level keys: {sorted(doc)})")
+    merged: dict = {}
+    for params in sections:
+        merged.update(params)
+    return merged
 
 
 def _section_kind(key: str, node: str) -> str:

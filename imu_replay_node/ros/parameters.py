@@ -15,13 +15,9 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 
-from imu_replay_node.common.config_files import wildcard_only_keys
+from imu_replay_node.common.config_files import is_ros_own_parameter, wildcard_only_keys
 from imu_replay_node.common.errors import ParameterError
 from imu_replay_node.common.parameter_table import ParameterSpec, ParameterTable, Value
-
-#: Parameters every rclpy node has or takes without declaring them.
-ROS_OWN = ("use_sim_time", "start_type_description_service")
-
 
 def ros_value(value: Value) -> Value:
     """A table value as rclpy declares it (lists for tuples, floats for inf)."""
@@ -56,7 +52,7 @@ def check_overrides(node: Node, table: ParameterTable, params_files: Iterable[st
     :class:`ParameterError` for an unknown key of its own; logs one info line naming the ``/**``
     keys of ``params_files`` that are not its."""
     given = [name for name in node._parameter_overrides       # noqa: SLF001 - what rclpy was given for this node
-             if name not in ROS_OWN and not name.startswith("qos_overrides.")]
+             if not is_ros_own_parameter(name)]
     unknown = [name for name in given if name not in table]
     others = wildcard_only_keys(params_files, node.get_name(), node.get_namespace())
     foreign = [name for name in unknown if name in others]

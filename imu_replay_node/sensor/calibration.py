@@ -117,11 +117,15 @@ class ImuCalibration:
                       for n in PARAMETER_NAMES})
 
     def to_yaml(self, path: str | Path, comment: str = "") -> None:
-        """Write a ROS 2 parameters file (``imu_replay_node: ros__parameters: ...``)."""
+        """Write a ROS 2 parameters file (``imu_replay_node: ros__parameters: ...``), under a
+        temporary name renamed into place (an existing file is replaced whole or not at all)."""
         text = yaml.safe_dump({CALIBRATION_NODE: {"ros__parameters": self.as_parameters()}},
                               default_flow_style=None, sort_keys=False)
         header = "".join(f"# {line}\n" if line else "#\n" for line in comment.splitlines())
-        Path(path).write_text(header + text)
+        path = Path(path)
+        partial = path.with_name(f".{path.name}.partial")
+        partial.write_text(header + text)
+        partial.replace(path)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> ImuCalibration:

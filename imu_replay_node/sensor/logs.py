@@ -105,12 +105,12 @@ def _timestamps(path: Path, raw: np.ndarray, name: str = "ts") -> np.ndarray:
     if out.size:
         raise LogFormatError(path, name, f"expected unix seconds a ROS stamp can hold (int32 sec: 0 to "
                                          f"{STAMP_MAX_SECONDS - 1:.0f}, i.e. before 2038-01-19T03:14:08Z), "
-                                         f"got {t[out[0]]!r} at index {out[0]}")
+                                         f"got {float(t[out[0]])!r} at index {out[0]}")
     back = np.flatnonzero(np.diff(t) <= 0.0)
     if back.size:
         i = back[0]
-        raise LogFormatError(path, name, f"expected strictly increasing times, got {t[i]!r} then {t[i + 1]!r} "
-                                         f"at index {i + 1}")
+        raise LogFormatError(path, name, f"expected strictly increasing times, got {float(t[i])!r} then "
+                                         f"{float(t[i + 1])!r} at index {i + 1}")
     return t
 
 
@@ -294,6 +294,12 @@ def _magnetometer(path: Path, data: dict, n: int) -> np.ndarray:
     mag = mag_ut * TESLA_PER_MICROTESLA                       # uT -> T (SI, sensor_msgs/MagneticField)
     mag.setflags(write=False)
     return mag
+
+
+def is_bag_path(path: str | Path) -> bool:
+    """Whether the tools read ``path`` as a rosbag2 bag (a folder, ``.mcap`` or ``.db3``), not a ``.mat`` log."""
+    path = Path(path)
+    return path.is_dir() or path.suffix in (".mcap", ".db3")
 
 
 def require_broad_layout(path: str | Path, data: dict, expected: str, rig_hint: str) -> None:

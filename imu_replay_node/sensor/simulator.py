@@ -45,7 +45,7 @@ from scipy import io
 
 from imu_replay_node.sensor.calibration import (ACCEL_COLUMNS, ADC_FULL_SCALE, G_PER_UNIT, GYRO_COLUMNS, ImuCalibration,
                                                 calibrated_samples)
-from imu_replay_node.common.errors import ParameterError, one_line_errors
+from imu_replay_node.common.errors import ParameterError, check_new_path, one_line_errors
 from imu_replay_node.sensor.logs import imu_path, vicon_path
 from imu_replay_node.sensor import quaternion as quat
 
@@ -517,19 +517,29 @@ def varied_runs(count: int, first_seed: int = 300) -> list[SimulatedRun]:
 
 
 def write_mat(log: SimulatedLog, data_dir: str | Path, dataset: int | str) -> tuple[Path, Path]:
-    """Write ``imu/imuRaw<dataset>.mat`` and ``vicon/viconRot<dataset>.mat`` under ``data_dir``.
+    """Write ``imu/imuRaw<dataset>.mat`` and ``vicon/viconRot<dataset>.mat`` under ``data_dir``
+    (each under a temporary name, then renamed: never a half-written log).
 
     Layout of the real rig: ``vals`` uint16 (6, T), ``ts`` float64 (1, T); ``rots`` float64
     (3, 3, M), ``ts`` float64 (1, M). Returns the two paths.
     """
     ip, vp = imu_path(data_dir, dataset), vicon_path(data_dir, dataset)
-    ip.parent.mkdir(parents=True, exist_ok=True)
-    vp.parent.mkdir(parents=True, exist_ok=True)
-    io.savemat(str(ip), {"vals": np.ascontiguousarray(log.counts.T, dtype=np.uint16),
-                         "ts": np.asarray(log.t_imu, dtype=np.float64)[None, :]}, do_compression=True)
-    io.savemat(str(vp), {"rots": np.ascontiguousarray(np.moveaxis(log.vicon_rotations, 0, 2), dtype=np.float64),
-                         "ts": np.asarray(log.t_vicon, dtype=np.float64)[None, :]}, do_compression=True)
+    for path, arrays in ((ip, {"vals": np.ascontiguousarray(log.counts.T, dtype=np.uint16),
+                               "ts": np.asarray(log.t_imu, dtype=np.float64)[None, :]}),
+                         (vp, {"rots": np.ascontiguousarray(np.moveaxis(log.vicon_rotations, 0, 2), dtype=np.float64),
+                               "ts": np.asarray(log.t_vicon, dtype=np.float64)[None, :]})):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(f".{path.name}.partial")
+        io.savemat(str(partial), arrays, appendmat=False, do_compression=True)
+        partial.replace(path)
     return ip, vp
+
+
+def _dataset_number(text: str) -> int:
+    """argparse type of ``--dataset``: a non-negative integer (it becomes part of the file names)."""
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return int(text)
 
 
 @one_line_errors
@@ -537,7 +547,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """CLI: simulate a log and write it in the real layout; prints the paths and sizes."""
     p = argparse.ArgumentParser(prog="make_demo_log", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, default=Path("data"), help="data directory (gets imu/ and vicon/)")
-    p.add_argument("--dataset", default="0", help="dataset number N of imuRawN.mat / viconRotN.mat")
+    p.add_argument("--dataset", type=_dataset_number, default=0,
+                   help="dataset number N of imuRawN.mat / viconRotN.mat (default 0)")
+    p.add_argument("--force", action="store_true", help="replace existing files of that dataset number "
+                   "(without it, existing logs are never overwritten)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=40.0, help="IMU log length, s")
     p.add_argument("--static-seconds", type=float, default=3.0, help="initial static stretch, s")
@@ -548,6 +561,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--vicon-dropouts", type=int, default=2)
     p.add_argument("--vicon-glitches", type=int, default=1)
     a = p.parse_args(argv)
+    if not a.force:
+        for path in (imu_path(a.out, a.dataset), vicon_path(a.out, a.dataset)):
+            if path.exists():
+                raise ParameterError(f"--out {a.out} --dataset {a.dataset}: {path} already exists; refusing to "
+                                     "overwrite it (expected a new dataset number, or --force to replace it)")
+            check_new_path(path, "--out/--dataset")
     t0 = time.perf_counter()
     log = simulate(a.seed, a.duration, static_seconds=a.static_seconds, vicon_clock_offset=a.vicon_clock_offset,
                    frozen_gyro_episodes=a.frozen_gyro_episodes, frozen_gyro_seconds=a.frozen_gyro_seconds,

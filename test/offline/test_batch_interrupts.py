@@ -1,5 +1,6 @@
 """``ukf_batch`` interrupted: a CSV cut off mid-write leaves no file, Ctrl-C exits 130 with one line."""
 from __future__ import annotations
+import shutil
 import signal
 import subprocess
 import time
@@ -40,9 +41,13 @@ def test_csv_interrupted_mid_write_leaves_no_file(tmp_path, monkeypatch):
 
 @pytest.mark.timeout(300)
 def test_ctrl_c_during_ukf_batch_filtering_exits_130_with_one_line(tmp_path):
-    out = tmp_path / "out"
-    proc = subprocess.Popen(console_script("ukf_batch") + ["--data-dir", str(DEMO_DATA), "--dataset", "0",
-                            "--dataset", "0", "--dataset", "0", "--self-calibrate", "--out", str(out)],
+    out, data = tmp_path / "out", tmp_path / "data"
+    for n in range(3):      # three datasets, so the run lasts long enough to be interrupted
+        for kind, name in (("imu", "imuRaw"), ("vicon", "viconRot")):
+            (data / kind).mkdir(parents=True, exist_ok=True)
+            shutil.copy(DEMO_DATA / kind / f"{name}0.mat", data / kind / f"{name}{n}.mat")
+    proc = subprocess.Popen(console_script("ukf_batch") + ["--data-dir", str(data), "--dataset", "0",
+                            "--dataset", "1", "--dataset", "2", "--self-calibrate", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 240   # the output folder is made right before filtering starts

@@ -100,7 +100,7 @@ CASES = [
     ("bag is a folder",           "dir",                       "ukf_batch " + GOOD + " --out {tmp}/out --bag {bad}", 2, "already exists"),
     ("bag under a file",          "under-file",                "ukf_batch " + GOOD + " --out {tmp}/out --bag {bad}", 2, "which is a file"),
     ("bag read-only fs",          "readonly:bag",              "ukf_batch " + GOOD + " --out {tmp}/out --bag {bad}", 2, "read-only file system"),
-    ("bags folder is a file",     "file",                      "ukf_batch " + GOOD + " --dataset 0 --out {tmp}/out --bag {bad}", 2, "is an existing file"),
+    ("bags folder is a file",     "file",                      "ukf_batch " + GOOD + " --dataset 1 --out {tmp}/out --bag {bad}", 2, "is an existing file"),
     # --- bag tools ---
     ("info missing",              "missing",                   "ukf_bag info {bad}", 2, "bag not found"),
     ("info plain file",           "file",                      "ukf_bag info {bad}", 2, "is a file, not a rosbag2 bag"),

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from imu_replay_node.common.config_files import config_dir, read_node_parameters
-from ukf_orientation_node.core.parameters import FILTER_NODE
+from imu_replay_node.common.config_files import (config_dir, is_ros_own_parameter, read_node_parameters,
+                                                 wildcard_only_keys)
+from ukf_orientation_node.core.parameters import FILTER_NODE, PARAMETERS
 from ukf_orientation_node.core.ukf import FilterConfig
 
 
@@ -31,8 +32,14 @@ def pipeline_params_file() -> Path:
 
 
 def load_filter_parameters(path: str | Path | None = None) -> dict:
-    """All ``ros__parameters`` of ``ukf_orientation_node`` in a parameters file."""
-    return read_node_parameters(path or default_params_file(), FILTER_NODE)
+    """The filter's ``ros__parameters`` in a parameters file, read as the node reads it: wildcard
+    (``/**``) and own sections merged, ROS's own parameters (``use_sim_time``, ``qos_overrides``)
+    left out, and so are the wildcard sections' keys that are not the filter's (meant for other
+    nodes); an unknown key of its own section stays, for the table to refuse."""
+    path = path or default_params_file()
+    others = wildcard_only_keys([path], FILTER_NODE)
+    return {name: value for name, value in read_node_parameters(path, FILTER_NODE).items()
+            if not is_ros_own_parameter(name) and not (name in others and name not in PARAMETERS)}
 
 
 def load_filter_config(path: str | Path | None = None) -> FilterConfig:

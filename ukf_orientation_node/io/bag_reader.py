@@ -442,10 +442,17 @@ def bag_info(path: Path) -> str:
     return "\n".join(lines)
 
 
+#: The message type of the orientation topics :func:`read_quaternions` reads.
+QUATERNION_STAMPED = "geometry_msgs/msg/QuaternionStamped"
+
+
 def read_quaternions(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
     """Header stamps (s) and quaternions (w, x, y, z) of a QuaternionStamped topic in a bag."""
     with open_reader(path) as r:
         conns = topic_connections(r, path, topic)
+        wrong = [c.msgtype for c in conns if c.msgtype != QUATERNION_STAMPED]
+        if wrong:
+            raise LogFormatError(path, topic, f"expected {QUATERNION_STAMPED}, got {wrong[0]}")
         t, q = [], []
         for conn, _, raw in checked_messages(r, conns, path):
             m = r.deserialize(raw, conn.msgtype)

@@ -111,6 +111,8 @@ def format_rows(floats: np.ndarray, flags: np.ndarray | None = None, newline: by
     ending with ``newline`` (``\\r\\n``: what the ``csv`` module writes)."""
     floats = np.asarray(floats, dtype=np.float64)
     rows, m = floats.shape
+    if rows == 0:
+        return b""
     flags = np.zeros((rows, 0), bool) if flags is None else np.asarray(flags).reshape(rows, -1)
     j = flags.shape[1]
     nl = np.frombuffer(newline, dtype=np.uint8)

@@ -176,12 +176,29 @@ class StreamSummary:
     status: FilterStatus
 
 
+class TooFewRows(ValueError):
+    """A streamed run used fewer samples than its caller asked for (``min_rows``): its CSV was not
+    written, and a file already at that path is kept as it was."""
+
+    def __init__(self, summary: StreamSummary, min_rows: int):
+        super().__init__(f"expected at least {min_rows} usable samples, got {summary.rows}")
+        self.summary = summary
+
+
+def _require_rows(summary: StreamSummary, min_rows: int) -> StreamSummary:
+    """``summary``, or :class:`TooFewRows` (raised inside the CSV's ``with`` block, so the partial file goes)."""
+    if summary.rows < min_rows:
+        raise TooFewRows(summary, min_rows)
+    return summary
+
+
 def stream_filter(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
-                  observers: Sequence = ()) -> StreamSummary:
+                  observers: Sequence = (), min_rows: int = 0) -> StreamSummary:
     """The online filter over ``chunks`` into the CSV at ``csv_path`` (the used samples); each of
     ``observers`` (e.g. :class:`~ukf_orientation_node.offline.evaluation.StreamingEvaluation`) gets
     ``add(index, t, q, cov)`` per chunk: the used samples' input indices, stamps, quaternions and
-    covariances. Memory independent of the log's length."""
+    covariances. Memory independent of the log's length. Fewer than ``min_rows`` used samples:
+    :class:`TooFewRows`, nothing written."""
     ukf = QuaternionUKF(config)
     read = [0]
 
@@ -197,7 +214,7 @@ def stream_filter(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path,
             w.write(t, q, omega, np.diagonal(cov, axis1=1, axis2=2)[:, :6], quat.to_euler_zyx(q), a_used, g_used)
             for o in observers:
                 o.add(index, t, q, cov)
-    return StreamSummary(read[0], w.rows, ukf.status)
+        return _require_rows(StreamSummary(read[0], w.rows, ukf.status), min_rows)
 
 
 # -- the smoother ----------------------------------------------------------------------------------------
@@ -280,12 +297,13 @@ def zero_phase_chunks(chunks: Iterator[Chunk], config: FilterConfig, path: Path,
 
 
 def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Path, columns: list[str],
-                    observers: Sequence = (), chunk: int = CHUNK) -> StreamSummary:
+                    observers: Sequence = (), chunk: int = CHUNK, min_rows: int = 0) -> StreamSummary:
     """The RTS smoother over ``chunks`` (a whole log from a fresh filter) into the CSV, equal to
     ``run_filter(..., smooth=True)`` on the used samples; temporary disk
     :data:`SMOOTH_BYTES_PER_SAMPLE` per used sample in a hidden folder next to ``csv_path``
     (removed at the end, also on errors). Runs ``config.offline()``, in 6-D with the zero-phase
-    accelerometer (:func:`zero_phase_chunks`, one more pass)."""
+    accelerometer (:func:`zero_phase_chunks`, one more pass). Fewer than ``min_rows`` used
+    samples: :class:`TooFewRows`, nothing written."""
     chunks = iter(chunks)
     first = next(chunks, None)
     chunks = itertools.chain([] if first is None else [first], chunks)
@@ -337,6 +355,6 @@ def stream_smoother(chunks: Iterator[Chunk], config: FilterConfig, csv_path: Pat
                         rec["accel_used"], rec["gyro_used"])
                 for o in observers:
                     o.add(rec["index"], rec["t"], q, cov)
-        return StreamSummary(read, w.rows, ukf.status)
+            return _require_rows(StreamSummary(read, w.rows, ukf.status), min_rows)
     finally:
         shutil.rmtree(store, ignore_errors=True)

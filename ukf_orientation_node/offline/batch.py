@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +20,8 @@ import numpy as np
 from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
 from imu_replay_node.ros import topics
 from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples, load_calibration
-from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, load_broad_log, load_imu_log, load_mat,
-                                         load_vicon_log, require_broad_layout, vicon_path)
+from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, is_bag_path, load_broad_log, load_imu_log,
+                                         load_mat, load_vicon_log, require_broad_layout, vicon_path)
 from imu_replay_node.sensor.magnetometer import match_to_imu
 from imu_replay_node.sensor.stamps import quantize_to_stamps
 from ukf_orientation_node.core.faults import axes_hint
@@ -27,7 +29,7 @@ from ukf_orientation_node.core.parameters import PARAMETERS
 from ukf_orientation_node.core.profiles import (default_params_file, load_filter_config, load_filter_parameters,
                                                 rig_params_file)
 from ukf_orientation_node.core.ukf import FilterConfig, FilterStatus, run_filter
-from ukf_orientation_node.io.streaming import CHUNK, Chunk, CsvStream
+from ukf_orientation_node.io.streaming import CHUNK, Chunk, CsvStream, TooFewRows
 from ukf_orientation_node.offline import evaluation
 from ukf_orientation_node.offline.evaluation import Accuracy, accuracy, consistency, markdown_table
 from ukf_orientation_node.offline.results import BatchResult
@@ -167,16 +169,22 @@ def output_stem(path: Path) -> str:
     return path.stem or path.name
 
 
-def check_distinct_outputs(inputs: Sequence[Path]) -> None:
+def check_distinct_outputs(inputs: Sequence[Path], datasets: Sequence[str] = ()) -> None:
     """Refuse, before anything is written, two ``--input`` paths that would write the same CSV (same
-    file stem: ``a/good.mat`` and ``b/good.mat``, a bag folder and its own ``.mcap``)."""
-    seen: dict[str, Path] = {}
+    file stem: ``a/good.mat`` and ``b/good.mat``, a bag folder and its own ``.mcap``), an input
+    whose CSV is a rig dataset's (``estimate1.mat`` and ``--dataset 1``) and a dataset given twice."""
+    seen: dict[str, str] = {}
+    for n in datasets:
+        stem = f"estimate{n}"
+        if stem in seen:
+            raise ParameterError(f"--dataset {n}: given twice; expected each dataset once")
+        seen[stem] = f"--dataset {n}"
     for path in inputs:
         stem = output_stem(path)
         if stem in seen:
-            raise ParameterError(f"--input {path}: writes {stem}.csv, as --input {seen[stem]} does; expected inputs "
+            raise ParameterError(f"--input {path}: writes {stem}.csv, as {seen[stem]} does; expected inputs "
                                  "with different names (run them into different --out folders)")
-        seen[stem] = Path(path)
+        seen[stem] = f"--input {path}"
 
 
 def mag_max_age_of(params_file: Path | None) -> float:
@@ -188,19 +196,13 @@ def mag_max_age_of(params_file: Path | None) -> float:
     return float(PARAMETERS.validate({"mag_max_age": value}, str(params_file))["mag_max_age"])
 
 
-def is_bag_input(path: Path) -> bool:
-    """Whether ``ukf_batch --input`` reads ``path`` as a rosbag2 bag (a folder, ``.mcap`` or ``.db3``)."""
-    path = Path(path)
-    return path.is_dir() or path.suffix in (".mcap", ".db3")
-
-
 def load_input(path: Path, imu_topic: str) -> SiLog:
     """A foreign log for ``ukf_batch --input``: a BROAD-layout ``.mat`` (SI units, ``imu_gyr``,
     ``imu_acc``, ``sampling_rate``) or a rosbag2 bag (folder or ``.mcap``) with ``sensor_msgs/Imu``
     on ``imu_topic``. Times go through ROS stamps as the node would read them. Raises
     :class:`LogFormatError` naming the file for anything else."""
     path = Path(path)
-    if is_bag_input(path):
+    if is_bag_path(path):
         from ukf_orientation_node.io.bag_reader import read_imu
         log = read_imu(path, imu_topic)
     elif path.suffix == ".mat" or path.is_file():
@@ -279,13 +281,30 @@ def dropped_text(status: FilterStatus) -> str:
     return f" ({'; '.join(parts)})" if parts else ""
 
 
-def _require_usable(written, csv_path: Path, path: Path, field: str) -> None:
-    """A run that used fewer than 2 samples is no estimate: its CSV is removed and the one line says
-    what the input rules dropped."""
-    if written.rows < 2:
-        csv_path.unlink(missing_ok=True)
-        raise LogFormatError(path, field, f"expected at least 2 usable IMU messages, got {written.rows}"
-                                          f"{dropped_text(written.status)}")
+@contextmanager
+def _usable(path: Path, field: str) -> Iterator[None]:
+    """Around a streamed run with ``min_rows=2``: a run that used fewer than 2 samples is no
+    estimate; nothing is written (a CSV of an earlier run stays) and the one line says what the
+    input rules dropped."""
+    try:
+        yield
+    except TooFewRows as exc:
+        raise LogFormatError(path, field, f"expected at least 2 usable IMU messages, got {exc.summary.rows}"
+                                          f"{dropped_text(exc.summary.status)}") from None
+
+
+def load_dataset(data_dir: Path, n: str, float_counts: bool) -> tuple[ImuLog, ViconLog | None]:
+    """A rig dataset's IMU log and its Vicon log (None when absent), checked before anything is written:
+    at least 2 samples, and Vicon frames that overlap the log."""
+    imu = load_imu_log(imu_path(data_dir, n), float_counts=float_counts)
+    if len(imu) < 2:
+        raise LogFormatError(imu.path, "ts", f"expected at least 2 samples to filter (the first one only "
+                                             f"initialises the filter), got {len(imu)}")
+    vp = vicon_path(data_dir, n)
+    vicon = load_vicon_log(vp) if vp.exists() else None
+    if vicon is not None and not evaluation.match_vicon(vicon, imu.t)[1].any():
+        raise LogFormatError(vicon.path, "ts", "expected Vicon frames overlapping the IMU log in time, found none")
+    return imu, vicon
 
 
 def evaluate(result: BatchResult, vicon: ViconLog) -> tuple[Accuracy, Accuracy]:
@@ -313,13 +332,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--params", type=Path, help="filter parameters file (default: the generic "
                         "config/ukf.yaml for --input, the rig profile config/penn_rig.yaml for --data-dir)")
     parser.add_argument("--out", type=Path, default=Path("out/batch"), help="output folder (default: out/batch)")
-    parser.add_argument("--plots", action="store_true", help="write the analysis plots (PNG)")
+    parser.add_argument("--plots", action="store_true", help="write the analysis plots (PNG) of the rig datasets")
     parser.add_argument("--smooth", action="store_true", help="offline: RTS-smooth the filter's estimate "
                         "(uses future samples; what estimate_rot returns)")
     parser.add_argument("--self-calibrate", action="store_true", help="offline: first fit the gyro "
-                        "sensitivities to each log by innovation likelihood (no Vicon; what estimate_rot does)")
-    parser.add_argument("--bag", type=Path, help="also write the nodes' topics to this rosbag2 bag (mcap); "
-                        "with several datasets, one bag per dataset under PATH/datasetN")
+                        "sensitivities to each rig dataset by innovation likelihood (no Vicon)")
+    parser.add_argument("--bag", type=Path, help="also write the nodes' topics of the rig datasets to this "
+                        "rosbag2 bag (mcap); with several datasets, one bag per dataset under PATH/datasetN")
     args = parser.parse_args(argv)
     if not args.input and not (args.data_dir and args.dataset):
         parser.error("give --input FILE, or --data-dir DIR with --dataset N")
@@ -328,8 +347,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.mag_topic is not None and not args.mag:
         raise ParameterError(f"--mag-topic {args.mag_topic}: names the magnetometer that --mag fuses; expected "
                              "--mag with it (or leave --mag-topic out)")
+    if args.mag and not args.input:
+        raise ParameterError("--mag: fuses the magnetometer of --input logs (the course rig has none); expected "
+                             "--input with it")
+    for flag, given in (("--plots", args.plots), ("--bag", args.bag), ("--self-calibrate", args.self_calibrate)):
+        if given and not args.dataset:
+            raise ParameterError(f"{flag}: applies to the rig's logs only; expected --data-dir with --dataset "
+                                 "(foreign --input logs are streamed to their CSV)")
     mag_topic = args.mag_topic or "/" + topics.IMU_MAG
-    check_distinct_outputs(args.input)
+    check_distinct_outputs(args.input, args.dataset)
 
     calibration = load_calibration(args.calibration)
     # without --params: the rig profile for the rig's logs, the generic defaults for foreign ones
@@ -351,13 +377,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     # filter, CSV and evaluation in chunks (memory independent of the log's length) unless an
     # output needs the whole result in memory (--plots, --bag) or --self-calibrate re-runs the log
     stream = not (args.plots or args.bag or args.self_calibrate)
-    run_stream = streaming.stream_smoother if args.smooth else streaming.stream_filter
+    run_stream = partial(streaming.stream_smoother if args.smooth else streaming.stream_filter, min_rows=2)
+    # every input is read and checked before the first output is written (bags: only that they open;
+    # a .mat is read again when its turn comes, so memory stays that of one log)
+    for path in args.input:
+        if is_bag_path(path):
+            from ukf_orientation_node.io.bag_reader import check_bag
+            check_bag(path)
+        else:
+            load_input(path, args.imu_topic)
+    datasets = {n: load_dataset(args.data_dir, n, float_counts=not stream) for n in args.dataset}
     for path in args.input:
         csv_path = args.out / f"{output_stem(path)}.csv"
-        if is_bag_input(path):
+        if is_bag_path(path):
             # streamed from the bag in chunks (bag_reader): time and memory linear in the bag
-            from functools import partial
-
             from ukf_orientation_node.io.bag_reader import check_same_frame, read_magnetic_field, stream_imu
             run = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS))
             mag_samples = None
@@ -366,38 +399,36 @@ def main(argv: Sequence[str] | None = None) -> int:
                 mag_samples = read_magnetic_field(path, mag_topic)
             consume = run if mag_samples is None else partial(run_with_mag, run=run, mag=mag_samples,
                                                               max_age=mag_max_age)
-            written = stream_imu(path, args.imu_topic, lambda chunks, path=path, consume=consume:
-                                 consume(with_axes_hint(chunks, path)))
-            _require_usable(written, csv_path, path, args.imu_topic)
+            with _usable(path, args.imu_topic):
+                written = stream_imu(path, args.imu_topic, lambda chunks, path=path, consume=consume:
+                                     consume(with_axes_hint(chunks, path)))
             print(f"{path}: {written.samples} samples, {written.rows} used -> {csv_path}{dropped_text(written.status)}")
             continue
         log = load_input(path, args.imu_topic)
         scorer = evaluation.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None
         mag = input_mag(log, path, mag_max_age) if args.mag else None
         chunks = streaming.si_chunks(log.t, log.gyro, log.accel, mag=mag, received=log.received)
-        written = run_stream(with_axes_hint(chunks, path), generic, csv_path, list(CSV_COLUMNS),
-                             observers=[scorer] if scorer else [])
-        _require_usable(written, csv_path, path, "imu_gyr")
+        with _usable(path, "imu_gyr"):
+            written = run_stream(with_axes_hint(chunks, path), generic, csv_path, list(CSV_COLUMNS),
+                                 observers=[scorer] if scorer else [])
         print(f"{path}: {written.samples} samples, {written.rows} used -> {csv_path}{dropped_text(written.status)}")
         if scorer is not None:
             try:
                 e = scorer.result()
             except ValueError as exc:
                 raise LogFormatError(path, None, f"no BROAD score: {exc}") from None
+            if e.samples == 0:      # the estimate stands; a score over no samples is not written
+                print(f"{path}: note: no BROAD score: no sample has movement == 1 and a finite opt_quat",
+                      file=sys.stderr)
+                continue
             dropped = f", {scorer.dropped} scored samples dropped by the input rules" if scorer.dropped else ""
             line = (f"{Path(path).name}: inclination {e.inclination_rmse:.2f} deg, heading {e.heading_rmse:.2f} deg, "
                     f"total {e.total_rmse:.2f} deg RMSE over {e.samples} samples{dropped} (BROAD metric; "
                     + ("9-D: heading relative to magnetic north)" if args.mag else "6-D: heading is not observable)"))
             bench_lines.append(line)
             print("  " + line)
-    for n in args.dataset:
-        imu = load_imu_log(imu_path(args.data_dir, n), float_counts=not stream)
-        if len(imu) < 2:
-            raise LogFormatError(imu.path, "ts", f"expected at least 2 samples to filter (the first one only "
-                                                 f"initialises the filter), got {len(imu)}")
+    for n, (imu, vicon) in datasets.items():
         csv_path = args.out / f"estimate{n}.csv"
-        vp = vicon_path(args.data_dir, n)
-        vicon = load_vicon_log(vp) if vp.exists() else None
         if stream:
             scores = evaluation.StreamingEvaluation(vicon) if vicon is not None else None
             written = run_stream(streaming.imu_chunks(imu.t, imu.counts, calibration), config, csv_path,

@@ -48,7 +48,7 @@ import numpy as np
 
 from imu_replay_node.sensor.calibration import (ACCEL_COLUMNS, ADC_FULL_SCALE, ADC_REFERENCE_MV, G_PER_UNIT,
                                          GYRO_COLUMNS, ImuCalibration)
-from imu_replay_node.common.errors import LogFormatError, one_line_errors
+from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
 from ukf_orientation_node.core.faults import FrozenGyroDetector
 from imu_replay_node.sensor.logs import ImuLog, ViconLog, load_dataset, vicon_path
 from imu_replay_node.sensor import quaternion as quat
@@ -383,13 +383,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="calibrate_imu", description=__doc__.split("\n")[0])
     parser.add_argument("--data-dir", required=True, type=Path, help="folder with imu/ and vicon/")
     parser.add_argument("--dataset", action="append", required=True, help="dataset number (repeatable)")
-    parser.add_argument("--out", type=Path, help="YAML file to write (ROS 2 parameters of imu_replay_node)")
+    parser.add_argument("--out", type=Path, help="new YAML file to write (ROS 2 parameters of imu_replay_node)")
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists (without it, an "
+                        "existing file is never overwritten)")
     parser.add_argument("--leave-one-out", action="store_true",
                         help="also report accelerometer roll/pitch vs Vicon on each held-out log")
     args = parser.parse_args(argv)
+    repeated = sorted({n for n in args.dataset if args.dataset.count(n) > 1})
+    if repeated:
+        raise ParameterError(f"--dataset {repeated[0]}: given twice; expected each dataset once")
+    if args.leave_one_out and len(args.dataset) < 2:
+        raise ParameterError(f"--leave-one-out: calibrates on the other datasets, so expected at least 2 "
+                             f"--dataset, got {len(args.dataset)}")
+    if args.out is not None and not (args.force and args.out.is_file()):
+        if args.out.is_file():
+            raise ParameterError(f"--out {args.out}: already exists; refusing to overwrite it (expected a new path, "
+                                 "or --force to replace it)")
+        check_new_path(args.out, "--out")     # before the fit: a bad path fails at once
     result = calibrate(args.data_dir, args.dataset)
     print(result.report())
-    if args.leave_one_out and len(args.dataset) > 1:
+    if args.leave_one_out:
         print("\nleave-one-out: calibrate on the other logs, accelerometer tilt vs Vicon at quasi-static samples")
         print("(roll/pitch where |pitch| < 60 deg; tilt = angle between measured and Vicon gravity direction)")
         print("held out   tilt RMSE [deg]  roll RMSE [deg]  pitch RMSE [deg]  mean |a| [m/s^2]  samples")

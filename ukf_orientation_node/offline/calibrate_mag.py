@@ -33,7 +33,7 @@ import numpy as np
 import yaml
 
 from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
-from imu_replay_node.sensor.logs import load_broad_log, load_mat, require_broad_layout
+from imu_replay_node.sensor.logs import is_bag_path, load_broad_log, load_mat, require_broad_layout
 from imu_replay_node.sensor.magnetometer import MAG_CALIBRATION_NODE, MagFit, fit_ellipsoid
 
 PROG = "calibrate_mag"
@@ -45,7 +45,7 @@ def load_magnetometer(path: Path, start: float | None = None, end: float | None 
     ``mag_topic``): times (s from the first sample) and field (T, 3) in tesla, restricted to
     ``start <= t <= end``. Raises :class:`LogFormatError` / :class:`ParameterError` (one line)."""
     path = Path(path)
-    if path.is_dir() or path.suffix in (".mcap", ".db3"):
+    if is_bag_path(path):
         from ukf_orientation_node.io.bag_reader import read_magnetic_field
         t, mag = read_magnetic_field(path, mag_topic)
         return _span(t - t[0], mag, start, end)
@@ -123,16 +123,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      "orientations; print the residual and optionally write the parameters.")
     parser.add_argument("--input", required=True, type=Path, help="BROAD-layout .mat with imu_mag (uT), or a "
                         "rosbag2 bag (folder or .mcap) with sensor_msgs/MagneticField on --mag-topic")
-    parser.add_argument("--mag-topic", default="/imu/mag", help="MagneticField topic of a bag (default /imu/mag)")
+    parser.add_argument("--mag-topic", help="MagneticField topic of a bag (default /imu/mag)")
     parser.add_argument("--start", type=float, help="fit samples from this time on (s from the first sample)")
     parser.add_argument("--end", type=float, help="fit samples up to this time (s from the first sample)")
     parser.add_argument("--out", type=Path, help="new YAML file: ROS 2 parameters of ukf_orientation_node "
                         "(mag_hard_iron in tesla, mag_soft_iron row-major); never overwritten")
     parser.add_argument("--no-refine", action="store_true", help="algebraic fit only (no Levenberg-Marquardt)")
     args = parser.parse_args(argv)
+    if args.mag_topic is not None and not is_bag_path(args.input):
+        raise ParameterError(f"--mag-topic {args.mag_topic}: names a topic of a bag, and --input {args.input} is not "
+                             "one; expected a bag with it (or leave --mag-topic out)")
     if args.out is not None:
         check_new_path(args.out, "--out")
-    t, mag = load_magnetometer(args.input, args.start, args.end, args.mag_topic)
+    t, mag = load_magnetometer(args.input, args.start, args.end, args.mag_topic or "/imu/mag")
     try:
         fit = fit_ellipsoid(mag, refine=not args.no_refine)
     except ParameterError as exc:

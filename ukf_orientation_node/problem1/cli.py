@@ -76,6 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``ekf_parameter_estimation``; returns the exit code."""
     args = build_parser().parse_args(argv)
+    out: Path = args.out
+    # a bad --out fails before the work, in one line; the folder is made only when there is something to write
+    blocked = next((p for p in (out, *out.parents) if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        where = "is an existing file" if blocked == out else f"lies under {blocked}, which is a file"
+        print(f"ekf_parameter_estimation: error: --out {out}: {where}; expected a folder path (existing or new)",
+              file=sys.stderr)
+        return 2
     settings = EKFSettings(a0=args.a0, var_a0=args.var_a0, q_a=args.q_a)
     sim = simulate(args.a_true, args.steps, args.seed)
     if not np.all(np.isfinite(sim.y)) or np.max(np.abs(sim.y)) > 1e100:
@@ -101,7 +109,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             mc = monte_carlo(args.monte_carlo, args.steps, settings, a_true=args.a_true,
                              seed0=args.seed, exact=False)
         mc_time = time.perf_counter() - t0
-    out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "ekf.csv", out / "ekf.png"]
     write_ekf_csv(out / "ekf.csv", sim, ekf)
