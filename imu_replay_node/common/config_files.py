@@ -8,6 +8,7 @@ rig's sensor calibration), ``ukf.yaml`` (``ukf_orientation_node``: generic filte
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import yaml
@@ -119,16 +120,16 @@ def is_ros_own_parameter(name: str) -> bool:
     return name in ROS_OWN_PARAMETERS or name == "qos_overrides" or name.startswith("qos_overrides.")
 
 
-def read_node_parameters(path: str | Path, node: str) -> dict:
-    """``ros__parameters`` that a ROS 2 parameters YAML file gives ``node``, as a node started with
-    ``--params-file`` gets them: every section that addresses it (its name, plain, absolute or
-    namespaced, and the wildcard sections such as ``/**``) merged in file order, a later key
-    overriding an earlier one, as rcl applies them."""
+def read_node_parameters(path: str | Path, node: str, namespace: str = "/") -> dict:
+    """``ros__parameters`` that a ROS 2 parameters YAML file gives ``node`` in ``namespace``, as a
+    node started with ``--params-file`` gets them: every section whose key matches its fully
+    qualified name (the plain name, ``/name``, ``/ns/name``, ``/**``, ``/**/name``, ``/*/name``)
+    merged in file order, a later key overriding an earlier one, as rcl applies them."""
     path = Path(path)
     doc = read_parameters_document(path)
     sections = [section["ros__parameters"] for key, section in doc.items()
                 if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict)
-                and _section_kind(str(key), node) != "other"]
+                and _section_kind(str(key), node, namespace) != "other"]
     if not sections:
         raise ParameterError(f"{path}: no '{node}: ros__parameters:' section (top-level keys: {sorted(doc)})")
     merged: dict = {}
@@ -137,13 +138,24 @@ def read_node_parameters(path: str | Path, node: str) -> dict:
     return merged
 
 
-def _section_kind(key: str, node: str) -> str:
-    """How a top-level key of a parameters file addresses ``node``: ``'own'`` (its name, plain,
-    absolute, namespaced or behind ``/**/``), ``'wildcard'`` (a pattern with ``*``: every node, such
-    as ``/**``) or ``'other'`` (another node's section)."""
-    if key.rstrip("/").rsplit("/", 1)[-1] == node:
-        return "own"
-    return "wildcard" if "*" in key else "other"
+def _node_pattern(key: str) -> re.Pattern:
+    """A parameters file's section key as rcl matches it against a node's fully qualified name: a
+    leading ``/`` implied, ``/**`` any number of namespace levels (none too), ``/*`` exactly one."""
+    key = key if key.startswith("/") else "/" + key
+    parts = re.split(r"(/\*\*|/\*)", key.rstrip("/") or "/")
+    return re.compile("".join("(?:/[^/]+)*" if p == "/**" else "/[^/]+" if p == "/*" else re.escape(p)
+                              for p in parts))
+
+
+def _section_kind(key: str, node: str, namespace: str = "/") -> str:
+    """How a top-level key of a parameters file addresses ``node`` in ``namespace``: ``'own'`` (it
+    matches the node's fully qualified name and names the node: ``node``, ``/ns/node``,
+    ``/**/node``), ``'wildcard'`` (it matches every node there, such as ``/**``) or ``'other'``
+    (another node's section, or this node's name in another namespace)."""
+    fqn = namespace.rstrip("/") + "/" + node
+    if not _node_pattern(key).fullmatch(fqn):
+        return "other"
+    return "own" if key.rstrip("/").rsplit("/", 1)[-1] == node else "wildcard"
 
 
 def wildcard_only_keys(paths, node: str, namespace: str = "/") -> set[str]:
@@ -161,7 +173,7 @@ def wildcard_only_keys(paths, node: str, namespace: str = "/") -> set[str]:
             params = section.get("ros__parameters") if isinstance(section, dict) else None
             if not isinstance(params, dict):
                 continue
-            kind = _section_kind(str(key), node)
+            kind = _section_kind(str(key), node, namespace)
             if kind == "own":
                 own.update(params)
             elif kind == "wildcard":

@@ -124,8 +124,11 @@ class ImuCalibration:
         header = "".join(f"# {line}\n" if line else "#\n" for line in comment.splitlines())
         path = Path(path)
         partial = path.with_name(f".{path.name}.partial")
-        partial.write_text(header + text)
-        partial.replace(path)
+        try:
+            partial.write_text(header + text)
+            partial.replace(path)
+        finally:
+            partial.unlink(missing_ok=True)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> ImuCalibration:

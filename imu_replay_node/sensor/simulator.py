@@ -30,7 +30,9 @@ dropouts, short Vicon glitches, and frozen-gyro episodes (all gyro channels stuc
 
 CLI::
 
-    python -m imu_replay_node.sensor.simulator --out data --dataset 0 --seed 0 [--duration 40]
+    python -m imu_replay_node.sensor.simulator --out data --dataset 0 --seed 0 [--duration 40] [--force]
+
+(``make_demo_log``; existing logs are replaced only with ``--force``, as ``make demo-data`` does.)
 """
 from __future__ import annotations
 
@@ -518,28 +520,36 @@ def varied_runs(count: int, first_seed: int = 300) -> list[SimulatedRun]:
 
 def write_mat(log: SimulatedLog, data_dir: str | Path, dataset: int | str) -> tuple[Path, Path]:
     """Write ``imu/imuRaw<dataset>.mat`` and ``vicon/viconRot<dataset>.mat`` under ``data_dir``
-    (each under a temporary name, then renamed: never a half-written log).
+    (both under temporary names first, then renamed: never a half-written log or half a pair).
 
     Layout of the real rig: ``vals`` uint16 (6, T), ``ts`` float64 (1, T); ``rots`` float64
     (3, 3, M), ``ts`` float64 (1, M). Returns the two paths.
     """
     ip, vp = imu_path(data_dir, dataset), vicon_path(data_dir, dataset)
-    for path, arrays in ((ip, {"vals": np.ascontiguousarray(log.counts.T, dtype=np.uint16),
-                               "ts": np.asarray(log.t_imu, dtype=np.float64)[None, :]}),
-                         (vp, {"rots": np.ascontiguousarray(np.moveaxis(log.vicon_rotations, 0, 2), dtype=np.float64),
-                               "ts": np.asarray(log.t_vicon, dtype=np.float64)[None, :]})):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_name(f".{path.name}.partial")
-        io.savemat(str(partial), arrays, appendmat=False, do_compression=True)
-        partial.replace(path)
+    partials: list[tuple[Path, Path]] = []
+    try:
+        for path, arrays in ((ip, {"vals": np.ascontiguousarray(log.counts.T, dtype=np.uint16),
+                                   "ts": np.asarray(log.t_imu, dtype=np.float64)[None, :]}),
+                             (vp, {"rots": np.ascontiguousarray(np.moveaxis(log.vicon_rotations, 0, 2),
+                                                                dtype=np.float64),
+                                   "ts": np.asarray(log.t_vicon, dtype=np.float64)[None, :]})):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partials.append((path.with_name(f".{path.name}.partial"), path))
+            io.savemat(str(partials[-1][0]), arrays, appendmat=False, do_compression=True)
+        for partial, path in partials:
+            partial.replace(path)
+    finally:
+        for partial, _ in partials:
+            partial.unlink(missing_ok=True)
     return ip, vp
 
 
-def _dataset_number(text: str) -> int:
-    """argparse type of ``--dataset``: a non-negative integer (it becomes part of the file names)."""
-    if not text.isdigit():
+def _dataset_number(text: str) -> str:
+    """argparse type of ``--dataset``: digits only (they become part of the file names, as given:
+    ``01`` is ``imuRaw01.mat``, the name ``ukf_batch --dataset 01`` reads)."""
+    if not (text.isascii() and text.isdigit()):
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return int(text)
+    return text
 
 
 @one_line_errors
@@ -547,7 +557,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """CLI: simulate a log and write it in the real layout; prints the paths and sizes."""
     p = argparse.ArgumentParser(prog="make_demo_log", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, default=Path("data"), help="data directory (gets imu/ and vicon/)")
-    p.add_argument("--dataset", type=_dataset_number, default=0,
+    p.add_argument("--dataset", type=_dataset_number, default="0",
                    help="dataset number N of imuRawN.mat / viconRotN.mat (default 0)")
     p.add_argument("--force", action="store_true", help="replace existing files of that dataset number "
                    "(without it, existing logs are never overwritten)")
@@ -561,12 +571,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--vicon-dropouts", type=int, default=2)
     p.add_argument("--vicon-glitches", type=int, default=1)
     a = p.parse_args(argv)
-    if not a.force:
-        for path in (imu_path(a.out, a.dataset), vicon_path(a.out, a.dataset)):
-            if path.exists():
-                raise ParameterError(f"--out {a.out} --dataset {a.dataset}: {path} already exists; refusing to "
-                                     "overwrite it (expected a new dataset number, or --force to replace it)")
+    for path in (imu_path(a.out, a.dataset), vicon_path(a.out, a.dataset)):    # before simulating
+        if not (path.exists() or path.is_symlink()):
             check_new_path(path, "--out/--dataset")
+        elif not a.force:
+            raise ParameterError(f"--out {a.out} --dataset {a.dataset}: {path} already exists; refusing to "
+                                 "overwrite it (expected a new dataset number, or --force to replace it)")
+        elif not path.is_file():
+            raise ParameterError(f"--out {a.out} --dataset {a.dataset}: {path} is not a file; expected a log "
+                                 "file for --force to replace")
     t0 = time.perf_counter()
     log = simulate(a.seed, a.duration, static_seconds=a.static_seconds, vicon_clock_offset=a.vicon_clock_offset,
                    frozen_gyro_episodes=a.frozen_gyro_episodes, frozen_gyro_seconds=a.frozen_gyro_seconds,

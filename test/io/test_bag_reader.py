@@ -303,7 +303,8 @@ def test_bad_bags_are_one_line_errors_and_leave_nothing(motion, tmp_path, capsys
             assert info.value.code == 2, err
             line = assert_one_line_error(err, phrase, str(bag))
             assert "Traceback" not in line
-            assert list(out.iterdir()) == [], list(out.iterdir())       # no CSV, no temporaries
+            # no CSV, no temporaries (a bag without the topic fails before the folder is made)
+            assert not out.exists() or list(out.iterdir()) == [], list(out.iterdir())
 
 
 def test_chunks_without_the_topic_are_not_read(motion, tmp_path, monkeypatch):

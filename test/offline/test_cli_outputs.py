@@ -84,12 +84,22 @@ def test_a_missing_dataset_fails_before_the_first_bag_is_written(tmp_path, capsy
     assert not (tmp_path / "out" / "estimate0.csv").exists()
 
 
-def test_a_later_bad_input_fails_before_the_first_csv_is_written(tmp_path, capsys):
-    good = _trial(tmp_path / "good.mat")
-    missing = tmp_path / "missing.mat"
-    _fails(batch.main, ["--input", str(good), "--input", str(missing), "--out", str(tmp_path / "out")], capsys,
-           str(missing), "not found")
-    assert not (tmp_path / "out" / "good.csv").exists()
+@pytest.mark.parametrize("later, extra, fragments", [
+    ("missing.mat", [], ["not found"]),
+    ("no_mag.mat", ["--mag"], ["field 'imu_mag'", "expected a magnetometer"]),
+    ("other_topic", [], ["expected topic /imu/data_raw in the bag"]),
+])
+def test_a_later_bad_input_fails_before_anything_is_written(tmp_path, capsys, later, extra, fragments):
+    good = _trial(tmp_path / "good.mat", imu_mag=np.tile([20.0, 0.0, -40.0], (1000, 1)))
+    bad = tmp_path / later
+    if later == "no_mag.mat":
+        _trial(bad)
+    elif later == "other_topic":
+        write_bag(bad, [("/other", IMU_TYPE, 10 ** 9 + k * 10 ** 7, imu_cdr(1.0 + 0.01 * k, [0.0] * 3, [0, 0, 9.81]))
+                        for k in range(5)])
+    _fails(batch.main, ["--input", str(good), "--input", str(bad), "--out", str(tmp_path / "out")] + extra, capsys,
+           str(bad), *fragments)
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("argv, fragments", [
@@ -104,13 +114,20 @@ def test_outputs_that_would_overwrite_each_other_are_refused(tmp_path, capsys, a
     assert not (tmp_path / "out").exists()
 
 
-def test_a_trial_without_scored_samples_gets_its_csv_and_no_score(tmp_path, capsys):
-    trial = _trial(tmp_path / "still.mat", movement=np.zeros((1000, 1), np.uint8))
+@pytest.mark.parametrize("why", ["no movement", "scored samples dropped"])
+def test_a_trial_without_scored_samples_gets_its_csv_and_no_score(tmp_path, capsys, why):
+    movement, gyro = np.zeros((1000, 1), np.uint8), np.zeros((1000, 3))
+    if why == "scored samples dropped":
+        movement[500:600] = 1
+        gyro[500:600] = 500.0           # beyond max_angular_rate: the input rules drop exactly the scored samples
+    trial = _trial(tmp_path / "still.mat", movement=movement, imu_gyr=gyro)
     out = tmp_path / "out"
     assert batch.main(["--input", str(trial), "--out", str(out)]) == 0
     assert (out / "still.csv").is_file()
     assert not (out / "benchmark.md").exists()
-    assert "no BROAD score: no sample has movement == 1 and a finite opt_quat" in capsys.readouterr().err
+    note = ("no sample has movement == 1 and a finite opt_quat" if why == "no movement" else
+            "the input rules dropped all 100 scored samples")
+    assert f"no BROAD score: {note}" in capsys.readouterr().err
 
 
 # -- parameter files: the batch reads them as the node does -------------------------------------------------
@@ -149,16 +166,46 @@ def test_make_demo_log_never_overwrites_a_log(tmp_path, capsys):
     assert simulator.main(["--out", str(data), "--dataset", "0", "--force"] + short) == 0
     assert (data / "imu" / "imuRaw0.mat").read_bytes() != before
     assert sorted(p.name for p in (data / "imu").iterdir()) == ["imuRaw0.mat"]     # no partial file left
+    assert sorted(p.name for p in (data / "vicon").iterdir()) == ["viconRot0.mat"]
+    assert simulator.main(["--out", str(data), "--dataset", "01"] + short) == 0    # the number as given
+    assert (data / "imu" / "imuRaw01.mat").is_file()
 
 
-def test_calibrate_imu_checks_its_options_before_the_fit(tmp_path, capsys):
+def test_make_demo_log_force_refuses_a_folder_and_keeps_the_pair(tmp_path, capsys, monkeypatch):
+    data = tmp_path / "data"
+    shutil.copytree(DEMO_DATA, data)
+    (data / "vicon" / "viconRot0.mat").unlink()
+    (data / "vicon" / "viconRot0.mat").mkdir()
+    before = (data / "imu" / "imuRaw0.mat").read_bytes()
+    monkeypatch.setattr(simulator, "simulate", lambda *a, **k: pytest.fail("simulated before the paths were checked"))
+    _fails(simulator.main, ["--out", str(data), "--dataset", "0", "--force"], capsys, "is not a file")
+    assert (data / "imu" / "imuRaw0.mat").read_bytes() == before
+
+
+def test_a_failed_write_leaves_neither_half_of_the_pair(tmp_path, monkeypatch):
+    log = simulator.simulate(seed=1, duration=6.0, static_seconds=1.0, frozen_gyro_episodes=0)
+    real = io.savemat
+
+    def fail_on_vicon(name, *args, **kwargs):
+        if "viconRot" in str(name):
+            raise OSError(28, "No space left on device")
+        return real(name, *args, **kwargs)
+    monkeypatch.setattr(simulator.io, "savemat", fail_on_vicon)
+    with pytest.raises(OSError):
+        simulator.write_mat(log, tmp_path, 3)
+    assert [p.name for p in tmp_path.rglob("*") if p.is_file()] == []
+
+
+def test_calibrate_imu_checks_its_options_before_the_fit(tmp_path, capsys, monkeypatch):
     existing = tmp_path / "cal.yaml"
     existing.write_text("# mine\n")
     base = ["--data-dir", str(DEMO_DATA), "--dataset", "0"]
-    _fails(calibrate.main, base + ["--out", str(existing)], capsys, str(existing), "already exists", "--force")
-    _fails(calibrate.main, base + ["--out", str(existing / "cal.yaml")], capsys, "which is a file")
-    _fails(calibrate.main, base + ["--dataset", "0"], capsys, "--dataset 0: given twice")
-    _fails(calibrate.main, base + ["--leave-one-out"], capsys, "--leave-one-out", "at least 2 --dataset, got 1")
+    with monkeypatch.context() as m:
+        m.setattr(calibrate, "calibrate", lambda *a, **k: pytest.fail("fitted before the options were checked"))
+        _fails(calibrate.main, base + ["--out", str(existing)], capsys, str(existing), "already exists", "--force")
+        _fails(calibrate.main, base + ["--out", str(existing / "cal.yaml")], capsys, "which is a file")
+        _fails(calibrate.main, base + ["--dataset", "0"], capsys, "--dataset 0: given twice")
+        _fails(calibrate.main, base + ["--leave-one-out"], capsys, "--leave-one-out", "at least 2 --dataset, got 1")
     assert existing.read_text() == "# mine\n"
     assert calibrate.main(base + ["--out", str(existing), "--force"]) == 0
     assert "imu_replay_node:" in existing.read_text()
@@ -178,6 +225,8 @@ def test_calibrate_mag_refuses_a_bag_topic_for_a_mat_file(tmp_path, capsys):
     trial = _trial(tmp_path / "trial.mat")
     _fails(calibrate_mag.main, ["--input", str(trial), "--mag-topic", "/x"], capsys,
            "--mag-topic /x", "is not one")
+    _fails(calibrate_mag.main, ["--input", str(tmp_path / "nothing"), "--mag-topic", "/x"], capsys,
+           "nothing: file not found")
 
 
 def test_evaluate_refuses_a_topic_of_the_wrong_type(tmp_path, capsys):

@@ -302,9 +302,25 @@ def load_dataset(data_dir: Path, n: str, float_counts: bool) -> tuple[ImuLog, Vi
                                              f"initialises the filter), got {len(imu)}")
     vp = vicon_path(data_dir, n)
     vicon = load_vicon_log(vp) if vp.exists() else None
-    if vicon is not None and not evaluation.match_vicon(vicon, imu.t)[1].any():
-        raise LogFormatError(vicon.path, "ts", "expected Vicon frames overlapping the IMU log in time, found none")
+    if vicon is not None:
+        frames = vicon.t[vicon.valid]
+        if not np.any((frames >= imu.t[0]) & (frames <= imu.t[-1])):
+            raise LogFormatError(vicon.path, "ts", "expected Vicon frames overlapping the IMU log in time, found none")
     return imu, vicon
+
+
+def check_input(path: Path, imu_topic: str, mag_topic: str | None, mag_max_age: float) -> None:
+    """Read and check one ``--input`` before anything is written: a ``.mat`` loaded (with
+    ``mag_topic``, i.e. ``--mag``, its magnetometer too), a bag opened and its topics found."""
+    if is_bag_path(path):
+        from ukf_orientation_node.io.bag_reader import open_reader, topic_connections
+        with open_reader(path) as reader:
+            for topic in (imu_topic, mag_topic) if mag_topic else (imu_topic,):
+                topic_connections(reader, path, topic)
+        return
+    log = load_input(path, imu_topic)
+    if mag_topic:
+        input_mag(log, path, mag_max_age)
 
 
 def evaluate(result: BatchResult, vicon: ViconLog) -> tuple[Accuracy, Accuracy]:
@@ -362,14 +378,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = load_filter_config(args.params or rig_params_file())
     generic = config if args.params else load_filter_config(default_params_file())
     mag_max_age = mag_max_age_of(args.params)
-    # every output path is checked before anything is written (no half-done result)
+    # every output path and every input is checked before the first output is written (no half-done
+    # result; each .mat is read again when its turn comes, so memory stays that of one log)
     if args.bag:
         bags = [args.bag] if len(args.dataset) == 1 else [args.bag / f"dataset{n}" for n in args.dataset]
         if len(args.dataset) > 1 and args.bag.exists() and not args.bag.is_dir():
             raise ParameterError(f"--bag {args.bag}: is an existing file; expected a folder for one bag per dataset")
         for bag in bags:
             check_bag_path(bag)
-    check_output_dir(args.out)
+    for path in args.input:
+        check_input(path, args.imu_topic, mag_topic if args.mag else None, mag_max_age)
+    for n in args.dataset:
+        load_dataset(args.data_dir, n, float_counts=False)
+    check_output_dir(args.out)      # creates the folder: last
     rows: list[tuple[str, Accuracy]] = []
     honesty: list[str] = []
     bench_lines: list[str] = []
@@ -378,15 +399,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     # output needs the whole result in memory (--plots, --bag) or --self-calibrate re-runs the log
     stream = not (args.plots or args.bag or args.self_calibrate)
     run_stream = partial(streaming.stream_smoother if args.smooth else streaming.stream_filter, min_rows=2)
-    # every input is read and checked before the first output is written (bags: only that they open;
-    # a .mat is read again when its turn comes, so memory stays that of one log)
-    for path in args.input:
-        if is_bag_path(path):
-            from ukf_orientation_node.io.bag_reader import check_bag
-            check_bag(path)
-        else:
-            load_input(path, args.imu_topic)
-    datasets = {n: load_dataset(args.data_dir, n, float_counts=not stream) for n in args.dataset}
     for path in args.input:
         csv_path = args.out / f"{output_stem(path)}.csv"
         if is_bag_path(path):
@@ -418,8 +430,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             except ValueError as exc:
                 raise LogFormatError(path, None, f"no BROAD score: {exc}") from None
             if e.samples == 0:      # the estimate stands; a score over no samples is not written
-                print(f"{path}: note: no BROAD score: no sample has movement == 1 and a finite opt_quat",
-                      file=sys.stderr)
+                why = (f"the input rules dropped all {scorer.dropped} scored samples" if scorer.dropped else
+                       "no sample has movement == 1 and a finite opt_quat")
+                print(f"{path}: note: no BROAD score: {why}", file=sys.stderr)
                 continue
             dropped = f", {scorer.dropped} scored samples dropped by the input rules" if scorer.dropped else ""
             line = (f"{Path(path).name}: inclination {e.inclination_rmse:.2f} deg, heading {e.heading_rmse:.2f} deg, "
@@ -427,7 +440,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     + ("9-D: heading relative to magnetic north)" if args.mag else "6-D: heading is not observable)"))
             bench_lines.append(line)
             print("  " + line)
-    for n, (imu, vicon) in datasets.items():
+    for n in args.dataset:
+        imu, vicon = load_dataset(args.data_dir, n, float_counts=not stream)
         csv_path = args.out / f"estimate{n}.csv"
         if stream:
             scores = evaluation.StreamingEvaluation(vicon) if vicon is not None else None

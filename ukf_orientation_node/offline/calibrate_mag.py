@@ -130,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "(mag_hard_iron in tesla, mag_soft_iron row-major); never overwritten")
     parser.add_argument("--no-refine", action="store_true", help="algebraic fit only (no Levenberg-Marquardt)")
     args = parser.parse_args(argv)
-    if args.mag_topic is not None and not is_bag_path(args.input):
+    if args.mag_topic is not None and args.input.exists() and not is_bag_path(args.input):
         raise ParameterError(f"--mag-topic {args.mag_topic}: names a topic of a bag, and --input {args.input} is not "
                              "one; expected a bag with it (or leave --mag-topic out)")
     if args.out is not None:
