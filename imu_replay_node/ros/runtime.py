@@ -152,6 +152,12 @@ def run_node(prog: str, make_node: Callable[[list[str]], Node], args: list[str] 
     except (*USER_ERRORS, ParameterException) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         code = 2
+    except (RCLError, RuntimeError) as exc:
+        if node is not None:        # not a start-up problem: a bug, with its traceback
+            raise
+        # rclpy refuses a bad qos_overrides value (a policy name, a negative depth) while the node is made
+        print(f"{prog}: error: cannot create the node: {_one_line(exc)}", file=sys.stderr)
+        code = 2
     finally:
         if node is not None:
             if finish is not None:

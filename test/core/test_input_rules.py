@@ -43,6 +43,19 @@ def test_bad_values_are_dropped_counted_and_change_nothing():
     np.testing.assert_array_equal(out.q[10], out.q[9])                  # a dropped row holds the estimate
 
 
+def test_with_the_range_checks_off_absurd_values_are_still_dropped():
+    """``max_angular_rate: inf`` ("off") once let a 1e200 rad/s reading in, and the state was NaN
+    from then on; values beyond any sensor (``kernels.INPUT_CEILING``) are dropped whatever the limit."""
+    t, gyro, accel = _still(100)
+    gyro[30] = [1e200, 0.0, 0.0]
+    accel[40] = [0.0, -1e200, 0.0]
+    gyro[50] = [500.0, 0.0, 0.0]            # beyond the default limit, used with the checks off
+    config = FilterConfig(max_angular_rate=math.inf, max_acceleration=math.inf)
+    out = run_filter(t, gyro, accel, config)
+    assert out.outcome[30] == out.outcome[40] == DROPPED_OUT_OF_RANGE and out.outcome[50] == USED
+    assert np.all(np.isfinite(out.q)) and np.all(np.isfinite(out.covariance))
+
+
 def test_zero_stamps_are_placed_by_the_receive_times():
     """A driver that stamps every message 0 at 200 Hz: every message but the first is placed by the
     receive times' spacing, and a turn about z comes out whole; without receive times they are dropped."""

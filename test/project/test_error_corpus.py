@@ -138,6 +138,8 @@ CASES = [
     ("recorder queue_depth -1",   "none",                      "orientation_recorder --ros-args -p output:={tmp}/bag -p queue_depth:=-1", 2, "parameter 'queue_depth': expected an integer in [1, 1e+06]"),
     ("recorder output read-only", "readonly:bag",              "orientation_recorder --ros-args -p output:={bad}", 2, "cannot create the bag"),
     ("recorder output under file", "under-file",               "orientation_recorder --ros-args -p output:={bad}", 2, "cannot create the bag"),
+    ("filter qos_overrides bogus", "none",                     "ukf_orientation_node --ros-args -p qos_overrides./orientation.publisher.reliability:=bogus", 2, "Unexpected QoS override for policy `reliability`"),
+    ("replay qos_overrides bogus", "none",                     "imu_replay_node --ros-args -p data_dir:={demo} -p dataset:=0 -p qos_overrides./imu/data_raw.publisher.history:=bogus", 2, "cannot create the node"),
     ("recorder idle nan",         "none",                      "orientation_recorder --ros-args -p output:={tmp}/bag -p stop_after_idle:=.nan", 2, "parameter 'stop_after_idle'"),
 ]
 # fmt: on

@@ -88,6 +88,54 @@ def test_bad_and_late_magnetometer_samples_are_dropped_and_counted(ros_context):
     node.destroy_node()
 
 
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("bad", ["invalid nanosec", "an hour ahead", "before a restart"])
+def test_a_badly_stamped_magnetometer_sample_is_dropped_and_fusion_goes_on(ros_context, bad):
+    """One sample whose stamp is invalid, far ahead, or from before both drivers restarted must not
+    wait in front of every later one (it did: fusion stopped while /diagnostics said 'ok: 9-D')."""
+    node = _node(ros_context)
+    field = np.array([2e-5, 0.0, -4e-5])
+    assert node.magnetometer_state(0.0, 1.0) == "no samples: 6-D"
+    if bad == "invalid nanosec":
+        msg = magnetic_field_message(10.0, "imu_link", field)
+        msg.header.stamp.nanosec = 1_500_000_000
+        node._on_mag(msg)
+    else:
+        node._on_mag(magnetic_field_message(10.0 + 3600.0 if bad == "an hour ahead" else 5000.0, "imu_link", field))
+    assert node.magnetometer_state(0.0, 1.0) in ("no samples: 6-D", "none usable (see mag_dropped_*): 6-D")
+    for k in range(50):
+        t = 10.0 + 0.01 * k
+        node._on_mag(magnetic_field_message(t - 0.003, "imu_link", field))
+        node._on_imu(raw_imu_message(t, "imu_link", np.array([0.0, 0.0, 9.81]), np.zeros(3), VAR, VAR))
+    assert node.counters["mag_dropped_stamp"] == 1
+    assert node.ukf.status.mag_samples == 50
+    assert node.magnetometer_state(node._last_mag, 1.0) == "ok: 9-D"
+    node.destroy_node()
+
+
+@pytest.mark.timeout(300)
+def test_received_but_unusable_samples_are_not_reported_as_9d(ros_context):
+    node = _node(ros_context, mag_max_age=0.05)
+    for k in range(20):     # every sample far older than its IMU sample: dropped as late
+        node._on_mag(magnetic_field_message(1.0 + 0.01 * k, "imu_link", np.array([2e-5, 0.0, -4e-5])))
+    node._on_imu(raw_imu_message(10.0, "imu_link", np.array([0.0, 0.0, 9.81]), np.zeros(3), VAR, VAR))
+    assert node.counters["mag_dropped_late"] == 20
+    assert node.magnetometer_state(0.0, 1.0) == "none usable (see mag_dropped_*): 6-D"
+    node.destroy_node()
+
+
+def test_a_singular_soft_iron_matrix_is_refused(ros_context):
+    from imu_replay_node.common.errors import ParameterError
+    from ukf_orientation_node.core.parameters import FilterConfig
+    with pytest.raises(ParameterError, match="parameter 'mag_soft_iron': expected an invertible"):
+        FilterConfig(mag_soft_iron=(0.0,) * 9)
+    node = _node(ros_context)
+    result = node.set_parameters([Parameter("mag_soft_iron", value=[1.0, 2.0, 3.0, 2.0, 4.0, 6.0, 0.0, 0.0, 1.0])])[0]
+    assert not result.successful and "mag_soft_iron" in result.reason
+    assert node._config.mag_soft_iron == (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    node.destroy_node()
+
+
 def test_ukf_batch_input_mag(tmp_path):
     """``--mag`` on a BROAD-layout file gives the 9-D estimate and scores its heading; a file
     without a magnetometer is one clear error."""

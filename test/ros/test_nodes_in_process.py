@@ -182,6 +182,8 @@ def test_parameter_ranges_are_the_tables(ros_context):
             for value, ok in ((spec.high, True), (spec.high * 1.5 + 1.0, False), (spec.low, spec.low_inclusive),
                               (math.inf, spec.inf_allowed)):
                 value = [float(value)] * len(spec.default) if spec.kind == "diagonal" else float(value)
+                if name == "mag_soft_iron":     # a matrix: the end of the range on its diagonal (invertible)
+                    value = [v if i % 4 == 0 else 0.0 for i, v in enumerate(value)]
                 res = ukf.set_parameters([Parameter(name, value=value)])[0]
                 assert res.successful == ok, (name, value, res.reason)
                 if not ok:

@@ -1438,6 +1438,11 @@ def _gap_bound(aux, max_dt):
     return max(max_dt, GAP_STEPS * aux[A_TYPICAL_DT])
 
 
+#: Largest |gyro| (rad/s) or |accel| (m/s^2) component used even with the range checks off (``inf``):
+#: no sensor reads it, and beyond it the filter's squares and sums lose all precision or overflow.
+INPUT_CEILING = 1.0e6
+
+
 @njit(**JIT)
 def _admit(aux, counts, params, stamp, received, gyro, accel):
     """The input rules, the same for the node and the batch: whether this sample (``stamp`` and
@@ -1460,8 +1465,8 @@ def _admit(aux, counts, params, stamp, received, gyro, accel):
     if not finite:
         counts[C_DROPPED_NONFINITE] += 1
         return DROPPED_NONFINITE, 0.0
-    if max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > params[P_MAX_RATE] or \
-            max(abs(accel[0]), abs(accel[1]), abs(accel[2])) > params[P_MAX_ACCEL]:
+    if max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > min(params[P_MAX_RATE], INPUT_CEILING) or \
+            max(abs(accel[0]), abs(accel[1]), abs(accel[2])) > min(params[P_MAX_ACCEL], INPUT_CEILING):
         counts[C_DROPPED_RANGE] += 1
         return DROPPED_OUT_OF_RANGE, 0.0
     if aux[A_INITIALIZED] == 0.0:

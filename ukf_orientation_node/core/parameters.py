@@ -160,10 +160,11 @@ _FILTER = (
     # the input rules (kernels._admit), the same for the node and the batch
     ParameterSpec("max_angular_rate", 100.0, "rad/s",
                   "a sample with a |gyro| component above this is dropped (default: beyond any MEMS gyro's "
-                  "range, 2000-4000 deg/s; set your sensor's; inf: off)", 0.1, 1000.0, inf_allowed=True),
+                  "range, 2000-4000 deg/s; set your sensor's; inf: off, up to 1e6)", 0.1, 1000.0, inf_allowed=True),
     ParameterSpec("max_acceleration", 2000.0, "m/s^2",
                   "a sample with an |accel| component above this is dropped (default: beyond any MEMS "
-                  "accelerometer's range, 16-200 g; set your sensor's; inf: off)", 1.0, 10000.0, inf_allowed=True),
+                  "accelerometer's range, 16-200 g; set your sensor's; inf: off, up to 1e6)", 1.0, 10000.0,
+                  inf_allowed=True),
     ParameterSpec("constant_dt", 0.0, "s",
                   "> 0: every step is this long and the stamps are ignored (imu_tools' constant_dt); 0: the stamps, "
                   "or the receive times' spacing where the stamps do not advance", 0.0, 10.0),
@@ -259,6 +260,10 @@ FILTER_PARAMETER_NAMES: tuple[str, ...] = tuple(p.name for p in _FILTER)
 
 
 _D = {p.name: p.default for p in _FILTER}
+
+
+#: ``mag_soft_iron``'s determinant relative to that of a rotation scaled to its norm: below it, singular.
+MIN_SOFT_IRON_DETERMINANT = 1e-6
 
 
 @dataclass(frozen=True)
@@ -414,6 +419,14 @@ class FilterConfig:
     def __post_init__(self) -> None:
         for name in FILTER_PARAMETER_NAMES:
             object.__setattr__(self, name, PARAMETERS[name].validate(getattr(self, name)))
+        # a singular soft-iron matrix maps every field onto a plane or line: all samples then look disturbed
+        m = self.mag_soft_iron
+        det = (m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6])
+               + m[2] * (m[3] * m[7] - m[4] * m[6]))
+        size = (sum(x * x for x in m) / 3.0) ** 1.5      # |det| of a rotation of the same Frobenius norm
+        if not abs(det) > MIN_SOFT_IRON_DETERMINANT * size:
+            raise ParameterError(f"parameter 'mag_soft_iron': expected an invertible 3 x 3 matrix (row-major; "
+                                 f"calibrate_mag writes it), got a singular one (determinant {det:.3g})")
 
     @classmethod
     def from_parameters(cls, params: Mapping[str, Value], source: str = "") -> FilterConfig:

@@ -276,7 +276,7 @@ class UkfOrientationNode(Node):
         self.reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.counters = {"received": 0, "published": 0, "dropped_queue_full": 0, "resets": 0, "publish_waits": 0,
                          "dropped_outputs": 0, "mag_received": 0, "mag_dropped_nonfinite": 0, "mag_dropped_late": 0,
-                         "mag_dropped_frame": 0}
+                         "mag_dropped_frame": 0, "mag_dropped_stamp": 0}
         self._publish_timeout = float(values["publish_timeout"])
         self.stop_requested = lambda: False   # run_node sets this to its signal flag
         self._warned: dict[int | str, float] = {}
@@ -343,11 +343,13 @@ class UkfOrientationNode(Node):
         return response
 
     def magnetometer_state(self, now: float, stale_after: float) -> str:
-        """``off`` (use_mag false), ``no samples`` / ``stale`` (the filter carries on 6-D), ``ok``."""
+        """``off`` (use_mag false), ``no samples`` / ``none usable`` / ``stale`` (the filter carries on
+        6-D), ``ok``: by the samples matched to an IMU sample, not those merely received."""
         if not self._use_mag:
             return "off"
         if self._last_mag is None:
-            return "no samples: 6-D"
+            return ("no samples: 6-D" if not self.counters["mag_received"] else
+                    "none usable (see mag_dropped_*): 6-D")
         if now - self._last_mag > stale_after:
             return f"stale: none for {now - self._last_mag:.1f} s, 6-D"
         return "ok: 9-D"
@@ -412,9 +414,13 @@ class UkfOrientationNode(Node):
         if not (math.isfinite(f.x) and math.isfinite(f.y) and math.isfinite(f.z)):
             self.counters["mag_dropped_nonfinite"] += 1
             return
-        self._last_mag = time.monotonic()
-        self._mag_queue.append((seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec), f.x, f.y, f.z,
-                                msg.header.frame_id))
+        stamp = seconds_from_stamp(msg.header.stamp.sec, msg.header.stamp.nanosec)
+        if not math.isfinite(stamp):        # an invalid stamp (nanosec >= 1e9) would block the queue
+            self.counters["mag_dropped_stamp"] += 1
+            self._warn("mag_stamp", f"invalid stamp {msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}: this "
+                                    "sample is dropped", self.mag_sub.topic_name)
+            return
+        self._mag_queue.append((stamp, f.x, f.y, f.z, msg.header.frame_id))
 
     def _mag_for(self, t: float, sample) -> np.ndarray:
         """The magnetometer sample of the IMU sample stamped ``t`` (NaN: none): those waiting are
@@ -428,6 +434,13 @@ class UkfOrientationNode(Node):
                 self._on_mag(item[0])
         m, queue = self._mag, self._mag_queue
         m[0] = m[1] = m[2] = math.nan
+        # a sample stamped further ahead of this IMU sample than a stamp jump (a clock in the future,
+        # or from before both drivers restarted) would wait in front of every later one: dropped
+        while queue and queue[0][0] > t + self._config.max_stamp_jump:
+            queue.popleft()
+            self.counters["mag_dropped_stamp"] += 1
+            self._warn("mag_stamp", f"a sample stamped more than max_stamp_jump ({self._config.max_stamp_jump:g} s) "
+                                    "after its IMU sample is dropped", self.mag_sub.topic_name)
         while queue and queue[0][0] < t:
             stamp, x, y, z, frame = queue.popleft()
             if frame and frame != (imu_frame := sample.frame_id) and imu_frame:
@@ -436,6 +449,7 @@ class UkfOrientationNode(Node):
                                         "given in the IMU's axes; these samples are dropped", self.mag_sub.topic_name)
             elif t - stamp <= self._mag_max_age:
                 m[0], m[1], m[2] = x, y, z
+                self._last_mag = time.monotonic()
             else:
                 self.counters["mag_dropped_late"] += 1
         return m
