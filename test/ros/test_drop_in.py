@@ -111,6 +111,21 @@ def test_publish_tf_broadcasts_fixed_to_imu_and_the_reverse(ros_context, executo
         assert (tf.header.frame_id, tf.child_frame_id) == frames
 
 
+def test_an_input_without_a_frame_id_sends_no_tf_and_says_so(ros_context, capfd):
+    """tf2 refuses a transform to an unnamed frame: such inputs get their orientation, no tf."""
+    from imu_replay_node.ros.messages import raw_imu_message
+    ukf = _filter(ros_context)
+    sent: list = []
+    ukf.tf = type("Broadcaster", (), {"sendTransform": lambda self, msg: sent.append(msg)})()   # no tf2_ros here
+    var = np.full(3, 1e-3)
+    for k, frame in enumerate(["imu_link", "", "", "imu_link"]):
+        ukf._on_imu(raw_imu_message(10.0 + 0.01 * k, frame, np.array([0.0, 0.0, 9.81]), np.zeros(3), var, var))
+    assert [m.child_frame_id for m in sent] == ["imu_link", "imu_link"]
+    assert ukf.counters["published"] == 4
+    assert capfd.readouterr().err.count("frame_id is empty: no tf is sent") == 1
+    ukf.destroy_node()
+
+
 def test_debug_topics_are_imu_tools_roll_pitch_yaw(ros_context, executor_with):
     ukf, probe = _filter(ros_context, publish_debug_topics=True), Probe(ros_context)
     rpy, raw = [], []

@@ -525,7 +525,11 @@ class UkfOrientationNode(Node):
         """tf and the debug topics of one estimate (message objects: these are the optional outputs)."""
         header = deserialize_message(sample.raw, Imu).header
         if self.tf is not None:
-            self.tf.sendTransform(transform_message(header, self.fixed_frame, header.frame_id, q, self.reverse_tf))
+            if header.frame_id:
+                self.tf.sendTransform(transform_message(header, self.fixed_frame, header.frame_id, q, self.reverse_tf))
+            else:       # tf2 refuses a transform to an unnamed frame (and its listeners log it, per message)
+                self._warn("tf_frame", "this input's frame_id is empty: no tf is sent for it (tf needs the IMU's "
+                                       "frame; set frame_id in the driver)")
         if self.debug:
             self.pub_rpy.publish(rpy_message(header, header.frame_id, q))
             level = quat.roll_pitch_from_accel(np.asarray(sample.accel))
