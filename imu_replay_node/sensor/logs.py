@@ -178,9 +178,10 @@ def vicon_path(data_dir: str | Path, dataset: int | str) -> Path:
     return Path(data_dir) / "vicon" / f"viconRot{dataset}.mat"
 
 
-def load_dataset(data_dir: str | Path, dataset: int | str) -> tuple[ImuLog, ViconLog | None]:
-    """IMU log of a dataset and its Vicon log, or ``None`` where no Vicon file exists."""
-    imu = load_imu_log(imu_path(data_dir, dataset))
+def load_dataset(data_dir: str | Path, dataset: int | str, float_counts: bool = True) -> tuple[ImuLog, ViconLog | None]:
+    """IMU log of a dataset (``float_counts``: as :func:`load_imu_log`) and its Vicon log, or
+    ``None`` where no Vicon file exists."""
+    imu = load_imu_log(imu_path(data_dir, dataset), float_counts=float_counts)
     vp = vicon_path(data_dir, dataset)
     return imu, (load_vicon_log(vp) if vp.exists() else None)
 

@@ -20,8 +20,8 @@ import numpy as np
 from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
 from imu_replay_node.ros import topics
 from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples, load_calibration
-from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, is_bag_path, load_broad_log, load_imu_log,
-                                         load_mat, load_vicon_log, require_broad_layout, vicon_path)
+from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, is_bag_path, load_broad_log, load_dataset,
+                                         load_imu_log, load_mat, require_broad_layout)
 from imu_replay_node.sensor.magnetometer import match_to_imu
 from imu_replay_node.sensor.stamps import quantize_to_stamps
 from ukf_orientation_node.core.faults import axes_hint
@@ -293,15 +293,13 @@ def _usable(path: Path, field: str) -> Iterator[None]:
                                           f"{dropped_text(exc.summary.status)}") from None
 
 
-def load_dataset(data_dir: Path, n: str, float_counts: bool) -> tuple[ImuLog, ViconLog | None]:
-    """A rig dataset's IMU log and its Vicon log (None when absent), checked before anything is written:
-    at least 2 samples, and Vicon frames that overlap the log."""
-    imu = load_imu_log(imu_path(data_dir, n), float_counts=float_counts)
+def checked_dataset(data_dir: Path, n: str, float_counts: bool) -> tuple[ImuLog, ViconLog | None]:
+    """A rig dataset's IMU log and its Vicon log (None when absent, :func:`load_dataset`), checked
+    before anything is written: at least 2 samples, and Vicon frames that overlap the log."""
+    imu, vicon = load_dataset(data_dir, n, float_counts=float_counts)
     if len(imu) < 2:
         raise LogFormatError(imu.path, "ts", f"expected at least 2 samples to filter (the first one only "
                                              f"initialises the filter), got {len(imu)}")
-    vp = vicon_path(data_dir, n)
-    vicon = load_vicon_log(vp) if vp.exists() else None
     if vicon is not None:
         frames = vicon.t[vicon.valid]
         if not np.any((frames >= imu.t[0]) & (frames <= imu.t[-1])):
@@ -389,7 +387,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for path in args.input:
         check_input(path, args.imu_topic, mag_topic if args.mag else None, mag_max_age)
     for n in args.dataset:
-        load_dataset(args.data_dir, n, float_counts=False)
+        checked_dataset(args.data_dir, n, float_counts=False)
     check_output_dir(args.out)      # creates the folder: last
     rows: list[tuple[str, Accuracy]] = []
     honesty: list[str] = []
@@ -441,7 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             bench_lines.append(line)
             print("  " + line)
     for n in args.dataset:
-        imu, vicon = load_dataset(args.data_dir, n, float_counts=not stream)
+        imu, vicon = checked_dataset(args.data_dir, n, float_counts=not stream)
         csv_path = args.out / f"estimate{n}.csv"
         if stream:
             scores = evaluation.StreamingEvaluation(vicon) if vicon is not None else None
