@@ -53,16 +53,26 @@ def one_line_errors(main: Callable[..., int | None]) -> Callable[..., int]:
     return wrapper
 
 
-def check_new_path(path, what: str, kind: str = "file") -> None:
+def check_new_path(path, what: str, kind: str = "file", replace_flag: str = "", replace: bool = False) -> None:
     """Fail early, with one line (:class:`ParameterError` naming the option ``what``), if a new
     ``kind`` ("file" or "folder") cannot be created at ``path``: it exists (never overwritten),
-    lies under a file, or its nearest existing folder is read-only or not writable. Creates nothing."""
+    lies under a file, or its nearest existing folder is read-only or not writable. Creates nothing.
+
+    ``replace_flag`` (such as ``--force``) names the option that lets an existing file be replaced,
+    and the message offers it; with ``replace`` (that option given) an existing file, or a dangling
+    symlink, passes, and anything else that exists (a folder) is still refused."""
     import errno
     import os
     from pathlib import Path
     path = Path(path)
     if path.exists() or path.is_symlink():
-        raise ParameterError(f"{what} {path}: already exists; refusing to overwrite it (expected a new path)")
+        replaceable = path.is_file() or not path.exists()
+        if replace and not replaceable:
+            raise ParameterError(f"{what} {path}: is not a file; expected a file for {replace_flag} to replace")
+        if not replace:
+            offer = f", or {replace_flag} to replace it" if replace_flag and replaceable else ""
+            raise ParameterError(f"{what} {path}: already exists; refusing to overwrite it "
+                                 f"(expected a new path{offer})")
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():

@@ -572,14 +572,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--vicon-glitches", type=int, default=1)
     a = p.parse_args(argv)
     for path in (imu_path(a.out, a.dataset), vicon_path(a.out, a.dataset)):    # before simulating
-        if not (path.exists() or path.is_symlink()):
-            check_new_path(path, "--out/--dataset")
-        elif not a.force:
-            raise ParameterError(f"--out {a.out} --dataset {a.dataset}: {path} already exists; refusing to "
-                                 "overwrite it (expected a new dataset number, or --force to replace it)")
-        elif not path.is_file():
-            raise ParameterError(f"--out {a.out} --dataset {a.dataset}: {path} is not a file; expected a log "
-                                 "file for --force to replace")
+        check_new_path(path, "--out/--dataset", replace_flag="--force", replace=a.force)
     t0 = time.perf_counter()
     log = simulate(a.seed, a.duration, static_seconds=a.static_seconds, vicon_clock_offset=a.vicon_clock_offset,
                    frozen_gyro_episodes=a.frozen_gyro_episodes, frozen_gyro_seconds=a.frozen_gyro_seconds,

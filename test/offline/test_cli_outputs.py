@@ -158,7 +158,7 @@ def test_make_demo_log_never_overwrites_a_log(tmp_path, capsys):
     before = (data / "imu" / "imuRaw0.mat").read_bytes()
     short = ["--duration", "6", "--static-seconds", "1", "--frozen-gyro-episodes", "0"]
     _fails(simulator.main, ["--out", str(data), "--dataset", "0"] + short, capsys,
-           "imuRaw0.mat already exists", "--force")
+           "imuRaw0.mat: already exists", "--force to replace it")
     assert (data / "imu" / "imuRaw0.mat").read_bytes() == before
     with pytest.raises(SystemExit) as info:
         simulator.main(["--out", str(data), "--dataset", "../../x"] + short)

@@ -395,11 +395,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.leave_one_out and len(args.dataset) < 2:
         raise ParameterError(f"--leave-one-out: calibrates on the other datasets, so expected at least 2 "
                              f"--dataset, got {len(args.dataset)}")
-    if args.out is not None and not (args.force and (args.out.is_file() or args.out.is_symlink())):
-        if args.out.is_file():
-            raise ParameterError(f"--out {args.out}: already exists; refusing to overwrite it (expected a new path, "
-                                 "or --force to replace it)")
-        check_new_path(args.out, "--out")     # before the fit: a bad path fails at once
+    if args.out is not None:        # before the fit: a bad path fails at once
+        check_new_path(args.out, "--out", replace_flag="--force", replace=args.force)
     result = calibrate(args.data_dir, args.dataset)
     print(result.report())
     if args.leave_one_out:
