@@ -96,6 +96,28 @@ def test_a_clock_jump_restarts_the_filter(jump):
     assert _yaw(out.q[-1]) == pytest.approx(0.5 * 199 / 200, abs=0.02)
 
 
+@pytest.mark.parametrize("smooth", [False, True])
+@pytest.mark.parametrize("part", ["_q", "_v"])
+def test_a_state_that_is_not_finite_restarts_the_filter(part, smooth):
+    """Defence in depth: should a step ever leave the estimate not finite (here injected: a NaN in the
+    orientation or in the rate and bias, as a numerical failure would leave it), the filter restarts
+    from the next sample (counted, outcome USED_AFTER_RESTART) instead of giving NaN from then on;
+    the smoother starts a new stretch there. (A covariance that is not finite is already replaced
+    by the identity where it is factorised, ``kernels._make_pd``.)"""
+    t, gyro, accel = _still(400)
+    gyro[:, 2] = 0.5
+    ukf = QuaternionUKF(FilterConfig())
+    first = ukf.run(t[:200], gyro[:200], accel[:200])
+    assert first.status.state_resets == 0 and np.all(np.isfinite(first.q))
+    getattr(ukf, part)[1] = np.nan
+    out = ukf.run(t[200:], gyro[200:], accel[200:], smooth=smooth)
+    assert out.outcome[0] == USED_AFTER_RESTART and np.all(out.outcome[1:] == USED)
+    assert out.status.state_resets == 1 and out.status.time_jump_resets == 0
+    assert np.all(np.isfinite(out.q)) and np.all(np.isfinite(out.covariance)) and np.all(np.isfinite(out.omega))
+    assert _yaw(out.q[0]) == pytest.approx(0.0, abs=1e-6)                   # initialised again
+    assert _yaw(out.q[-1]) == pytest.approx(0.5 * 199 / 200, abs=0.02)       # and integrating
+
+
 def test_a_slightly_older_stamp_is_dropped_and_a_small_gap_bridged():
     t, gyro, accel = _still(200)
     t[50], t[51] = t[51], t[50]              # neighbours swapped by the transport

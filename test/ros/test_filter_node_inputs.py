@@ -126,6 +126,35 @@ def test_diagnostics_name_why_arriving_input_is_dropped(ros_context, executor_wi
     assert node.ukf.status.dropped_repeated_stamp > 0 and node.counters["published"] == 1
 
 
+def test_a_state_that_is_not_finite_restarts_the_filter_and_is_reported(ros_context, executor_with):
+    """A filter state that is not finite (injected: a numerical failure) is no reason to publish NaN
+    until someone restarts the node: the filter restarts from the next input, publishes finite
+    output, warns once and says so on /diagnostics (WARN, state_resets), then reports OK again."""
+    node = UkfOrientationNode(context=ros_context, parameter_overrides=[Parameter("diagnostics_period", value=0.1)])
+    published = []
+    node.pub_imu.publish = lambda raw: published.append(deserialize_message(raw, Imu))
+    probe = Node("probe", context=ros_context)
+    got = []
+    probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
+    ex = executor_with(node, probe)
+    for k in range(20):
+        node._on_imu(_msg(1.0 + 0.01 * k, (0, 0, 0.2), (0, 0, 9.81)))
+    node.ukf._q[:] = np.nan
+    node._on_imu(_msg(1.2, (0, 0, 0.2), (0, 0, 9.81)))
+    assert node.ukf.status.state_resets == 1 and _state_ok(node) and len(published) == 21
+    m = published[-1]
+    assert np.all(np.isfinite([m.orientation.w, m.orientation.x, m.orientation.y, m.orientation.z]))
+    assert spin_until(ex, lambda: any("not finite" in s.message for m in got for s in m.status), timeout=120)
+    warned = next(s for m in got for s in m.status if "not finite" in s.message)
+    assert warned.level == DiagnosticStatus.WARN and {kv.key: kv.value for kv in warned.values}["state_resets"] == "1"
+
+    def ok_again() -> bool:
+        node._on_imu(_msg(1.2 + 0.01 * len(published), (0, 0, 0.2), (0, 0, 9.81)))
+        return bool(got) and any(s.level == DiagnosticStatus.OK for s in got[-1].status if s.name.endswith("filter"))
+    assert spin_until(ex, ok_again, timeout=120)
+    assert node.ukf.status.state_resets == 1
+
+
 def test_filter_node_retries_a_blocked_output_and_never_dies(ros_context):
     """A reliable keep_all subscriber that does not keep up makes publish raise after its blocking
     time: the node publishes the same bytes again (counted), and drops a message only after

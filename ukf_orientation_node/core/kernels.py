@@ -252,7 +252,7 @@ COUNTERS = Layout(
     ("clamped", 1), ("mean_iterations", 1), ("accel_used", 1), ("gyro_used", 1), ("rest_samples", 1),
     ("at_rest", 1), ("mag_samples", 1), ("mag_used", 1), ("mag_rejected", 1), ("mag_recoveries", 1),
     ("outcome", 1), ("dropped_nonfinite", 1), ("dropped_out_of_range", 1), ("dropped_out_of_order", 1),
-    ("dropped_repeated_stamp", 1), ("stamps_not_advancing", 1), ("time_jump_resets", 1),
+    ("dropped_repeated_stamp", 1), ("stamps_not_advancing", 1), ("time_jump_resets", 1), ("state_resets", 1),
 )
 C_SAMPLES = COUNTERS.offset("samples")
 C_ACCEL_REJECTED = COUNTERS.offset("accel_rejected")
@@ -276,10 +276,12 @@ C_DROPPED_ORDER = COUNTERS.offset("dropped_out_of_order")
 C_DROPPED_REPEATED = COUNTERS.offset("dropped_repeated_stamp")
 C_NOT_ADVANCING = COUNTERS.offset("stamps_not_advancing")
 C_TIME_JUMPS = COUNTERS.offset("time_jump_resets")
+C_STATE_RESETS = COUNTERS.offset("state_resets")
 N_COUNTS = COUNTERS.size
 
 #: What the input rules (:func:`_admit`) did with a sample: used (its stamp; the receive time's
-#: spacing, its stamp not having advanced; first after the filter restarted on a time jump), or
+#: spacing, its stamp not having advanced; first after the filter restarted on a time jump, or
+#: after :func:`_step` found its state not finite), or
 #: dropped (a non-finite value; a value beyond max_angular_rate / max_acceleration; a stamp older
 #: than the last; a repeated stamp without a receive time that advanced).
 (USED, USED_RECEIVE_SPACING, USED_AFTER_RESTART, DROPPED_NONFINITE, DROPPED_OUT_OF_RANGE, DROPPED_OUT_OF_ORDER,
@@ -1510,6 +1512,20 @@ def _restart(aux, counts, det, stamp, received):
 
 
 @njit(**JIT)
+def _state_finite(q, v, cov):
+    """Whether every number of the estimate (q, v, cov) is finite."""
+    total = 0.0
+    for k in range(4):
+        total += q[k]
+    for k in range(v.shape[0]):
+        total += v[k]
+    for i in range(cov.shape[0]):
+        for j in range(cov.shape[1]):
+            total += cov[i, j]
+    return math.isfinite(total)
+
+
+@njit(**JIT)
 def _startup_stretch(q, v, aux, params, t, gyro, accel, accel_norm):
     """Average gyro and accelerometer over the initial static stretch (``startup_bias_seconds``);
     when it ends (time up or motion), take the mean gyro as bias (the bias state's mean, or the
@@ -1556,7 +1572,9 @@ def _step(state, prediction, params, stamp, received, gyro, accel, accel_lowpass
     Order: the input rules (a dropped sample changes nothing else), start-up (first sample, time
     step, the start-up bias stretch), the sensors' conditioning
     and measurement rows (gyroscope: frozen, saturated; rest; accelerometer: low-pass, norm gate),
-    predict, the joint update of the rows in use, then the magnetometer's heading update.
+    predict, the joint update of the rows in use, then the magnetometer's heading update. Should the
+    estimate then not be finite, the filter restarts from this sample (``state_resets``; the outcome
+    becomes ``USED_AFTER_RESTART``, so the smoother starts a new stretch there).
     """
     q, v, cov, aux, counts, det, det_gyro, det_accel = state
     pred_q, pred_v, pred_cov, cross = prediction
@@ -1634,6 +1652,17 @@ def _step(state, prediction, params, stamp, received, gyro, accel, accel_lowpass
     if not accel_used:
         counts[C_ACCEL_REJECTED] += 1
     counts[C_SAMPLES] += 1
+    if not _state_finite(q, v, cov):
+        # defence in depth (the input rules admit no value that should get here): the estimate is
+        # lost, so the filter restarts from this sample as after a time jump, and says so
+        _restart(aux, counts, det, stamp, received)
+        _initialise(q, v, cov, aux, params, stamp, accel)
+        _set1(pred_q, q)
+        _set1(pred_v, v)
+        _set2(pred_cov, cov)
+        _set2(cross, cov)
+        counts[C_STATE_RESETS] += 1
+        counts[C_OUTCOME] = USED_AFTER_RESTART
 
 
 @njit(**JIT)

@@ -34,8 +34,8 @@ from ukf_orientation_node.core.kernels import (
     zero_phase_sweep)
 from ukf_orientation_node.core.kernels import (  # noqa: F401 - the input rules' outcomes, public here
     C_DROPPED_NONFINITE, C_DROPPED_ORDER, C_DROPPED_RANGE, C_DROPPED_REPEATED, C_NOT_ADVANCING, C_OUTCOME,
-    C_TIME_JUMPS, DROPPED_NONFINITE, DROPPED_OUT_OF_ORDER, DROPPED_OUT_OF_RANGE, DROPPED_REPEATED_STAMP, USED,
-    USED_RECEIVE_SPACING)
+    C_STATE_RESETS, C_TIME_JUMPS, DROPPED_NONFINITE, DROPPED_OUT_OF_ORDER, DROPPED_OUT_OF_RANGE,
+    DROPPED_REPEATED_STAMP, USED, USED_RECEIVE_SPACING)
 from ukf_orientation_node.core.parameters import FilterConfig
 
 __all__ = ["DROPPED_NONFINITE", "DROPPED_OUT_OF_ORDER", "DROPPED_OUT_OF_RANGE", "DROPPED_REPEATED_STAMP",
@@ -66,7 +66,7 @@ def attitude_from_accel(accel: np.ndarray, yaw: float = 0.0) -> np.ndarray:
 #: What the input rules did with a sample (``FilterOutput.outcome``, :meth:`QuaternionUKF.advance`),
 #: by code: a short text for logs and diagnostics. Codes up to ``USED_AFTER_RESTART`` are used samples.
 OUTCOMES = {USED: "used", USED_RECEIVE_SPACING: "used at the receive time's spacing (stamp not advancing)",
-            USED_AFTER_RESTART: "used, the filter restarted (the stamps jumped)",
+            USED_AFTER_RESTART: "used, the filter restarted (the stamps jumped, or its state was not finite)",
             DROPPED_NONFINITE: "dropped: a non-finite value or an invalid stamp", DROPPED_OUT_OF_RANGE:
             "dropped: beyond max_angular_rate or max_acceleration",
             DROPPED_OUT_OF_ORDER: "dropped: stamp older than the last",
@@ -101,6 +101,7 @@ class FilterStatus:
     dropped_repeated_stamp: int = 0
     stamps_not_advancing: int = 0
     time_jump_resets: int = 0
+    state_resets: int = 0
 
     @classmethod
     def _from_state(cls, counts: np.ndarray, aux: np.ndarray) -> FilterStatus:
@@ -114,7 +115,8 @@ class FilterStatus:
                    mag_rejected=c[C_MAG_REJECTED], mag_recoveries=c[C_MAG_RECOVERIES], outcome=c[C_OUTCOME],
                    dropped_nonfinite=c[C_DROPPED_NONFINITE], dropped_out_of_range=c[C_DROPPED_RANGE],
                    dropped_out_of_order=c[C_DROPPED_ORDER], dropped_repeated_stamp=c[C_DROPPED_REPEATED],
-                   stamps_not_advancing=c[C_NOT_ADVANCING], time_jump_resets=c[C_TIME_JUMPS])
+                   stamps_not_advancing=c[C_NOT_ADVANCING], time_jump_resets=c[C_TIME_JUMPS],
+                   state_resets=c[C_STATE_RESETS])
 
 
 _NO_ROWS = np.empty((0, 3))     # a (T, 3) argument not given (6-D: no magnetometer; no outside low-pass)

@@ -277,7 +277,8 @@ def dropped_text(status: FilterStatus) -> str:
                                                    "max_acceleration"),
         (status.dropped_out_of_order, "out of stamp order"), (status.dropped_repeated_stamp, "repeated stamp"),
         (status.stamps_not_advancing, "placed by receive time (stamp not advancing)"),
-        (status.time_jump_resets, "filter restarts (stamp jumps)")) if n]
+        (status.time_jump_resets, "filter restarts (stamp jumps)"),
+        (status.state_resets, "filter restarts (state not finite)")) if n]
     return f" ({'; '.join(parts)})" if parts else ""
 
 

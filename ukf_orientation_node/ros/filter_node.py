@@ -109,7 +109,8 @@ class Diagnostics:
     input rate, the input rules' counters, frozen-gyro episodes, resets, covariance trace,
     processing time per sample (mean and max since the last report); WARN when no input arrived
     for ``stale_timeout`` s (stale) or inputs arrived but none was used (dropped, with the reason),
-    ERROR when the filter state is not finite.
+    or the filter restarted because its state was not finite (``state_resets`` grew since the last
+    report; the filter does that by itself), ERROR should the state be not finite at the report.
 
     Overload (input faster than the node filters): ``input_queue`` is the most inputs found waiting
     at once since the last report (each callback takes every waiting input and filters them in
@@ -135,6 +136,7 @@ class Diagnostics:
         self._lag_sum = 0
         self._lag_max = 0
         self._lagged = 0
+        self._state_resets = 0
         self.last_input: float | None = None
         self.last_status: DiagnosticStatus | None = None
 
@@ -172,8 +174,12 @@ class Diagnostics:
         ukf = node.ukf
         status = DiagnosticStatus(name="ukf_orientation_node: filter", hardware_id="imu")
         finite = bool(np.all(np.isfinite(ukf.q)) and np.all(np.isfinite(ukf.covariance)))
+        st = ukf.status
         if not finite:
             status.level, status.message = DiagnosticStatus.ERROR, "filter state not finite"
+        elif st.state_resets > self._state_resets:
+            status.level, status.message = DiagnosticStatus.WARN, (
+                f"filter restarted: its state was not finite ({st.state_resets} so far)")
         elif self.last_input is None:
             status.level, status.message = DiagnosticStatus.WARN, "no input yet"
         elif self._inputs and not self._used:
@@ -182,7 +188,7 @@ class Diagnostics:
             status.level, status.message = DiagnosticStatus.WARN, f"stale input: none for {now - self.last_input:.1f} s"
         else:
             status.level, status.message = DiagnosticStatus.OK, "ok"
-        st = ukf.status
+        self._state_resets = st.state_resets
         values = {"input_rate_hz": f"{self._inputs / span:.1f}", "used_rate_hz": f"{self._used / span:.1f}",
                   "seconds_since_input": "inf" if self.last_input is None else f"{now - self.last_input:.3f}",
                   **{k: str(v) for k, v in node.counters.items()},
@@ -190,6 +196,7 @@ class Diagnostics:
                   "dropped_out_of_order": str(st.dropped_out_of_order),
                   "dropped_repeated_stamp": str(st.dropped_repeated_stamp),
                   "stamps_not_advancing": str(st.stamps_not_advancing), "time_jump_resets": str(st.time_jump_resets),
+                  "state_resets": str(st.state_resets),
                   "accel_rejected": str(st.accel_rejected), "frozen_gyro_episodes": str(st.frozen_episodes),
                   "frozen_gyro_samples": str(st.gyro_frozen_samples),
                   "saturated_gyro_samples": str(st.gyro_saturated_samples), "clamped_steps": str(st.clamped_steps),
@@ -280,6 +287,7 @@ class UkfOrientationNode(Node):
         self._publish_timeout = float(values["publish_timeout"])
         self.stop_requested = lambda: False   # run_node sets this to its signal flag
         self._warned: dict[int | str, float] = {}
+        self._state_resets_warned = 0      # the filter's state_resets already warned of
         self._axes_checked = False      # the first used sample is checked for NED-style axes (faults.axes_hint)
         self._writer = OutputWriter(self.fixed_frame, self.position_variance)
         self.diagnostics = Diagnostics(self, float(values["diagnostics_period"]))
@@ -475,6 +483,11 @@ class UkfOrientationNode(Node):
             self._warn(outcome, f"stamps not advancing (this one {sample.sec}.{sample.nanosec:09d} s): placed by "
                                 f"the receive times' spacing ({st.stamps_not_advancing} so far; constant_dt sets a "
                                 f"fixed step instead)")
+        elif outcome == USED_AFTER_RESTART and st.state_resets > self._state_resets_warned:
+            self._state_resets_warned = st.state_resets
+            self._warn("state_reset", f"the filter state was not finite after the input stamped "
+                                      f"{sample.sec}.{sample.nanosec:09d} s: filter restarted from it "
+                                      f"({st.state_resets} so far; please report it with the input)")
         elif outcome == USED_AFTER_RESTART:
             self._warn(outcome, f"the stamps jumped (to {sample.sec}.{sample.nanosec:09d} s): filter restarted "
                                 f"({st.time_jump_resets} so far; max_stamp_jump {self._config.max_stamp_jump:g} s)")
@@ -542,7 +555,8 @@ def main(args: list[str] | None = None) -> int:
     def finish(node: UkfOrientationNode) -> None:
         st = node.ukf.status
         inputs = {k: getattr(st, k) for k in ("dropped_nonfinite", "dropped_out_of_range", "dropped_out_of_order",
-                                              "dropped_repeated_stamp", "stamps_not_advancing", "time_jump_resets")}
+                                              "dropped_repeated_stamp", "stamps_not_advancing", "time_jump_resets",
+                                              "state_resets")}
         print(f"ukf_orientation_node: shutting down: {node.counters} {inputs}", file=sys.stderr, flush=True)
 
     def make(params_files: list[str]) -> UkfOrientationNode:
