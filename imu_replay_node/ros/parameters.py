@@ -29,8 +29,15 @@ def python_value(value: Value) -> Value:
     return tuple(value) if isinstance(value, (list, tuple, np.ndarray)) else value
 
 
+#: What ``ros2 param describe`` says of a parameter that is not ``runtime`` (rclpy refuses a change
+#: to it with "Trying to set a read-only parameter").
+READ_ONLY_TEXT = ("read-only while the node runs: set it at start-up (a parameters file or --ros-args -p) "
+                  "and restart the node")
+
+
 def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
-    """The ROS descriptor of a table row: description with unit and valid range, read-only flag,
+    """The ROS descriptor of a table row: description with unit and valid range, read-only flag
+    (and :data:`READ_ONLY_TEXT` as its additional constraints),
     and the range where a descriptor can hold it (it cannot also allow inf, nor exclude its lower
     end: those stay with :meth:`ParameterSpec.validate`, which every node runs on every value)."""
     text = spec.description + (f" [{spec.unit}]" if spec.unit else "") + (
@@ -38,7 +45,8 @@ def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     # float parameters accept integers too (``gravity:=10``) and ``integer_text`` strings an
     # integer (``dataset:=2``): dynamic typing lets them through to the validation, which converts
     desc = ParameterDescriptor(description=text, read_only=not spec.runtime,
-                               dynamic_typing=spec.kind in ("float", "diagonal") or spec.integer_text)
+                               dynamic_typing=spec.kind in ("float", "diagonal") or spec.integer_text,
+                               additional_constraints="" if spec.runtime else READ_ONLY_TEXT)
     if spec.kind == "int" and spec.low is not None and spec.high is not None:
         desc.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
     elif (spec.kind == "float" and spec.low is not None and spec.high is not None and not spec.inf_allowed

@@ -172,6 +172,7 @@ def test_parameter_ranges_are_the_tables(ros_context):
         for name, spec in PARAMETERS.items():
             desc = ukf.describe_parameter(name)
             assert spec.description in desc.description and desc.read_only == (not spec.runtime), name
+            assert ("restart the node" in desc.additional_constraints) == (not spec.runtime), name
             if spec.low is None or not spec.runtime:
                 continue
             kept = ukf.get_parameter(name).value
