@@ -322,7 +322,9 @@ trials. Samples/s: whole-trial calls, one core.
 
 Honest uncertainty, ours (generic defaults, pooled over the trials): {hon}.
 {cv_text}
-9-D (with the magnetometer; heading relative to magnetic north, BROAD's world is aligned with it):
+9-D (with the magnetometer; heading relative to magnetic north, BROAD's world is aligned with it; each field
+sample fused in the step of its own IMU sample, as VQF gets it; the node and `ukf_batch --mag` fuse it one
+IMU sample later, whatever the order of arrival: `benchmarks/mag_pairing.md` scores both):
 
 {table(True)}
 
