@@ -256,6 +256,23 @@ def test_no_input_is_one_warning_naming_the_topic_and_its_qos(ros_context, execu
     assert err.count("no message on /imu/mag yet") == 1 and "-r imu/data_raw:=" in err
 
 
+def test_the_no_input_warning_of_a_remapped_node_gives_the_rule_that_remaps_it(ros_context, executor_with, capfd):
+    """Remapped to a driver topic that stays silent, the warning names the topic it listens on and
+    the remap rule of the node's own name (a rule of the resolved name would match nothing)."""
+    ukf = UkfOrientationNode(context=ros_context, cli_args=["--ros-args", "-r", "imu/data_raw:=/my_driver/imu/data"],
+                             parameter_overrides=[Parameter("no_input_warning", value=0.3)])
+    ex = executor_with(ukf)
+    err = []
+
+    def warned() -> bool:
+        err.append(capfd.readouterr().err)
+        return "no message on" in "".join(err)
+    assert spin_until(ex, warned, timeout=120)
+    line = next(ln for ln in "".join(err).splitlines() if "no message on" in ln)
+    assert "no message on /my_driver/imu/data yet" in line, line
+    assert "-r imu/data_raw:=<driver topic>" in line and "-r my_driver" not in line, line
+
+
 def test_a_slow_keep_all_subscriber_does_not_starve_a_healthy_one(ros_context, executor_with):
     """The measurement of the issue, scaled down (a 20 s run at 1 kHz is benchmarks/slow_subscriber.py):
     with the default keep_last outputs a reliable keep_all subscriber that takes 50 ms per message

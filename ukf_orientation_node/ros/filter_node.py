@@ -311,12 +311,13 @@ class UkfOrientationNode(Node):
     def _warn_if_no_input(self) -> None:
         """One warning per topic that has had no message since ready (a remap or QoS mismatch)."""
         self._waiting.cancel()
-        for sub, received in ((self.sub, self.counters["received"]),
-                              (self.mag_sub, self.counters["mag_received"])):
+        for sub, name, received in ((self.sub, topics.IMU_RAW, self.counters["received"]),
+                                    (self.mag_sub, topics.IMU_MAG, self.counters["mag_received"])):
             if sub is not None and not received:
+                # the remap rule matches the node's own (relative) name, whatever it resolved to
                 self.get_logger().warning(
                     f"no message on {sub.topic_name} yet (subscribed {describe_qos(sub.qos_profile)}): check the "
-                    f"driver's topic name (remap: -r {sub.topic_name.lstrip('/')}:=<driver topic>) and that its "
+                    f"driver's topic name (remap: -r {name}:=<driver topic>) and that its "
                     f"QoS is compatible (a reliable subscription gets nothing from a best-effort publisher)")
 
     # -- parameters -------------------------------------------------------------------------------
