@@ -8,6 +8,7 @@ and by the documentation's parameter tables (:meth:`ParameterTable.markdown`, ch
 """
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -186,7 +187,9 @@ class ParameterTable(Mapping[str, ParameterSpec]):
                                                         f"{self.refused[name]}" for name in refused))
         for name in names:
             if name not in self._specs:
-                raise ParameterError(f"{source}: unknown parameter '{name}' of {self.node}; "
+                close = difflib.get_close_matches(name, self._specs, n=3, cutoff=0.7)
+                hint = f"did you mean {' or '.join(repr(c) for c in close)}? " if close else ""
+                raise ParameterError(f"{source}: unknown parameter '{name}' of {self.node}; {hint}"
                                      f"known: {', '.join(self._specs)}")
 
     def validate(self, values: Mapping[str, Value], source: str = "") -> dict[str, Value]:

@@ -178,10 +178,23 @@ def vicon_path(data_dir: str | Path, dataset: int | str) -> Path:
     return Path(data_dir) / "vicon" / f"viconRot{dataset}.mat"
 
 
+def available_datasets(data_dir: str | Path) -> list[str]:
+    """The dataset names of ``data_dir`` (``imu/imuRaw<name>.mat``), numbers first in their order."""
+    names = [p.name[len("imuRaw"):-len(".mat")] for p in (Path(data_dir) / "imu").glob("imuRaw*.mat")]
+    return sorted(names, key=lambda n: (not n.isdigit(), int(n) if n.isdigit() else 0, n))
+
+
 def load_dataset(data_dir: str | Path, dataset: int | str, float_counts: bool = True) -> tuple[ImuLog, ViconLog | None]:
     """IMU log of a dataset (``float_counts``: as :func:`load_imu_log`) and its Vicon log, or
-    ``None`` where no Vicon file exists."""
-    imu = load_imu_log(imu_path(data_dir, dataset), float_counts=float_counts)
+    ``None`` where no Vicon file exists. A dataset without its IMU file is an error naming the
+    datasets that ``data_dir`` holds."""
+    path = imu_path(data_dir, dataset)
+    if not path.is_file():
+        there = available_datasets(data_dir)
+        raise LogFormatError(path, None, f"file not found: no dataset '{dataset}' in {data_dir} ("
+                                         + (f"datasets there: {', '.join(there)})" if there else
+                                            "it holds no imu/imuRaw<N>.mat: is it the data folder?)"))
+    imu = load_imu_log(path, float_counts=float_counts)
     vp = vicon_path(data_dir, dataset)
     return imu, (load_vicon_log(vp) if vp.exists() else None)
 

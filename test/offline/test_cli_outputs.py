@@ -235,3 +235,26 @@ def test_evaluate_refuses_a_topic_of_the_wrong_type(tmp_path, capsys):
                                        for k in range(5)])
     _fails(bag_tool.main, ["evaluate", str(bag), "--estimate-topic", "/imu/data"], capsys,
            "expected geometry_msgs/msg/QuaternionStamped, got sensor_msgs/msg/Imu")
+
+
+# -- parameter files: repeatable, merged in order, every key checked ------------------------------------
+def test_params_files_merge_in_order_and_the_node_keys_are_checked(tmp_path, capsys):
+    """``--params`` as the node's ``--params-file``: given twice, a later file's key overrides an
+    earlier one's (a calibrate_mag result on top of a profile); a bad value of a node-only key is
+    refused as the node refuses it; a node-only key the batch does not follow gets one note."""
+    trial = _trial(tmp_path / "trial.mat", imu_gyr=np.tile([0.0, 0.0, 0.3], (1000, 1)))
+    loose, tight = tmp_path / "loose.yaml", tmp_path / "tight.yaml"
+    loose.write_text("ukf_orientation_node:\n  ros__parameters:\n    max_angular_rate: 0.1\n")
+    tight.write_text("ukf_orientation_node:\n  ros__parameters:\n    max_angular_rate: 35.0\n")
+    _fails(batch.main, ["--input", str(trial), "--params", str(tight), "--params", str(loose),
+                        "--out", str(tmp_path / "a")], capsys, "1000 beyond max_angular_rate")
+    ned = tmp_path / "ned.yaml"
+    ned.write_text("ukf_orientation_node:\n  ros__parameters:\n    world_frame: ned\n")
+    assert batch.main(["--input", str(trial), "--params", str(loose), "--params", str(tight), "--params", str(ned),
+                       "--out", str(tmp_path / "b")]) == 0
+    err = capsys.readouterr().err
+    assert err.count("note: world_frame: the node's own parameters") == 1, err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ukf_orientation_node:\n  ros__parameters:\n    world_frame: nez\n")
+    _fails(batch.main, ["--input", str(trial), "--params", str(bad), "--out", str(tmp_path / "c")], capsys,
+           str(bad), "parameter 'world_frame': expected one of ['enu', 'ned', 'nwu'], got 'nez'")

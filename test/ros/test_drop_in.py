@@ -155,7 +155,8 @@ def test_a_shared_parameters_file_with_keys_for_the_driver(ros_context, tmp_path
     typo = tmp_path / "typo.yaml"
     typo.write_text("/**:\n  ros__parameters:\n    frame_id: imu_link\nukf_orientation_node:\n  ros__parameters:\n"
                     "    proces_noise: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]\n")
-    with pytest.raises(ParameterError, match="unknown parameter 'proces_noise' of ukf_orientation_node"):
+    with pytest.raises(ParameterError, match="unknown parameter 'proces_noise' of ukf_orientation_node; "
+                                             "did you mean 'process_noise'"):
         _filter(ros_context, typo)
 
 

@@ -185,6 +185,13 @@ def test_load_dataset_without_vicon(tmp_path):
     imu, vicon = load_dataset(tmp_path, 0)
     assert vicon is None and len(imu) > 1000
     _expect_error(load_imu_log, tmp_path / "imu" / "imuRaw7.mat", None, "file not found")
+    shutil.copy(DEMO_DATA / "imu" / "imuRaw0.mat", tmp_path / "imu" / "imuRaw12.mat")
+    for missing in (7, "one"):      # a dataset that is not there names the ones that are
+        with pytest.raises(LogFormatError, match=f"imuRaw{missing}.mat: file not found: no dataset '{missing}' in "
+                                                 f"{tmp_path} \\(datasets there: 0, 12\\)"):
+            load_dataset(tmp_path, missing)
+    with pytest.raises(LogFormatError, match="it holds no imu/imuRaw<N>.mat: is it the data folder"):
+        load_dataset(tmp_path / "imu", 1)
 
 
 @needs_real_data

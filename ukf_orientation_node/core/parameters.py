@@ -430,9 +430,11 @@ class FilterConfig:
 
     @classmethod
     def from_parameters(cls, params: Mapping[str, Value], source: str = "") -> FilterConfig:
-        """Build from a mapping of parameter names: the filter's are used, the node's ignored, and
-        an unknown name is an error (naming ``source``, e.g. the parameters file)."""
-        PARAMETERS.check_known(params, source or "parameters")
+        """Build from a mapping of parameter names: the filter's are used, the node's checked (as
+        the node checks them) and ignored, and an unknown name is an error (naming ``source``,
+        e.g. the parameters file)."""
+        PARAMETERS.validate({k: v for k, v in params.items() if k not in FILTER_PARAMETER_NAMES},
+                            source or "parameters")
         kwargs = {k: v for k, v in params.items() if k in FILTER_PARAMETER_NAMES}
         try:
             return cls(**kwargs)

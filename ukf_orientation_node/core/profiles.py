@@ -8,6 +8,7 @@ node. Where ``config/`` is and how files are parsed: :mod:`imu_replay_node.commo
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from imu_replay_node.common.config_files import (config_dir, is_ros_own_parameter, read_node_parameters,
@@ -31,18 +32,30 @@ def pipeline_params_file() -> Path:
     return config_dir() / "replay_pipeline.yaml"
 
 
-def load_filter_parameters(path: str | Path | None = None) -> dict:
-    """The filter's ``ros__parameters`` in a parameters file, read as the node reads it: wildcard
-    (``/**``) and own sections merged, ROS's own parameters (``use_sim_time``, ``qos_overrides``)
-    left out, and so are the wildcard sections' keys that are not the filter's (meant for other
-    nodes); an unknown key of its own section stays, for the table to refuse."""
-    path = path or default_params_file()
-    others = wildcard_only_keys([path], FILTER_NODE)
-    return {name: value for name, value in read_node_parameters(path, FILTER_NODE).items()
-            if not is_ros_own_parameter(name) and not (name in others and name not in PARAMETERS)}
+def _files(paths: str | Path | Sequence[str | Path] | None) -> list[Path]:
+    if paths is None or (not isinstance(paths, (str, Path)) and not paths):
+        return [default_params_file()]
+    return [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
 
 
-def load_filter_config(path: str | Path | None = None) -> FilterConfig:
-    """Filter tuning from a parameters file (default: the shipped one); raises ParameterError."""
-    path = path or default_params_file()
-    return FilterConfig.from_parameters(load_filter_parameters(path), source=str(path))
+def load_filter_parameters(paths: str | Path | Sequence[str | Path] | None = None) -> dict:
+    """The filter node's ``ros__parameters`` in one or more parameters files (default: the shipped
+    one), read as the node reads them (``--params-file`` given once per file): in each file the
+    wildcard (``/**``) and own sections merged, a later file overriding an earlier one key by key;
+    ROS's own parameters (``use_sim_time``, ``qos_overrides``) left out, and so are the wildcard
+    sections' keys that are not the node's (meant for other nodes); an unknown key of its own
+    section stays, for the table to refuse."""
+    merged: dict = {}
+    for path in _files(paths):
+        others = wildcard_only_keys([path], FILTER_NODE)
+        merged.update({name: value for name, value in read_node_parameters(path, FILTER_NODE).items()
+                       if not is_ros_own_parameter(name) and not (name in others and name not in PARAMETERS)})
+    return merged
+
+
+def load_filter_config(paths: str | Path | Sequence[str | Path] | None = None) -> FilterConfig:
+    """Filter tuning from one or more parameters files merged in order (:func:`load_filter_parameters`;
+    default: the shipped one); every key is checked as the node checks it, the node's own
+    ones too; raises ParameterError naming the files."""
+    files = _files(paths)
+    return FilterConfig.from_parameters(load_filter_parameters(files), source=", ".join(map(str, files)))

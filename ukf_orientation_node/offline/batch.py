@@ -25,7 +25,7 @@ from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, is_b
 from imu_replay_node.sensor.magnetometer import match_to_imu
 from imu_replay_node.sensor.stamps import quantize_to_stamps
 from ukf_orientation_node.core.faults import axes_hint
-from ukf_orientation_node.core.parameters import PARAMETERS
+from ukf_orientation_node.core.parameters import FILTER_PARAMETER_NAMES, PARAMETERS
 from ukf_orientation_node.core.profiles import (default_params_file, load_filter_config, load_filter_parameters,
                                                 rig_params_file)
 from ukf_orientation_node.core.ukf import FilterConfig, FilterStatus, run_filter
@@ -187,13 +187,30 @@ def check_distinct_outputs(inputs: Sequence[Path], datasets: Sequence[str] = ())
         seen[stem] = f"--input {path}"
 
 
-def mag_max_age_of(params_file: Path | None) -> float:
-    """``mag_max_age`` (s) of a parameters file (the node's parameter; default without one)."""
+#: The node's own parameters (not :class:`FilterConfig` fields) that the batch follows too.
+BATCH_NODE_PARAMETERS = ("mag_max_age",)
+
+
+def mag_max_age_of(params_files: Sequence[Path]) -> float:
+    """``mag_max_age`` (s) of parameters files merged in order (the node's parameter; its default
+    without one)."""
     spec = PARAMETERS["mag_max_age"]
-    if params_file is None:
+    if not params_files:
         return float(spec.default)
-    value = load_filter_parameters(params_file).get("mag_max_age", spec.default)
-    return float(PARAMETERS.validate({"mag_max_age": value}, str(params_file))["mag_max_age"])
+    value = load_filter_parameters(params_files).get("mag_max_age", spec.default)
+    return float(PARAMETERS.validate({"mag_max_age": value}, ", ".join(map(str, params_files)))["mag_max_age"])
+
+
+def ignored_node_parameters(params_files: Sequence[Path]) -> list[str]:
+    """The node's own parameters that ``params_files`` set away from their defaults and the batch
+    does not follow (outputs, frames, QoS, ``use_mag``: its CSV is ENU, ``--mag`` fuses a
+    magnetometer), for a note."""
+    if not params_files:
+        return []
+    given = load_filter_parameters(params_files)
+    return [name for name, value in given.items()
+            if name in PARAMETERS and name not in FILTER_PARAMETER_NAMES and name not in BATCH_NODE_PARAMETERS
+            and PARAMETERS[name].validate(value) != PARAMETERS[name].validate(PARAMETERS[name].default)]
 
 
 def load_input(path: Path, imu_topic: str) -> SiLog:
@@ -344,8 +361,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--mag-topic", help="sensor_msgs/MagneticField topic of --input bags with --mag (default: "
                         "/imu/mag)")
     parser.add_argument("--calibration", type=Path, help="calibration parameters file (default: shipped)")
-    parser.add_argument("--params", type=Path, help="filter parameters file (default: the generic "
-                        "config/ukf.yaml for --input, the rig profile config/penn_rig.yaml for --data-dir)")
+    parser.add_argument("--params", type=Path, action="append", default=[], help="filter parameters file "
+                        "(repeatable: merged in order, a later file's key overriding, as the node's --params-file; "
+                        "default: the generic config/ukf.yaml for --input, the rig profile config/penn_rig.yaml "
+                        "for --data-dir)")
     parser.add_argument("--out", type=Path, default=Path("out/batch"), help="output folder (default: out/batch)")
     parser.add_argument("--plots", action="store_true", help="write the analysis plots (PNG) of the rig datasets")
     parser.add_argument("--smooth", action="store_true", help="offline: RTS-smooth the filter's estimate "
@@ -377,6 +396,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = load_filter_config(args.params or rig_params_file())
     generic = config if args.params else load_filter_config(default_params_file())
     mag_max_age = mag_max_age_of(args.params)
+    if ignored := ignored_node_parameters(args.params):
+        print(f"ukf_batch: note: {', '.join(ignored)}: the node's own parameters (outputs, frames, QoS, use_mag), "
+              f"which the batch does not follow (its CSV is ENU and body frame; --mag fuses a magnetometer)",
+              file=sys.stderr)
     # every output path and every input is checked before the first output is written (no half-done
     # result; each .mat is read again when its turn comes, so memory stays that of one log)
     if args.bag:
