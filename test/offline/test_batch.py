@@ -184,7 +184,7 @@ def test_constant_yaw_offset(sim_vicon, offset_deg):
     assert al.rotation_rmse < 0.1 and al.yaw_rmse < 0.15
     assert abs(al.yaw_offset_deg + offset_deg) < 0.1  # the correction undoes the offset
     table = markdown_table([("x", al), ("x", raw)])
-    assert "| x | yes | " in table and "| x | no | " in table
+    assert "| x | yes | " in table and "| x | no | " in table and "'yaw aligned' yes: the initial yaw" in table
 
 
 def test_align_yaw_and_rotation_errors():

@@ -258,3 +258,17 @@ def test_params_files_merge_in_order_and_the_node_keys_are_checked(tmp_path, cap
     bad.write_text("ukf_orientation_node:\n  ros__parameters:\n    world_frame: nez\n")
     _fails(batch.main, ["--input", str(trial), "--params", str(bad), "--out", str(tmp_path / "c")], capsys,
            str(bad), "parameter 'world_frame': expected one of ['enu', 'ned', 'nwu'], got 'nez'")
+
+
+def test_the_bundled_demo_log_without_its_calibration_gets_a_note(tmp_path, capsys):
+    """The demo log is simulated with its own sensor constants: graded with the shipped (real rig's)
+    calibration it scores about 10 deg, so the batch says how to calibrate it; with --calibration
+    (what ukf_demo writes) it says nothing."""
+    assert batch.main(["--data-dir", str(DEMO_DATA), "--dataset", "0", "--out", str(tmp_path / "a")]) == 0
+    assert "note: " + str(DEMO_DATA) + " holds the bundled demo log" in capsys.readouterr().err
+    cal = tmp_path / "cal.yaml"
+    assert calibrate.main(["--data-dir", str(DEMO_DATA), "--dataset", "0", "--out", str(cal)]) == 0
+    capsys.readouterr()
+    assert batch.main(["--data-dir", str(DEMO_DATA), "--dataset", "0", "--calibration", str(cal),
+                       "--out", str(tmp_path / "b")]) == 0
+    assert "bundled demo log" not in capsys.readouterr().err

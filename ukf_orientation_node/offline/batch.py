@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from imu_replay_node.common.config_files import config_dir
 from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
 from imu_replay_node.ros import topics
 from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples, load_calibration
@@ -311,6 +312,11 @@ def _usable(path: Path, field: str) -> Iterator[None]:
                                           f"{dropped_text(exc.summary.status)}") from None
 
 
+def is_bundled_demo_data(data_dir: Path) -> bool:
+    """Whether ``data_dir`` is the package's own ``data/`` (the simulator's demo log, beside ``config/``)."""
+    return Path(data_dir).resolve() == (config_dir().parent / "data").resolve()
+
+
 def checked_dataset(data_dir: Path, n: str, float_counts: bool) -> tuple[ImuLog, ViconLog | None]:
     """A rig dataset's IMU log and its Vicon log (None when absent, :func:`load_dataset`), checked
     before anything is written: at least 2 samples, and Vicon frames that overlap the log."""
@@ -392,6 +398,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     check_distinct_outputs(args.input, args.dataset)
 
     calibration = load_calibration(args.calibration)
+    if args.dataset and args.calibration is None and is_bundled_demo_data(args.data_dir):
+        print(f"ukf_batch: note: {args.data_dir} holds the bundled demo log, simulated with its own sensor "
+              "constants, and the shipped calibration is the real rig's: calibrate it first (calibrate_imu "
+              f"--data-dir {args.data_dir} --dataset N --out cal.yaml, as ukf_demo does) and pass --calibration",
+              file=sys.stderr)
     # without --params: the rig profile for the rig's logs, the generic defaults for foreign ones
     config = load_filter_config(args.params or rig_params_file())
     generic = config if args.params else load_filter_config(default_params_file())
@@ -503,8 +514,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         table = markdown_table(rows)
         aligned_rows = [acc for _, acc in rows if acc.yaw_aligned]
         mean = float(np.mean([a.rotation_rmse for a in aligned_rows]))
-        text = ("Errors against Vicon (samples matched by time, Vicon slerped at IMU stamps). 'yaw aligned' "
-                "removes the initial yaw offset (mean over the first second) by a fixed rotation about world z.\n\n"
+        text = ("Errors against Vicon (samples matched by time, Vicon slerped at IMU stamps).\n\n"
                 + table + f"\n\nmean rotation-angle RMSE (yaw aligned): {mean:.2f} deg\n\n"
                 + "\n".join(honesty) + "\n")
         tmp = args.out / ".evaluation.md.partial"

@@ -155,8 +155,16 @@ def simulated_scores(config: FilterConfig, runs: Sequence[SimulatedRun], smooth:
     return float(rmse), float(inside), float(nees)
 
 
+#: What the table's "yaw aligned" column means (below any table with a row of each kind).
+YAW_ALIGNED_NOTE = ("'yaw aligned' yes: the initial yaw offset (mean over the first second) is removed by one "
+                    "rotation about world z, the filter's error; no: the raw error, which holds that offset too "
+                    "(the motion capture's world has its own yaw: a 6-D filter starts at heading 0, and the "
+                    "demo's simulated Vicon world at an arbitrary yaw).")
+
+
 def markdown_table(rows: list[tuple[str, Accuracy]]) -> str:
-    """Markdown table of named accuracies."""
+    """Markdown table of named accuracies (with :data:`YAW_ALIGNED_NOTE` below it when it has a row
+    of each kind)."""
     head = "| log | yaw aligned | rotation angle RMSE [deg] | roll [deg] | pitch [deg] | yaw [deg] | samples |"
     lines = [head, "|---|---|---|---|---|---|---|"]
     for name, acc in rows:
@@ -165,6 +173,8 @@ def markdown_table(rows: list[tuple[str, Accuracy]]) -> str:
         lines += ["", "(N Euler): the roll, pitch and yaw columns leave out the samples whose true pitch is "
                       f"beyond +-{EULER_MAX_PITCH_DEG:g} deg (near gimbal lock roll and yaw are undefined); the "
                       "rotation angle uses every sample."]
+    if len({acc.yaw_aligned for _, acc in rows}) == 2:
+        lines += ["", YAW_ALIGNED_NOTE]
     return "\n".join(lines)
 
 
