@@ -1,5 +1,6 @@
 # Parameters of node ukf_orientation_node for any MEMS IMU at any rate (the defaults of the
-# parameter table, ukf_orientation_node/parameters.py). The course board's settings: penn_rig.yaml.
+# parameter table, ukf_orientation_node/core/parameters.py; every row: docs/nodes.md).
+# The course board's settings: penn_rig.yaml.
 # Diagonals: orientation x y z then angular velocity x y z; or accelerometer x y z then gyroscope x y z.
 ukf_orientation_node:
   ros__parameters:
@@ -24,7 +25,7 @@ ukf_orientation_node:
     static_gyro_threshold: 0.1
     static_accel_threshold: 0.5
     max_dt: 0.1
-    # the estimator's extensions (README, "Estimator"); FilterConfig.appendix() is the seed's plain UKF
+    # the estimator's extensions (docs/estimator.md); FilterConfig.appendix() is the seed's plain UKF
     gyro_bias_estimation: true
     gyro_bias_noise: 2.958e-09
     initial_gyro_bias_std: 0.005436

@@ -53,6 +53,18 @@ def one_line_errors(main: Callable[..., int | None]) -> Callable[..., int]:
     return wrapper
 
 
+def replace_text(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` under a temporary name in the same folder, renamed into place: an
+    existing file is replaced whole or not at all."""
+    path = Path(path)
+    partial = path.with_name(f".{path.name}.partial")
+    try:
+        partial.write_text(text)
+        partial.replace(path)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
 def check_new_path(path, what: str, kind: str = "file", replace_flag: str = "", replace: bool = False) -> None:
     """Fail early, with one line (:class:`ParameterError` naming the option ``what``), if a new
     ``kind`` ("file" or "folder") cannot be created at ``path``: it exists (never overwritten),

@@ -50,8 +50,11 @@ def make_executor(kind: str, prog: str = "node"):
 
 def parse_script_args(prog: str, args: list[str]) -> argparse.Namespace:
     """The non-ROS command-line options of a node script (``argparse`` exits 2 on bad ones)."""
-    parser = argparse.ArgumentParser(prog=prog, description="ROS 2 node of ukf_orientation; ROS "
-                                     "arguments (parameters, remapping) follow --ros-args")
+    parser = argparse.ArgumentParser(prog=prog, description=f"{prog}: a ROS 2 node of the ukf_orientation "
+                                     "package. ROS arguments (parameters, remapping) follow --ros-args, e.g. "
+                                     f"{prog} --ros-args --params-file FILE -p NAME:=VALUE -r FROM:=TO; every "
+                                     "parameter, topic and QoS: docs/nodes.md (ros2 param describe on a running "
+                                     "node)")
     parser.add_argument("--executor", choices=EXECUTORS, default="events",
                         help="rclpy executor: events (C++ EventsExecutor, default) or single_threaded")
     return parser.parse_args(remove_ros_args(args)[1:])

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from imu_replay_node.common.errors import ParameterError
+from imu_replay_node.common.errors import ParameterError, replace_text
 from imu_replay_node.common.config_files import config_dir, read_node_parameters
 from imu_replay_node.sensor.stamps import quantize_to_stamps
 
@@ -122,13 +122,7 @@ class ImuCalibration:
         text = yaml.safe_dump({CALIBRATION_NODE: {"ros__parameters": self.as_parameters()}},
                               default_flow_style=None, sort_keys=False)
         header = "".join(f"# {line}\n" if line else "#\n" for line in comment.splitlines())
-        path = Path(path)
-        partial = path.with_name(f".{path.name}.partial")
-        try:
-            partial.write_text(header + text)
-            partial.replace(path)
-        finally:
-            partial.unlink(missing_ok=True)
+        replace_text(path, header + text)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> ImuCalibration:

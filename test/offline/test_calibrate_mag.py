@@ -40,15 +40,19 @@ def test_cli_fits_prints_the_report_and_writes_the_parameters(tmp_path, capsys):
     assert not list(out.parent.glob(".*.tmp"))
 
 
-def test_cli_never_overwrites_an_existing_output(tmp_path, capsys):
+def test_cli_overwrites_an_existing_output_only_with_force(tmp_path, capsys):
     f = _sim_file(tmp_path)
     out = tmp_path / "mag.yaml"
     out.write_text("# mine\n")
     with pytest.raises(SystemExit) as info:
         calibrate_mag.main(["--input", str(f), "--out", str(out)])
     assert info.value.code == 2
-    assert_one_line_error(capsys.readouterr().err, "already exists; refusing to overwrite it")
+    assert_one_line_error(capsys.readouterr().err, "already exists; refusing to overwrite it",
+                          "or --force to replace it")
     assert out.read_text() == "# mine\n"
+    assert calibrate_mag.main(["--input", str(f), "--out", str(out), "--force"]) == 0
+    assert MagCalibration.from_yaml(out).soft_iron.shape == (3, 3)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []     # no partial file left
 
 
 def test_cli_time_span_selects_the_samples(tmp_path, capsys):

@@ -272,3 +272,25 @@ def test_the_bundled_demo_log_without_its_calibration_gets_a_note(tmp_path, caps
     assert batch.main(["--data-dir", str(DEMO_DATA), "--dataset", "0", "--calibration", str(cal),
                        "--out", str(tmp_path / "b")]) == 0
     assert "bundled demo log" not in capsys.readouterr().err
+
+
+def test_a_bag_with_truth_says_where_it_is_scored(tmp_path, capsys):
+    """The batch scores BROAD-layout files and the rig's logs, not a bag's truth topic: a bag with
+    /vicon/orientation gets one note pointing to ukf_bag evaluate instead of silence."""
+    from helpers import bag_typestore
+    ts = bag_typestore()
+    qs = "geometry_msgs/msg/QuaternionStamped"
+    Q, Header, Time = ts.types[qs], ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    truth = bytes(ts.serialize_cdr(Q(header=Header(stamp=Time(sec=1, nanosec=0), frame_id="world"),
+                                     quaternion=ts.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)),
+                                   qs))
+    imu = [("/imu/data_raw", IMU_TYPE, 10 ** 9 + k * 10 ** 7, imu_cdr(1.0 + 0.01 * k, [0.0, 0.0, 0.0],
+                                                                     [0.0, 0.0, 9.81])) for k in range(50)]
+    plain = write_bag(tmp_path / "plain", imu)
+    with_truth = write_bag(tmp_path / "truth", imu + [("/vicon/orientation", qs, 10 ** 9, truth)])
+    assert batch.main(["--input", str(plain), "--out", str(tmp_path / "a")]) == 0
+    assert "note:" not in capsys.readouterr().err
+    assert batch.main(["--input", str(with_truth), "--out", str(tmp_path / "b")]) == 0
+    err = capsys.readouterr().err
+    assert f"{with_truth}: note: its /vicon/orientation is not scored here" in err
+    assert f"ukf_bag evaluate {with_truth}" in err

@@ -412,6 +412,12 @@ def topic_connections(reader, path: Path, topic: str) -> list:
     return conns
 
 
+def has_topic(path: Path, topic: str) -> bool:
+    """Whether the bag has ``topic`` (resolved as :func:`resolve_topic`)."""
+    with open_reader(path) as reader:
+        return any(resolve_topic(c.topic) == resolve_topic(topic) for c in reader.connections)
+
+
 def checked_messages(reader, conns: list, path: Path) -> Iterator[tuple]:
     """``reader.messages(connections=conns)``, a damaged record (rosbags raises assorted types on
     one: a CRC mismatch, a length running past the chunk) as one :class:`LogFormatError` line

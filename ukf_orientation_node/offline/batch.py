@@ -436,7 +436,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         csv_path = args.out / f"{output_stem(path)}.csv"
         if is_bag_path(path):
             # streamed from the bag in chunks (bag_reader): time and memory linear in the bag
-            from ukf_orientation_node.io.bag_reader import check_same_frame, read_magnetic_field, stream_imu
+            from ukf_orientation_node.io.bag_reader import check_same_frame, has_topic, read_magnetic_field, stream_imu
+            from ukf_orientation_node.io.bags import VICON
             run = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS))
             mag_samples = None
             if args.mag:
@@ -448,6 +449,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 written = stream_imu(path, args.imu_topic, lambda chunks, path=path, consume=consume:
                                      consume(with_axes_hint(chunks, path)))
             print(f"{path}: {written.samples} samples, {written.rows} used -> {csv_path}{dropped_text(written.status)}")
+            if has_topic(path, VICON):
+                print(f"{path}: note: its {VICON} is not scored here (the batch scores BROAD-layout files and the "
+                      f"rig's logs); ukf_bag evaluate {path} scores the orientation the node recorded in it",
+                      file=sys.stderr)
             continue
         log = load_input(path, args.imu_topic)
         scorer = evaluation.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None

@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
+from imu_replay_node.common.errors import (LogFormatError, ParameterError, check_new_path, one_line_errors,
+                                           replace_text)
 from imu_replay_node.sensor.logs import is_bag_path, load_broad_log, load_mat, require_broad_layout
 from imu_replay_node.sensor.magnetometer import MAG_CALIBRATION_NODE, MagFit, fit_ellipsoid
 
@@ -127,14 +128,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--start", type=float, help="fit samples from this time on (s from the first sample)")
     parser.add_argument("--end", type=float, help="fit samples up to this time (s from the first sample)")
     parser.add_argument("--out", type=Path, help="new YAML file: ROS 2 parameters of ukf_orientation_node "
-                        "(mag_hard_iron in tesla, mag_soft_iron row-major); never overwritten")
+                        "(mag_hard_iron in tesla, mag_soft_iron row-major); an existing one only with --force")
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists (whole or not at all)")
     parser.add_argument("--no-refine", action="store_true", help="algebraic fit only (no Levenberg-Marquardt)")
     args = parser.parse_args(argv)
     if args.mag_topic is not None and args.input.exists() and not is_bag_path(args.input):
         raise ParameterError(f"--mag-topic {args.mag_topic}: names a topic of a bag, and --input {args.input} is not "
                              "one; expected a bag with it (or leave --mag-topic out)")
     if args.out is not None:
-        check_new_path(args.out, "--out")
+        check_new_path(args.out, "--out", replace_flag="--force", replace=args.force)
     t, mag = load_magnetometer(args.input, args.start, args.end, args.mag_topic or "/imu/mag")
     try:
         fit = fit_ellipsoid(mag, refine=not args.no_refine)
@@ -148,7 +150,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         made_by += f" --start {args.start:g}" if args.start is not None else ""
         made_by += f" --end {args.end:g}" if args.end is not None else ""
         made_by += " --no-refine" if args.no_refine else ""
-        write_new_file(args.out, yaml_text(fit, " ".join(made_by.split())))
+        (replace_text if args.force else write_new_file)(args.out, yaml_text(fit, " ".join(made_by.split())))
         print(f"\nwrote {args.out}")
     return 0
 
