@@ -294,3 +294,12 @@ def test_a_bag_with_truth_says_where_it_is_scored(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"{with_truth}: note: its /vicon/orientation is not scored here" in err
     assert f"ukf_bag evaluate {with_truth}" in err
+
+
+def test_a_calibration_file_given_as_params_and_the_reverse_say_which_option_takes_it(tmp_path, capsys):
+    from imu_replay_node.common.config_files import config_dir
+    args = ["--data-dir", str(DEMO_DATA), "--dataset", "0", "--out", str(tmp_path / "out")]
+    _fails(batch.main, args + ["--params", str(config_dir() / "calibration.yaml")], capsys,
+           "no 'ukf_orientation_node: ros__parameters:' section", "it is imu_replay_node's file, for --calibration")
+    _fails(batch.main, args + ["--calibration", str(config_dir() / "ukf.yaml")], capsys,
+           "no 'imu_replay_node: ros__parameters:' section", "it is ukf_orientation_node's file, for --params")

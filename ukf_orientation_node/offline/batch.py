@@ -20,13 +20,13 @@ import numpy as np
 from imu_replay_node.common.config_files import config_dir
 from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
 from imu_replay_node.ros import topics
-from imu_replay_node.sensor.calibration import ImuCalibration, calibrated_samples, load_calibration
+from imu_replay_node.sensor.calibration import CALIBRATION_NODE, ImuCalibration, calibrated_samples, load_calibration
 from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, is_bag_path, load_broad_log, load_dataset,
                                          load_imu_log, load_mat, require_broad_layout)
 from imu_replay_node.sensor.magnetometer import match_to_imu
 from imu_replay_node.sensor.stamps import quantize_to_stamps
 from ukf_orientation_node.core.faults import axes_hint
-from ukf_orientation_node.core.parameters import FILTER_PARAMETER_NAMES, PARAMETERS
+from ukf_orientation_node.core.parameters import FILTER_NODE, FILTER_PARAMETER_NAMES, PARAMETERS
 from ukf_orientation_node.core.profiles import (default_params_file, load_filter_config, load_filter_parameters,
                                                 rig_params_file)
 from ukf_orientation_node.core.ukf import FilterConfig, FilterStatus, run_filter
@@ -312,6 +312,18 @@ def _usable(path: Path, field: str) -> Iterator[None]:
                                           f"{dropped_text(exc.summary.status)}") from None
 
 
+@contextmanager
+def _option_hint(option: str, other: str, other_node: str) -> Iterator[None]:
+    """A file given to ``option`` that has only ``other_node``'s section (the two kinds of parameters
+    files mixed up): its error says which option takes it."""
+    try:
+        yield
+    except ParameterError as exc:
+        if "no '" in str(exc) and f"top-level keys: ['{other_node}']" in str(exc):
+            raise ParameterError(f"{exc}: it is {other_node}'s file, for {other} (not {option})") from None
+        raise
+
+
 def is_bundled_demo_data(data_dir: Path) -> bool:
     """Whether ``data_dir`` is the package's own ``data/`` (the simulator's demo log, beside ``config/``)."""
     return Path(data_dir).resolve() == (config_dir().parent / "data").resolve()
@@ -397,14 +409,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     mag_topic = args.mag_topic or "/" + topics.IMU_MAG
     check_distinct_outputs(args.input, args.dataset)
 
-    calibration = load_calibration(args.calibration)
-    if args.dataset and args.calibration is None and is_bundled_demo_data(args.data_dir):
-        print(f"ukf_batch: note: {args.data_dir} holds the bundled demo log, simulated with its own sensor "
-              "constants, and the shipped calibration is the real rig's: calibrate it first (calibrate_imu "
-              f"--data-dir {args.data_dir} --dataset N --out cal.yaml, as ukf_demo does) and pass --calibration",
-              file=sys.stderr)
+    with _option_hint("--calibration", "--params", FILTER_NODE):
+        calibration = load_calibration(args.calibration)
     # without --params: the rig profile for the rig's logs, the generic defaults for foreign ones
-    config = load_filter_config(args.params or rig_params_file())
+    with _option_hint("--params", "--calibration", CALIBRATION_NODE):
+        config = load_filter_config(args.params or rig_params_file())
     generic = config if args.params else load_filter_config(default_params_file())
     mag_max_age = mag_max_age_of(args.params)
     if ignored := ignored_node_parameters(args.params):
@@ -526,6 +535,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         tmp.write_text(text)
         tmp.replace(args.out / "evaluation.md")
         print(text)
+    if args.dataset and args.calibration is None and is_bundled_demo_data(args.data_dir):
+        print(f"ukf_batch: note: {args.data_dir} holds the bundled demo log, simulated with its own sensor "
+              "constants, and the shipped calibration is the real rig's: calibrate it first (calibrate_imu "
+              f"--data-dir {args.data_dir} --dataset N --out cal.yaml, as ukf_demo does) and pass --calibration",
+              file=sys.stderr)
     return 0
 
 

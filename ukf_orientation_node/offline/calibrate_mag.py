@@ -141,7 +141,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         fit = fit_ellipsoid(mag, refine=not args.no_refine)
     except ParameterError as exc:
-        raise ParameterError(f"{args.input}: {exc}") from None
+        # a magnet near the sensor for part of the log bends the samples off any one ellipsoid too
+        span = "" if args.start is not None or args.end is not None else (
+            "; or, if a magnet or iron was near the sensor for part of the log, fit only the stretch "
+            "without it (--start/--end)")
+        raise ParameterError(f"{args.input}: {exc}{span}") from None
     print(f"input:                {args.input} ({t[0]:.3f} to {t[-1]:.3f} s)")
     report = fit.report()
     print(report.replace("fit a stretch without it", "fit a stretch without it (--start/--end)"))
