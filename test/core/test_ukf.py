@@ -98,7 +98,9 @@ def test_good_config_values_and_round_trip(shipped):
     assert cfg.gravity == 10.0 and isinstance(cfg.gravity, float) and cfg.mean_max_iterations == 5
     params = cfg.as_parameters()
     assert isinstance(params["process_noise"], list) and len(params["process_noise"]) == 6
-    assert FilterConfig.from_parameters({**params, "world_frame": "ignored"}) == cfg
+    assert FilterConfig.from_parameters({**params, "world_frame": "ned"}) == cfg       # the node's: not the filter's
+    with pytest.raises(ParameterError, match="parameter 'world_frame': expected one of"):  # but checked as the node does
+        FilterConfig.from_parameters({**params, "world_frame": "nez"})
     assert FilterConfig.from_parameters(shipped.as_parameters()) == shipped
     # the shipped file's values arrive unchanged
     raw = read_node_parameters(rig_params_file(), "ukf_orientation_node")
