@@ -99,7 +99,7 @@ def test_good_config_values_and_round_trip(shipped):
     params = cfg.as_parameters()
     assert isinstance(params["process_noise"], list) and len(params["process_noise"]) == 6
     assert FilterConfig.from_parameters({**params, "world_frame": "ned"}) == cfg       # the node's: not the filter's
-    with pytest.raises(ParameterError, match="parameter 'world_frame': expected one of"):  # but checked as the node does
+    with pytest.raises(ParameterError, match="parameter 'world_frame': expected one of"):   # checked as the node does
         FilterConfig.from_parameters({**params, "world_frame": "nez"})
     assert FilterConfig.from_parameters(shipped.as_parameters()) == shipped
     # the shipped file's values arrive unchanged

@@ -84,13 +84,19 @@ def test_no_message_sequence_breaks_the_filter(ros_context, sequence):
         node.destroy_node()
 
 
-def test_diagnostics_report_counters_and_stale_input(ros_context, executor_with):
+def _with_diagnostics(ros_context, executor_with):
+    """A filter node reporting every 0.1 s (stale after 0.3 s), the /diagnostics messages a probe
+    receives (a list that grows), and an executor spinning both."""
     node = UkfOrientationNode(context=ros_context, parameter_overrides=[
         Parameter("diagnostics_period", value=0.1), Parameter("stale_timeout", value=0.3)])
     probe = Node("probe", context=ros_context)
-    got = []
+    got: list = []
     probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
-    ex = executor_with(node, probe)
+    return node, got, executor_with(node, probe)
+
+
+def test_diagnostics_report_counters_and_stale_input(ros_context, executor_with):
+    node, got, ex = _with_diagnostics(ros_context, executor_with)
     for k in range(20):
         node._on_imu(_msg(1.0 + 0.01 * k, (0, 0, 0), (0, 0, 9.81)))
     node._on_imu(_msg(2.0, (math.nan, 0, 0), (0, 0, 9.81)))
@@ -110,12 +116,7 @@ def test_diagnostics_report_counters_and_stale_input(ros_context, executor_with)
 def test_diagnostics_name_why_arriving_input_is_dropped(ros_context, executor_with):
     """Messages that keep arriving but are all dropped are not "stale input": /diagnostics says why
     (issue 27, item 6), here a stamp that never advances with no receive time to go by."""
-    node = UkfOrientationNode(context=ros_context, parameter_overrides=[
-        Parameter("diagnostics_period", value=0.1), Parameter("stale_timeout", value=0.3)])
-    probe = Node("probe", context=ros_context)
-    got = []
-    probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
-    ex = executor_with(node, probe)
+    node, got, ex = _with_diagnostics(ros_context, executor_with)
     node._on_imu(_msg(5.0, (0, 0, 0), (0, 0, 9.81)), 100.0)
 
     def dropped_said() -> bool:
@@ -130,13 +131,9 @@ def test_a_state_that_is_not_finite_restarts_the_filter_and_is_reported(ros_cont
     """A filter state that is not finite (injected: a numerical failure) is no reason to publish NaN
     until someone restarts the node: the filter restarts from the next input, publishes finite
     output, warns once and says so on /diagnostics (WARN, state_resets), then reports OK again."""
-    node = UkfOrientationNode(context=ros_context, parameter_overrides=[Parameter("diagnostics_period", value=0.1)])
+    node, got, ex = _with_diagnostics(ros_context, executor_with)
     published = []
     node.pub_imu.publish = lambda raw: published.append(deserialize_message(raw, Imu))
-    probe = Node("probe", context=ros_context)
-    got = []
-    probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
-    ex = executor_with(node, probe)
     for k in range(20):
         node._on_imu(_msg(1.0 + 0.01 * k, (0, 0, 0.2), (0, 0, 9.81)))
     node.ukf._q[:] = np.nan
