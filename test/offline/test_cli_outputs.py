@@ -274,26 +274,32 @@ def test_the_bundled_demo_log_without_its_calibration_gets_a_note(tmp_path, caps
     assert "bundled demo log" not in capsys.readouterr().err
 
 
-def test_a_bag_with_truth_says_where_it_is_scored(tmp_path, capsys):
-    """The batch scores BROAD-layout files and the rig's logs, not a bag's truth topic: a bag with
-    /vicon/orientation gets one note pointing to ukf_bag evaluate instead of silence."""
-    from helpers import bag_typestore
-    ts = bag_typestore()
-    qs = "geometry_msgs/msg/QuaternionStamped"
-    Q, Header, Time = ts.types[qs], ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
-    truth = bytes(ts.serialize_cdr(Q(header=Header(stamp=Time(sec=1, nanosec=0), frame_id="world"),
-                                     quaternion=ts.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)),
-                                   qs))
-    imu = [("/imu/data_raw", IMU_TYPE, 10 ** 9 + k * 10 ** 7, imu_cdr(1.0 + 0.01 * k, [0.0, 0.0, 0.0],
-                                                                     [0.0, 0.0, 9.81])) for k in range(50)]
-    plain = write_bag(tmp_path / "plain", imu)
-    with_truth = write_bag(tmp_path / "truth", imu + [("/vicon/orientation", qs, 10 ** 9, truth)])
-    assert batch.main(["--input", str(plain), "--out", str(tmp_path / "a")]) == 0
-    assert "note:" not in capsys.readouterr().err
-    assert batch.main(["--input", str(with_truth), "--out", str(tmp_path / "b")]) == 0
-    err = capsys.readouterr().err
-    assert f"{with_truth}: note: its /vicon/orientation is not scored here" in err
-    assert f"ukf_bag evaluate {with_truth}" in err
+def test_a_bag_with_truth_is_scored_as_the_rig_logs_are(tmp_path, capsys):
+    """A bag with the replay's /vicon/orientation (here the batch's own bag of the demo log) is
+    scored as the rig's logs are: rotation-angle RMSE, yaw aligned and raw, and the covariance's
+    consistency, within 0.01 deg of the dataset's own score (the bag holds the valid Vicon frames
+    only); a bag without the topic gets no score."""
+    from imu_replay_node.common.config_files import config_dir
+    cal = tmp_path / "cal.yaml"
+    assert calibrate.main(["--data-dir", str(DEMO_DATA), "--dataset", "0", "--out", str(cal)]) == 0
+    bag = tmp_path / "demo_bag"
+    assert batch.main(["--data-dir", str(DEMO_DATA), "--dataset", "0", "--calibration", str(cal), "--bag", str(bag),
+                       "--out", str(tmp_path / "a")]) == 0
+    dataset = capsys.readouterr().out
+    assert batch.main(["--input", str(bag), "--params", str(config_dir() / "penn_rig.yaml"),
+                       "--out", str(tmp_path / "b")]) == 0
+    scored = capsys.readouterr().out
+
+    def rmse(out: str, name: str, aligned: str) -> float:
+        return float(next(ln for ln in out.splitlines() if ln.startswith(f"| {name} | {aligned} |")).split("|")[3])
+    for aligned in ("yes", "no"):
+        assert rmse(scored, "demo_bag", aligned) == pytest.approx(rmse(dataset, "dataset 0", aligned), abs=0.01)
+    assert "demo_bag: " in scored and "inside the 3-sigma orientation bound" in scored
+    plain = write_bag(tmp_path / "plain", [("/imu/data_raw", IMU_TYPE, 10 ** 9 + k * 10 ** 7,
+                                            imu_cdr(1.0 + 0.01 * k, [0.0, 0.0, 0.0], [0.0, 0.0, 9.81]))
+                                           for k in range(50)])
+    assert batch.main(["--input", str(plain), "--out", str(tmp_path / "c")]) == 0
+    assert "rotation angle RMSE" not in capsys.readouterr().out and not (tmp_path / "c" / "evaluation.md").exists()
 
 
 def test_a_calibration_file_given_as_params_and_the_reverse_say_which_option_takes_it(tmp_path, capsys):

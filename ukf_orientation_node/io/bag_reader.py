@@ -32,7 +32,8 @@ from typing import NamedTuple, TypeVar
 import numpy as np
 
 from imu_replay_node.common.errors import LogFormatError
-from imu_replay_node.sensor.logs import SiLog
+from imu_replay_node.sensor.logs import SiLog, ViconLog
+from imu_replay_node.sensor.quaternion import to_matrix
 from imu_replay_node.sensor.stamps import seconds_from_stamp, seconds_from_stamps
 from ukf_orientation_node.io import cdr
 from ukf_orientation_node.io.streaming import Chunk, read_ahead
@@ -467,6 +468,17 @@ def read_quaternions(path: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(t, kind="stable")
     return np.asarray(t)[order], np.asarray(q, dtype=float).reshape(-1, 4)[order]
 
+
+
+def read_truth(path: Path, topic: str) -> ViconLog:
+    """The truth of a bag (geometry_msgs/QuaternionStamped on ``topic``, body-to-world, e.g. the
+    replay's ``/vicon/orientation``) as a :class:`ViconLog` at its header stamps; a repeated or
+    older stamp is left out. Fewer than 2 frames is one :class:`LogFormatError` line."""
+    t, q = read_quaternions(path, topic)
+    keep = np.r_[True, np.diff(t) > 0] if len(t) else np.zeros(0, bool)
+    if int(keep.sum()) < 2:
+        raise LogFormatError(path, topic, f"expected at least 2 truth messages, got {int(keep.sum())}")
+    return ViconLog(path=Path(path), rotations=to_matrix(q[keep]), t=t[keep], valid=np.ones(int(keep.sum()), bool))
 
 def read_imu(path: Path, topic: str) -> SiLog:
     """The ``sensor_msgs/Imu`` samples of ``topic`` in a bag (a folder, or a bare ``.mcap``) as an

@@ -14,12 +14,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
 from imu_replay_node.common.errors import LogFormatError, one_line_errors
-from imu_replay_node.sensor.logs import ViconLog
-from imu_replay_node.sensor.quaternion import to_matrix
-from ukf_orientation_node.io.bag_reader import bag_info, read_quaternions
+from ukf_orientation_node.io.bag_reader import bag_info, read_quaternions, read_truth
 from ukf_orientation_node.io.bags import ORIENTATION, VICON, reindex_bag
 from ukf_orientation_node.offline.evaluation import Accuracy, accuracy, markdown_table
 
@@ -28,12 +24,9 @@ def evaluate_bag(path: Path, estimate_topic: str = ORIENTATION, truth_topic: str
                  ) -> tuple[Accuracy, Accuracy]:
     """(yaw aligned, raw) accuracy of the estimate topic against the truth topic of a bag."""
     t_est, q_est = read_quaternions(path, estimate_topic)
-    t_true, q_true = read_quaternions(path, truth_topic)
-    if len(t_est) == 0 or len(t_true) < 2:
-        raise LogFormatError(path, None, "expected messages on both the estimate and the truth topic")
-    keep = np.r_[True, np.diff(t_true) > 0]
-    vicon = ViconLog(path=Path(path), rotations=to_matrix(q_true[keep]), t=t_true[keep],
-                     valid=np.ones(int(keep.sum()), bool))
+    if len(t_est) == 0:
+        raise LogFormatError(path, estimate_topic, "expected messages on the estimate topic, got none")
+    vicon = read_truth(path, truth_topic)
     return (accuracy(q_est, t_est, vicon, yaw_aligned=True), accuracy(q_est, t_est, vicon, yaw_aligned=False))
 
 

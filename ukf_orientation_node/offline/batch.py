@@ -312,6 +312,12 @@ def _usable(path: Path, field: str) -> Iterator[None]:
                                           f"{dropped_text(exc.summary.status)}") from None
 
 
+def consistency_text(name: str, inside: float, nees: float) -> str:
+    """The summary line of a log's covariance consistency against its truth."""
+    return (f"{name}: {100 * inside:.1f} % of samples inside the 3-sigma orientation bound (chi-square, 3 dof), "
+            f"mean NEES {nees:.2f} (3 = calibrated)")
+
+
 @contextmanager
 def _option_hint(option: str, other: str, other_node: str) -> Iterator[None]:
     """A file given to ``option`` that has only ``other_node``'s section (the two kinds of parameters
@@ -445,9 +451,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         csv_path = args.out / f"{output_stem(path)}.csv"
         if is_bag_path(path):
             # streamed from the bag in chunks (bag_reader): time and memory linear in the bag
-            from ukf_orientation_node.io.bag_reader import check_same_frame, has_topic, read_magnetic_field, stream_imu
+            from ukf_orientation_node.io.bag_reader import (check_same_frame, has_topic, read_magnetic_field,
+                                                            read_truth, stream_imu)
             from ukf_orientation_node.io.bags import VICON
-            run = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS))
+            # a bag with the replay's truth topic is scored as the rig's logs are (Vicon at its stamps)
+            scores = evaluation.StreamingEvaluation(read_truth(path, VICON)) if has_topic(path, VICON) else None
+            run = partial(run_stream, config=generic, csv_path=csv_path, columns=list(CSV_COLUMNS),
+                          observers=[scores] if scores else [])
             mag_samples = None
             if args.mag:
                 check_same_frame(path, args.imu_topic, mag_topic)
@@ -458,10 +468,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 written = stream_imu(path, args.imu_topic, lambda chunks, path=path, consume=consume:
                                      consume(with_axes_hint(chunks, path)))
             print(f"{path}: {written.samples} samples, {written.rows} used -> {csv_path}{dropped_text(written.status)}")
-            if has_topic(path, VICON):
-                print(f"{path}: note: its {VICON} is not scored here (the batch scores BROAD-layout files and the "
-                      f"rig's logs); ukf_bag evaluate {path} scores the orientation the node recorded in it",
-                      file=sys.stderr)
+            if scores is not None:
+                ev = scores.result()
+                rows += [(f"{Path(path).name}", ev.aligned), (f"{Path(path).name}", ev.raw)]
+                honesty.append(consistency_text(Path(path).name, ev.inside, ev.nees))
             continue
         log = load_input(path, args.imu_topic)
         scorer = evaluation.StreamingBenchmark(log.truth, log.movement) if log.truth is not None else None
@@ -509,8 +519,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 aligned, raw = evaluate(result, vicon)
                 inside, nees = consistency(result.output.q, result.output.covariance, result.output.t, vicon)
             rows += [(f"dataset {n}", aligned), (f"dataset {n}", raw)]
-            honesty.append(f"dataset {n}: {100 * inside:.1f} % of samples inside the 3-sigma orientation bound "
-                           f"(chi-square, 3 dof), mean NEES {nees:.2f} (3 = calibrated)")
+            honesty.append(consistency_text(f"dataset {n}", inside, nees))
         if args.bag:
             from ukf_orientation_node.io.bags import write_batch_bag
             bag = args.bag if len(args.dataset) == 1 else args.bag / f"dataset{n}"
