@@ -117,8 +117,10 @@ CASES = [
     ("reindex complete bag",      "bag:complete",              "ukf_bag reindex {bad}", 2, "already has a metadata.yaml"),
     ("evaluate flipped byte",     "bag:flipped",               "ukf_bag evaluate {bad}", 2, "damaged record after"),
     ("evaluate bad record",       "bag:bad-record",            "ukf_bag evaluate {bad}", 2, "ukf_bag reindex --force"),
-    ("batch flipped byte",        "bag:flipped",               INPUT, 2, "CRC mismatch"),
-    ("batch bad record",          "bag:bad-record",            INPUT, 2, "damaged mcap chunk at byte"),
+    # (the batch reads the bag's truth, /vicon/orientation, first: the IMU stream's own damage
+    # messages, "damaged mcap chunk at byte ... (CRC mismatch)", are test_bag_integrity's)
+    ("batch flipped byte",        "bag:flipped",               INPUT, 2, "damaged record after"),
+    ("batch bad record",          "bag:bad-record",            INPUT, 2, "ukf_bag reindex --force"),
     ("reindex cut, metadata kept", "bag:cut-with-metadata",    "ukf_bag reindex {bad}", 2, "ukf_bag reindex --force"),
     ("evaluate cut, metadata kept", "bag:cut-with-metadata",   "ukf_bag evaluate {bad}", 2, "ukf_bag reindex --force"),
     # --- node start-up: ROS arguments and parameters (processes) ---
