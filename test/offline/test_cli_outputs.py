@@ -263,7 +263,7 @@ def test_params_files_merge_in_order_and_the_node_keys_are_checked(tmp_path, cap
 def test_the_bundled_demo_log_without_its_calibration_gets_a_note(tmp_path, capsys):
     """The demo log is simulated with its own sensor constants: graded with the shipped (real rig's)
     calibration it scores about 10 deg, so the batch says how to calibrate it; with --calibration
-    (what ukf_demo writes) it says nothing."""
+    (what make demo writes) it says nothing."""
     assert batch.main(["--data-dir", str(DEMO_DATA), "--dataset", "0", "--out", str(tmp_path / "a")]) == 0
     assert "note: " + str(DEMO_DATA) + " holds the bundled demo log" in capsys.readouterr().err
     cal = tmp_path / "cal.yaml"

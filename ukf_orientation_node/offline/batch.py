@@ -547,7 +547,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.dataset and args.calibration is None and is_bundled_demo_data(args.data_dir):
         print(f"ukf_batch: note: {args.data_dir} holds the bundled demo log, simulated with its own sensor "
               "constants, and the shipped calibration is the real rig's: calibrate it first (calibrate_imu "
-              f"--data-dir {args.data_dir} --dataset N --out cal.yaml, as ukf_demo does) and pass --calibration",
+              f"--data-dir {args.data_dir} --dataset N --out cal.yaml, as make demo does) and pass --calibration",
               file=sys.stderr)
     return 0
 
