@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import functools
+import os
+import signal
 import sys
+import threading
 from pathlib import Path
 from collections.abc import Callable
 
@@ -28,14 +31,69 @@ class ParameterError(ValueError):
 USER_ERRORS = (LogFormatError, ParameterError)
 
 
+#: How long a Ctrl-C that arrived inside a finalizer waits before it is delivered again, s.
+INTERRUPT_RETRY_SECONDS = 0.05
+
+
+class _Interruptible:
+    """Python's Ctrl-C (KeyboardInterrupt) while a tool runs, except inside a finalizer
+    (``__del__``, such as llvmlite's while numba compiles): an exception raised there is printed as
+    "Exception ignored" and lost, and the tool would carry on as if never interrupted. There the
+    interrupt is owed and SIGINT sent again a moment later (again while still inside one); should
+    the tool end first, leaving the block raises it. Installed only in the main thread over
+    Python's default handler (else nothing changes)."""
+
+    def __enter__(self) -> _Interruptible:
+        self._owed = self._armed = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._own = (threading.current_thread() is threading.main_thread()
+                     and signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+        if self._own:
+            signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def _resend(self) -> None:
+        if not self._stop.wait(INTERRUPT_RETRY_SECONDS):
+            self._armed = False
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def _on_sigint(self, signum, frame) -> None:
+        f = frame
+        while f is not None:
+            if f.f_code.co_name == "__del__":
+                self._owed = True
+                if not self._armed:
+                    self._armed = True
+                    self._thread = threading.Thread(target=self._resend, daemon=True)
+                    self._thread.start()
+                return
+            f = f.f_back
+        self._owed = False
+        raise KeyboardInterrupt
+
+    def __exit__(self, kind, value, tb) -> None:
+        if not self._own:
+            return
+        signal.signal(signal.SIGINT, signal.SIG_IGN)     # a resend still on its way must not land after
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        if self._owed and kind is None:
+            raise KeyboardInterrupt
+
+
 def one_line_errors(main: Callable[..., int | None]) -> Callable[..., int]:
-    """Decorate a CLI ``main``: user errors print ``<prog>: error: <message>`` and exit 2."""
+    """Decorate a CLI ``main``: user errors print ``<prog>: error: <message>`` and exit 2; Ctrl-C
+    prints ``<prog>: interrupted`` and exits 130 (also when it lands in a finalizer)."""
 
     @functools.wraps(main)
     def wrapper(*args, **kwargs) -> int:
         prog = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else main.__module__
         try:
-            return main(*args, **kwargs) or 0
+            with _Interruptible():
+                return main(*args, **kwargs) or 0
         except USER_ERRORS as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             raise SystemExit(2) from None
