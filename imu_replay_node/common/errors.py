@@ -132,8 +132,6 @@ def check_new_path(path, what: str, kind: str = "file", replace_flag: str = "", 
     and the message offers it; with ``replace`` (that option given) an existing file, or a dangling
     symlink, passes, and anything else that exists (a folder) is still refused."""
     import errno
-    import os
-    from pathlib import Path
     path = Path(path)
     if path.exists() or path.is_symlink():
         replaceable = path.is_file() or not path.exists()

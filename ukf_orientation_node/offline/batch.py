@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from imu_replay_node.common.config_files import config_dir
-from imu_replay_node.common.errors import LogFormatError, ParameterError, check_new_path, one_line_errors
+from imu_replay_node.common.errors import (LogFormatError, ParameterError, check_new_path, one_line_errors,
+                                           replace_text)
 from imu_replay_node.ros import topics
 from imu_replay_node.sensor.calibration import CALIBRATION_NODE, ImuCalibration, calibrated_samples, load_calibration
 from imu_replay_node.sensor.logs import (ImuLog, SiLog, ViconLog, imu_path, is_bag_path, load_broad_log, load_dataset,
@@ -192,23 +193,17 @@ def check_distinct_outputs(inputs: Sequence[Path], datasets: Sequence[str] = ())
 BATCH_NODE_PARAMETERS = ("mag_max_age",)
 
 
-def mag_max_age_of(params_files: Sequence[Path]) -> float:
-    """``mag_max_age`` (s) of parameters files merged in order (the node's parameter; its default
-    without one)."""
+def mag_max_age_of(given: dict) -> float:
+    """``mag_max_age`` (s) in the parameters ``given`` (:func:`load_filter_parameters`; the node's
+    parameter, already checked by :meth:`FilterConfig.from_parameters`; its default without it)."""
     spec = PARAMETERS["mag_max_age"]
-    if not params_files:
-        return float(spec.default)
-    value = load_filter_parameters(params_files).get("mag_max_age", spec.default)
-    return float(PARAMETERS.validate({"mag_max_age": value}, ", ".join(map(str, params_files)))["mag_max_age"])
+    return float(spec.validate(given.get("mag_max_age", spec.default)))
 
 
-def ignored_node_parameters(params_files: Sequence[Path]) -> list[str]:
-    """The node's own parameters that ``params_files`` set away from their defaults and the batch
-    does not follow (outputs, frames, QoS, ``use_mag``: its CSV is ENU, ``--mag`` fuses a
-    magnetometer), for a note."""
-    if not params_files:
-        return []
-    given = load_filter_parameters(params_files)
+def ignored_node_parameters(given: dict) -> list[str]:
+    """The node's own parameters that ``given`` (:func:`load_filter_parameters`) sets away from
+    their defaults and the batch does not follow (outputs, frames, QoS, ``use_mag``: its CSV is
+    ENU, ``--mag`` fuses a magnetometer), for a note."""
     return [name for name, value in given.items()
             if name in PARAMETERS and name not in FILTER_PARAMETER_NAMES and name not in BATCH_NODE_PARAMETERS
             and PARAMETERS[name].validate(value) != PARAMETERS[name].validate(PARAMETERS[name].default)]
@@ -421,8 +416,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     with _option_hint("--params", "--calibration", CALIBRATION_NODE):
         config = load_filter_config(args.params or rig_params_file())
     generic = config if args.params else load_filter_config(default_params_file())
-    mag_max_age = mag_max_age_of(args.params)
-    if ignored := ignored_node_parameters(args.params):
+    given = load_filter_parameters(args.params) if args.params else {}      # checked by load_filter_config
+    mag_max_age = mag_max_age_of(given)
+    if ignored := ignored_node_parameters(given):
         print(f"ukf_batch: note: {', '.join(ignored)}: the node's own parameters (outputs, frames, QoS, use_mag), "
               f"which the batch does not follow (its CSV is ENU and body frame; --mag fuses a magnetometer)",
               file=sys.stderr)
@@ -530,9 +526,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for png in plot_result(result, vicon, args.out, name=f"dataset{n}"):
                 print(f"  plot {png}")
     if bench_lines:
-        tmp = args.out / ".benchmark.md.partial"
-        tmp.write_text("\n".join(bench_lines) + "\n")
-        tmp.replace(args.out / "benchmark.md")
+        replace_text(args.out / "benchmark.md", "\n".join(bench_lines) + "\n")
     if rows:
         table = markdown_table(rows)
         aligned_rows = [acc for _, acc in rows if acc.yaw_aligned]
@@ -540,9 +534,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         text = ("Errors against Vicon (samples matched by time, Vicon slerped at IMU stamps).\n\n"
                 + table + f"\n\nmean rotation-angle RMSE (yaw aligned): {mean:.2f} deg\n\n"
                 + "\n".join(honesty) + "\n")
-        tmp = args.out / ".evaluation.md.partial"
-        tmp.write_text(text)
-        tmp.replace(args.out / "evaluation.md")
+        replace_text(args.out / "evaluation.md", text)
         print(text)
     if args.dataset and args.calibration is None and is_bundled_demo_data(args.data_dir):
         print(f"ukf_batch: note: {args.data_dir} holds the bundled demo log, simulated with its own sensor "
